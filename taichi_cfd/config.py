@@ -1,0 +1,290 @@
+"""Frozen, validated configuration of the flow, the solver and the observation.
+
+A TOML file has one table per section (``[flow]``, ``[solver]``, ``[observation]``).
+Every field can be overridden on the command line with ``--set section.field=value``;
+overrides go through the same validation as the file. Derived quantities (tau, steps
+per convective time, grid size) are properties, never typed by hand.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from taichi_cfd.units import Units
+
+
+class ConfigError(ValueError):
+    """A configuration that is invalid; the message says what to change."""
+
+
+CASES = ("unconfined", "dfg")
+LATERAL = ("freeslip", "noslip")
+OUTLETS = ("pressure", "convective")
+COLLISIONS = ("bgk", "trt")
+PRECISIONS = ("fp32", "fp64")
+ARCHS = ("cpu", "cuda", "vulkan", "metal")
+CHANNELS = ("rho", "mx", "my", "energy", "ux", "uy", "p", "vorticity")
+# DFG 2D benchmark (Schafer & Turek 1996), lengths in cylinder diameters D = 0.1 m.
+DFG_LENGTH, DFG_HEIGHT, DFG_CENTRE = 22.0, 4.1, (2.0, 2.0)
+
+
+def _choice(name: str, value: str, options: tuple[str, ...]) -> None:
+    if value not in options:
+        raise ConfigError(f"{name} = {value!r} is not one of {', '.join(options)}")
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """The physical case: a cylinder of diameter D in a uniform (or channel) stream U."""
+
+    case: str = "unconfined"
+    """'unconfined': uniform inflow, far-field sides; 'dfg': the Schafer-Turek channel."""
+    re: float = 50.0
+    """Reynolds number U D / nu (U = mean inflow speed for 'dfg')."""
+    u_lattice: float = 0.1
+    """Inflow speed U in lattice units; Ma = U / c_s (peak speed 1.5 U for 'dfg')."""
+    cells_per_d: int = 20
+    """Lattice cells per cylinder diameter."""
+    x_min: float = -6.0
+    """Inlet position in D, cylinder centre at x = 0 ('unconfined' only)."""
+    x_max: float = 18.0
+    """Outlet position in D ('unconfined' only)."""
+    y_half: float = 7.0
+    """Half height of the domain in D; blockage D / (2 y_half) ('unconfined' only)."""
+    lateral: str = "freeslip"
+    """Side boundaries of the unconfined case: 'freeslip' (symmetry planes) or 'noslip'."""
+    outlet: str = "pressure"
+    """'pressure': rho = 1 with extrapolated velocity; 'convective': upwind d/dt + U d/dx = 0."""
+    ramp: float = 0.0
+    """Inflow ramp-up time in convective units D/U (0: impulsive start)."""
+
+    def __post_init__(self) -> None:
+        _choice("flow.case", self.case, CASES)
+        _choice("flow.lateral", self.lateral, LATERAL)
+        _choice("flow.outlet", self.outlet, OUTLETS)
+        if not self.re > 0:
+            raise ConfigError(f"flow.re = {self.re} must be positive")
+        if self.cells_per_d < 8:
+            raise ConfigError(
+                f"flow.cells_per_d = {self.cells_per_d} is too coarse to resolve the "
+                "cylinder: use at least 8 (20 or more for quantitative results)")
+        if self.ramp < 0:
+            raise ConfigError(f"flow.ramp = {self.ramp} must be >= 0")
+        if self.case == "dfg":
+            ny = DFG_HEIGHT * self.cells_per_d
+            if abs(ny - round(ny)) > 1e-9:
+                raise ConfigError(
+                    f"flow.cells_per_d = {self.cells_per_d}: the DFG channel is 4.1 D high, "
+                    "so cells_per_d must be a multiple of 10")
+        else:
+            if not (self.x_min <= -1.0 and self.x_max >= 1.0 and self.y_half >= 1.0):
+                raise ConfigError(
+                    f"the cylinder (radius 0.5 D at the origin) must lie inside the domain "
+                    f"x in [{self.x_min}, {self.x_max}] D, |y| <= {self.y_half} D with a "
+                    "margin: need x_min <= -1, x_max >= 1, y_half >= 1")
+            for name in ("x_min", "x_max", "y_half"):
+                v = getattr(self, name) * self.cells_per_d
+                if abs(v - round(v)) > 1e-6:
+                    raise ConfigError(
+                        f"flow.{name} = {getattr(self, name)} D is not a whole number of "
+                        f"cells at cells_per_d = {self.cells_per_d}")
+
+    @property
+    def units(self) -> Units:
+        return Units(re=self.re, u_lu=self.u_lattice, cells_per_d=self.cells_per_d)
+
+    @property
+    def peak_speed_lu(self) -> float:
+        """Largest inflow speed in lattice units (parabolic peak is 1.5 U)."""
+        return self.u_lattice * (1.5 if self.case == "dfg" else 1.0)
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x0, x1, y0, y1) of the domain in D, relative to the cylinder centre."""
+        if self.case == "dfg":
+            (xc, yc) = DFG_CENTRE
+            return (-xc, DFG_LENGTH - xc, -yc, DFG_HEIGHT - yc)
+        return (self.x_min, self.x_max, -self.y_half, self.y_half)
+
+    @property
+    def blockage(self) -> float:
+        """D / H, the fraction of the domain height the cylinder blocks."""
+        x0, x1, y0, y1 = self.extent
+        return 1.0 / (y1 - y0)
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """How the lattice Boltzmann equation is advanced."""
+
+    collision: str = "trt"
+    """'bgk' (single relaxation time) or 'trt' (two relaxation times, more robust)."""
+    trt_magic: float = 3.0 / 16.0
+    """TRT magic parameter Lambda = (tau+ - 1/2)(tau- - 1/2); 3/16 puts bounce-back walls exactly half-way."""
+    precision: str = "fp32"
+    """Populations in 'fp32' (fast) or 'fp64' (for tests)."""
+    arch: str = "cpu"
+    """Taichi backend: 'cpu', or 'cuda' / 'vulkan' / 'metal' where present."""
+    threads: int = 2
+    """CPU threads for the Taichi CPU backend."""
+    check_every: float = 1.0
+    """Divergence check interval in convective times D/U."""
+    max_density_deviation: float = 0.2
+    """Stop when |rho - 1| exceeds this anywhere in the fluid (Ma^2 effects are ~0.01)."""
+
+    def __post_init__(self) -> None:
+        _choice("solver.collision", self.collision, COLLISIONS)
+        _choice("solver.precision", self.precision, PRECISIONS)
+        _choice("solver.arch", self.arch, ARCHS)
+        if self.threads < 1:
+            raise ConfigError(f"solver.threads = {self.threads} must be >= 1")
+        if not 0 < self.trt_magic < 1:
+            raise ConfigError(f"solver.trt_magic = {self.trt_magic} must lie in (0, 1); 3/16 or 1/4 are usual")
+        if self.check_every <= 0:
+            raise ConfigError(f"solver.check_every = {self.check_every} must be > 0")
+
+    @property
+    def tau_min(self) -> float:
+        """Smallest relaxation time accepted for this collision operator."""
+        return 0.53 if self.collision == "bgk" else 0.505
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """The observation grid (the paper's 128 x 256 points) and the point probes."""
+
+    nx: int = 256
+    """Points along x."""
+    ny: int = 128
+    """Points along y."""
+    x_min: float = -2.0
+    x_max: float = 10.0
+    y_min: float = -3.0
+    y_max: float = 3.0
+    channels: tuple[str, ...] = ("rho", "mx", "my", "energy")
+    """Sampled fields: rho, mx, my, energy (conservative, as the paper), ux, uy, p, vorticity."""
+    probes: tuple[tuple[float, float], ...] = ((1.32, 0.02), (2.14, 0.02), (3.78, 0.02))
+    """Velocity probes (x, y) in D; default d*/2, d* (the paper's (2.14, 0.02)) and 2 d*."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "channels", tuple(self.channels))
+        object.__setattr__(self, "probes", tuple(tuple(float(c) for c in p) for p in self.probes))
+        for c in self.channels:
+            _choice("observation.channels entry", c, CHANNELS)
+        if not self.channels:
+            raise ConfigError("observation.channels is empty: name at least one of " + ", ".join(CHANNELS))
+        if self.nx < 2 or self.ny < 2:
+            raise ConfigError(f"observation grid {self.ny} x {self.nx} needs at least 2 points each way")
+        if not (self.x_min < self.x_max and self.y_min < self.y_max):
+            raise ConfigError("observation: need x_min < x_max and y_min < y_max")
+        for p in self.probes:
+            if len(p) != 2:
+                raise ConfigError(f"observation.probes entry {p} must be [x, y]")
+            if math.hypot(*p) <= 0.5:
+                raise ConfigError(f"probe {p} lies inside the cylinder (radius 0.5 D at the origin)")
+
+
+SECTIONS: dict[str, type] = {"flow": FlowConfig, "solver": SolverConfig, "observation": ObservationConfig}
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration; cross-section checks live here."""
+
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+
+    def __post_init__(self) -> None:
+        u = self.flow.units
+        if u.tau < self.solver.tau_min:
+            hint = " or switch to solver.collision = 'trt'" if self.solver.collision == "bgk" else ""
+            raise ConfigError(
+                f"tau = {u.tau:.4f} is unstable (need >= {self.solver.tau_min} for "
+                f"{self.solver.collision}): lower flow.re, raise flow.cells_per_d or "
+                f"flow.u_lattice{hint}")
+        ma = self.flow.peak_speed_lu / math.sqrt(1 / 3)
+        if ma > 0.3:
+            raise ConfigError(
+                f"Mach number {ma:.3f} > 0.3 breaks the weakly compressible limit: lower "
+                f"flow.u_lattice (now {self.flow.u_lattice}; 0.1 or less is usual)")
+        x0, x1, y0, y1 = self.flow.extent
+        o = self.observation
+        h = 1.0 / self.flow.cells_per_d
+        if o.x_min < x0 or o.x_max > x1 - h or o.y_min < y0 + h / 2 or o.y_max > y1 - h / 2:
+            raise ConfigError(
+                f"observation grid x in [{o.x_min}, {o.x_max}], y in [{o.y_min}, {o.y_max}] D "
+                f"leaves the domain x in [{x0}, {x1}], y in [{y0}, {y1}] D: shrink it or "
+                "enlarge the domain")
+        for p in o.probes:
+            if not (x0 <= p[0] <= x1 - h and y0 + h / 2 <= p[1] <= y1 - h / 2):
+                raise ConfigError(f"probe {p} lies outside the domain x in [{x0}, {x1}], y in [{y0}, {y1}] D")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        unknown = set(data) - set(SECTIONS)
+        if unknown:
+            raise ConfigError(f"unknown config section(s) {sorted(unknown)}; known: {sorted(SECTIONS)}")
+        return cls(**{name: build_section(SECTIONS[name], data.get(name, {}), name) for name in SECTIONS})
+
+
+def build_section(cls: type, data: dict[str, Any], name: str):
+    """Construct dataclass ``cls`` from a dict, refusing unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"[{name}] must be a table, got {data!r}")
+    names = {f.name for f in fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"unknown field(s) {sorted(unknown)} in [{name}]; known: {sorted(names)}")
+    try:
+        return cls(**data)
+    except TypeError as e:  # wrong value types reaching comparisons
+        raise ConfigError(f"[{name}]: {e}") from None
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """'section.field=value' -> (section, field, value); value parsed as TOML, else a string."""
+    key, sep, raw = text.partition("=")
+    section, dot, name = key.strip().partition(".")
+    if not sep or not dot or not name:
+        raise ConfigError(f"--set {text!r}: expected section.field=value, e.g. flow.re=45")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, name.strip(), value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Return a copy of the raw config dict with ``--set`` overrides applied."""
+    out = {k: dict(v) for k, v in data.items()}
+    for text in overrides:
+        section, name, value = parse_override(text)
+        out.setdefault(section, {})[name] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load a TOML config (or the defaults when ``path`` is None) and apply overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {p} not found")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    return Config.from_dict(apply_overrides(data, overrides))

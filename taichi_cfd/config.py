@@ -61,8 +61,6 @@ class FlowConfig:
     """Side boundaries of the unconfined case: 'freeslip' (symmetry planes) or 'noslip'."""
     outlet: str = "pressure"
     """'pressure': rho = 1 with extrapolated velocity; 'convective': upwind d/dt + U d/dx = 0."""
-    ramp: float = 0.0
-    """Inflow ramp-up time in convective units D/U (0: impulsive start)."""
 
     def __post_init__(self) -> None:
         _choice("flow.case", self.case, CASES)
@@ -74,8 +72,6 @@ class FlowConfig:
             raise ConfigError(
                 f"flow.cells_per_d = {self.cells_per_d} is too coarse to resolve the "
                 "cylinder: use at least 8 (20 or more for quantitative results)")
-        if self.ramp < 0:
-            raise ConfigError(f"flow.ramp = {self.ramp} must be >= 0")
         if self.case == "dfg":
             ny = DFG_HEIGHT * self.cells_per_d
             if abs(ny - round(ny)) > 1e-9:

@@ -22,6 +22,7 @@ import taichi as ti
 from taichi_cfd.collision import bgk, equilibrium, moments, trt, trt_omegas
 from taichi_cfd.config import Config
 from taichi_cfd.geometry import CellKind, Geometry, build_geometry
+from taichi_cfd.runtime import default_precision
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
 
 
@@ -40,6 +41,10 @@ class Solver:
         self.geometry: Geometry = build_geometry(flow)
         g = self.geometry
         self.nx, self.ny = g.nx, g.ny
+        if default_precision() != sol.precision:
+            raise RuntimeError(
+                f"Taichi was initialised for {default_precision()} but solver.precision = "
+                f"{sol.precision!r}: call init_taichi(precision={sol.precision!r}) first")
         self.dtype = ti.f32 if sol.precision == "fp32" else ti.f64
         self.np_dtype = np.float32 if sol.precision == "fp32" else np.float64
         tau = self.units.tau
@@ -61,7 +66,6 @@ class Solver:
         self.b_force = ti.Vector.field(3, ti.f64, shape=nb)  # (Fx, Fy, torque) per node
         self.inlet = ti.field(self.dtype, shape=self.ny)  # inflow speed in lattice units
         self.omega_wall = ti.field(self.dtype, shape=())  # angular velocity, lattice units
-        self.ramp = ti.field(self.dtype, shape=())
         self.rho = ti.field(self.dtype, shape=(self.nx, self.ny))
         self.ux = ti.field(self.dtype, shape=(self.nx, self.ny))
         self.uy = ti.field(self.dtype, shape=(self.nx, self.ny))
@@ -74,7 +78,6 @@ class Solver:
         self.cur = 0
         self.it = 0
         self.u = 0.0
-        self._ramp_steps = self.units.steps(flow.ramp) if flow.ramp > 0 else 0
         self._check_steps = self.units.steps(sol.check_every)
         self.reset()
 
@@ -84,17 +87,14 @@ class Solver:
         """Time in convective units D/U."""
         return self.it / self.units.steps_per_tc
 
-    def _ramp_factor(self, it: int) -> float:
-        """Smooth inflow ramp sin^2(pi t / 2 T) for t < T."""
-        if it >= self._ramp_steps:
-            return 1.0
-        return math.sin(0.5 * math.pi * it / self._ramp_steps) ** 2
-
     def reset(self) -> None:
-        """Uniform stream at the inflow profile (scaled by the ramp), cylinder at rest."""
+        """Impulsive start: the inflow profile everywhere, the cylinder at rest.
+
+        (Ramping the inflow up from rest instead launches a compression wave of amplitude
+        ~ U / c_s = Ma that then sloshes between inlet and outlet.)
+        """
         g = self.geometry
-        r = self._ramp_factor(0)
-        ux = np.broadcast_to(g.inlet_profile * self.u_lu * r, (g.nx, g.ny))
+        ux = np.broadcast_to(g.inlet_profile * self.u_lu, (g.nx, g.ny))
         from taichi_cfd.lattice import equilibrium as feq_np
 
         f = feq_np(np.ones((g.nx, g.ny)), ux, np.zeros((g.nx, g.ny)))
@@ -113,7 +113,6 @@ class Solver:
         self.f[0].from_numpy(f.astype(self.np_dtype))
         self.it = int(state["it"])
         self.set_input(float(state["u"]))
-        self.ramp[None] = self._ramp_factor(self.it)
         self._next_check = self.it + self._check_steps
 
     def set_input(self, u: float) -> None:
@@ -154,7 +153,7 @@ class Solver:
                 # Guo's non-equilibrium extrapolation: f = f^eq(rho_nb, u_in) + (f_nb - f^eq_nb)
                 fn = self._node(src, 1, j)
                 rho, ux, uy = moments(fn)
-                out = equilibrium(rho, self.inlet[j] * self.ramp[None], 0.0) + fn - equilibrium(rho, ux, uy)
+                out = equilibrium(rho, self.inlet[j], 0.0) + fn - equilibrium(rho, ux, uy)
             elif kind == CellKind.OUTLET:
                 fn = self._node(src, self.nx - 2, j)
                 if ti.static(self.convective):
@@ -226,10 +225,8 @@ class Solver:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` time steps with the current input; checks for divergence."""
         while n > 0:
-            if self.it < self._ramp_steps:
-                self.ramp[None] = self._ramp_factor(self.it + 1)
             # Pairs of steps from buffer 0 in one launch (half the launch overhead).
-            if n >= 2 and self.cur == 0 and self.it >= self._ramp_steps:
+            if n >= 2 and self.cur == 0:
                 self._step_two()
                 self.it += 2
                 n -= 2
@@ -267,7 +264,7 @@ class Solver:
             raise SimulationDiverged(
                 f"simulation diverged at step {self.it} (t = {self.t:.2f} D/U): {cause}. "
                 f"tau = {self.units.tau:.4f}, Ma = {self.units.mach:.3f}: raise flow.cells_per_d, "
-                "lower flow.u_lattice, use solver.collision = 'trt' or a flow.ramp, "
+                "lower flow.u_lattice, use solver.collision = 'trt', "
                 "or reduce the input amplitude")
 
     def forces(self) -> tuple[float, float, float]:

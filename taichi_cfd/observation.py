@@ -1,0 +1,99 @@
+"""What a learner or a controller sees: fields on the observation grid, probes, residuals.
+
+Physical units: rho in rho_0, momentum in rho_0 U, energy and pressure in rho_0 U^2,
+velocities in U, vorticity in U / D. The isothermal state's energy is taken as
+E = p / (gamma - 1) + rho |u|^2 / 2 with p = rho c_s^2 and gamma = 1.4 (REFERENCE.md 4).
+Points inside the cylinder get free-stream values, as the paper's code did.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from taichi_cfd.config import ObservationConfig
+from taichi_cfd.geometry import Geometry
+from taichi_cfd.lattice import CS2
+from taichi_cfd.units import Units
+
+GAMMA = 1.4
+
+
+class Bilinear:
+    """Bilinear interpolation from lattice nodes to fixed points (x, y) in D."""
+
+    def __init__(self, geometry: Geometry, x: np.ndarray, y: np.ndarray):
+        fi, fj = geometry.to_lattice(np.asarray(x, float), np.asarray(y, float))
+        i0 = np.clip(np.floor(fi).astype(int), 0, geometry.nx - 2)
+        j0 = np.clip(np.floor(fj).astype(int), 0, geometry.ny - 2)
+        self.i0, self.j0 = i0, j0
+        self.wx, self.wy = np.clip(fi - i0, 0, 1), np.clip(fj - j0, 0, 1)
+        self.shape = np.shape(x)
+
+    def __call__(self, field: np.ndarray) -> np.ndarray:
+        i, j, wx, wy = self.i0, self.j0, self.wx, self.wy
+        return ((1 - wx) * (1 - wy) * field[i, j] + wx * (1 - wy) * field[i + 1, j]
+                + (1 - wx) * wy * field[i, j + 1] + wx * wy * field[i + 1, j + 1])
+
+
+class Observer:
+    """Samples solver fields onto the observation grid and the probes."""
+
+    def __init__(self, geometry: Geometry, config: ObservationConfig, units: Units):
+        self.geometry, self.config, self.units = geometry, config, units
+        self.x = np.linspace(config.x_min, config.x_max, config.nx)  # (W,)
+        self.y = np.linspace(config.y_min, config.y_max, config.ny)  # (H,)
+        xx, yy = np.meshgrid(self.x, self.y)  # (H, W), row 0 at y_min
+        self.grid = Bilinear(geometry, xx, yy)
+        self.inside = xx**2 + yy**2 <= 0.25
+        probes = np.array(config.probes, dtype=float).reshape(-1, 2)
+        self.probe_xy = probes
+        self.probe = Bilinear(geometry, probes[:, 0], probes[:, 1])
+        self._prev: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return self.config.channels
+
+    def physical(self, rho: np.ndarray, ux_lu: np.ndarray, uy_lu: np.ndarray) -> dict[str, np.ndarray]:
+        """Lattice fields (nx, ny) -> the named physical fields on the lattice."""
+        u = self.units.u_lu
+        ux, uy = ux_lu / u, uy_lu / u
+        p = rho * CS2 / u**2
+        out = {"rho": rho, "ux": ux, "uy": uy, "mx": rho * ux, "my": rho * uy, "p": p,
+               "energy": p / (GAMMA - 1.0) + 0.5 * rho * (ux * ux + uy * uy)}
+        if "vorticity" in self.channels:
+            h = self.geometry.h
+            out["vorticity"] = np.gradient(uy, h, axis=0) - np.gradient(ux, h, axis=1)
+        return out
+
+    def snapshot(self, rho: np.ndarray, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
+        """(C, H, W) float32 fields on the observation grid, free stream inside the cylinder."""
+        phys = self.physical(rho, ux, uy)
+        free = self.physical(np.ones(1), np.full(1, self.units.u_lu), np.zeros(1))
+        free["vorticity"] = np.zeros(1)
+        out = np.empty((len(self.channels), *self.grid.shape), dtype=np.float32)
+        for c, name in enumerate(self.channels):
+            v = self.grid(phys[name])
+            v[self.inside] = free[name][0]
+            out[c] = v
+        return out
+
+    def probes(self, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
+        """(P, 2) velocities (u, v) / U at the probe points."""
+        u = self.units.u_lu
+        return np.stack([self.probe(ux), self.probe(uy)], axis=-1) / u
+
+    def residual(self, t: float, rho: np.ndarray, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
+        """PyFR's residual of x- and y-momentum: sqrt(sum (q_n - q_{n-1})^2) / (t_n - t_{n-1}).
+
+        Summed over every lattice node, q in rho_0 U, t in D/U. Returns (2,), NaN the first call.
+        """
+        u = self.units.u_lu
+        mx, my = rho * ux / u, rho * uy / u
+        out = np.full(2, np.nan)
+        if self._prev is not None and t > self._prev[0]:
+            t0, mx0, my0 = self._prev
+            dt = t - t0
+            out = np.array([np.sqrt(np.sum((mx - mx0) ** 2)), np.sqrt(np.sum((my - my0) ** 2))]) / dt
+        self._prev = (t, mx, my)
+        return out

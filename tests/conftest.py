@@ -1,0 +1,14 @@
+import pytest
+
+from taichi_cfd.runtime import init_taichi
+
+
+@pytest.fixture(scope="session")
+def taichi():
+    """Initialise Taichi once per test session on the CPU (never at import)."""
+    init_taichi("cpu", threads=2)
+    yield
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: long physics validations (run with -m slow)")

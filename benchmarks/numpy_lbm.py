@@ -15,17 +15,20 @@ from taichi_cfd.geometry import CellKind, build_geometry
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
 
 
-def _equilibrium(rho, ux, uy):
+def _equilibrium(rho, ux, uy, inc):
     usq = 1.5 * (ux * ux + uy * uy)
+    if inc:  # He & Luo (1997)
+        return np.stack([W[k] * (rho + 3 * (CX[k] * ux + CY[k] * uy)
+                                 + 4.5 * (CX[k] * ux + CY[k] * uy) ** 2 - usq) for k in range(Q)])
     return np.stack([W[k] * rho * (1 + 3 * (CX[k] * ux + CY[k] * uy)
                                    + 4.5 * (CX[k] * ux + CY[k] * uy) ** 2 - usq) for k in range(Q)])
 
 
-def _moments(f):
+def _moments(f, inc):
     rho = f.sum(axis=0)
     jx = f[1] - f[3] + f[5] - f[6] - f[7] + f[8]
     jy = f[2] - f[4] + f[5] + f[6] - f[7] - f[8]
-    return rho, jx / rho, jy / rho
+    return (rho, jx, jy) if inc else (rho, jx / rho, jy / rho)
 
 
 class NumpyLBM:
@@ -37,6 +40,7 @@ class NumpyLBM:
         self.dtype = np.float32 if config.solver.precision == "fp32" else np.float64
         tau = self.units.tau
         self.trt = config.solver.collision == "trt"
+        self.inc = config.solver.equilibrium == "incompressible"
         self.omega = 1.0 / tau
         self.omega_p, self.omega_m = trt_omegas(tau, config.solver.trt_magic)
         self.freeslip = config.flow.case == "unconfined" and config.flow.lateral == "freeslip"
@@ -57,8 +61,8 @@ class NumpyLBM:
         self.omega_wall = self.units.omega_lu(u)
 
     def collide(self, f):
-        rho, ux, uy = _moments(f)
-        fneq = f - _equilibrium(rho, ux, uy)
+        rho, ux, uy = _moments(f, self.inc)
+        fneq = f - _equilibrium(rho, ux, uy, self.inc)
         if not self.trt:
             return f - self.omega * fneq
         fo = fneq[list(OPP)]
@@ -74,16 +78,16 @@ class NumpyLBM:
         # inlet: Guo non-equilibrium extrapolation from the neighbour
         j = self.inl[:, 1]
         fn = src[:, 1, j]
-        rho, ux, uy = _moments(fn)
-        dst[:, 0, j] = _equilibrium(rho, self.inlet[j], 0 * rho) + fn - _equilibrium(rho, ux, uy)
+        rho, ux, uy = _moments(fn, self.inc)
+        dst[:, 0, j] = _equilibrium(rho, self.inlet[j], 0 * rho, self.inc) + fn - _equilibrium(rho, ux, uy, self.inc)
         # outlet
         j = self.outl[:, 1]
         fn = src[:, nx - 2, j]
         if self.convective:
             dst[:, nx - 1, j] = (1 - self.u_lu) * src[:, nx - 1, j] + self.u_lu * fn
         else:
-            rho, ux, uy = _moments(fn)
-            dst[:, nx - 1, j] = _equilibrium(1 + 0 * rho, ux, uy) + fn - _equilibrium(rho, ux, uy)
+            rho, ux, uy = _moments(fn, self.inc)
+            dst[:, nx - 1, j] = _equilibrium(1 + 0 * rho, ux, uy, self.inc) + fn - _equilibrium(rho, ux, uy, self.inc)
         # edge nodes: pull, side walls, Bouzidi on the cylinder
         i, j = self.edge[:, 0], self.edge[:, 1]
         f = np.zeros((Q, len(i)), dtype=self.dtype)

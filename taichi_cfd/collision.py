@@ -1,6 +1,15 @@
 """Collision operators, as Taichi functions on one node's nine populations.
 
-Both relax towards the second-order equilibrium and conserve mass and momentum.
+Both relax towards the second-order equilibrium and conserve mass and momentum. The
+equilibrium is the standard (compressible) one, or He & Luo's (1997) incompressible
+form in which the velocity terms carry the reference density rho_0 = 1:
+
+    standard:       f^eq_i = w_i rho (1 + 3 c.u + 9/2 (c.u)^2 - 3/2 u.u),   u = j / rho
+    incompressible: f^eq_i = w_i (rho + 3 c.u + 9/2 (c.u)^2 - 3/2 u.u),     u = j
+
+With the standard form the density rise of a few per cent ahead of a body (the pressure
+p = rho c_s^2 it carries) also raises its momentum and stresses; the DFG drag then
+comes out ~2 % high at U = 0.05. The incompressible form removes that O(Ma^2) error.
 
 BGK:  f* = f - (f - f^eq) / tau
 TRT:  f* = f - w+ (f+ - f^eq+) - w- (f- - f^eq-),  f^(+/-)_i = (f_i +/- f_opp(i)) / 2,
@@ -15,36 +24,60 @@ from taichi_cfd.lattice import CX, CY, OPP, Q, W
 
 
 @ti.func
-def equilibrium(rho, ux, uy):
-    """f^eq_i = w_i rho (1 + 3 c.u + 9/2 (c.u)^2 - 3/2 u.u), a 9-vector."""
+def equilibrium(rho, ux, uy, inc: ti.template()):
+    """The 9-vector f^eq(rho, u); ``inc`` selects the incompressible form."""
     usq = 1.5 * (ux * ux + uy * uy)
-    return ti.Vector([W[k] * rho * (1.0 + 3.0 * (CX[k] * ux + CY[k] * uy)
-                                    + 4.5 * (CX[k] * ux + CY[k] * uy) ** 2 - usq)
-                      for k in ti.static(range(Q))])
+    out = ti.Vector([0.0 * rho for _ in ti.static(range(Q))])
+    if ti.static(inc):
+        out = ti.Vector([W[k] * (rho + 3.0 * (CX[k] * ux + CY[k] * uy)
+                                 + 4.5 * (CX[k] * ux + CY[k] * uy) ** 2 - usq)
+                         for k in ti.static(range(Q))])
+    else:
+        out = ti.Vector([W[k] * rho * (1.0 + 3.0 * (CX[k] * ux + CY[k] * uy)
+                                       + 4.5 * (CX[k] * ux + CY[k] * uy) ** 2 - usq)
+                         for k in ti.static(range(Q))])
+    return out
 
 
 @ti.func
-def moments(f):
+def moments(f, inc: ti.template()):
     """(rho, ux, uy) of a 9-vector of populations."""
     rho = f.sum()
     jx = f[1] - f[3] + f[5] - f[6] - f[7] + f[8]
     jy = f[2] - f[4] + f[5] + f[6] - f[7] - f[8]
-    return rho, jx / rho, jy / rho
+    ux, uy = jx, jy
+    if ti.static(not inc):
+        ux, uy = jx / rho, jy / rho
+    return rho, ux, uy
 
 
 @ti.func
-def bgk(f, omega):
-    rho, ux, uy = moments(f)
-    return f - omega * (f - equilibrium(rho, ux, uy))
+def bgk(f, omega, inc: ti.template()):
+    rho, ux, uy = moments(f, inc)
+    return f - omega * (f - equilibrium(rho, ux, uy, inc))
 
 
 @ti.func
-def trt(f, omega_p, omega_m):
-    rho, ux, uy = moments(f)
-    feq = equilibrium(rho, ux, uy)
-    fneq = f - feq
-    return ti.Vector([f[k] - 0.5 * omega_p * (fneq[k] + fneq[OPP[k]])
-                      - 0.5 * omega_m * (fneq[k] - fneq[OPP[k]]) for k in ti.static(range(Q))])
+def trt(f, omega_p, omega_m, inc: ti.template()):
+    # Pairwise form: for each pair (k, opp(k)) with c.u = cu,
+    #   e+ = w (rho + 9/2 cu^2 - 3/2 u.u) [x rho for u-terms if compressible],  e- = 3 w rho cu
+    #   f*_k = f_k - w+ (f+ - e+) - w- (f- - e-),  f*_opp = f_opp - w+ (f+ - e+) + w- (f- - e-)
+    rho, ux, uy = moments(f, inc)
+    usq = 1.5 * (ux * ux + uy * uy)
+    r = 1.0 * rho
+    if ti.static(inc):
+        r = 1.0
+    out = f
+    out[0] = f[0] - omega_p * (f[0] - W[0] * (rho - r * usq))
+    for k in ti.static((1, 2, 5, 6)):
+        cu = CX[k] * ux + CY[k] * uy
+        ep = W[k] * (rho + r * (4.5 * cu * cu - usq))
+        em = W[k] * r * 3.0 * cu
+        dp = omega_p * (0.5 * (f[k] + f[OPP[k]]) - ep)
+        dm = omega_m * (0.5 * (f[k] - f[OPP[k]]) - em)
+        out[k] = f[k] - dp - dm
+        out[OPP[k]] = f[OPP[k]] - dp + dm
+    return out
 
 
 def trt_omegas(tau: float, magic: float) -> tuple[float, float]:

@@ -27,6 +27,7 @@ CASES = ("unconfined", "dfg")
 LATERAL = ("freeslip", "noslip")
 OUTLETS = ("pressure", "convective")
 COLLISIONS = ("bgk", "trt")
+EQUILIBRIA = ("incompressible", "compressible")
 PRECISIONS = ("fp32", "fp64")
 ARCHS = ("cpu", "cuda", "vulkan", "metal")
 CHANNELS = ("rho", "mx", "my", "energy", "ux", "uy", "p", "vorticity")
@@ -57,6 +58,8 @@ class FlowConfig:
     """Outlet position in D ('unconfined' only)."""
     y_half: float = 7.0
     """Half height of the domain in D; blockage D / (2 y_half) ('unconfined' only)."""
+    cylinder: bool = True
+    """False removes the cylinder (plain channel or uniform stream, for tests)."""
     lateral: str = "freeslip"
     """Side boundaries of the unconfined case: 'freeslip' (symmetry planes) or 'noslip'."""
     outlet: str = "pressure"
@@ -121,6 +124,8 @@ class SolverConfig:
 
     collision: str = "trt"
     """'bgk' (single relaxation time) or 'trt' (two relaxation times, more robust)."""
+    equilibrium: str = "incompressible"
+    """'incompressible' (He & Luo 1997, u = j / rho_0) or 'compressible' (u = j / rho)."""
     trt_magic: float = 3.0 / 16.0
     """TRT magic parameter Lambda = (tau+ - 1/2)(tau- - 1/2); 3/16 puts bounce-back walls exactly half-way."""
     precision: str = "fp32"
@@ -137,6 +142,7 @@ class SolverConfig:
     def __post_init__(self) -> None:
         _choice("solver.collision", self.collision, COLLISIONS)
         _choice("solver.precision", self.precision, PRECISIONS)
+        _choice("solver.equilibrium", self.equilibrium, EQUILIBRIA)
         _choice("solver.arch", self.arch, ARCHS)
         if self.threads < 1:
             raise ConfigError(f"solver.threads = {self.threads} must be >= 1")

@@ -80,7 +80,7 @@ def build_geometry(flow: FlowConfig) -> Geometry:
     r = 0.5 * n
 
     ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    solid = (ii - xc) ** 2 + (jj - yc) ** 2 <= r * r
+    solid = ((ii - xc) ** 2 + (jj - yc) ** 2 <= r * r) & flow.cylinder
     kind = np.full((nx, ny), CellKind.FLUID, dtype=np.int32)
     kind[solid] = CellKind.SOLID
     # Fluid nodes with a link into the cylinder.

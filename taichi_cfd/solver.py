@@ -51,6 +51,7 @@ class Solver:
         self.omega = 1.0 / tau
         self.omega_p, self.omega_m = trt_omegas(tau, sol.trt_magic)
         self.use_trt = sol.collision == "trt"
+        self.inc = sol.equilibrium == "incompressible"
         self.freeslip = flow.case == "unconfined" and flow.lateral == "freeslip"
         self.convective = flow.outlet == "convective"
         self.u_lu = self.units.u_lu
@@ -97,7 +98,7 @@ class Solver:
         ux = np.broadcast_to(g.inlet_profile * self.u_lu, (g.nx, g.ny))
         from taichi_cfd.lattice import equilibrium as feq_np
 
-        f = feq_np(np.ones((g.nx, g.ny)), ux, np.zeros((g.nx, g.ny)))
+        f = feq_np(np.ones((g.nx, g.ny)), ux, np.zeros((g.nx, g.ny)))  # rho = 1: both forms agree
         f[:, ~g.fluid] = np.array(W)[:, None]
         self.set_state({"f": f, "it": 0, "u": 0.0})
 
@@ -125,9 +126,9 @@ class Solver:
     def _collide(self, f):
         out = f
         if ti.static(self.use_trt):
-            out = trt(f, self.omega_p, self.omega_m)
+            out = trt(f, self.omega_p, self.omega_m, self.inc)
         else:
-            out = bgk(f, self.omega)
+            out = bgk(f, self.omega, self.inc)
         return out
 
     @ti.func
@@ -152,16 +153,16 @@ class Solver:
             if kind == CellKind.INLET:
                 # Guo's non-equilibrium extrapolation: f = f^eq(rho_nb, u_in) + (f_nb - f^eq_nb)
                 fn = self._node(src, 1, j)
-                rho, ux, uy = moments(fn)
-                out = equilibrium(rho, self.inlet[j], 0.0) + fn - equilibrium(rho, ux, uy)
+                rho, ux, uy = moments(fn, self.inc)
+                out = equilibrium(rho, self.inlet[j], 0.0, self.inc) + fn - equilibrium(rho, ux, uy, self.inc)
             elif kind == CellKind.OUTLET:
                 fn = self._node(src, self.nx - 2, j)
                 if ti.static(self.convective):
                     # upwind d f/dt + U d f/dx = 0 with CFL number U_lu
                     out = (1.0 - self.u_lu) * self._node(src, i, j) + self.u_lu * fn
                 else:
-                    rho, ux, uy = moments(fn)
-                    out = equilibrium(1.0, ux, uy) + fn - equilibrium(rho, ux, uy)
+                    rho, ux, uy = moments(fn, self.inc)
+                    out = equilibrium(1.0, ux, uy, self.inc) + fn - equilibrium(rho, ux, uy, self.inc)
             elif kind == CellKind.EDGE:
                 f = ti.Vector([ti.cast(0.0, self.dtype) for _ in ti.static(range(Q))])
                 wz = self.omega_wall[None]
@@ -216,7 +217,7 @@ class Solver:
     @ti.kernel
     def _macroscopic(self, src: ti.template()):
         for i, j in self.rho:
-            rho, ux, uy = moments(self._node(src, i, j))
+            rho, ux, uy = moments(self._node(src, i, j), self.inc)
             self.rho[i, j] = rho
             self.ux[i, j] = ux
             self.uy[i, j] = uy

@@ -9,6 +9,3 @@ def taichi():
     init_taichi("cpu", threads=2)
     yield
 
-
-def pytest_configure(config):
-    config.addinivalue_line("markers", "slow: long physics validations (run with -m slow)")

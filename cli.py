@@ -1,0 +1,177 @@
+"""The ``koop`` command line: parse, load the config, call one function per command."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
+                  help="Simulate, learn and control unsteady cylinder flow (Morton et al. 2018).")
+bench_app = typer.Typer(no_args_is_help=True, help="Throughput measurements.")
+app.add_typer(bench_app, name="bench")
+err = Console(stderr=True)
+out = Console()
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config (default: built-in defaults).")]
+SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a field: section.field=value (repeatable).")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object as the last stdout line.")]
+
+
+class Case(str, Enum):
+    dfg1 = "dfg1"
+    dfg2 = "dfg2"
+    shedding = "shedding"
+
+
+def _config(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, ...] = ()):
+    from taichi_cfd.config import ConfigError, load_config
+
+    try:
+        return load_config(path, [*extra, *(sets or [])])
+    except ConfigError as e:
+        err.print(f"[red]config error:[/red] {e}")
+        raise typer.Exit(2)
+
+
+def _init(cfg) -> None:
+    from taichi_cfd.runtime import init_taichi
+
+    init_taichi(cfg.solver.arch, cfg.solver.threads, cfg.solver.precision)
+
+
+def _emit_json(obj: dict) -> None:
+    clean = {k: v for k, v in obj.items() if not k.startswith("_")}
+    print(json.dumps(clean, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else float(x)))
+
+
+def _band(value: float, ref: tuple[float, float] | None) -> str:
+    if ref is None or value is None or not math.isfinite(value):
+        return ""
+    return "[green]pass[/green]" if ref[0] <= value <= ref[1] else "[red]outside[/red]"
+
+
+def _table(title: str, rows: list[tuple[str, float, tuple[float, float] | None, str]]) -> Table:
+    t = Table(title=title)
+    for c in ("quantity", "koop", "reference", "source", ""):
+        t.add_column(c)
+    for name, value, ref, source in rows:
+        t.add_row(name, f"{value:.5g}" if isinstance(value, float) else str(value),
+                  f"[{ref[0]:.5g}, {ref[1]:.5g}]" if ref else "", source, _band(value, ref))
+    return t
+
+
+@app.command()
+def validate(
+    case: Annotated[Case, typer.Argument(help="dfg1 (Re 20), dfg2 (Re 100) or shedding (unconfined Re 45-50).")],
+    cells_per_d: Annotated[Optional[int], typer.Option(help="Resolution (default: 40 for DFG, the config's for shedding).")] = None,
+    u_lattice: Annotated[float, typer.Option(help="Lattice inflow speed for the DFG cases.")] = 0.05,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for the figure.")] = Path("runs/validate"),
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Run a validation case against published numbers; print a table, write a figure."""
+    from taichi_cfd import validate as v
+    from taichi_cfd.solver import SimulationDiverged
+
+    cfg = _config(config, set_)
+    _init(cfg)
+    try:
+        if case == Case.dfg1:
+            r = v.dfg1(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
+            rows = [("C_D", r["cd"], v.DFG1_REF["cd"], "Schafer & Turek 1996"),
+                    ("C_L", r["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
+                    ("dp [Pa]", r["dp"], v.DFG1_REF["dp"], "Schafer & Turek 1996"),
+                    ("steady by t [D/U]", r["t_end"], None, "converged" if r["converged"] else "NOT converged")]
+        elif case == Case.dfg2:
+            r = v.dfg2(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
+            rows = [("St", r["st"], v.DFG2_REF["st"], "Schafer & Turek 1996"),
+                    ("C_D,max", r["cd_max"], v.DFG2_REF["cd_max"], "Schafer & Turek 1996"),
+                    ("C_L,max", r["cl_max"], v.DFG2_REF["cl_max"], "Schafer & Turek 1996")]
+        else:
+            r = v.shedding(cells_per_d=cells_per_d, config=cfg, progress=not quiet)
+            rows = [("St (Re 50)", r["st"], None, "measured"),
+                    ("St blockage-corrected", r["st_corrected"], v.SHEDDING_REF["st"], "Williamson 1996 +-5 %"),
+                    ("St Williamson at Re_eff", r["st_williamson"], None, f"Re_eff = {r['re_effective']:.2f}"),
+                    ("C_D mean", r["cd"], None, f"corrected {r['cd_corrected']:.3f}"),
+                    ("C_L amplitude", r["cl_amplitude"], None, ""),
+                    ("Re_c", r["re_c"], None, f"effective {r['re_c_effective']:.2f}"),
+                    ("Re_c effective", r["re_c_effective"], v.SHEDDING_REF["re_c"], "Jackson 1987; Provansal 1987")]
+            rows += [(f"sigma (Re {re})", run["sigma"], None, "growth rate U/D") for re, run in r["runs"].items()]
+    except SimulationDiverged as e:
+        err.print(f"[red]{e}[/red]")
+        raise typer.Exit(1)
+    fig = v.plot(r, out_dir / f"{case.value}.png")
+    rows.append(("wall time [s]", r["wall_s"], None, ""))
+    err.print(_table(f"koop validate {case.value} ({r['cells_per_d']} cells per D)", rows))
+    err.print(f"figure: {fig}")
+    r["figure"] = str(fig)
+    if json_:
+        _emit_json(r)
+
+
+@bench_app.command("solver")
+def bench_solver(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    steps: Annotated[int, typer.Option(help="Taichi steps per repeat.")] = 2000,
+    numpy_steps: Annotated[int, typer.Option(help="Steps of the numpy reference.")] = 40,
+    json_: JsonOpt = False,
+) -> None:
+    """Time the full cylinder step against the same update in plain numpy."""
+    from benchmarks.solver import bench_solver as run
+
+    cfg = _config(config, set_)
+    _init(cfg)
+    r = run(cfg, steps=steps, numpy_steps=numpy_steps)
+    t = Table(title=f"koop bench solver: {r['grid'][0]} x {r['grid'][1]} cells, {r['threads']} threads, {r['precision']}")
+    for c in ("implementation", "MLUPS", "steps"):
+        t.add_column(c)
+    t.add_row(f"Taichi ({r['arch']}, {r['collision']})", f"{r['mlups']:.1f}", str(r["steps"]))
+    t.add_row("plain numpy (same update)", f"{r['numpy_mlups']:.2f}", str(r["numpy_steps"]))
+    t.add_row("speed-up", f"{r['speedup']:.1f} x", "")
+    err.print(t)
+    if json_:
+        _emit_json(r)
+
+
+@app.command()
+def demo(
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", help="Run folder.")] = Path("runs/demo"),
+    t_sim: Annotated[float, typer.Option(help="Simulated time of the short run, D/U.")] = 150.0,
+    validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
+    json_: JsonOpt = False,
+) -> None:
+    """Every stage that exists so far: a quick DFG 2D-1 check and a short shedding run."""
+    from taichi_cfd import demo as d
+    from taichi_cfd import validate as v
+
+    cfg = _config(config, set_)
+    _init(cfg)
+    summary = d.run_demo(cfg, out_dir, t_sim=t_sim, validate_cells=validate_cells)
+    s, val = summary["solver"], summary["validation"]
+    rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
+            ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
+            ("Re 50 St", s["st"], None, f"blockage-corrected {s['st_corrected']:.4f}"),
+            ("Re 50 C_D mean", s["cd_mean"], None, ""),
+            ("solver MLUPS", s["mlups"], None, "during the run")]
+    rows += [(f"wall time {k} [s]", w, None, "") for k, w in summary["wall_s"].items()]
+    err.print(_table(f"koop demo -> {out_dir}", rows))
+    if json_:
+        _emit_json(summary)
+
+
+if __name__ == "__main__":
+    app()

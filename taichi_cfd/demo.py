@@ -1,0 +1,109 @@
+"""``koop demo``: every stage that exists so far, on the quick config.
+
+1. validation: DFG 2D-1 at a coarse resolution against Schafer & Turek (1996);
+2. a short unconfined Re run: impulsive start, an antisymmetric kick (a brief rotation),
+   shedding; St and C_D of the last periods, a vorticity figure and the lift history.
+
+Writes ``summary.json`` and the figures under the run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from taichi_cfd import validate as v
+from taichi_cfd.config import Config
+from taichi_cfd.progress import RunProgress
+from taichi_cfd.signals import amplitude, blockage_epsilon, strouhal
+from taichi_cfd.solver import Solver
+
+
+def write_json_atomic(path: Path, obj: dict) -> None:
+    """Write JSON to a temp file in the same folder, then rename over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=2, default=float)
+    os.replace(tmp, path)
+
+
+def vorticity_figure(solver: Solver, hist: dict, path: Path, title: str) -> Path:
+    """Vorticity of the final state above the lift and drag histories."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = solver.geometry
+    rho, ux, uy = solver.fields()
+    u = solver.units.u_lu
+    wz = (np.gradient(uy, g.h, axis=0) - np.gradient(ux, g.h, axis=1)) / u  # (nx, ny), U/D
+    wz[~g.fluid] = np.nan
+    x0, x1 = g.xs[0], g.xs[-1]
+    y0, y1 = g.ys[0], g.ys[-1]
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6.5), gridspec_kw={"height_ratios": [1.6, 1]})
+    im = ax[0].imshow(wz.T, origin="lower", extent=(x0, x1, y0, y1), cmap="RdBu_r", vmin=-3, vmax=3)
+    ax[0].add_patch(plt.Circle((0, 0), 0.5, color="0.3"))
+    ax[0].set_xlabel("$x/D$")
+    ax[0].set_ylabel("$y/D$")
+    ax[0].set_title(title)
+    fig.colorbar(im, ax=ax[0], label="$\\omega_z D/U$", shrink=0.8)
+    ax[1].plot(hist["t"], hist["cl"], lw=0.8, label="$C_L$")
+    ax[1].plot(hist["t"], np.array(hist["cd"]) - np.mean(hist["cd"][-200:]), lw=0.8, label="$C_D - \\overline{C_D}$")
+    ax[1].set_xlabel("$t\\,U/D$")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def shedding_run(cfg: Config, t_sim: float, t_kick: float = 5.0, kick: float = 1.0,
+                 t_measure: float = 40.0, progress: bool = True) -> tuple[Solver, dict, dict]:
+    """Impulsive start, rotation u = ``kick`` for 2 D/U at ``t_kick``, run to ``t_sim``."""
+    s = Solver(cfg)
+    hist = {"t": [], "cd": [], "cl": []}
+    n = s.units.steps(0.1)
+    with RunProgress(f"Re {cfg.flow.re:g} shedding", t_sim, s.geometry.cells, s.units.steps_per_tc, progress) as p:
+        while s.t < t_sim - 1e-9:
+            s.set_input(kick if t_kick <= s.t < t_kick + 2.0 else 0.0)
+            s.step(n)
+            cd, cl, _ = s.forces()
+            for k, val in zip(("t", "cd", "cl"), (s.t, cd, cl)):
+                hist[k].append(val)
+            p.update(s.t, s.it, note=f"C_L = {cl:+.3f}")
+        wall = p.wall_s
+    t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
+    m = t > t_sim - t_measure
+    st = strouhal(t[m], cl[m])
+    eps = blockage_epsilon(cfg.flow.blockage, float(np.mean(cd[m])))
+    res = {"re": cfg.flow.re, "st": st, "st_corrected": st / (1 + eps), "cd_mean": float(np.mean(cd[m])),
+           "cl_amplitude": amplitude(t[m], cl[m]), "mlups": s.it * s.geometry.cells / wall / 1e6,
+           "cells": s.geometry.cells, "steps": s.it, "blockage": cfg.flow.blockage}
+    return s, hist, res
+
+
+def run_demo(cfg: Config, out_dir: Path, t_sim: float = 150.0, validate_cells: int = 20, progress: bool = True) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    wall = {}
+    t0 = time.perf_counter()
+    val = v.dfg1(validate_cells, 0.05, t_max=150.0, tol=5e-4, progress=progress)
+    v.plot(val, out_dir / "dfg1.png")
+    wall["validation"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    s, hist, res = shedding_run(cfg, t_sim, progress=progress)
+    vorticity_figure(s, hist, out_dir / "shedding.png",
+                     f"Re {cfg.flow.re:g}, t = {s.t:.0f} D/U, St = {res['st']:.4f}")
+    np.savez_compressed(out_dir / "lift_history.npz", **{k: np.array(x) for k, x in hist.items()})
+    wall["simulation"] = time.perf_counter() - t0
+    summary = {"solver": res, "validation": {k: x for k, x in val.items() if not k.startswith("_")},
+               "wall_s": wall, "config": cfg.to_dict()}
+    write_json_atomic(out_dir / "summary.json", summary)
+    return summary

@@ -1,0 +1,47 @@
+"""A rich progress bar for solver runs: simulated time, steps/s, MLUPS and ETA."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+
+class RunProgress:
+    """Context manager: ``with RunProgress(total_t, cells, steps_per_tc) as p: p.update(t, steps)``.
+
+    Draws to stderr (stdout stays clean for ``--json``); silent when ``enabled`` is False.
+    """
+
+    def __init__(self, description: str, total_t: float, cells: int, steps_per_tc: float, enabled: bool = True):
+        self.cells, self.steps_per_tc, self.total_t = cells, steps_per_tc, total_t
+        self.enabled = enabled
+        self._p = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), TaskProgressColumn(),
+            TextColumn("t = {task.completed:7.1f} / {task.total:.0f} D/U"),
+            TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+            console=Console(file=sys.stderr), disable=not enabled, transient=False)
+        self._desc = description
+        self._t0 = self._s0 = None
+        self.steps = 0
+
+    def __enter__(self) -> "RunProgress":
+        self._p.__enter__()
+        self._task = self._p.add_task(self._desc, total=self.total_t, rate="")
+        self._t0 = time.perf_counter()
+        return self
+
+    def update(self, t: float, steps: int, total_t: float | None = None, note: str = "") -> None:
+        self.steps = steps
+        dt = time.perf_counter() - self._t0
+        rate = f"{steps / dt:,.0f} steps/s  {steps * self.cells / dt / 1e6:5.1f} MLUPS" if dt > 0 else ""
+        self._p.update(self._task, completed=t, total=total_t or self.total_t, rate=(rate + "  " + note).strip())
+
+    @property
+    def wall_s(self) -> float:
+        return time.perf_counter() - self._t0
+
+    def __exit__(self, *exc) -> None:
+        self._p.__exit__(*exc)

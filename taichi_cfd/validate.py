@@ -1,0 +1,217 @@
+"""Validation cases with published reference numbers.
+
+- dfg1: DFG 2D-1, steady channel flow at Re 20 (Schafer & Turek 1996)
+- dfg2: DFG 2D-2, periodic channel flow at Re 100 (Schafer & Turek 1996)
+- shedding: the unconfined default case; onset of shedding (Re_c) from growth rates
+  at several Re, and St and C_D of the saturated wake at Re 50 against Williamson (1996)
+
+Each case returns a flat dict of results (JSON-ready) and can draw its figure.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from taichi_cfd.config import Config, load_config
+from taichi_cfd.progress import RunProgress
+from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, peaks, strouhal, williamson_st
+from taichi_cfd.solver import Solver
+
+# Reference bands: (low, high, source)
+DFG1_REF = {"cd": (5.57, 5.59), "cl": (0.0104, 0.0110), "dp": (0.1172, 0.1176)}  # Schafer & Turek 1996, 2D-1
+DFG2_REF = {"st": (0.295, 0.305), "cd_max": (3.22, 3.24), "cl_max": (0.99, 1.01)}  # Schafer & Turek 1996, 2D-2
+SHEDDING_REF = {"st": (0.123 * 0.95, 0.123 * 1.05), "re_c": (46.0, 47.0)}  # Williamson 1996; Jackson 1987, Provansal 1987
+DFG_U_MEAN_SI, DFG_D_SI = 0.2, 0.1  # m/s and m for 2D-1, to report dp in Pa (rho = 1 kg/m^3)
+
+
+def dfg_config(re: float, cells_per_d: int, u_lattice: float, extra: tuple[str, ...] = ()) -> Config:
+    return load_config(None, [
+        "flow.case='dfg'", f"flow.re={re}", f"flow.cells_per_d={cells_per_d}", f"flow.u_lattice={u_lattice}",
+        "observation.x_min=-1.5", "observation.y_min=-1.5", "observation.y_max=1.5", *extra])
+
+
+def _sample(solver: Solver, t_end: float, every: float, prog: RunProgress, hist: dict, note=lambda: "") -> None:
+    """Advance to ``t_end``, appending (t, C_D, C_L) to ``hist`` every ``every`` D/U."""
+    n = solver.units.steps(every)
+    while solver.t < t_end - 1e-9:
+        solver.step(n)
+        cd, cl, _ = solver.forces()
+        hist["t"].append(solver.t)
+        hist["cd"].append(cd)
+        hist["cl"].append(cl)
+        prog.update(solver.t, solver.it, note=note())
+
+
+def stagnation_pressure_difference(solver: Solver) -> float:
+    """p(front) - p(rear) at the cylinder's stagnation points, in units of rho_0 U^2.
+
+    Each of the two lattice rows next to the centre line is extrapolated (quadratic in x,
+    three fluid nodes) to where it meets the wall; the two rows are averaged.
+    """
+    g = solver.geometry
+    rho, _, _ = solver.fields()
+    p = rho / 3.0 / solver.units.u_lu**2
+    xc, yc = g.centre_lu
+    r = g.radius_lu
+    out = []
+    for j in (math.floor(yc), math.ceil(yc)):
+        xs = math.sqrt(r * r - (j - yc) ** 2)
+        vals = []
+        for side in (-1, 1):
+            i0 = math.floor(xc - xs) if side < 0 else math.ceil(xc + xs)
+            i = i0 + side * np.arange(3)
+            vals.append(np.polyval(np.polyfit(i - (xc + side * xs), p[i, j], 2), 0.0))
+        out.append(vals[0] - vals[1])
+    return float(np.mean(out))
+
+
+def dfg1(cells_per_d: int = 40, u_lattice: float = 0.05, t_max: float = 200.0, tol: float = 2e-4,
+         window: float = 5.0, progress: bool = True, extra: tuple[str, ...] = ()) -> dict:
+    """Run DFG 2D-1 to a steady state: window means of C_D change by < tol (relative)."""
+    cfg = dfg_config(20.0, cells_per_d, u_lattice, extra)
+    s = Solver(cfg)
+    hist = {"t": [], "cd": [], "cl": []}
+    means = []
+    t0 = time.perf_counter()
+    with RunProgress("DFG 2D-1", t_max, s.geometry.cells, s.units.steps_per_tc, progress) as prog:
+        while s.t < t_max - 1e-9:
+            k = len(hist["t"])
+            _sample(s, s.t + window, 0.1, prog, hist, lambda: f"C_D = {hist['cd'][-1]:.4f}" if hist["cd"] else "")
+            means.append((np.mean(hist["cd"][k:]), np.mean(hist["cl"][k:])))
+            if len(means) >= 3 and abs(means[-1][0] - means[-2][0]) < tol * abs(means[-1][0]) \
+                    and abs(means[-2][0] - means[-3][0]) < tol * abs(means[-1][0]):
+                break
+    converged = len(means) >= 3 and abs(means[-1][0] - means[-2][0]) < tol * abs(means[-1][0])
+    dp = stagnation_pressure_difference(s) * DFG_U_MEAN_SI**2  # Pa with rho = 1
+    return {"case": "dfg1", "cells_per_d": cells_per_d, "u_lattice": u_lattice, "tau": s.units.tau,
+            "cd": float(means[-1][0]), "cl": float(means[-1][1]), "dp": dp, "t_end": s.t,
+            "converged": bool(converged), "wall_s": time.perf_counter() - t0, "_hist": hist}
+
+
+def dfg2(cells_per_d: int = 40, u_lattice: float = 0.05, t_settle: float = 60.0, t_measure: float = 20.0,
+         progress: bool = True, extra: tuple[str, ...] = ()) -> dict:
+    """Run DFG 2D-2 into periodic shedding; St, C_D,max, C_L,max over the last ``t_measure``."""
+    cfg = dfg_config(100.0, cells_per_d, u_lattice, extra)
+    s = Solver(cfg)
+    hist = {"t": [], "cd": [], "cl": []}
+    t0 = time.perf_counter()
+    total = t_settle + t_measure
+    with RunProgress("DFG 2D-2", total, s.geometry.cells, s.units.steps_per_tc, progress) as prog:
+        _sample(s, total, 0.02, prog, hist, lambda: f"C_L = {hist['cl'][-1]:+.3f}" if hist["cl"] else "")
+    t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
+    m = t >= t_settle
+    _, cd_pk = peaks(t[m], cd[m] - 1e9)  # maxima of C_D (shifted so all lie above the mean)
+    return {"case": "dfg2", "cells_per_d": cells_per_d, "u_lattice": u_lattice, "tau": s.units.tau,
+            "st": strouhal(t[m], cl[m]), "cd_max": float(np.max(cd[m])), "cl_max": float(np.max(cl[m])),
+            "cd_mean": float(np.mean(cd[m])), "t_end": s.t, "wall_s": time.perf_counter() - t0, "_hist": hist}
+
+
+def shedding(res: tuple[float, ...] = (45.0, 47.5, 50.0), cells_per_d: int | None = None, t_develop: float = 40.0,
+             t_grow: float = 100.0, t_saturate: float = 120.0, t_measure: float = 40.0, kick: float = 0.5,
+             config: Config | None = None, progress: bool = True) -> dict:
+    """Onset and saturated shedding on the unconfined default domain.
+
+    For each Re: develop the symmetric wake for ``t_develop``, kick it with a rotation
+    u = ``kick`` for 1 D/U, and fit the growth rate sigma of the lift peaks over
+    ``t_grow``. Re_c is where the linear fit of sigma(Re) crosses zero. At the largest
+    Re the run continues ``t_saturate`` more and measures St, C_D and the lift
+    amplitude over the last ``t_measure``. Blockage corrections follow Allen & Vincenti.
+    """
+    base = config or load_config(None)
+    if cells_per_d is not None:
+        base = replace(base, flow=replace(base.flow, cells_per_d=cells_per_d))
+    t0 = time.perf_counter()
+    out: dict = {"case": "shedding", "cells_per_d": base.flow.cells_per_d, "blockage": base.flow.blockage,
+                 "domain": list(base.flow.extent), "runs": {}}
+    hists = {}
+    for re in res:
+        cfg = replace(base, flow=replace(base.flow, re=re))
+        s = Solver(cfg)
+        hist = {"t": [], "cd": [], "cl": []}
+        last = re == max(res)
+        total = t_develop + 1 + t_grow + (t_saturate + t_measure if last else 0)
+        with RunProgress(f"Re {re:g}", total, s.geometry.cells, s.units.steps_per_tc, progress) as prog:
+            note = lambda: f"C_L = {hist['cl'][-1]:+.2e}" if hist["cl"] else ""  # noqa: E731
+            _sample(s, t_develop, 0.1, prog, hist, note)
+            s.set_input(kick)
+            _sample(s, t_develop + 1, 0.1, prog, hist, note)
+            s.set_input(0.0)
+            _sample(s, t_develop + 1 + t_grow, 0.1, prog, hist, note)
+            if last:
+                _sample(s, total, 0.05, prog, hist, note)
+        t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
+        g = (t > t_develop + 15) & (t <= t_develop + 1 + t_grow)
+        run = {"sigma": growth_rate(t[g], cl[g]), "cl_amplitude_end": amplitude(t[-50:], cl[-50:])}
+        if last:
+            m = t > total - t_measure
+            run.update(st=strouhal(t[m], cl[m]), cd_mean=float(np.mean(cd[m])), cl_amplitude=amplitude(t[m], cl[m]))
+        out["runs"][f"{re:g}"] = run
+        hists[re] = hist
+    sig = np.array([out["runs"][f"{re:g}"]["sigma"] for re in res])
+    ok = np.isfinite(sig)
+    re_c = math.nan
+    if ok.sum() >= 2:
+        a, b = np.polyfit(np.array(res)[ok], sig[ok], 1)
+        re_c = -b / a if a != 0 else math.nan
+    top = out["runs"][f"{max(res):g}"]
+    eps = blockage_epsilon(base.flow.blockage, top["cd_mean"])
+    out.update(re=max(res), st=top["st"], cd=top["cd_mean"], cl_amplitude=top["cl_amplitude"], re_c=re_c,
+               blockage_eps=eps, st_corrected=top["st"] / (1 + eps), re_effective=max(res) * (1 + eps),
+               re_c_effective=re_c * (1 + eps), st_williamson=williamson_st(max(res) * (1 + eps)),
+               cd_corrected=top["cd_mean"] / (1 + eps) ** 2, wall_s=time.perf_counter() - t0, _hist=hists)
+    return out
+
+
+# ----------------------------------------------------------------------------- figures
+def plot(result: dict, path: str | Path) -> Path:
+    """Draw the force histories (and sigma(Re) for shedding) to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    case = result["case"]
+    if case in ("dfg1", "dfg2"):
+        h = result["_hist"]
+        fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+        ax[0].plot(h["t"], h["cd"], lw=0.8)
+        ax[1].plot(h["t"], h["cl"], lw=0.8)
+        ref = DFG1_REF if case == "dfg1" else DFG2_REF
+        for a, key in ((ax[0], "cd" if case == "dfg1" else "cd_max"), (ax[1], "cl" if case == "dfg1" else "cl_max")):
+            a.axhspan(*ref[key], color="C2", alpha=0.3, label="Schafer & Turek 1996")
+            a.legend(loc="best", fontsize=8)
+        ax[0].set_ylabel("$C_D$")
+        ax[1].set_ylabel("$C_L$")
+        ax[1].set_xlabel("$t\\,U/D$")
+        if case == "dfg1":
+            ax[0].set_ylim(result["cd"] - 0.1, result["cd"] + 0.1)
+            ax[1].set_ylim(result["cl"] - 0.005, result["cl"] + 0.005)
+        ax[0].set_title(f"DFG 2D-{case[-1]}, {result['cells_per_d']} cells per D")
+    else:
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2.2, 1]})
+        for re, h in result["_hist"].items():
+            ax[0].semilogy(h["t"], np.abs(np.array(h["cl"])) + 1e-12, lw=0.6, label=f"Re {re:g}")
+        ax[0].set_xlabel("$t\\,U/D$")
+        ax[0].set_ylabel("$|C_L|$")
+        ax[0].legend(fontsize=8)
+        res = [float(k) for k in result["runs"]]
+        sig = [r["sigma"] for r in result["runs"].values()]
+        ax[1].plot(res, sig, "o-")
+        ax[1].axhline(0, color="k", lw=0.5)
+        ax[1].axvline(result["re_c"], color="C3", ls="--", label=f"$Re_c$ = {result['re_c']:.1f}")
+        ax[1].axvspan(46.0, 47.0, color="C2", alpha=0.3, label="literature 46-47")
+        ax[1].set_xlabel("Re")
+        ax[1].set_ylabel("growth rate $\\sigma\\,D/U$")
+        ax[1].legend(fontsize=8)
+        ax[0].set_title(f"Unconfined cylinder, {result['cells_per_d']} cells per D, blockage {result['blockage']:.3f}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path

@@ -1,0 +1,117 @@
+"""The Taichi solver: oracle comparison, known answers, boundary behaviour, divergence."""
+
+import numpy as np
+import pytest
+
+from benchmarks.numpy_lbm import NumpyLBM
+from taichi_cfd.solver import SimulationDiverged, Solver
+from tests.helpers import small_dfg, small_unconfined
+
+CASES = {
+    "unconfined-trt-pressure": ("small_unconfined", ()),
+    "unconfined-bgk-convective-compressible": ("small_unconfined", ("solver.collision='bgk'", "flow.outlet='convective'",
+                                                                     "solver.equilibrium='compressible'")),
+    "dfg-trt-noslip": ("small_dfg", ()),
+}
+
+
+def _oracle(precision, name, steps=300):
+    maker, extra = CASES[name]
+    cfg = {"small_unconfined": small_unconfined, "small_dfg": small_dfg}[maker](f"solver.precision='{precision}'", *extra)
+    s = Solver(cfg)
+    ref = NumpyLBM(cfg, s.get_state()["f"])
+    for k in range(steps):
+        u = 0.8 * np.sin(0.05 * k)  # input changed between steps
+        s.set_input(u)
+        ref.set_input(u)
+        s.step(1)
+        ref.step()
+    return s, ref
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_taichi_matches_numpy_oracle_fp64(taichi64, name):
+    s, ref = _oracle("fp64", name)
+    np.testing.assert_allclose(s.get_state()["f"], ref.f, rtol=0, atol=1e-13)
+    fx, fy, tz = ref.force
+    u = s.units
+    np.testing.assert_allclose(s.forces(), (u.force_coefficient(fx), u.force_coefficient(fy), u.torque_coefficient(tz)),
+                               rtol=1e-10)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_taichi_matches_numpy_oracle_fp32_roundoff(taichi, name):
+    s, ref = _oracle("fp32", name)
+    # 300 steps of fp32 round-off (eps = 6e-8) on populations of order 0.1-0.4
+    np.testing.assert_allclose(s.get_state()["f"], ref.f, rtol=0, atol=5e-6)
+
+
+def test_paired_steps_equal_single_steps(taichi):
+    cfg = small_unconfined()
+    a, b = Solver(cfg), Solver(cfg)
+    a.set_input(0.3)
+    b.set_input(0.3)
+    a.step(10)
+    for _ in range(10):
+        b.step(1)
+    assert np.array_equal(a.get_state()["f"], b.get_state()["f"])
+
+
+def test_poiseuille_profile_and_pressure_gradient(taichi):
+    """The DFG channel without cylinder keeps u = 6 U y (H - y) / H^2 with dp/dx = -12 rho nu U / H^2."""
+    s = Solver(small_dfg("flow.cylinder=false", "flow.re=2"))
+    s.advance(40.0)  # the pressure gradient is set up by acoustic waves that must die out
+    rho, ux, _ = s.fields()
+    u = s.units
+    H = s.ny  # lattice units: the walls lie half-way outside the outer rows
+    y = np.arange(H) + 0.5
+    exact = 6 * u.u_lu * y * (H - y) / H**2
+    np.testing.assert_allclose(ux[150], exact, atol=0.01 * exact.max())
+    x = np.arange(50, 171)
+    dpdx = np.polyfit(x, rho[x].mean(axis=1) / 3, 1)[0]  # p = rho c_s^2
+    assert dpdx == pytest.approx(-12 * u.nu_lu * u.u_lu / H**2, rel=0.02)
+
+
+@pytest.mark.parametrize("u", [1.0, -1.0])
+def test_steady_rotation_gives_magnus_lift(taichi, u):
+    """Counter-clockwise rotation (u > 0) in a flow along +x: lift is negative (REFERENCE.md 3)."""
+    s = Solver(small_unconfined("flow.re=20"))
+    s.set_input(u)
+    cl = []
+    for _ in range(40):
+        s.advance(0.5)
+        cl.append(s.forces()[1])
+    cl_mean = np.mean(cl[-20:])
+    cm = s.forces()[2]
+    assert np.sign(cl_mean) == -np.sign(u) and abs(cl_mean) > 0.3
+    assert np.sign(cm) == -np.sign(u)  # the fluid resists the rotation
+
+
+def test_input_takes_effect_on_the_next_step(taichi):
+    s = Solver(small_unconfined())
+    s.step(50)
+    s.set_input(2.0)
+    s.step(1)
+    t1 = s.forces()[2]
+    s.set_input(-2.0)
+    s.step(1)
+    assert t1 < 0 < s.forces()[2]
+
+
+def test_divergence_stops_with_step_and_cause(taichi):
+    s = Solver(small_unconfined())
+    state = s.get_state()
+    state["f"][:, 60, 40] = np.nan
+    s.set_state(state)
+    with pytest.raises(SimulationDiverged, match=r"step \d+ .*NaN"):
+        s.advance(2.0)
+
+
+def test_uniform_stream_without_cylinder_stays_uniform(taichi):
+    s = Solver(small_unconfined("flow.cylinder=false"))
+    s.advance(5.0)
+    rho, ux, uy = s.fields()
+    # exact up to fp32 round-off accumulated over 500 steps
+    np.testing.assert_allclose(ux, s.units.u_lu, atol=1e-5)
+    np.testing.assert_allclose(uy, 0, atol=1e-5)
+    np.testing.assert_allclose(rho, 1, atol=1e-5)

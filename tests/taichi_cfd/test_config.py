@@ -1,0 +1,64 @@
+"""Configs are validated on load; bad ones are refused with a message that says what to change."""
+
+import dataclasses
+
+import pytest
+
+from taichi_cfd.config import Config, ConfigError, apply_overrides, load_config, parse_override
+
+
+def test_defaults_are_the_documented_case():
+    cfg = load_config("configs/quick.toml")
+    u = cfg.flow.units
+    assert cfg.flow.re == 50 and cfg.flow.cells_per_d == 20
+    assert u.tau == pytest.approx(0.62) and u.steps_per_tc == pytest.approx(200)
+    assert cfg.flow.blockage == pytest.approx(1 / 14)
+    assert cfg.observation.nx == 256 and cfg.observation.ny == 128
+
+
+def test_config_is_frozen():
+    cfg = load_config(None)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.flow.re = 10
+
+
+@pytest.mark.parametrize("override,message", [
+    (["flow.re=2000"], r"tau = 0\.50.* is unstable.*lower flow\.re"),
+    (["flow.u_lattice=0.2", "solver.collision='bgk'", "flow.re=1000"], r"unstable.*trt"),
+    (["flow.u_lattice=0.6"], r"Mach number .* > 0\.3"),
+    (["flow.cells_per_d=6"], r"at least 8"),
+    (["flow.x_min=-0.2"], r"cylinder .* must lie inside"),
+    (["flow.case='dfg'", "flow.cells_per_d=25"], r"multiple of 10"),
+    (["observation.x_max=30"], r"observation grid .* leaves the domain"),
+    (["observation.probes=[[0.1, 0.1]]"], r"inside the cylinder"),
+    (["observation.probes=[[40.0, 0.0]]"], r"outside the domain"),
+    (["observation.channels=['rho', 'temperature']"], r"not one of"),
+    (["flow.reynolds=50"], r"unknown field.*\[flow\]"),
+    (["solver.collision='mrt'"], r"not one of bgk, trt"),
+])
+def test_bad_configs_are_refused_with_a_fix(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config("configs/quick.toml", override)
+
+
+def test_override_parsing():
+    assert parse_override("flow.re=45") == ("flow", "re", 45)
+    assert parse_override("solver.collision=bgk") == ("solver", "collision", "bgk")
+    assert parse_override("observation.probes=[[1, 0.5]]") == ("observation", "probes", [[1, 0.5]])
+    with pytest.raises(ConfigError, match="section.field=value"):
+        parse_override("re=45")
+    assert apply_overrides({"flow": {"re": 50}}, ["flow.re=45"])["flow"]["re"] == 45
+
+
+def test_set_overrides_go_through_validation_and_round_trip():
+    cfg = load_config("configs/quick.toml", ["flow.re=45", "solver.precision=fp64"])
+    assert cfg.flow.re == 45 and cfg.solver.precision == "fp64"
+    again = Config.from_dict(cfg.to_dict())
+    assert again == cfg
+
+
+def test_unknown_section_and_missing_file():
+    with pytest.raises(ConfigError, match="unknown config section"):
+        load_config(None, ["train.epochs=3"])
+    with pytest.raises(ConfigError, match="not found"):
+        load_config("configs/nope.toml")

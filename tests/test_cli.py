@@ -1,0 +1,57 @@
+"""Tiny-budget smoke runs of the command line through Typer's CliRunner."""
+
+import json
+
+from typer.testing import CliRunner
+
+from cli import app
+
+runner = CliRunner()
+
+
+def _last_json(output: str) -> dict:
+    return json.loads(output.strip().splitlines()[-1])
+
+
+def test_help_lists_the_commands():
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0
+    for cmd in ("validate", "bench", "demo"):
+        assert cmd in r.output
+
+
+def test_bad_config_is_refused_with_exit_code_2():
+    r = runner.invoke(app, ["bench", "solver", "--config", "configs/tiny.toml", "--set", "flow.re=5000"])
+    assert r.exit_code == 2
+    assert "unstable" in r.output
+
+
+def test_bench_solver_json():
+    r = runner.invoke(app, ["bench", "solver", "--config", "configs/tiny.toml", "--steps", "20",
+                            "--numpy-steps", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert {"mlups", "numpy_mlups", "speedup", "cells", "steps", "threads"} <= set(d)
+    assert d["cells"] == 131 * 80 and d["mlups"] > 0
+
+
+def test_validate_dfg1_json_and_figure(tmp_path):
+    r = runner.invoke(app, ["validate", "dfg1", "--cells-per-d", "10", "--out", str(tmp_path), "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert d["case"] == "dfg1" and d["cells_per_d"] == 10
+    assert {"cd", "cl", "dp", "wall_s"} <= set(d)
+    assert 5.0 < d["cd"] < 6.5  # coarse, but the right answer is near 5.58
+    assert (tmp_path / "dfg1.png").stat().st_size > 10_000
+
+
+def test_demo_tiny(tmp_path):
+    r = runner.invoke(app, ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--t-sim", "20",
+                            "--validate-cells", "10", "--json"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert {"solver", "validation", "wall_s"} <= set(d)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["solver"]["steps"] == d["solver"]["steps"] > 0
+    for name in ("dfg1.png", "shedding.png"):
+        assert (tmp_path / name).stat().st_size > 10_000

@@ -19,8 +19,6 @@ import numpy as np
 
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config
-from taichi_cfd.progress import RunProgress
-from taichi_cfd.signals import amplitude, blockage_epsilon, strouhal
 from taichi_cfd.solver import Solver
 
 
@@ -64,31 +62,6 @@ def vorticity_figure(solver: Solver, hist: dict, path: Path, title: str) -> Path
     return path
 
 
-def shedding_run(cfg: Config, t_sim: float, t_kick: float = 5.0, kick: float = 1.0,
-                 t_measure: float = 40.0, progress: bool = True) -> tuple[Solver, dict, dict]:
-    """Impulsive start, rotation u = ``kick`` for 2 D/U at ``t_kick``, run to ``t_sim``."""
-    s = Solver(cfg)
-    hist = {"t": [], "cd": [], "cl": []}
-    n = s.units.steps(0.1)
-    with RunProgress(f"Re {cfg.flow.re:g} shedding", t_sim, s.geometry.cells, s.units.steps_per_tc, progress) as p:
-        while s.t < t_sim - 1e-9:
-            s.set_input(kick if t_kick <= s.t < t_kick + 2.0 else 0.0)
-            s.step(n)
-            cd, cl, _ = s.forces()
-            for k, val in zip(("t", "cd", "cl"), (s.t, cd, cl)):
-                hist[k].append(val)
-            p.update(s.t, s.it, note=f"C_L = {cl:+.3f}")
-        wall = p.wall_s
-    t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
-    m = t > t_sim - t_measure
-    st = strouhal(t[m], cl[m])
-    eps = blockage_epsilon(cfg.flow.blockage, float(np.mean(cd[m])))
-    res = {"re": cfg.flow.re, "st": st, "st_corrected": st / (1 + eps), "cd_mean": float(np.mean(cd[m])),
-           "cl_amplitude": amplitude(t[m], cl[m]), "mlups": s.it * s.geometry.cells / wall / 1e6,
-           "cells": s.geometry.cells, "steps": s.it, "blockage": cfg.flow.blockage}
-    return s, hist, res
-
-
 def run_demo(cfg: Config, out_dir: Path, t_sim: float = 150.0, validate_cells: int = 20, progress: bool = True) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -98,7 +71,7 @@ def run_demo(cfg: Config, out_dir: Path, t_sim: float = 150.0, validate_cells: i
     v.plot(val, out_dir / "dfg1.png")
     wall["validation"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    s, hist, res = shedding_run(cfg, t_sim, progress=progress)
+    s, hist, res = v.saturated_shedding(cfg, t_sim, progress=progress)
     vorticity_figure(s, hist, out_dir / "shedding.png",
                      f"Re {cfg.flow.re:g}, t = {s.t:.0f} D/U, St = {res['st']:.4f}")
     np.savez_compressed(out_dir / "lift_history.npz", **{k: np.array(x) for k, x in hist.items()})

@@ -19,7 +19,7 @@ import numpy as np
 
 from taichi_cfd.config import Config, load_config
 from taichi_cfd.progress import RunProgress
-from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, peaks, strouhal, williamson_st
+from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, strouhal, williamson_st
 from taichi_cfd.solver import Solver
 
 # Reference bands: (low, high, source)
@@ -93,7 +93,7 @@ def dfg1(cells_per_d: int = 40, u_lattice: float = 0.05, t_max: float = 200.0, t
             "converged": bool(converged), "wall_s": time.perf_counter() - t0, "_hist": hist}
 
 
-def dfg2(cells_per_d: int = 40, u_lattice: float = 0.05, t_settle: float = 60.0, t_measure: float = 20.0,
+def dfg2(cells_per_d: int = 40, u_lattice: float = 0.05, t_settle: float = 40.0, t_measure: float = 15.0,
          progress: bool = True, extra: tuple[str, ...] = ()) -> dict:
     """Run DFG 2D-2 into periodic shedding; St, C_D,max, C_L,max over the last ``t_measure``."""
     cfg = dfg_config(100.0, cells_per_d, u_lattice, extra)
@@ -105,22 +105,70 @@ def dfg2(cells_per_d: int = 40, u_lattice: float = 0.05, t_settle: float = 60.0,
         _sample(s, total, 0.02, prog, hist, lambda: f"C_L = {hist['cl'][-1]:+.3f}" if hist["cl"] else "")
     t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
     m = t >= t_settle
-    _, cd_pk = peaks(t[m], cd[m] - 1e9)  # maxima of C_D (shifted so all lie above the mean)
     return {"case": "dfg2", "cells_per_d": cells_per_d, "u_lattice": u_lattice, "tau": s.units.tau,
             "st": strouhal(t[m], cl[m]), "cd_max": float(np.max(cd[m])), "cl_max": float(np.max(cl[m])),
-            "cd_mean": float(np.mean(cd[m])), "t_end": s.t, "wall_s": time.perf_counter() - t0, "_hist": hist}
+            "cd_mean": float(np.mean(cd[m])), "t_settle": t_settle, "t_end": s.t, "wall_s": time.perf_counter() - t0, "_hist": hist}
 
 
-def shedding(res: tuple[float, ...] = (45.0, 47.5, 50.0), cells_per_d: int | None = None, t_develop: float = 40.0,
-             t_grow: float = 100.0, t_saturate: float = 120.0, t_measure: float = 40.0, kick: float = 0.5,
-             config: Config | None = None, progress: bool = True) -> dict:
+def saturated_shedding(cfg: Config, t_end: float = 200.0, t_kick: float = 5.0, kick: float = 1.0,
+                       t_measure: float = 40.0, progress: bool = True) -> tuple[Solver, dict, dict]:
+    """Impulsive start, rotation u = ``kick`` for 2 D/U at ``t_kick``, run to ``t_end``.
+
+    Returns the solver, the force history and St, C_D, lift amplitude of the last ``t_measure``.
+    """
+    s = Solver(cfg)
+    hist = {"t": [], "cd": [], "cl": []}
+    n = s.units.steps(0.1)
+    with RunProgress(f"Re {cfg.flow.re:g} shedding", t_end, s.geometry.cells, s.units.steps_per_tc, progress) as p:
+        while s.t < t_end - 1e-9:
+            s.set_input(kick if t_kick <= s.t < t_kick + 2.0 else 0.0)
+            s.step(n)
+            cd, cl, _ = s.forces()
+            for k, val in zip(("t", "cd", "cl"), (s.t, cd, cl)):
+                hist[k].append(val)
+            p.update(s.t, s.it, note=f"C_L = {cl:+.3f}")
+        wall = p.wall_s
+    t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
+    m = t > t_end - t_measure
+    st = strouhal(t[m], cl[m])
+    eps = blockage_epsilon(cfg.flow.blockage, float(np.mean(cd[m])))
+    res = {"re": cfg.flow.re, "st": st, "st_corrected": st / (1 + eps), "cd_mean": float(np.mean(cd[m])),
+           "cl_amplitude": amplitude(t[m], cl[m]), "mlups": s.it * s.geometry.cells / wall / 1e6,
+           "cells": s.geometry.cells, "steps": s.it, "blockage": cfg.flow.blockage, "blockage_eps": eps}
+    return s, hist, res
+
+
+def growth(cfg: Config, t_develop: float = 60.0, t_grow: float = 150.0, kick: float = 0.02,
+           progress: bool = True) -> tuple[float, dict]:
+    """Linear growth rate sigma of the wake mode at ``cfg.flow.re``.
+
+    The symmetric wake develops for ``t_develop`` (the geometry is mirror-symmetric, so it
+    stays symmetric), a weak rotation u = ``kick`` for 1 D/U excites the antisymmetric
+    mode, and sigma is fitted to the lift peaks from 20 D/U after the kick on.
+    """
+    s = Solver(cfg)
+    hist = {"t": [], "cd": [], "cl": []}
+    total = t_develop + 1 + t_grow
+    with RunProgress(f"Re {cfg.flow.re:g} growth", total, s.geometry.cells, s.units.steps_per_tc, progress) as prog:
+        note = lambda: f"C_L = {hist['cl'][-1]:+.2e}" if hist["cl"] else ""  # noqa: E731
+        _sample(s, t_develop, 0.25, prog, hist, note)
+        s.set_input(kick)
+        _sample(s, t_develop + 1, 0.1, prog, hist, note)
+        s.set_input(0.0)
+        _sample(s, total, 0.1, prog, hist, note)
+    t, cl = np.array(hist["t"]), np.array(hist["cl"])
+    g = t > t_develop + 21
+    return growth_rate(t[g], cl[g]), hist
+
+
+def shedding(res: tuple[float, ...] = (45.0, 47.5, 50.0), cells_per_d: int | None = None, t_develop: float = 60.0,
+             t_grow: float = 150.0, t_saturate: float = 200.0, config: Config | None = None,
+             progress: bool = True) -> dict:
     """Onset and saturated shedding on the unconfined default domain.
 
-    For each Re: develop the symmetric wake for ``t_develop``, kick it with a rotation
-    u = ``kick`` for 1 D/U, and fit the growth rate sigma of the lift peaks over
-    ``t_grow``. Re_c is where the linear fit of sigma(Re) crosses zero. At the largest
-    Re the run continues ``t_saturate`` more and measures St, C_D and the lift
-    amplitude over the last ``t_measure``. Blockage corrections follow Allen & Vincenti.
+    Growth rates sigma(Re) at each Re in ``res`` give Re_c where their linear fit crosses
+    zero; a saturated run at Re 50 gives St, C_D and the lift amplitude. Blockage
+    corrections (Allen & Vincenti): St_c = St / (1 + eps), Re_eff = Re (1 + eps).
     """
     base = config or load_config(None)
     if cells_per_d is not None:
@@ -130,40 +178,21 @@ def shedding(res: tuple[float, ...] = (45.0, 47.5, 50.0), cells_per_d: int | Non
                  "domain": list(base.flow.extent), "runs": {}}
     hists = {}
     for re in res:
-        cfg = replace(base, flow=replace(base.flow, re=re))
-        s = Solver(cfg)
-        hist = {"t": [], "cd": [], "cl": []}
-        last = re == max(res)
-        total = t_develop + 1 + t_grow + (t_saturate + t_measure if last else 0)
-        with RunProgress(f"Re {re:g}", total, s.geometry.cells, s.units.steps_per_tc, progress) as prog:
-            note = lambda: f"C_L = {hist['cl'][-1]:+.2e}" if hist["cl"] else ""  # noqa: E731
-            _sample(s, t_develop, 0.1, prog, hist, note)
-            s.set_input(kick)
-            _sample(s, t_develop + 1, 0.1, prog, hist, note)
-            s.set_input(0.0)
-            _sample(s, t_develop + 1 + t_grow, 0.1, prog, hist, note)
-            if last:
-                _sample(s, total, 0.05, prog, hist, note)
-        t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
-        g = (t > t_develop + 15) & (t <= t_develop + 1 + t_grow)
-        run = {"sigma": growth_rate(t[g], cl[g]), "cl_amplitude_end": amplitude(t[-50:], cl[-50:])}
-        if last:
-            m = t > total - t_measure
-            run.update(st=strouhal(t[m], cl[m]), cd_mean=float(np.mean(cd[m])), cl_amplitude=amplitude(t[m], cl[m]))
-        out["runs"][f"{re:g}"] = run
-        hists[re] = hist
+        sigma, hists[re] = growth(replace(base, flow=replace(base.flow, re=re)), t_develop, t_grow, progress=progress)
+        out["runs"][f"{re:g}"] = {"sigma": sigma}
     sig = np.array([out["runs"][f"{re:g}"]["sigma"] for re in res])
     ok = np.isfinite(sig)
     re_c = math.nan
     if ok.sum() >= 2:
         a, b = np.polyfit(np.array(res)[ok], sig[ok], 1)
         re_c = -b / a if a != 0 else math.nan
-    top = out["runs"][f"{max(res):g}"]
-    eps = blockage_epsilon(base.flow.blockage, top["cd_mean"])
-    out.update(re=max(res), st=top["st"], cd=top["cd_mean"], cl_amplitude=top["cl_amplitude"], re_c=re_c,
-               blockage_eps=eps, st_corrected=top["st"] / (1 + eps), re_effective=max(res) * (1 + eps),
-               re_c_effective=re_c * (1 + eps), st_williamson=williamson_st(max(res) * (1 + eps)),
-               cd_corrected=top["cd_mean"] / (1 + eps) ** 2, wall_s=time.perf_counter() - t0, _hist=hists)
+    _, sat_hist, top = saturated_shedding(replace(base, flow=replace(base.flow, re=50.0)), t_saturate, progress=progress)
+    eps = top["blockage_eps"]
+    out.update(re=50.0, st=top["st"], cd=top["cd_mean"], cl_amplitude=top["cl_amplitude"], re_c=re_c,
+               blockage_eps=eps, st_corrected=top["st_corrected"], re_effective=50.0 * (1 + eps),
+               re_c_effective=re_c * (1 + eps), st_williamson=williamson_st(50.0 * (1 + eps)),
+               cd_corrected=top["cd_mean"] / (1 + eps) ** 2, wall_s=time.perf_counter() - t0,
+               _hist=hists, _saturated=sat_hist)
     return out
 
 
@@ -193,11 +222,18 @@ def plot(result: dict, path: str | Path) -> Path:
         if case == "dfg1":
             ax[0].set_ylim(result["cd"] - 0.1, result["cd"] + 0.1)
             ax[1].set_ylim(result["cl"] - 0.005, result["cl"] + 0.005)
+        else:  # the periodic state over the measured window
+            ax[1].set_xlim(result["t_settle"], result["t_end"])
+            ax[0].set_ylim(result["cd_mean"] - 0.15, result["cd_max"] + 0.05)
         ax[0].set_title(f"DFG 2D-{case[-1]}, {result['cells_per_d']} cells per D")
     else:
         fig, ax = plt.subplots(1, 2, figsize=(11, 4), gridspec_kw={"width_ratios": [2.2, 1]})
         for re, h in result["_hist"].items():
-            ax[0].semilogy(h["t"], np.abs(np.array(h["cl"])) + 1e-12, lw=0.6, label=f"Re {re:g}")
+            ax[0].semilogy(h["t"], np.abs(np.array(h["cl"])) + 1e-12, lw=0.6, label=f"Re {re:g}, weak kick")
+        h = result["_saturated"]
+        ax[0].semilogy(h["t"], np.abs(np.array(h["cl"])) + 1e-12, lw=0.6, color="k", alpha=0.6,
+                       label=f"Re 50, strong kick: St = {result['st']:.4f}")
+        ax[0].set_ylim(1e-6, 1)
         ax[0].set_xlabel("$t\\,U/D$")
         ax[0].set_ylabel("$|C_L|$")
         ax[0].legend(fontsize=8)

@@ -30,6 +30,7 @@ COLLISIONS = ("bgk", "trt")
 EQUILIBRIA = ("incompressible", "compressible")
 PRECISIONS = ("fp32", "fp64")
 ARCHS = ("cpu", "cuda", "vulkan", "metal")
+SIGNAL_KINDS = ("none", "constant", "chirp", "steps", "file")
 CHANNELS = ("rho", "mx", "my", "energy", "ux", "uy", "p", "vorticity")
 # DFG 2D benchmark (Schafer & Turek 1996), lengths in cylinder diameters D = 0.1 m.
 DFG_LENGTH, DFG_HEIGHT, DFG_CENTRE = 22.0, 4.1, (2.0, 2.0)
@@ -192,7 +193,95 @@ class ObservationConfig:
                 raise ConfigError(f"probe {p} lies inside the cylinder (radius 0.5 D at the origin)")
 
 
-SECTIONS: dict[str, type] = {"flow": FlowConfig, "solver": SolverConfig, "observation": ObservationConfig}
+@dataclass(frozen=True)
+class ForcingConfig:
+    """The input signal of an episode (section ``[forcing]``)."""
+
+    kind: str = "none"
+    """One of none, constant, chirp, steps, file."""
+    amplitude: float = 1.0
+    """Peak |u| of constant, chirp and steps (REFERENCE.md 3: the paper's 0.3 is u ~ 1.27)."""
+    u_max: float = 1.5
+    """Hard bound |u| <= u_max on every signal."""
+    f_lo: float = 0.05
+    """Chirp start frequency, in U/D (the Re 50 shedding frequency is ~0.125)."""
+    f_hi: float = 0.25
+    """Chirp end frequency, in U/D."""
+    sweep: float = 60.0
+    """Chirp sweep duration T, D/U."""
+    rest: float = 20.0
+    """Zero-input rest after each sweep, D/U."""
+    hold_min: float = 2.0
+    """Shortest hold of a steps level, D/U."""
+    hold_max: float = 10.0
+    """Longest hold of a steps level, D/U."""
+    seed: int = 0
+    """Seed of the steps signal."""
+    path: str = ""
+    """CSV file for kind = 'file'."""
+
+    def __post_init__(self) -> None:
+        _choice("forcing.kind", self.kind, SIGNAL_KINDS)
+        if self.u_max <= 0:
+            raise ConfigError(f"forcing.u_max = {self.u_max} must be > 0")
+        if self.kind in ("constant", "chirp", "steps") and abs(self.amplitude) > self.u_max:
+            raise ConfigError(f"forcing.amplitude = {self.amplitude} exceeds forcing.u_max = {self.u_max}")
+        if not 0 <= self.f_lo <= self.f_hi:
+            raise ConfigError(f"forcing: need 0 <= f_lo <= f_hi, got {self.f_lo}, {self.f_hi}")
+        if self.sweep <= 0 or self.rest < 0:
+            raise ConfigError("forcing: sweep must be > 0 and rest >= 0")
+        if not 0 < self.hold_min <= self.hold_max:
+            raise ConfigError("forcing: need 0 < hold_min <= hold_max")
+        if self.kind == "file" and not Path(self.path).is_file():
+            raise ConfigError(f"forcing.path = {self.path!r}: CSV file not found")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """An episode of ``koop sim``: warm-up, recording, checkpoints, goal states."""
+
+    snapshots: int = 400
+    """Snapshots to record."""
+    snapshot_interval: float = 0.5
+    """Time between snapshots, D/U (~16 per shedding period at Re 50); the input may change at each."""
+    warmup_min: float = 30.0
+    """Shortest warm-up, D/U."""
+    warmup_max: float = 300.0
+    """Longest warm-up, D/U; recording starts then even if shedding has not settled (and says so)."""
+    developed_tol: float = 0.02
+    """Shedding counts as developed when the last 4 lift peaks agree to this relative tolerance."""
+    kick: float = 1.0
+    """Rotation u applied for 2 D/U at t = 5 D/U to break the symmetry (0: none)."""
+    initial: str = ""
+    """Episode file whose final state starts this episode (skips the warm-up)."""
+    checkpoint_every: int = 50
+    """Snapshots between checkpoints of the solver state."""
+    steady_tol: float = 1e-3
+    """--steady / --base-flow stop when both momentum residuals fall below this."""
+    steady_max: float = 2000.0
+    """Longest --steady / --base-flow run, D/U."""
+    sfd_chi: float = 0.1
+    """Selective frequency damping gain chi, U/D (must exceed the growth rate)."""
+    sfd_delta: float = 2.0
+    """SFD filter width Delta, D/U (cut-off 1/Delta below the shedding frequency ~0.8 rad U/D)."""
+
+    def __post_init__(self) -> None:
+        if self.snapshots < 1:
+            raise ConfigError(f"sim.snapshots = {self.snapshots} must be >= 1")
+        if self.snapshot_interval <= 0:
+            raise ConfigError(f"sim.snapshot_interval = {self.snapshot_interval} must be > 0")
+        if not 0 <= self.warmup_min <= self.warmup_max:
+            raise ConfigError("sim: need 0 <= warmup_min <= warmup_max")
+        if self.checkpoint_every < 1:
+            raise ConfigError("sim.checkpoint_every must be >= 1")
+        if self.steady_tol <= 0 or self.sfd_chi <= 0 or self.sfd_delta <= 0:
+            raise ConfigError("sim: steady_tol, sfd_chi and sfd_delta must be > 0")
+        if self.initial and not Path(self.initial).is_file():
+            raise ConfigError(f"sim.initial = {self.initial!r}: episode file not found")
+
+
+SECTIONS: dict[str, type] = {"flow": FlowConfig, "solver": SolverConfig, "observation": ObservationConfig,
+                             "sim": SimConfig, "forcing": ForcingConfig}
 
 
 @dataclass(frozen=True)
@@ -202,6 +291,8 @@ class Config:
     flow: FlowConfig = field(default_factory=FlowConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    forcing: ForcingConfig = field(default_factory=ForcingConfig)
 
     def __post_init__(self) -> None:
         u = self.flow.units
@@ -216,6 +307,11 @@ class Config:
             raise ConfigError(
                 f"Mach number {ma:.3f} > 0.3 breaks the weakly compressible limit: lower "
                 f"flow.u_lattice (now {self.flow.u_lattice}; 0.1 or less is usual)")
+        n = self.sim.snapshot_interval * u.steps_per_tc
+        if abs(n - round(n)) > 1e-6 * n:
+            raise ConfigError(
+                f"sim.snapshot_interval = {self.sim.snapshot_interval} D/U is {n:.3f} time steps: choose "
+                f"a multiple of the step {1 / u.steps_per_tc:.6g} D/U")
         x0, x1, y0, y1 = self.flow.extent
         o = self.observation
         h = 1.0 / self.flow.cells_per_d

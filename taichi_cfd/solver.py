@@ -79,6 +79,8 @@ class Solver:
         self.cur = 0
         self.it = 0
         self.u = 0.0
+        self.fbar = None  # SFD filtered state, allocated by enable_sfd
+        self._sfd: tuple[float, float] | None = None
         self._check_steps = self.units.steps(sol.check_every)
         self.reset()
 
@@ -103,8 +105,9 @@ class Solver:
         self.set_state({"f": f, "it": 0, "u": 0.0})
 
     def get_state(self) -> dict:
-        """Everything needed to continue bit for bit: populations, step count, input."""
-        return {"f": self.f[self.cur].to_numpy(), "it": self.it, "u": self.u}
+        """Everything needed to continue bit for bit: populations, step count, input, and the
+        last step's wall momentum exchange (what ``forces()`` reports)."""
+        return {"f": self.f[self.cur].to_numpy(), "it": self.it, "u": self.u, "force": self.b_force.to_numpy()}
 
     def set_state(self, state: dict) -> None:
         f = np.asarray(state["f"])
@@ -114,7 +117,18 @@ class Solver:
         self.f[0].from_numpy(f.astype(self.np_dtype))
         self.it = int(state["it"])
         self.set_input(float(state["u"]))
+        if "force" in state:
+            self.b_force.from_numpy(np.asarray(state["force"], dtype=np.float64))
+        else:
+            self.b_force.fill(0.0)
         self._next_check = self.it + self._check_steps
+
+    def enable_sfd(self, chi: float, delta: float) -> None:
+        """Damp unsteadiness towards the base flow: gain ``chi`` (U/D), filter width ``delta`` (D/U)."""
+        if self.fbar is None:
+            self.fbar = ti.field(self.dtype, shape=(Q, self.nx, self.ny))
+        self.fbar.copy_from(self.f[self.cur])
+        self._sfd = (chi / self.units.steps_per_tc, 1.0 / (delta * self.units.steps_per_tc))
 
     def set_input(self, u: float) -> None:
         """Set the rotation rate u = Omega D / U (counter-clockwise positive)."""
@@ -215,6 +229,15 @@ class Solver:
         self._boundary(self.f[1], self.f[0])
 
     @ti.kernel
+    def _sfd_kernel(self, f: ti.template(), chi: float, rate: float):
+        # Selective frequency damping (Akervik et al. 2006) on the populations, explicit Euler:
+        #   f <- f - chi (f - fbar),  fbar <- fbar + (f - fbar) / Delta   (per step, lattice units)
+        for k, i, j in f:
+            d = f[k, i, j] - self.fbar[k, i, j]
+            f[k, i, j] -= chi * d
+            self.fbar[k, i, j] += rate * d
+
+    @ti.kernel
     def _macroscopic(self, src: ti.template()):
         for i, j in self.rho:
             rho, ux, uy = moments(self._node(src, i, j), self.inc)
@@ -227,7 +250,13 @@ class Solver:
         """Advance ``n`` time steps with the current input; checks for divergence."""
         while n > 0:
             # Pairs of steps from buffer 0 in one launch (half the launch overhead).
-            if n >= 2 and self.cur == 0:
+            if self._sfd is not None:
+                self._step_one(self.f[self.cur], self.f[1 - self.cur])
+                self.cur = 1 - self.cur
+                self._sfd_kernel(self.f[self.cur], *self._sfd)
+                self.it += 1
+                n -= 1
+            elif n >= 2 and self.cur == 0:
                 self._step_two()
                 self.it += 2
                 n -= 2

@@ -1,0 +1,212 @@
+"""The episode file (HDF5): snapshots of the flow, the inputs, forces, probes, residuals.
+
+Layout (N snapshots, C channels, H x W observation grid, P probes)::
+
+    snapshots  (N, C, H, W) float32   chunked one snapshot per chunk, gzip-compressed
+    u          (N,)   float64         input applied after each snapshot (held for one interval)
+    t          (N,)   float64         time of each snapshot, D/U, from the start of recording
+    cd, cl     (N,)   float64         drag and lift coefficients at the snapshots
+    probes     (N, P, 2) float64      (u, v) / U at the probe points
+    probe_xy   (P, 2) float64         probe coordinates, D
+    residual   (N, 2) float64         x- and y-momentum residuals (PyFR definition)
+    row_hash   (N,)   bytes           SHA-256 of each snapshot row; content_hash hashes them
+    final_state (Q, nx, ny)           solver populations after the last snapshot (to continue)
+
+    attrs: format, format_version, kind (episode | steady | base_flow), config (JSON),
+           channels (JSON), grid_extent [x_min, x_max, y_min, y_max], grid_shape [H, W],
+           re, version, content_hash, truncated, plus the run summary (JSON)
+
+A file is written under a temporary name and renamed when complete, or when an
+interrupted run closes it marked ``truncated``; a crash leaves no file at the final path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+FORMAT = "koop-episode"
+FORMAT_VERSION = 1
+SERIES = ("u", "t", "cd", "cl")
+
+
+class DataFileError(ValueError):
+    """An episode file that is missing, malformed or of another format; names file and field."""
+
+
+def package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("koop")
+    except Exception:  # running from a source tree without installation
+        return "0+unknown"
+
+
+def partial_path(path: Path) -> Path:
+    return path.with_name(path.name + ".partial")
+
+
+class EpisodeWriter:
+    """Append snapshots to ``PATH.partial``; ``close(truncated)`` renames it to ``PATH``."""
+
+    def __init__(self, path: str | Path, channels: tuple[str, ...], grid_shape: tuple[int, int],
+                 probe_xy: np.ndarray, attrs: dict, resume_rows: int | None = None):
+        self.path = Path(path)
+        self.tmp = partial_path(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        c, (h, w), p = len(channels), grid_shape, len(probe_xy)
+        if resume_rows is not None:
+            if not self.tmp.exists() and self.path.exists():
+                os.replace(self.path, self.tmp)  # a truncated file goes back to work
+            if not self.tmp.exists():
+                raise DataFileError(f"{self.tmp}: nothing to resume (no partial file)")
+            self.f = h5py.File(self.tmp, "r+")
+            self.n = resume_rows
+            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES):
+                if self.f[name].shape[0] < resume_rows:
+                    raise DataFileError(f"{self.tmp}: field {name!r} has fewer rows than the checkpoint")
+                self.f[name].resize(resume_rows, axis=0)
+            return
+        self.f = h5py.File(self.tmp, "w")
+        self.n = 0
+        self.f.create_dataset("snapshots", (0, c, h, w), maxshape=(None, c, h, w), dtype="f4",
+                              chunks=(1, c, h, w), compression="gzip", compression_opts=1, shuffle=True)
+        for name in SERIES:
+            self.f.create_dataset(name, (0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+        self.f.create_dataset("probes", (0, p, 2), maxshape=(None, p, 2), dtype="f8", chunks=(1024, p, 2))
+        self.f.create_dataset("residual", (0, 2), maxshape=(None, 2), dtype="f8", chunks=(1024, 2))
+        self.f.create_dataset("row_hash", (0,), maxshape=(None,), dtype="S64", chunks=(1024,))
+        self.f.create_dataset("probe_xy", data=np.asarray(probe_xy, float))
+        a = self.f.attrs
+        a["format"], a["format_version"], a["version"] = FORMAT, FORMAT_VERSION, package_version()
+        a["channels"] = json.dumps(list(channels))
+        a["grid_shape"] = list(grid_shape)
+        a["truncated"] = True
+        for k, v in attrs.items():
+            a[k] = v
+
+    def append(self, snapshot: np.ndarray, u: float, t: float, cd: float, cl: float,
+               probes: np.ndarray, residual: np.ndarray) -> None:
+        k = self.n
+        for name in ("snapshots", "probes", "residual", "row_hash", *SERIES):
+            self.f[name].resize(k + 1, axis=0)
+        snap = np.ascontiguousarray(snapshot, dtype=np.float32)
+        self.f["snapshots"][k] = snap
+        row = np.array([u, t, cd, cl], float)
+        for name, v in zip(SERIES, row):
+            self.f[name][k] = v
+        self.f["probes"][k] = probes
+        self.f["residual"][k] = residual
+        h = hashlib.sha256(snap.tobytes() + row.tobytes() + np.asarray(probes, float).tobytes())
+        self.f["row_hash"][k] = h.hexdigest().encode()
+        self.n = k + 1
+
+    def flush(self) -> None:
+        self.f.flush()
+
+    def close(self, truncated: bool, attrs: dict | None = None, final_state: np.ndarray | None = None) -> Path:
+        """Finish the file: summary attributes, content hash, then rename to the final path."""
+        a = self.f.attrs
+        for k, v in (attrs or {}).items():
+            a[k] = v
+        if final_state is not None:
+            if "final_state" in self.f:
+                del self.f["final_state"]
+            self.f.create_dataset("final_state", data=final_state, compression="gzip", compression_opts=1)
+        a["content_hash"] = hashlib.sha256(b"".join(self.f["row_hash"][: self.n])).hexdigest()
+        a["truncated"] = bool(truncated)
+        self.f.close()
+        os.replace(self.tmp, self.path)
+        return self.path
+
+
+@dataclass
+class Episode:
+    """An opened episode file; ``snapshots`` is read lazily from the HDF5 dataset."""
+
+    path: Path
+    snapshots: h5py.Dataset
+    u: np.ndarray
+    t: np.ndarray
+    cd: np.ndarray
+    cl: np.ndarray
+    probes: np.ndarray
+    probe_xy: np.ndarray
+    residual: np.ndarray
+    attrs: dict
+    file: h5py.File
+
+    @property
+    def channels(self) -> list[str]:
+        return json.loads(self.attrs["channels"])
+
+    @property
+    def config(self) -> dict:
+        return json.loads(self.attrs["config"])
+
+    @property
+    def truncated(self) -> bool:
+        return bool(self.attrs.get("truncated", False))
+
+    def final_state(self) -> np.ndarray:
+        if "final_state" not in self.file:
+            raise DataFileError(f"{self.path}: field 'final_state' is missing (the run was interrupted)")
+        return self.file["final_state"][...]
+
+    def close(self) -> None:
+        self.file.close()
+
+    def __enter__(self) -> "Episode":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_episode(path: str | Path) -> Episode:
+    """Open and check an episode file; every problem names the file and the field."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFileError(f"{path}: no such episode file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DataFileError(f"{path}: not an HDF5 file ({e})") from None
+    try:
+        if f.attrs.get("format") != FORMAT:
+            raise DataFileError(f"{path}: attribute 'format' is {f.attrs.get('format')!r}, expected {FORMAT!r}")
+        if int(f.attrs.get("format_version", -1)) != FORMAT_VERSION:
+            raise DataFileError(f"{path}: format_version {f.attrs.get('format_version')} is not {FORMAT_VERSION}")
+        for name in ("snapshots", "probes", "probe_xy", "residual", *SERIES):
+            if name not in f:
+                raise DataFileError(f"{path}: field {name!r} is missing")
+        for name in ("config", "channels", "grid_shape"):
+            if name not in f.attrs:
+                raise DataFileError(f"{path}: attribute {name!r} is missing")
+        snaps = f["snapshots"]
+        n = snaps.shape[0]
+        channels = json.loads(f.attrs["channels"])
+        h, w = (int(x) for x in f.attrs["grid_shape"])
+        if snaps.ndim != 4 or snaps.shape[1:] != (len(channels), h, w):
+            raise DataFileError(f"{path}: field 'snapshots' has shape {snaps.shape}, expected (N, {len(channels)}, {h}, {w})")
+        series = {k: f[k][...] for k in SERIES}
+        for k, v in series.items():
+            if v.shape != (n,):
+                raise DataFileError(f"{path}: field {k!r} has shape {v.shape}, expected ({n},)")
+        probes, pxy, res = f["probes"][...], f["probe_xy"][...], f["residual"][...]
+        if probes.shape != (n, len(pxy), 2):
+            raise DataFileError(f"{path}: field 'probes' has shape {probes.shape}, expected ({n}, {len(pxy)}, 2)")
+        if res.shape != (n, 2):
+            raise DataFileError(f"{path}: field 'residual' has shape {res.shape}, expected ({n}, 2)")
+    except DataFileError:
+        f.close()
+        raise
+    return Episode(path=path, snapshots=snaps, probes=probes, probe_xy=pxy, residual=res,
+                   attrs=dict(f.attrs), file=f, **series)

@@ -1,0 +1,207 @@
+"""``koop sim``: episodes of snapshots, and the goal states (steady flow, SFD base flow).
+
+An episode: warm up from a uniform stream (with a brief antisymmetric kick) until the
+shedding is developed, or start from another episode's final state; then record a
+snapshot every ``snapshot_interval`` with the input held over each interval. The solver
+state is checkpointed every ``checkpoint_every`` snapshots; ``resume=True`` continues
+bit for bit. Ctrl-C closes the file with the snapshots so far, marked truncated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from taichi_cfd.config import Config
+from taichi_cfd.datafile import DataFileError, EpisodeWriter, open_episode, partial_path
+from taichi_cfd.forcing import inputs
+from taichi_cfd.observation import Observer
+from taichi_cfd.progress import RunProgress
+from taichi_cfd.signals import amplitude, peaks, strouhal
+from taichi_cfd.solver import Solver
+
+
+def checkpoint_path(path: Path) -> Path:
+    return path.with_name(path.name + ".ckpt.npz")
+
+
+def _save_npz_atomic(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
+    """Run until the lift peaks settle (developed shedding) or ``warmup_max``; says which."""
+    sim = cfg.sim
+    t_hist, cl_hist = [], []
+    n = s.units.steps(0.1)
+    developed = False
+    with RunProgress("warm-up", sim.warmup_max, s.geometry.cells, s.units.steps_per_tc, progress) as p:
+        while s.t < sim.warmup_max - 1e-9:
+            s.set_input(sim.kick if 5.0 <= s.t < 7.0 else 0.0)
+            s.step(n)
+            t_hist.append(s.t)
+            cl_hist.append(s.forces()[1])
+            p.update(s.t, s.it, note=f"C_L = {cl_hist[-1]:+.3f}")
+            if s.t >= sim.warmup_min and len(cl_hist) % 20 == 0:
+                tp, yp = peaks(np.array(t_hist[-600:]), np.array(cl_hist[-600:]))
+                yp = yp[tp > 8.0]
+                if len(yp) >= 4 and np.ptp(yp[-4:]) <= sim.developed_tol * np.mean(yp[-4:]) and yp[-1] > 1e-3:
+                    developed = True
+                    break
+    s.set_input(0.0)
+    amp = amplitude(None, np.array(cl_hist[-100:])) if cl_hist else math.nan
+    return {"warmup_t": s.t, "developed": developed, "warmup_cl_amplitude": amp}
+
+
+def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bool = True,
+                on_snapshot: Callable[[int], None] | None = None) -> dict:
+    """Record one episode to ``out`` (HDF5); returns the run summary.
+
+    ``on_snapshot(k)`` is called after row k is written (tests interrupt through it).
+    """
+    out = Path(out)
+    sim, o = cfg.sim, cfg.observation
+    ckpt = checkpoint_path(out)
+    t_start = time.perf_counter()
+    s = Solver(cfg)
+    obs = Observer(s.geometry, o, s.units)
+    times = np.arange(sim.snapshots) * sim.snapshot_interval
+    us = inputs(cfg.forcing, times)
+    interval_steps = s.units.steps(sim.snapshot_interval)
+    attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
+             "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval}
+
+    if resume:
+        if not ckpt.is_file():
+            raise DataFileError(f"{ckpt}: no checkpoint to resume from; start the run without --resume")
+        c = np.load(ckpt, allow_pickle=False)
+        if str(c["config"]) != cfg.to_json():
+            raise DataFileError(f"{ckpt}: the checkpoint was written with another config; resume with the same one")
+        s.set_state({"f": c["f"], "it": int(c["it"]), "u": float(c["u"]), "force": c["force"]})
+        k0, t_rec0 = int(c["rows"]), float(c["t_rec0"])
+        obs._prev = (float(c["prev_t"]), c["prev_mx"], c["prev_my"])
+        warm = json.loads(str(c["warm"]))
+        writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, resume_rows=k0)
+    else:
+        for stale in (ckpt, partial_path(out)):
+            stale.unlink(missing_ok=True)
+        if sim.initial:
+            with open_episode(sim.initial) as src:
+                state = src.final_state()
+            if state.shape != (9, s.nx, s.ny):
+                raise DataFileError(f"{sim.initial}: field 'final_state' is for a {state.shape[1]} x {state.shape[2]} "
+                                    f"grid, this config has {s.nx} x {s.ny}")
+            s.set_state({"f": state, "it": 0, "u": 0.0})
+            warm = {"warmup_t": 0.0, "developed": True, "warmup_cl_amplitude": math.nan, "initial": sim.initial}
+        else:
+            warm = warm_up(s, cfg, progress)
+        # one more interval primes the residual, so that row 0 has a finite one
+        obs.residual(s.t, *s.fields())
+        s.step(interval_steps)
+        k0, t_rec0 = 0, s.t
+        writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)
+
+    def summary(rows: int) -> dict:
+        f = writer.f
+        t, cd, cl = f["t"][:rows], f["cd"][:rows], f["cl"][:rows]
+        res = f["residual"][rows - 1] if rows else [math.nan, math.nan]
+        return {"path": str(out), "snapshots": rows, "st": strouhal(t, cl) if rows > 2 else math.nan,
+                "cd_mean": float(np.mean(cd)) if rows else math.nan,
+                "cl_amplitude": amplitude(t, cl) if rows else math.nan,
+                "residual_last": [float(x) for x in res], "t_recorded": float(rows * sim.snapshot_interval),
+                "u_min": float(np.min(us[:rows])) if rows else math.nan,
+                "u_max": float(np.max(us[:rows])) if rows else math.nan, **warm}
+
+    k = k0
+    try:
+        with RunProgress("recording", float(times[-1] + sim.snapshot_interval), s.geometry.cells,
+                         s.units.steps_per_tc, progress) as p:
+            for k in range(k0, sim.snapshots):
+                rho, ux, uy = s.fields()
+                cd, cl, _ = s.forces()
+                writer.append(obs.snapshot(rho, ux, uy), float(us[k]), s.t - t_rec0, cd, cl,
+                              obs.probes(ux, uy), obs.residual(s.t - t_rec0, rho, ux, uy))
+                s.set_input(float(us[k]))
+                s.step(interval_steps)
+                if (k + 1) % sim.checkpoint_every == 0 and k + 1 < sim.snapshots:
+                    writer.flush()
+                    pt, pmx, pmy = obs._prev
+                    _save_npz_atomic(ckpt, **s.get_state(), rows=k + 1, t_rec0=t_rec0,
+                                     prev_t=pt, prev_mx=pmx, prev_my=pmy, warm=json.dumps(warm),
+                                     config=cfg.to_json())
+                p.update(s.t - t_rec0, s.it, note=f"{k + 1}/{sim.snapshots} snapshots, u = {us[k]:+.2f}")
+                if on_snapshot is not None:
+                    on_snapshot(k)
+    except KeyboardInterrupt:
+        rows = writer.n
+        info = summary(rows)
+        writer.close(truncated=True, attrs={"summary": json.dumps(info, default=float)})
+        raise
+    info = summary(writer.n)
+    info["wall_s"] = time.perf_counter() - t_start
+    writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
+    ckpt.unlink(missing_ok=True)
+    info["file_mb"] = out.stat().st_size / 1e6
+    return info
+
+
+def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | None = None,
+               progress: bool = True) -> dict:
+    """Run to a steady state (``sfd``: the unstable base flow by selective frequency damping).
+
+    Stops when both momentum residuals fall below ``sim.steady_tol`` (checked every
+    snapshot interval) or at ``sim.steady_max``. Saves one snapshot in the episode format,
+    plus the residual history. ``kick`` (default: only with SFD) applies the warm-up kick,
+    so that a steady result cannot be an artefact of the mirror symmetry.
+    """
+    out = Path(out)
+    sim, o = cfg.sim, cfg.observation
+    t_start = time.perf_counter()
+    s = Solver(cfg)
+    obs = Observer(s.geometry, o, s.units)
+    if sfd:
+        s.enable_sfd(sim.sfd_chi, sim.sfd_delta)
+    kick = sfd if kick is None else kick
+    n = s.units.steps(sim.snapshot_interval)
+    hist = []
+    obs.residual(0.0, *s.fields())
+    converged = False
+    label = "SFD base flow" if sfd else "steady state"
+    with RunProgress(label, sim.steady_max, s.geometry.cells, s.units.steps_per_tc, progress) as p:
+        while s.t < sim.steady_max - 1e-9:
+            s.set_input(sim.kick if kick and 5.0 <= s.t < 7.0 else 0.0)
+            s.step(n)
+            r = obs.residual(s.t, *s.fields())
+            hist.append((s.t, r[0], r[1], s.forces()[1]))
+            p.update(s.t, s.it, note=f"residual {max(r):.2e}")
+            if s.t > 10.0 and max(r) < sim.steady_tol:
+                converged = True
+                break
+    s.set_input(0.0)
+    hist = np.array(hist)
+    rho, ux, uy = s.fields()
+    cd, cl, _ = s.forces()
+    kind = "base_flow" if sfd else "steady"
+    attrs = {"config": cfg.to_json(), "kind": kind, "re": cfg.flow.re,
+             "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval}
+    # symmetry of the final field about y = 0 (uy odd, ux even), relative to U
+    u = s.units.u_lu
+    asym = float(max(np.abs(ux - ux[:, ::-1]).max(), np.abs(uy + uy[:, ::-1]).max()) / u)
+    info = {"path": str(out), "kind": kind, "snapshots": 1, "converged": converged, "t": s.t,
+            "residual_last": [float(hist[-1, 1]), float(hist[-1, 2])], "residual_min": float(hist[:, 1:3].max(1).min()),
+            "cd": cd, "cl": cl, "asymmetry": asym, "lift_amplitude_last": amplitude(None, hist[-20:, 3])}
+    writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)
+    writer.append(obs.snapshot(rho, ux, uy), 0.0, 0.0, cd, cl, obs.probes(ux, uy), hist[-1, 1:3])
+    writer.f.create_dataset("residual_history", data=hist)  # (M, 4): t, residual x, residual y, C_L
+    info["wall_s"] = time.perf_counter() - t_start
+    writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
+    info["file_mb"] = out.stat().st_size / 1e6
+    return info

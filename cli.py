@@ -97,7 +97,9 @@ def validate(
             r = v.dfg2(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
             rows = [("St", r["st"], v.DFG2_REF["st"], "Schafer & Turek 1996"),
                     ("C_D,max", r["cd_max"], v.DFG2_REF["cd_max"], "Schafer & Turek 1996"),
-                    ("C_L,max", r["cl_max"], v.DFG2_REF["cl_max"], "Schafer & Turek 1996")]
+                    ("C_L,max", r["cl_max"], v.DFG2_REF["cl_max"], "Schafer & Turek 1996"),
+                    ("C_D,max raw", r["cd_max_raw"], None, "with acoustic noise"),
+                    ("C_L,max raw", r["cl_max_raw"], None, "with acoustic noise")]
         else:
             r = v.shedding(cells_per_d=cells_per_d, config=cfg, progress=not quiet)
             rows = [("St (Re 50)", r["st"], None, "measured"),
@@ -143,6 +145,94 @@ def bench_solver(
     err.print(t)
     if json_:
         _emit_json(r)
+
+
+@app.command()
+def sim(
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Episode file (HDF5).")] = Path("runs/sim/episode.h5"),
+    re: Annotated[Optional[float], typer.Option("--re", help="Reynolds number (flow.re).")] = None,
+    snapshots: Annotated[Optional[int], typer.Option(help="Snapshots to record (sim.snapshots).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    steady: Annotated[bool, typer.Option("--steady", help="Run to a steady state (the goal state at Re 45).")] = False,
+    base_flow: Annotated[bool, typer.Option("--base-flow", help="The unstable base flow by selective frequency damping.")] = False,
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Simulate one episode (or a goal state) and write it as an HDF5 data file."""
+    from taichi_cfd.datafile import DataFileError
+    from taichi_cfd.episode import run_episode, run_steady
+    from taichi_cfd.solver import SimulationDiverged
+
+    extra = tuple(x for x in (f"flow.re={re}" if re is not None else "",
+                              f"sim.snapshots={snapshots}" if snapshots is not None else "") if x)
+    cfg = _config(config, set_, extra)
+    _init(cfg)
+    try:
+        if steady or base_flow:
+            r = run_steady(cfg, out_path, sfd=base_flow, progress=not quiet)
+            rows = [("file", r["path"], None, f"{r['file_mb']:.2f} MB"), ("kind", r["kind"], None, ""),
+                    ("converged", str(r["converged"]), None, f"tol {cfg.sim.steady_tol:g} at t = {r['t']:.0f} D/U"),
+                    ("residual x", r["residual_last"][0], None, ""), ("residual y", r["residual_last"][1], None, ""),
+                    ("C_D", r["cd"], None, ""), ("C_L", r["cl"], None, ""),
+                    ("asymmetry", r["asymmetry"], None, "max |u(y) - u(-y)|, |v(y) + v(-y)| / U")]
+        else:
+            r = run_episode(cfg, out_path, resume=resume, progress=not quiet)
+            rows = [("file", r["path"], None, f"{r['file_mb']:.1f} MB"), ("snapshots", r["snapshots"], None, ""),
+                    ("warm-up", r["warmup_t"], None, "developed" if r["developed"] else "NOT developed (warmup_max)"),
+                    ("St (recorded)", r["st"], None, f"forcing {cfg.forcing.kind}"),
+                    ("C_D mean", r["cd_mean"], None, ""), ("C_L amplitude", r["cl_amplitude"], None, ""),
+                    ("input range", f"{r['u_min']:+.2f} .. {r['u_max']:+.2f}", None, f"|u| <= {cfg.forcing.u_max}"),
+                    ("residual (last)", max(r["residual_last"]), None, "")]
+    except KeyboardInterrupt:
+        err.print(f"[yellow]interrupted:[/yellow] the snapshots so far are in {out_path} (marked truncated); "
+                  "continue with --resume")
+        raise typer.Exit(130)
+    except (SimulationDiverged, DataFileError) as e:
+        err.print(f"[red]{e}[/red]")
+        raise typer.Exit(1)
+    rows.append(("wall time [s]", r["wall_s"], None, ""))
+    err.print(_table(f"koop sim (Re {cfg.flow.re:g})", rows))
+    if json_:
+        _emit_json(r)
+
+
+@app.command()
+def show(
+    path: Annotated[Path, typer.Argument(help="An episode file written by koop sim.")],
+    out_dir: Annotated[Optional[Path], typer.Option("--out", help="Folder for the figures (default: beside the file).")] = None,
+    index: Annotated[int, typer.Option(help="Snapshot to draw.")] = 0,
+    gif: Annotated[bool, typer.Option(help="Also write the vorticity animation.")] = True,
+) -> None:
+    """Print a data file's summary; draw one snapshot's channels and a vorticity GIF."""
+    from taichi_cfd.datafile import DataFileError, open_episode
+    from rich.markup import escape
+
+    from taichi_cfd.show import channels_figure, summary_rows, vorticity_gif
+
+    try:
+        ep = open_episode(path)
+    except DataFileError as e:
+        err.print(f"[red]{e}[/red]")
+        raise typer.Exit(1)
+    with ep:
+        t = Table(title=f"koop show {path}")
+        t.add_column("field")
+        t.add_column("value")
+        for k, v in summary_rows(ep):
+            t.add_row(k, escape(v))
+        out.print(t)
+        folder = out_dir or path.parent
+        folder.mkdir(parents=True, exist_ok=True)
+        n = ep.snapshots.shape[0]
+        if not 0 <= index < n:
+            err.print(f"[red]--index {index} is outside 0..{n - 1}[/red]")
+            raise typer.Exit(2)
+        fig = channels_figure(ep, index, folder / f"{path.stem}_channels.png")
+        out.print(f"figure: {fig}")
+        if gif and n > 1:
+            out.print(f"animation: {vorticity_gif(ep, folder / f'{path.stem}_vorticity.gif')}")
 
 
 @app.command()

@@ -260,9 +260,9 @@ class SimConfig:
     """--steady / --base-flow stop when both momentum residuals fall below this."""
     steady_max: float = 2000.0
     """Longest --steady / --base-flow run, D/U."""
-    sfd_chi: float = 0.1
+    sfd_chi: float = 0.3
     """Selective frequency damping gain chi, U/D (must exceed the growth rate)."""
-    sfd_delta: float = 2.0
+    sfd_delta: float = 3.0
     """SFD filter width Delta, D/U (cut-off 1/Delta below the shedding frequency ~0.8 rad U/D)."""
 
     def __post_init__(self) -> None:

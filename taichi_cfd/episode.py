@@ -104,7 +104,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         else:
             warm = warm_up(s, cfg, progress)
         # one more interval primes the residual, so that row 0 has a finite one
-        obs.residual(s.t, *s.fields())
+        obs.residual(-interval_steps / s.units.steps_per_tc, *s.fields())  # times relative to the recording
         s.step(interval_steps)
         k0, t_rec0 = 0, s.t
         writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)

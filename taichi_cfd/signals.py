@@ -50,6 +50,21 @@ def growth_rate(t: np.ndarray, y: np.ndarray) -> float:
     return float(np.polyfit(tp[ok], np.log(yp[ok]), 1)[0])
 
 
+def harmonic_fit(t: np.ndarray, y: np.ndarray, f: float, harmonics: int = 6) -> np.ndarray:
+    """Least-squares fit of y by a mean plus ``harmonics`` harmonics of frequency f.
+
+    Keeps the periodic part of a force signal and drops incoherent noise (in a weakly
+    compressible solver: acoustic waves), whose peaks would bias a plain max.
+    """
+    t = np.asarray(t, float)
+    cols = [np.ones_like(t)]
+    for k in range(1, harmonics + 1):
+        cols += [np.cos(2 * math.pi * k * f * t), np.sin(2 * math.pi * k * f * t)]
+    a = np.stack(cols, axis=1)
+    coef, *_ = np.linalg.lstsq(a, np.asarray(y, float), rcond=None)
+    return a @ coef
+
+
 def williamson_st(re: float) -> float:
     """Williamson (1996) fit for the unconfined cylinder, 49 < Re < 178."""
     return -3.3265 / re + 0.1816 + 1.6e-4 * re

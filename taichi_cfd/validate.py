@@ -19,7 +19,7 @@ import numpy as np
 
 from taichi_cfd.config import Config, load_config
 from taichi_cfd.progress import RunProgress
-from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, strouhal, williamson_st
+from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, harmonic_fit, strouhal, williamson_st
 from taichi_cfd.solver import Solver
 
 # Reference bands: (low, high, source)
@@ -105,8 +105,13 @@ def dfg2(cells_per_d: int = 40, u_lattice: float = 0.05, t_settle: float = 40.0,
         _sample(s, total, 0.02, prog, hist, lambda: f"C_L = {hist['cl'][-1]:+.3f}" if hist["cl"] else "")
     t, cd, cl = (np.array(hist[k]) for k in ("t", "cd", "cl"))
     m = t >= t_settle
+    st = strouhal(t[m], cl[m])
+    # Maxima of the periodic part (harmonics of the shedding frequency); the raw maxima
+    # also carry the incoherent acoustic noise of the weakly compressible solver.
+    cd_fit, cl_fit = harmonic_fit(t[m], cd[m], st), harmonic_fit(t[m], cl[m], st)
     return {"case": "dfg2", "cells_per_d": cells_per_d, "u_lattice": u_lattice, "tau": s.units.tau,
-            "st": strouhal(t[m], cl[m]), "cd_max": float(np.max(cd[m])), "cl_max": float(np.max(cl[m])),
+            "st": st, "cd_max": float(np.max(cd_fit)), "cl_max": float(np.max(cl_fit)),
+            "cd_max_raw": float(np.max(cd[m])), "cl_max_raw": float(np.max(cl[m])),
             "cd_mean": float(np.mean(cd[m])), "t_settle": t_settle, "t_end": s.t, "wall_s": time.perf_counter() - t0, "_hist": hist}
 
 
@@ -250,4 +255,7 @@ def plot(result: dict, path: str | Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=150)
     plt.close(fig)
+    hists = {"": result["_hist"]} if case != "shedding" else \
+        {**{f"re{k:g}_": h for k, h in result["_hist"].items()}, "saturated_": result["_saturated"]}
+    np.savez_compressed(path.with_suffix(".npz"), **{p + k: np.asarray(v) for p, h in hists.items() for k, v in h.items()})
     return path

@@ -1,0 +1,109 @@
+"""koop sim: episode files, interruption, bit-exact resume, goal states."""
+
+import h5py
+import numpy as np
+import pytest
+
+from taichi_cfd.config import load_config
+from taichi_cfd.datafile import DataFileError, open_episode
+from taichi_cfd.episode import checkpoint_path, run_episode, run_steady
+
+
+def _cfg(*extra):
+    return load_config("configs/tiny.toml", ["sim.snapshots=30", "sim.checkpoint_every=10", "sim.warmup_max=40",
+                                             "forcing.kind='chirp'", *extra])
+
+
+def test_episode_file_round_trip(taichi, tmp_path):
+    cfg = _cfg()
+    info = run_episode(cfg, tmp_path / "a.h5", progress=False)
+    with open_episode(tmp_path / "a.h5") as ep:
+        n = cfg.sim.snapshots
+        assert ep.snapshots.shape == (n, 4, 32, 64) and ep.snapshots.dtype == np.float32
+        assert ep.u.shape == ep.t.shape == ep.cd.shape == ep.cl.shape == (n,)
+        assert ep.probes.shape == (n, 3, 2) and ep.residual.shape == (n, 2)
+        assert np.isfinite(ep.residual).all() and np.isfinite(ep.snapshots[...]).all()
+        np.testing.assert_allclose(np.diff(ep.t), cfg.sim.snapshot_interval)
+        assert ep.channels == ["rho", "mx", "my", "energy"] and not ep.truncated
+        assert ep.config["flow"]["re"] == 50 and ep.attrs["content_hash"]
+        assert np.abs(ep.u).max() <= cfg.forcing.u_max
+        assert ep.final_state().shape == (9, 131, 80)
+    assert info["snapshots"] == 30 and not checkpoint_path(tmp_path / "a.h5").exists()
+
+
+def test_interrupt_keeps_a_truncated_file_and_resume_equals_uninterrupted(taichi, tmp_path):
+    cfg = _cfg()
+    run_episode(cfg, tmp_path / "full.h5", progress=False)
+
+    def stop(k):
+        if k == 14:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_episode(cfg, tmp_path / "cut.h5", progress=False, on_snapshot=stop)
+    with open_episode(tmp_path / "cut.h5") as ep:  # complete file of the snapshots so far
+        assert ep.truncated and ep.snapshots.shape[0] == 15
+    assert checkpoint_path(tmp_path / "cut.h5").exists()
+    run_episode(cfg, tmp_path / "cut.h5", resume=True, progress=False)  # continues from snapshot 10
+    with open_episode(tmp_path / "full.h5") as a, open_episode(tmp_path / "cut.h5") as b:
+        assert not b.truncated
+        assert np.array_equal(a.snapshots[...], b.snapshots[...])
+        for name in ("u", "t", "cd", "cl", "probes", "residual"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert np.array_equal(a.final_state(), b.final_state())
+        assert a.attrs["content_hash"] == b.attrs["content_hash"]
+
+
+def test_resume_without_checkpoint_and_bad_files_are_clear_errors(taichi, tmp_path):
+    with pytest.raises(DataFileError, match="no checkpoint"):
+        run_episode(_cfg(), tmp_path / "x.h5", resume=True, progress=False)
+    with pytest.raises(DataFileError, match="no such episode file"):
+        open_episode(tmp_path / "missing.h5")
+    (tmp_path / "text.h5").write_text("not hdf5")
+    with pytest.raises(DataFileError, match="not an HDF5 file"):
+        open_episode(tmp_path / "text.h5")
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f.attrs["format"] = "something-else"
+    with pytest.raises(DataFileError, match="other.h5.*'format'"):
+        open_episode(tmp_path / "other.h5")
+    run_episode(_cfg("sim.snapshots=3"), tmp_path / "ok.h5", progress=False)
+    with h5py.File(tmp_path / "ok.h5", "r+") as f:
+        del f["cl"]
+    with pytest.raises(DataFileError, match="ok.h5: field 'cl' is missing"):
+        open_episode(tmp_path / "ok.h5")
+
+
+def test_crash_leaves_no_file_at_the_final_path(taichi, tmp_path):
+    def crash(k):
+        if k == 3:
+            raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError):
+        run_episode(_cfg(), tmp_path / "c.h5", progress=False, on_snapshot=crash)
+    assert not (tmp_path / "c.h5").exists()
+
+
+def test_initial_state_from_another_episode(taichi, tmp_path):
+    run_episode(_cfg("sim.snapshots=4"), tmp_path / "a.h5", progress=False)
+    info = run_episode(_cfg("sim.snapshots=4", f"sim.initial='{tmp_path / 'a.h5'}'"), tmp_path / "b.h5", progress=False)
+    assert info["warmup_t"] == 0.0
+    with pytest.raises(DataFileError, match="final_state"):
+        run_episode(load_config(None, ["sim.snapshots=2", f"sim.initial='{tmp_path / 'a.h5'}'"]), tmp_path / "c.h5",
+                    progress=False)
+
+
+def test_steady_state_at_re45_has_no_lift(taichi, tmp_path):
+    cfg = load_config("configs/tiny.toml", ["flow.re=45", "sim.steady_tol=2e-3", "sim.steady_max=400"])
+    info = run_steady(cfg, tmp_path / "steady.h5", progress=False)
+    assert info["converged"]
+    assert abs(info["cl"]) < 1e-3 and info["lift_amplitude_last"] < 1e-4
+    with open_episode(tmp_path / "steady.h5") as ep:
+        assert ep.attrs["kind"] == "steady" and ep.snapshots.shape[0] == 1
+
+
+def test_sfd_base_flow_at_re50_is_steady_while_plain_run_sheds(taichi, tmp_path):
+    cfg = load_config("configs/tiny.toml", ["flow.re=50", "sim.steady_tol=2e-3", "sim.steady_max=400"])
+    base = run_steady(cfg, tmp_path / "base.h5", sfd=True, progress=False)
+    assert base["converged"] and base["asymmetry"] < 1e-3 and abs(base["cl"]) < 1e-3
+    plain = run_steady(cfg, tmp_path / "plain.h5", sfd=False, kick=True, progress=False)  # same kick, no SFD
+    assert not plain["converged"] and plain["lift_amplitude_last"] > 0.02

@@ -240,23 +240,24 @@ def demo(
     config: ConfigOpt = Path("configs/quick.toml"),
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder.")] = Path("runs/demo"),
-    t_sim: Annotated[float, typer.Option(help="Simulated time of the short run, D/U.")] = 150.0,
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
     json_: JsonOpt = False,
 ) -> None:
-    """Every stage that exists so far: a quick DFG 2D-1 check and a short shedding run."""
+    """Every stage that exists so far: a quick DFG 2D-1 check, unforced and forced data sets, figures."""
     from taichi_cfd import demo as d
     from taichi_cfd import validate as v
 
     cfg = _config(config, set_)
     _init(cfg)
-    summary = d.run_demo(cfg, out_dir, t_sim=t_sim, validate_cells=validate_cells)
+    summary = d.run_demo(cfg, out_dir, validate_cells=validate_cells)
     s, val = summary["solver"], summary["validation"]
     rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
             ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
-            ("Re 50 St", s["st"], None, f"blockage-corrected {s['st_corrected']:.4f}"),
-            ("Re 50 C_D mean", s["cd_mean"], None, ""),
-            ("solver MLUPS", s["mlups"], None, "during the run")]
+            (f"Re {s['re']:g} St", s["st"], None, f"blockage-corrected {s['st_corrected']:.4f}"),
+            (f"Re {s['re']:g} C_D mean", s["cd_mean"], None, ""),
+            ("solver MLUPS", s["mlups"], None, "while recording")]
+    for name, info in summary["data"].items():
+        rows.append((f"data set {name}", info["snapshots"], None, f"{info['path']} ({info['file_mb']:.1f} MB)"))
     rows += [(f"wall time {k} [s]", w, None, "") for k, w in summary["wall_s"].items()]
     err.print(_table(f"koop demo -> {out_dir}", rows))
     if json_:

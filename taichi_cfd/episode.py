@@ -120,7 +120,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 "u_min": float(np.min(us[:rows])) if rows else math.nan,
                 "u_max": float(np.max(us[:rows])) if rows else math.nan, **warm}
 
-    k = k0
+    k, it0, t_rec_wall = k0, s.it, time.perf_counter()
     try:
         with RunProgress("recording", float(times[-1] + sim.snapshot_interval), s.geometry.cells,
                          s.units.steps_per_tc, progress) as p:
@@ -147,6 +147,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         raise
     info = summary(writer.n)
     info["wall_s"] = time.perf_counter() - t_start
+    info["mlups"] = (s.it - it0) * s.geometry.cells / (time.perf_counter() - t_rec_wall) / 1e6
     writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
     ckpt.unlink(missing_ok=True)
     info["file_mb"] = out.stat().st_size / 1e6

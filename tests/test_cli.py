@@ -46,12 +46,29 @@ def test_validate_dfg1_json_and_figure(tmp_path):
 
 
 def test_demo_tiny(tmp_path):
-    r = runner.invoke(app, ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--t-sim", "20",
-                            "--validate-cells", "10", "--json"])
+    r = runner.invoke(app, ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--validate-cells", "10",
+                            "--set", "sim.snapshots=12", "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "forcing.kind='chirp'",
+                            "--json"])
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
-    assert {"solver", "validation", "wall_s"} <= set(d)
+    assert {"solver", "validation", "data", "wall_s"} <= set(d)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["solver"]["steps"] == d["solver"]["steps"] > 0
-    for name in ("dfg1.png", "shedding.png"):
+    assert summary["data"]["forced"]["snapshots"] == d["data"]["forced"]["snapshots"] == 12
+    assert summary["data"]["forced"]["warmup_t"] == 0.0  # continued from the unforced episode
+    for name in ("dfg1.png", "unforced_channels.png", "forced_vorticity.gif"):
         assert (tmp_path / name).stat().st_size > 10_000
+
+
+def test_sim_and_show(tmp_path):
+    out = tmp_path / "e.h5"
+    r = runner.invoke(app, ["sim", "--config", "configs/tiny.toml", "--out", str(out), "--snapshots", "6",
+                            "--set", "sim.warmup_min=10", "--set", "sim.warmup_max=20", "--set", "forcing.kind='steps'", "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert {"path", "snapshots", "st", "cd_mean", "cl_amplitude", "residual_last", "wall_s"} <= set(d)
+    assert d["snapshots"] == 6
+    r = runner.invoke(app, ["show", str(out), "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "e_channels.png").exists() and (tmp_path / "e_vorticity.gif").exists()
+    r = runner.invoke(app, ["show", str(tmp_path / "missing.h5")])
+    assert r.exit_code == 1 and "no such episode file" in r.output

@@ -209,7 +209,7 @@ def show(
     from taichi_cfd.datafile import DataFileError, open_episode
     from rich.markup import escape
 
-    from taichi_cfd.show import channels_figure, summary_rows, vorticity_gif
+    from taichi_cfd.show import channels_figure, residual_figure, summary_rows, vorticity_gif
 
     try:
         ep = open_episode(path)
@@ -231,6 +231,9 @@ def show(
             raise typer.Exit(2)
         fig = channels_figure(ep, index, folder / f"{path.stem}_channels.png")
         out.print(f"figure: {fig}")
+        res = residual_figure(ep, folder / f"{path.stem}_residual.png")
+        if res is not None:
+            out.print(f"residual history: {res}")
         if gif and n > 1:
             out.print(f"animation: {vorticity_gif(ep, folder / f'{path.stem}_vorticity.gif')}")
 

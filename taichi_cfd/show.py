@@ -113,3 +113,29 @@ def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12)
     FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return path
+
+
+def residual_figure(ep: Episode, path: Path) -> Path | None:
+    """Residual history of a --steady / --base-flow run (None if the file has none)."""
+    if "residual_history" not in ep.file:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h = ep.file["residual_history"][...]  # (M, 4): t, residual x, residual y, C_L
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].semilogy(h[:, 0], h[:, 1], label="x-momentum")
+    ax[0].semilogy(h[:, 0], h[:, 2], label="y-momentum")
+    ax[0].set_xlabel("$t\\,U/D$")
+    ax[0].set_ylabel("residual")
+    ax[0].legend()
+    ax[1].plot(h[:, 0], h[:, 3], lw=0.8)
+    ax[1].set_xlabel("$t\\,U/D$")
+    ax[1].set_ylabel("$C_L$")
+    fig.suptitle(f"{ep.path.name}: {ep.attrs.get('kind')} at Re {ep.attrs.get('re'):g}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

@@ -87,7 +87,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
             raise DataFileError(f"{ckpt}: the checkpoint was written with another config; resume with the same one")
         s.set_state({"f": c["f"], "it": int(c["it"]), "u": float(c["u"]), "force": c["force"]})
         k0, t_rec0 = int(c["rows"]), float(c["t_rec0"])
-        obs._prev = (float(c["prev_t"]), c["prev_mx"], c["prev_my"])
+        obs.set_residual_state(c["prev_t"], c["prev_mx"], c["prev_my"])
         warm = json.loads(str(c["warm"]))
         writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, resume_rows=k0)
     else:
@@ -133,7 +133,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 s.step(interval_steps)
                 if (k + 1) % sim.checkpoint_every == 0 and k + 1 < sim.snapshots:
                     writer.flush()
-                    pt, pmx, pmy = obs._prev
+                    pt, pmx, pmy = obs.residual_state()
                     _save_npz_atomic(ckpt, **s.get_state(), rows=k + 1, t_rec0=t_rec0,
                                      prev_t=pt, prev_mx=pmx, prev_my=pmy, warm=json.dumps(warm),
                                      config=cfg.to_json())

@@ -97,3 +97,10 @@ class Observer:
             out = np.array([np.sqrt(np.sum((mx - mx0) ** 2)), np.sqrt(np.sum((my - my0) ** 2))]) / dt
         self._prev = (t, mx, my)
         return out
+
+    def residual_state(self) -> tuple[float, np.ndarray, np.ndarray] | None:
+        """(t, mx, my) of the last residual call, for checkpoints."""
+        return self._prev
+
+    def set_residual_state(self, t: float, mx: np.ndarray, my: np.ndarray) -> None:
+        self._prev = (float(t), np.asarray(mx), np.asarray(my))

@@ -22,6 +22,7 @@ import taichi as ti
 from taichi_cfd.collision import bgk, equilibrium, moments, trt, trt_omegas
 from taichi_cfd.config import Config
 from taichi_cfd.geometry import CellKind, Geometry, build_geometry
+from taichi_cfd import lattice
 from taichi_cfd.runtime import default_precision
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
 
@@ -98,9 +99,7 @@ class Solver:
         """
         g = self.geometry
         ux = np.broadcast_to(g.inlet_profile * self.u_lu, (g.nx, g.ny))
-        from taichi_cfd.lattice import equilibrium as feq_np
-
-        f = feq_np(np.ones((g.nx, g.ny)), ux, np.zeros((g.nx, g.ny)))  # rho = 1: both forms agree
+        f = lattice.equilibrium(np.ones((g.nx, g.ny)), ux, np.zeros((g.nx, g.ny)))  # rho = 1: both forms agree
         f[:, ~g.fluid] = np.array(W)[:, None]
         self.set_state({"f": f, "it": 0, "u": 0.0})
 

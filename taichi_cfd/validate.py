@@ -112,6 +112,7 @@ def dfg2(cells_per_d: int = 40, u_lattice: float = 0.05, t_settle: float = 40.0,
     return {"case": "dfg2", "cells_per_d": cells_per_d, "u_lattice": u_lattice, "tau": s.units.tau,
             "st": st, "cd_max": float(np.max(cd_fit)), "cl_max": float(np.max(cl_fit)),
             "cd_max_raw": float(np.max(cd[m])), "cl_max_raw": float(np.max(cl[m])),
+            "cd": float(np.mean(cd[m])), "cl": float(np.mean(cl[m])),
             "cd_mean": float(np.mean(cd[m])), "t_settle": t_settle, "t_end": s.t, "wall_s": time.perf_counter() - t0, "_hist": hist}
 
 
@@ -138,6 +139,7 @@ def saturated_shedding(cfg: Config, t_end: float = 200.0, t_kick: float = 5.0, k
     st = strouhal(t[m], cl[m])
     eps = blockage_epsilon(cfg.flow.blockage, float(np.mean(cd[m])))
     res = {"re": cfg.flow.re, "st": st, "st_corrected": st / (1 + eps), "cd_mean": float(np.mean(cd[m])),
+           "cl_mean": float(np.mean(cl[m])),
            "cl_amplitude": amplitude(t[m], cl[m]), "mlups": s.it * s.geometry.cells / wall / 1e6,
            "cells": s.geometry.cells, "steps": s.it, "blockage": cfg.flow.blockage, "blockage_eps": eps}
     return s, hist, res
@@ -193,7 +195,8 @@ def shedding(res: tuple[float, ...] = (45.0, 47.5, 50.0), cells_per_d: int | Non
         re_c = -b / a if a != 0 else math.nan
     _, sat_hist, top = saturated_shedding(replace(base, flow=replace(base.flow, re=50.0)), t_saturate, progress=progress)
     eps = top["blockage_eps"]
-    out.update(re=50.0, st=top["st"], cd=top["cd_mean"], cl_amplitude=top["cl_amplitude"], re_c=re_c,
+    out.update(re=50.0, st=top["st"], cd=top["cd_mean"], cl=top["cl_mean"], cl_max=top["cl_amplitude"],
+               cl_amplitude=top["cl_amplitude"], re_c=re_c,
                blockage_eps=eps, st_corrected=top["st_corrected"], re_effective=50.0 * (1 + eps),
                re_c_effective=re_c * (1 + eps), st_williamson=williamson_st(50.0 * (1 + eps)),
                cd_corrected=top["cd_mean"] / (1 + eps) ** 2, wall_s=time.perf_counter() - t0,

@@ -1,0 +1,52 @@
+"""Linear latent dynamics c_{t+1} = A c_t + B u_t, fitted by (ridge) least squares.
+
+Shapes: latents C (batch, T, k), inputs U (batch, T, m) or None, B (k, m).
+In column form X = [c_1 .. c_n], Y = [c_2 .. c_{n+1}], Gamma = [u_1 .. u_n]:
+
+    A = argmin ||Y - A X - B Gamma||^2 + lambda ||A||^2 = (Y - B Gamma) X^T (X X^T + lambda I)^-1
+
+computed as (Y - B Gamma) (X^T X + lambda I)^-1 X^T when n < k (the same matrix by the
+push-through identity; with lambda = 0 this is (Y - B Gamma) X^+ for full column rank).
+Differentiable in C, U and B.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def fit_a(latents: torch.Tensor, inputs: torch.Tensor | None = None, b: torch.Tensor | None = None,
+          n: int | None = None, ridge: float = 0.0) -> torch.Tensor:
+    """A (batch, k, k) from the first ``n`` transitions of each window (default all T - 1)."""
+    bsz, t, k = latents.shape
+    n = t - 1 if n is None else n
+    if not 1 <= n <= t - 1:
+        raise ValueError(f"need 1 <= n <= T - 1 = {t - 1} transitions, got {n}")
+    x = latents[:, :n].transpose(1, 2)  # (batch, k, n)
+    y = latents[:, 1: n + 1].transpose(1, 2)  # (batch, k, n)
+    if b is not None:
+        if inputs is None:
+            raise ValueError("B given without inputs")
+        y = y - b @ inputs[:, :n].transpose(1, 2)  # Y - B Gamma
+    eye = torch.eye(min(n, k), dtype=latents.dtype, device=latents.device)
+    if n >= k:  # A = R X^T (X X^T + lambda I_k)^-1  ->  A^T = (X X^T + lambda I)^-1 X R^T
+        gram = x @ x.transpose(1, 2) + ridge * eye
+        return torch.linalg.solve(gram, x @ y.transpose(1, 2)).transpose(1, 2)
+    gram = x.transpose(1, 2) @ x + ridge * eye  # (batch, n, n)
+    return y @ torch.linalg.solve(gram, x.transpose(1, 2))
+
+
+def rollout(a: torch.Tensor, c1: torch.Tensor, steps: int, inputs: torch.Tensor | None = None,
+            b: torch.Tensor | None = None) -> torch.Tensor:
+    """c^_1 = c_1, c^_{t+1} = A c^_t + B u_t for t = 1..steps-1 (B u at every step, the first too).
+
+    a (batch, k, k), c1 (batch, k), inputs (batch, >= steps - 1, m); returns (batch, steps, k).
+    """
+    out = [c1]
+    c = c1
+    for t in range(steps - 1):
+        c = (a @ c.unsqueeze(-1)).squeeze(-1)
+        if b is not None:
+            c = c + inputs[:, t] @ b.T
+        out.append(c)
+    return torch.stack(out, dim=1)

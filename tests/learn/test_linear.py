@@ -1,0 +1,65 @@
+"""Least squares recovers known linear latent dynamics; the rollout applies B u every step."""
+
+import torch
+
+from learn.linear import fit_a, rollout
+
+
+def _system(k=6, m=1, t=40, batch=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    q, _ = torch.linalg.qr(torch.randn(k, k, generator=g, dtype=torch.float64))
+    a = 0.97 * q  # a stable rotation-like map
+    b = torch.randn(k, m, generator=g, dtype=torch.float64)
+    u = torch.randn(batch, t, m, generator=g, dtype=torch.float64)
+    c = [torch.randn(batch, k, generator=g, dtype=torch.float64)]
+    for i in range(t - 1):
+        c.append(c[-1] @ a.T + u[:, i] @ b.T)
+    return a, b, u, torch.stack(c, 1)
+
+
+def test_least_squares_recovers_a_known_a():
+    a, _, _, c = _system(m=1)
+    free = [c[:, 0]]
+    for _ in range(39):  # unforced: c_{t+1} = A c_t
+        free.append(free[-1] @ a.T)
+    est = fit_a(torch.stack(free, 1))
+    assert torch.allclose(est, a.expand_as(est), atol=1e-6)
+
+
+def test_least_squares_recovers_a_given_b():
+    a, b, u, c = _system(m=2)
+    est = fit_a(c, u, b)
+    assert torch.allclose(est, a.expand_as(est), atol=1e-6)
+    # on fewer transitions than latent dims (the paper's 16 < 32) A fits those transitions exactly
+    a16 = fit_a(c, u, b, n=4)
+    pred = c[:, :4] @ a16.transpose(1, 2) + u[:, :4] @ b.T
+    assert torch.allclose(pred, c[:, 1:5], atol=1e-8)
+
+
+def test_ridge_shrinks_towards_zero():
+    _, b, u, c = _system(m=1)
+    assert fit_a(c, u, b, ridge=1e3).norm() < fit_a(c, u, b).norm()
+
+
+def test_gradients_flow_through_the_fit():
+    _, b, u, c = _system(m=1)
+    c = c.clone().requires_grad_(True)
+    bb = b.clone().requires_grad_(True)
+    a = fit_a(c, u, bb, n=16, ridge=1.0)
+    pred = rollout(a, c[:, 0], 32, u, bb)
+    loss = ((pred - c[:, :32]) ** 2).sum() + a.square().sum()
+    loss.backward()
+    assert torch.isfinite(c.grad).all() and c.grad.abs().sum() > 0
+    assert torch.isfinite(bb.grad).all() and bb.grad.abs().sum() > 0
+
+
+def test_rollout_applies_b_u_at_every_step_including_the_first():
+    k, m = 3, 1
+    a = torch.zeros(1, k, k, dtype=torch.float64)
+    b = torch.ones(k, m, dtype=torch.float64)
+    u = torch.arange(1.0, 6.0, dtype=torch.float64).reshape(1, 5, 1)
+    out = rollout(a, torch.zeros(1, k, dtype=torch.float64), 5, u, b)
+    # with A = 0: c^_{t+1} = B u_t, so c^_2 = u_1 (the first input is not dropped)
+    assert torch.equal(out[0, :, 0], torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0], dtype=torch.float64))
+    a, b, u, c = _system(m=1)
+    assert torch.allclose(rollout(a.expand(3, -1, -1), c[:, 0], 40, u, b), c, atol=1e-10)

@@ -1,0 +1,87 @@
+"""The Deep Koopman autoencoder (Morton et al. 2018, REFERENCE.md 1).
+
+Encoder, per level: a 3x3 convolution with stride 2, then a pre-activation ResNet
+bottleneck (BN-ReLU-1x1 n/2, BN-ReLU-3x3 n/2, BN-ReLU-1x1 n) added as a residual; then
+flatten and a dense layer to the latent c (size ``latent``). The decoder mirrors it with
+stride-2 transposed convolutions and a linear output.
+
+Shapes: x (batch, C, H, W) -> c (batch, latent) -> x^ (batch, C, H, W); H and W must be
+divisible by 2^levels.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class Bottleneck(nn.Module):
+    """Pre-activation residual bottleneck: x + f(x), f = 1x1 n/2 -> 3x3 n/2 -> 1x1 n."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        h = max(n // 2, 1)
+        self.f = nn.Sequential(
+            nn.BatchNorm2d(n), nn.ReLU(), nn.Conv2d(n, h, 1),
+            nn.BatchNorm2d(h), nn.ReLU(), nn.Conv2d(h, h, 3, padding=1),
+            nn.BatchNorm2d(h), nn.ReLU(), nn.Conv2d(h, n, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.f(x)
+
+
+class Encoder(nn.Module):
+    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int):
+        super().__init__()
+        scale = 2 ** len(widths)
+        if height % scale or width % scale:
+            raise ValueError(f"input {height} x {width} is not divisible by 2^{len(widths)} = {scale}")
+        layers, c = [], channels
+        for n in widths:
+            layers += [nn.Conv2d(c, n, 3, stride=2, padding=1), Bottleneck(n)]
+            c = n
+        self.features = nn.Sequential(*layers)
+        self.grid = (widths[-1], height // scale, width // scale)
+        self.dense = nn.Linear(widths[-1] * (height // scale) * (width // scale), latent)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W) -> (B, latent)
+        return self.dense(torch.relu(self.features(x)).flatten(1))
+
+
+class Decoder(nn.Module):
+    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int):
+        super().__init__()
+        scale = 2 ** len(widths)
+        rev = tuple(reversed(widths))
+        self.grid = (rev[0], height // scale, width // scale)
+        self.dense = nn.Linear(latent, rev[0] * self.grid[1] * self.grid[2])
+        layers = []
+        for n, n_next in zip(rev, (*rev[1:], rev[-1])):
+            layers += [Bottleneck(n), nn.ConvTranspose2d(n, n_next, 3, stride=2, padding=1, output_padding=1)]
+        self.features = nn.Sequential(*layers)
+        self.out = nn.Conv2d(rev[-1], channels, 3, padding=1)  # linear output
+
+    def forward(self, c: torch.Tensor) -> torch.Tensor:  # (B, latent) -> (B, C, H, W)
+        x = self.dense(c).view(-1, *self.grid)
+        return self.out(torch.relu(self.features(x)))
+
+
+class KoopmanAutoencoder(nn.Module):
+    """Encoder g, decoder g^-1 and the global input matrix B (k x m; absent when unforced)."""
+
+    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...] = (32, 32, 64, 64),
+                 latent: int = 32, inputs: int = 1):
+        super().__init__()
+        self.encoder = Encoder(channels, height, width, widths, latent)
+        self.decoder = Decoder(channels, height, width, widths, latent)
+        self.b = nn.Parameter(torch.zeros(latent, inputs)) if inputs > 0 else None
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., C, H, W) -> (..., latent), frames encoded as one batch."""
+        lead = x.shape[:-3]
+        return self.encoder(x.reshape(-1, *x.shape[-3:])).reshape(*lead, -1)
+
+    def decode(self, c: torch.Tensor) -> torch.Tensor:
+        lead = c.shape[:-1]
+        x = self.decoder(c.reshape(-1, c.shape[-1]))
+        return x.reshape(*lead, *x.shape[-3:])

@@ -1,0 +1,41 @@
+import pytest
+import torch
+
+from learn.linear import fit_a, rollout
+from learn.model import KoopmanAutoencoder
+
+
+def test_shapes_round_trip():
+    m = KoopmanAutoencoder(4, 32, 64, widths=(8, 16), latent=12)
+    x = torch.randn(2, 5, 4, 32, 64)
+    c = m.encode(x)
+    assert c.shape == (2, 5, 12)
+    assert m.decode(c).shape == x.shape
+    with pytest.raises(ValueError, match="divisible"):
+        KoopmanAutoencoder(4, 30, 64, widths=(8, 16))
+
+
+def test_a_few_steps_of_recursive_training_lower_the_loss():
+    """The paper's loss: A from the first half of each window, recursive rollout, decode."""
+    torch.manual_seed(0)
+    t = torch.arange(17.0)
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, 16), torch.linspace(-1, 1, 32), indexing="ij")
+    # travelling waves, a toy wake: (batch 4, T 17, C 2, 16, 32)
+    phase = 0.4 * t[None, :, None, None] + torch.rand(4, 1, 1, 1) * 6
+    x = torch.stack([torch.sin(3 * xx - phase) * torch.exp(-yy**2), torch.cos(3 * xx - phase) * yy], dim=2)
+    m = KoopmanAutoencoder(2, 16, 32, widths=(8, 8), latent=8, inputs=0)
+    opt = torch.optim.Adam(m.parameters(), lr=2e-3)
+
+    def loss_fn():
+        c = m.encode(x)
+        a = fit_a(c, n=8, ridge=1.0)
+        pred = m.decode(rollout(a, c[:, 0], 17))
+        return ((pred - x) ** 2).mean()
+
+    first = loss_fn().item()
+    for _ in range(60):
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        opt.step()
+    assert loss_fn().item() < 0.5 * first

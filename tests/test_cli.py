@@ -72,3 +72,34 @@ def test_sim_and_show(tmp_path):
     assert (tmp_path / "e_channels.png").exists() and (tmp_path / "e_vorticity.gif").exists()
     r = runner.invoke(app, ["show", str(tmp_path / "missing.h5")])
     assert r.exit_code == 1 and "no such episode file" in r.output
+
+
+def test_ctrl_c_leaves_a_truncated_file_that_resumes(tmp_path):
+    """A real SIGINT to `koop sim`: a complete file marked truncated, then --resume finishes it."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from taichi_cfd.datafile import open_episode
+
+    out = tmp_path / "e.h5"
+    args = [sys.executable, "-m", "cli", "sim", "--config", "configs/tiny.toml", "--out", str(out),
+            "--snapshots", "400", "--set", "sim.warmup_min=5", "--set", "sim.warmup_max=5",
+            "--set", "sim.checkpoint_every=20", "--quiet"]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    ckpt = tmp_path / "e.h5.ckpt.npz"
+    t0 = time.time()
+    while not ckpt.exists() and time.time() - t0 < 120:
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "truncated" in err
+    with open_episode(out) as ep:
+        assert ep.truncated and 20 <= ep.snapshots.shape[0] < 400
+    r = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=300, env=os.environ)
+    assert r.returncode == 0, r.stderr
+    with open_episode(out) as ep:
+        assert not ep.truncated and ep.snapshots.shape[0] == 400

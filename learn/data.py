@@ -1,0 +1,112 @@
+"""Training data from ``koop sim`` episode files: staggered windows, splits, normalisation.
+
+A window is T + 1 consecutive snapshots of one episode (the paper: T + 1 = 33) with the
+inputs applied after each; windows never straddle two episodes. The split is by
+contiguous time blocks of each episode (train | validation | test) or by whole episodes,
+so that no test window shares a snapshot with a training window. Per-channel mean and
+standard deviation come from the training frames only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from taichi_cfd.datafile import DataFileError, open_episode
+
+
+@dataclass
+class EpisodeArrays:
+    """One episode in memory: frames (N, C, H, W) float32, inputs u (N,) float32."""
+
+    path: Path
+    frames: np.ndarray
+    u: np.ndarray
+    channels: list[str]
+    content_hash: str
+
+
+def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
+                  grid_shape: tuple[int, int] | None = None) -> list[EpisodeArrays]:
+    """Read episode files; refuse (naming the file) ones whose channels or grid differ."""
+    out = []
+    for p in paths:
+        with open_episode(p) as ep:
+            ch = ep.channels
+            shape = tuple(ep.snapshots.shape[2:])
+            want_ch = channels if channels is not None else (out[0].channels if out else ch)
+            want_shape = grid_shape if grid_shape is not None else (out[0].frames.shape[2:] if out else shape)
+            if list(ch) != list(want_ch):
+                raise DataFileError(f"{p}: channels {ch} differ from the expected {list(want_ch)}")
+            if tuple(shape) != tuple(want_shape):
+                raise DataFileError(f"{p}: grid {shape[0]} x {shape[1]} differs from the expected "
+                                    f"{want_shape[0]} x {want_shape[1]}")
+            out.append(EpisodeArrays(Path(p), ep.snapshots[...].astype(np.float32), ep.u.astype(np.float32),
+                                     list(ch), str(ep.attrs.get("content_hash", ""))))
+    return out
+
+
+def split_windows(lengths: list[int], window: int, stride: int = 1, fractions=(0.8, 0.1, 0.1),
+                  by: str = "time") -> dict[str, list[tuple[int, int]]]:
+    """(episode, start) of every window in each split.
+
+    ``by='time'``: each episode is cut into contiguous blocks in the given fractions and
+    windows lie inside one block; ``by='episode'``: whole episodes go to the splits in order.
+    """
+    if by not in ("time", "episode"):
+        raise ValueError(f"split by {by!r}: use 'time' or 'episode'")
+    names = ("train", "val", "test")
+    out: dict[str, list[tuple[int, int]]] = {k: [] for k in names}
+    if by == "episode":
+        cuts = np.round(np.cumsum((0.0, *fractions)) * len(lengths)).astype(int)
+        for s, name in enumerate(names):
+            for e in range(cuts[s], cuts[s + 1]):
+                out[name] += [(e, i) for i in range(0, lengths[e] - window + 1, stride)]
+        return out
+    for e, n in enumerate(lengths):
+        cuts = np.round(np.cumsum((0.0, *fractions)) * n).astype(int)
+        for s, name in enumerate(names):
+            out[name] += [(e, i) for i in range(cuts[s], cuts[s + 1] - window + 1, stride)]
+    return out
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """Per-channel standardisation x' = (x - mean) / std, shapes (C,)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, episodes: list[EpisodeArrays], windows: list[tuple[int, int]], window: int) -> "Normaliser":
+        frames = sorted({(e, i + k) for e, i in windows for k in range(window)})
+        c = episodes[0].frames.shape[1]
+        s1, s2, n = np.zeros(c), np.zeros(c), 0
+        for e, i in frames:  # float64 sums, frame by frame
+            f = episodes[e].frames[i].reshape(c, -1).astype(np.float64)
+            s1 += f.sum(1)
+            s2 += (f * f).sum(1)
+            n += f.shape[1]
+        mean = s1 / n
+        std = np.sqrt(np.maximum(s2 / n - mean**2, 0.0))
+        return cls(mean.astype(np.float32), np.where(std > 0, std, 1.0).astype(np.float32))
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:  # (..., C, H, W)
+        m = torch.as_tensor(self.mean, device=x.device)[:, None, None]
+        s = torch.as_tensor(self.std, device=x.device)[:, None, None]
+        return (x - m) / s
+
+    def invert(self, x: torch.Tensor) -> torch.Tensor:
+        m = torch.as_tensor(self.mean, device=x.device)[:, None, None]
+        s = torch.as_tensor(self.std, device=x.device)[:, None, None]
+        return x * s + m
+
+
+def gather(episodes: list[EpisodeArrays], windows: list[tuple[int, int]], window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Frames (B, window, C, H, W) and inputs (B, window) of the given windows."""
+    x = np.stack([episodes[e].frames[i: i + window] for e, i in windows])
+    u = np.stack([episodes[e].u[i: i + window] for e, i in windows])
+    return torch.from_numpy(x), torch.from_numpy(u)

@@ -81,7 +81,7 @@ def channels_figure(ep: Episode, index: int, path: Path) -> Path:
     return path
 
 
-def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12) -> Path:
+def vorticity_gif(ep: Episode, path: Path, max_frames: int = 100, fps: int = 12, dpi: int = 72) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -110,7 +110,7 @@ def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12)
         return im, marker, title
 
     fig.tight_layout()
-    FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps))
+    FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps), dpi=dpi)
     plt.close(fig)
     return path
 

@@ -81,7 +81,8 @@ def channels_figure(ep: Episode, index: int, path: Path) -> Path:
     return path
 
 
-def vorticity_gif(ep: Episode, path: Path, max_frames: int = 100, fps: int = 12, dpi: int = 72) -> Path:
+def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12, dpi: int = 72) -> Path:
+    """Vorticity of the first ``max_frames`` snapshots above the input signal."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -89,7 +90,7 @@ def vorticity_gif(ep: Episode, path: Path, max_frames: int = 100, fps: int = 12,
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     n = ep.snapshots.shape[0]
-    frames = np.unique(np.linspace(0, n - 1, min(n, max_frames)).astype(int))
+    frames = np.arange(min(n, max_frames))  # consecutive snapshots: ~16 frames per shedding period
     wz = vorticity(ep, frames)
     x0, x1, y0, y1 = ep.attrs["grid_extent"]
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(7, 5), gridspec_kw={"height_ratios": [2.2, 1]})

@@ -100,6 +100,7 @@ def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12,
     fig.colorbar(im, ax=a0, label="$\\omega_z D/U$", shrink=0.8)
     a1.step(ep.t, ep.u, where="post", lw=0.8)
     marker = a1.axvline(ep.t[0], color="C3")
+    a1.set_xlim(ep.t[frames[0]], ep.t[frames[-1]])
     a1.set_xlabel("$t\\,U/D$")
     a1.set_ylabel("input $u = \\Omega D/U$")
     title = a0.set_title("")

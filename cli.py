@@ -12,13 +12,14 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Simulate, learn and control unsteady cylinder flow (Morton et al. 2018).")
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput measurements.")
 app.add_typer(bench_app, name="bench")
-err = Console(stderr=True)
+err = Console(stderr=True)  # messages: err.print(..., soft_wrap=True) keeps paths on one line
 out = Console()
 
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML config (default: built-in defaults).")]
@@ -38,7 +39,7 @@ def _config(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, .
     try:
         return load_config(path, [*extra, *(sets or [])])
     except ConfigError as e:
-        err.print(f"[red]config error:[/red] {e}")
+        err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
         raise typer.Exit(2)
 
 
@@ -111,7 +112,7 @@ def validate(
                     ("Re_c effective", r["re_c_effective"], v.SHEDDING_REF["re_c"], "Jackson 1987; Provansal 1987")]
             rows += [(f"sigma (Re {re})", run["sigma"], None, "growth rate U/D") for re, run in r["runs"].items()]
     except SimulationDiverged as e:
-        err.print(f"[red]{e}[/red]")
+        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
         raise typer.Exit(1)
     fig = v.plot(r, out_dir / f"{case.value}.png")
     rows.append(("wall time [s]", r["wall_s"], None, ""))
@@ -187,10 +188,10 @@ def sim(
                     ("residual (last)", max(r["residual_last"]), None, "")]
     except KeyboardInterrupt:
         err.print(f"[yellow]interrupted:[/yellow] the snapshots so far are in {out_path} (marked truncated); "
-                  "continue with --resume")
+                  "continue with --resume", soft_wrap=True)
         raise typer.Exit(130)
     except (SimulationDiverged, DataFileError) as e:
-        err.print(f"[red]{e}[/red]")
+        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
         raise typer.Exit(1)
     rows.append(("wall time [s]", r["wall_s"], None, ""))
     err.print(_table(f"koop sim (Re {cfg.flow.re:g})", rows))
@@ -207,14 +208,12 @@ def show(
 ) -> None:
     """Print a data file's summary; draw one snapshot's channels and a vorticity GIF."""
     from taichi_cfd.datafile import DataFileError, open_episode
-    from rich.markup import escape
-
     from taichi_cfd.show import channels_figure, residual_figure, summary_rows, vorticity_gif
 
     try:
         ep = open_episode(path)
     except DataFileError as e:
-        err.print(f"[red]{e}[/red]")
+        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
         raise typer.Exit(1)
     with ep:
         t = Table(title=f"koop show {path}")
@@ -227,7 +226,7 @@ def show(
         folder.mkdir(parents=True, exist_ok=True)
         n = ep.snapshots.shape[0]
         if not 0 <= index < n:
-            err.print(f"[red]--index {index} is outside 0..{n - 1}[/red]")
+            err.print(f"[red]--index {index} is outside 0..{n - 1}[/red]", soft_wrap=True)
             raise typer.Exit(2)
         fig = channels_figure(ep, index, folder / f"{path.stem}_channels.png")
         out.print(f"figure: {fig}")

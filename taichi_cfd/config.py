@@ -262,8 +262,9 @@ class SimConfig:
     """Longest --steady / --base-flow run, D/U."""
     sfd_chi: float = 0.3
     """Selective frequency damping gain chi, U/D (must exceed the growth rate)."""
-    sfd_delta: float = 3.0
-    """SFD filter width Delta, D/U (cut-off 1/Delta below the shedding frequency ~0.8 rad U/D)."""
+    sfd_delta: float = 10.0
+    """SFD filter width Delta, D/U: cut-off 1/Delta = 0.1 rad U/D, below both the shedding (~0.8) and the
+    domain's slowest acoustic mode (c_s / 4L ~ 0.4 rad U/D), which a cut-off near it lets grow."""
 
     def __post_init__(self) -> None:
         if self.snapshots < 1:

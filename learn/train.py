@@ -3,8 +3,8 @@
 Per window of T + 1 frames: encode, fit A by ridge least squares on the first
 ``fit_fraction`` of the T transitions (given the global B), roll out c^_{t+1} = A c^_t + B u_t
 from c_1 over all T steps, decode, and minimise ||X - X^||^2 + ||Y - Y^||^2 (X = frames 1..T,
-Y = frames 2..T+1). Frames shared by overlapping windows of a batch are encoded once.
-Adam with L2 weight decay, global-norm clipping, halving the learning rate on a validation
+Y = frames 2..T+1). (Each window is encoded on its own; encoding the frames that
+overlapping windows share only once is still to do.) Adam with L2 weight decay, global-norm clipping, halving the learning rate on a validation
 plateau and stopping after ``max_decays`` halvings. A checkpoint is written atomically every
 epoch and loaded with ``torch.load(weights_only=True)``.
 """

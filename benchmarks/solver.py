@@ -16,7 +16,7 @@ from taichi_cfd.solver import Solver
 
 
 def bench_solver(config: Config, steps: int = 2000, numpy_steps: int = 40, repeats: int = 3) -> dict:
-    """Best-of-``repeats`` MLUPS of ``Solver.step`` and of the numpy oracle."""
+    """Best-of-``repeats`` MLUPS of ``Solver.step`` and of the numpy oracle (the same for both)."""
     s = Solver(config)
     s.set_input(0.5)
     s.step(20)  # compile
@@ -31,10 +31,12 @@ def bench_solver(config: Config, steps: int = 2000, numpy_steps: int = 40, repea
     ref = NumpyLBM(config, s.get_state()["f"])
     ref.set_input(0.5)
     ref.step()
-    t0 = time.perf_counter()
-    for _ in range(numpy_steps):
-        ref.step()
-    t_np = time.perf_counter() - t0
+    t_np = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(numpy_steps):
+            ref.step()
+        t_np = min(t_np, time.perf_counter() - t0)
     mlups = cells * steps / best / 1e6
     numpy_mlups = cells * numpy_steps / t_np / 1e6
     return {"mlups": mlups, "numpy_mlups": numpy_mlups, "speedup": mlups / numpy_mlups, "cells": cells,

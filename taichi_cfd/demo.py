@@ -18,15 +18,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import open_episode
 from taichi_cfd.episode import run_episode
 from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
-from taichi_cfd.solver import Solver
 
 
 def write_json_atomic(path: Path, obj: dict) -> None:
@@ -36,37 +33,6 @@ def write_json_atomic(path: Path, obj: dict) -> None:
     with os.fdopen(fd, "w") as f:
         json.dump(obj, f, indent=2, default=float)
     os.replace(tmp, path)
-
-
-def vorticity_figure(solver: Solver, hist: dict, path: Path, title: str) -> Path:
-    """Vorticity of the final state above the lift and drag histories."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    g = solver.geometry
-    rho, ux, uy = solver.fields()
-    u = solver.units.u_lu
-    wz = (np.gradient(uy, g.h, axis=0) - np.gradient(ux, g.h, axis=1)) / u  # (nx, ny), U/D
-    wz[~g.fluid] = np.nan
-    x0, x1 = g.xs[0], g.xs[-1]
-    y0, y1 = g.ys[0], g.ys[-1]
-    fig, ax = plt.subplots(2, 1, figsize=(9, 6.5), gridspec_kw={"height_ratios": [1.6, 1]})
-    im = ax[0].imshow(wz.T, origin="lower", extent=(x0, x1, y0, y1), cmap="RdBu_r", vmin=-3, vmax=3)
-    ax[0].add_patch(plt.Circle((0, 0), 0.5, color="0.3"))
-    ax[0].set_xlabel("$x/D$")
-    ax[0].set_ylabel("$y/D$")
-    ax[0].set_title(title)
-    fig.colorbar(im, ax=ax[0], label="$\\omega_z D/U$", shrink=0.8)
-    ax[1].plot(hist["t"], hist["cl"], lw=0.8, label="$C_L$")
-    ax[1].plot(hist["t"], np.array(hist["cd"]) - np.mean(hist["cd"][-200:]), lw=0.8, label="$C_D - \\overline{C_D}$")
-    ax[1].set_xlabel("$t\\,U/D$")
-    ax[1].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
 
 
 def run_demo(cfg: Config, out_dir: Path, validate_cells: int = 20, progress: bool = True) -> dict:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learn.data import EpisodeArrays, Normaliser
+from learn.data import EpisodeArrays, Normaliser, gather
 from learn.linear import fit_a, rollout
 from learn.model import KoopmanAutoencoder
 
@@ -76,9 +76,8 @@ def _batches(windows: list[tuple[int, int]], size: int, gen: torch.Generator | N
 
 
 def _gather(episodes: list[EpisodeArrays], wins, window: int, norm: Normaliser, device):
-    x = torch.from_numpy(np.stack([episodes[e].frames[i: i + window] for e, i in wins])).to(device)
-    u = torch.from_numpy(np.stack([episodes[e].u[i: i + window] for e, i in wins])).to(device)
-    return norm.apply(x), u
+    x, u = gather(episodes, wins, window)
+    return norm.apply(x.to(device)), u.to(device)
 
 
 def save_atomic(obj: dict, path: Path) -> None:

@@ -32,10 +32,24 @@ class Case(str, Enum):
 
 
 def _config(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, ...] = ()):
-    from taichi_cfd.config import ConfigError, load_config
+    return _configs(path, sets, extra)[0]
+
+
+def _configs(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, ...] = ()):
+    """The flow config and the learning config from one TOML file (each section validated)."""
+    from learn.config import SECTIONS as LEARN_SECTIONS
+    from learn.config import LearnConfig
+    from taichi_cfd.config import OTHER_SECTIONS, SECTIONS, Config, ConfigError, load_raw
 
     try:
-        return load_config(path, [*extra, *(sets or [])])
+        raw = load_raw(path, [*extra, *(sets or [])])
+        unknown = set(raw) - set(SECTIONS) - set(OTHER_SECTIONS)
+        if unknown:
+            raise ConfigError(f"unknown config section(s) {sorted(unknown)}; known: "
+                              f"{sorted(set(SECTIONS) | set(LEARN_SECTIONS))}")
+        sim_cfg = Config.from_dict({k: v for k, v in raw.items() if k in SECTIONS})
+        learn_cfg = LearnConfig.from_dict({k: v for k, v in raw.items() if k in LEARN_SECTIONS})
+        return sim_cfg, learn_cfg
     except ConfigError as e:
         err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
         raise typer.Exit(2)
@@ -233,6 +247,124 @@ def show(
             out.print(f"residual history: {res}")
         if gif and n > 1:
             out.print(f"animation: {vorticity_gif(ep, folder / f'{path.stem}_vorticity.gif')}")
+
+
+class ModelKind(str, Enum):
+    koopman = "koopman"
+
+
+DeviceOpt = Annotated[str, typer.Option("--device", help="torch device: cpu, cuda, ...")]
+
+
+def _torch_setup(device: str, threads: int) -> None:
+    import torch
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        err.print(f"[red]--device {device}: no CUDA device here; use --device cpu[/red]", soft_wrap=True)
+        raise typer.Exit(2)
+    torch.set_num_threads(threads)
+
+
+@app.command()
+def train(
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Episode file from koop sim (repeatable).")],
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Model folder.")] = Path("runs/model"),
+    model: Annotated[ModelKind, typer.Option("--model", help="Dynamics model (model.kind).")] = ModelKind.koopman,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the folder's checkpoint.pt.")] = False,
+    device: DeviceOpt = "cpu",
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Train a dynamics model on episode files; writes the model folder and a loss curve."""
+    from learn.dynamics import ModelError
+    from learn.pipeline import train_files
+    from taichi_cfd.datafile import DataFileError
+
+    sim_cfg, learn_cfg = _configs(config, set_, (f"model.kind='{model.value}'",))
+    _torch_setup(device, sim_cfg.solver.threads)
+    try:
+        r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet)
+    except (DataFileError, ModelError, ValueError) as e:
+        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
+        raise typer.Exit(1)
+    except KeyboardInterrupt:
+        err.print(f"[yellow]interrupted:[/yellow] the last epoch's checkpoint is in {out_dir}; continue with --resume",
+                  soft_wrap=True)
+        raise typer.Exit(130)
+    w = r["windows"]
+    rows = [("model", r["model"], None, r["out"]), ("epochs", r["epochs"], None, f"best {r['best_epoch']}"),
+            ("windows train / val / test", f"{w['train']} / {w['val']} / {w['test']}", None, ""),
+            ("training loss", r["train_loss"], None, "last epoch"), ("validation loss", r["val_loss"], None, "best"),
+            ("loss curve", r["figure"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
+    err.print(_table(f"koop train ({learn_cfg.model.kind})", rows))
+    if json_:
+        _emit_json(r)
+
+
+@app.command()
+def evaluate(
+    model_dirs: Annotated[list[Path], typer.Option("--model", "-m", help="Model folder from koop train (repeatable).")],
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Test episode file (repeatable).")],
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")] = Path("runs/evaluate"),
+    device: DeviceOpt = "cpu",
+    animation: Annotated[bool, typer.Option(help="Write the predicted vs true vorticity GIF.")] = True,
+    json_: JsonOpt = False,
+) -> None:
+    """The paper's protocol: predict test sequences, errors per step over 32, 64, 128 steps."""
+    from learn.dynamics import ModelError
+    from learn.pipeline import evaluate_files
+
+    eval_cfg = _configs(config, set_)[1].eval if (config or set_) else None
+    _torch_setup(device, 2)
+    try:
+        r = evaluate_files(list(model_dirs), list(data), out_dir, eval_cfg, device=device, animation=animation)
+    except ModelError as e:
+        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
+        raise typer.Exit(1)
+    t = Table(title=f"koop evaluate: {r['sequences']} sequences, dynamics from {r['history']} steps")
+    for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
+              "fluct. error max [%]", "probe v error mean"):
+        t.add_column(c)
+    for name, hs in r["models"].items():
+        for h, e in hs.items():
+            t.add_row(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}",
+                      f"{100 * e['fluct_err_mean']:.1f}", f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
+    err.print(t)
+    err.print(f"results: {out_dir} (errors.csv, {', '.join(Path(f).name for f in r['files']['figures'])})", soft_wrap=True)
+    if json_:
+        _emit_json(r)
+
+
+@bench_app.command("train")
+def bench_train_cmd(
+    configs: Annotated[Optional[list[Path]], typer.Option("--config", "-c", help="Configs to time (repeatable).")] = None,
+    batches: Annotated[int, typer.Option(help="Timed training batches per setting.")] = 3,
+    device: DeviceOpt = "cpu",
+    json_: JsonOpt = False,
+) -> None:
+    """Training throughput (frames/s, windows/s) for the quick and paper configs, fp32 vs bf16."""
+    from benchmarks.train import bench_train
+
+    _torch_setup(device, 2)
+    results = {}
+    for path in configs or [Path("configs/quick.toml"), Path("configs/paper.toml")]:
+        sim_cfg, learn_cfg = _configs(path, None)
+        results[path.stem] = bench_train(sim_cfg, learn_cfg, n_batches=batches, device=device)
+    t = Table(title="koop bench train (one training step = encode, fit A, roll out, decode, backward)")
+    for c in ("config", "input", "precision", "frames/s", "windows/s", "s per epoch"):
+        t.add_column(c)
+    for name, r in results.items():
+        for prec in ("fp32", "bf16"):
+            p = r[prec]
+            t.add_row(name, r["input"], prec, f"{p['frames_per_s']:.1f}", f"{p['windows_per_s']:.2f}",
+                      f"{r['train_windows'] / p['windows_per_s']:.0f} ({r['train_windows']} windows)")
+    err.print(t)
+    if json_:
+        _emit_json(results)
 
 
 @app.command()

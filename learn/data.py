@@ -27,6 +27,10 @@ class EpisodeArrays:
     u: np.ndarray
     channels: list[str]
     content_hash: str
+    extent: tuple[float, float, float, float] = (0.0, 1.0, 0.0, 1.0)
+    """Observation grid x_min, x_max, y_min, y_max in D."""
+    probe_xy: np.ndarray | None = None
+    """Probe points (P, 2) in D."""
 
 
 def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
@@ -45,7 +49,8 @@ def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
                 raise DataFileError(f"{p}: grid {shape[0]} x {shape[1]} differs from the expected "
                                     f"{want_shape[0]} x {want_shape[1]}")
             out.append(EpisodeArrays(Path(p), ep.snapshots[...].astype(np.float32), ep.u.astype(np.float32),
-                                     list(ch), str(ep.attrs.get("content_hash", ""))))
+                                     list(ch), str(ep.attrs.get("content_hash", "")),
+                                     tuple(float(v) for v in ep.attrs["grid_extent"]), ep.probe_xy.copy()))
     return out
 
 

@@ -1,83 +1,81 @@
 """Training of the Deep Koopman model (REFERENCE.md 1) on ``koop sim`` windows.
 
-Per window of T + 1 frames: encode, fit A by ridge least squares on the first
-``fit_fraction`` of the T transitions (given the global B), roll out c^_{t+1} = A c^_t + B u_t
-from c_1 over all T steps, decode, and minimise ||X - X^||^2 + ||Y - Y^||^2 (X = frames 1..T,
-Y = frames 2..T+1). (Each window is encoded on its own; encoding the frames that
-overlapping windows share only once is still to do.) Adam with L2 weight decay, global-norm clipping, halving the learning rate on a validation
-plateau and stopping after ``max_decays`` halvings. A checkpoint is written atomically every
-epoch and loaded with ``torch.load(weights_only=True)``.
+Per window of T + 1 frames x_1..x_{T+1}: encode c_t = g(x_t), fit A by ridge least squares
+on the first ``fit_fraction`` of the T transitions given the global B, roll out
+c^_1 = c_1, c^_{t+1} = A c^_t + B u_t over all T steps, decode, and minimise
+
+    ||X - X^||^2 + ||Y - Y^||^2,   X = x_1..x_T,  Y = x_2..x_{T+1}      (mean squares)
+
+on standardised frames, plus optionally ``latent_weight`` ||c^ - c||^2. Batches are built
+from ``group`` consecutive windows at a time and every distinct frame of a batch is encoded
+once (consecutive windows share T of their T + 1 frames). Convolutions run under bf16
+autocast with channels-last tensors when asked; the least squares and the rollout stay fp32.
+
+Adam with L2 weight decay, global-norm clipping, halving the learning rate on a validation
+plateau, early stop after ``max_decays`` halvings or ``max_minutes``. Every epoch writes
+``checkpoint.pt`` atomically (loaded with ``weights_only=True`` by ``resume``); the best
+validation weights are saved as the model folder (``model.pt``, ``model.json``).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import time
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from learn.data import EpisodeArrays, Normaliser, gather
+from learn.config import TrainConfig
+from learn.data import EpisodeArrays, Normaliser
+from learn.dynamics import KoopmanModel
 from learn.linear import fit_a, rollout
 from learn.model import KoopmanAutoencoder
 
 
-@dataclass(frozen=True)
-class TrainConfig:
-    """Optimisation settings (section ``[train]``)."""
-
-    window: int = 33
-    """Frames per window, T + 1."""
-    stride: int = 1
-    """Offset between staggered windows."""
-    batch: int = 8
-    """Windows per batch."""
-    epochs: int = 50
-    lr: float = 7.5e-4
-    weight_decay: float = 1e-4
-    clip: float = 5.0
-    """Global gradient-norm clip."""
-    patience: int = 2
-    """Epochs without validation improvement before the learning rate is halved."""
-    max_decays: int = 3
-    """Stop after this many halvings."""
-    fit_fraction: float = 0.5
-    """A is fitted on this fraction of the T transitions (the paper: half)."""
-    ridge: float = 1.0
-    """Ridge lambda of the least-squares fit."""
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.window < 3:
-            raise ValueError(f"train.window = {self.window} must be >= 3")
-        if not 0 < self.fit_fraction <= 1:
-            raise ValueError(f"train.fit_fraction = {self.fit_fraction} must lie in (0, 1]")
+def batch_frames(episodes: list[EpisodeArrays], wins: list[tuple[int, int]], window: int, norm: Normaliser,
+                 device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The distinct frames F (M, C, H, W) of the windows, normalised; index (B, T+1) into F; inputs (B, T+1)."""
+    keys = sorted({(e, i + k) for e, i in wins for k in range(window)})
+    pos = {key: j for j, key in enumerate(keys)}
+    f = torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in keys]))
+    idx = torch.tensor([[pos[(e, i + k)] for k in range(window)] for e, i in wins])
+    u = torch.from_numpy(np.stack([episodes[e].u[i: i + window] for e, i in wins]))
+    return norm.apply(f.to(device)), idx.to(device), u.to(device)
 
 
-def window_loss(model: KoopmanAutoencoder, x: torch.Tensor, u: torch.Tensor | None, cfg: TrainConfig) -> torch.Tensor:
-    """The paper's loss for a batch of normalised windows x (B, T+1, C, H, W), inputs u (B, T+1)."""
-    t1 = x.shape[1]
-    c = model.encode(x)  # (B, T+1, k)
-    n = max(1, round(cfg.fit_fraction * (t1 - 1)))
-    uu = u[..., None] if (u is not None and model.b is not None) else None
-    a = fit_a(c, uu, model.b, n=n, ridge=cfg.ridge)
-    pred = model.decode(rollout(a, c[:, 0], t1, uu, model.b))  # (B, T+1, C, H, W)
-    return ((pred[:, :-1] - x[:, :-1]) ** 2).mean() + ((pred[:, 1:] - x[:, 1:]) ** 2).mean()
+def window_loss(net: KoopmanAutoencoder, frames: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None,
+                cfg: TrainConfig) -> torch.Tensor:
+    """The paper's loss for windows ``frames[idx]`` (B, T+1, C, H, W) with inputs u (B, T+1)."""
+    dev = frames.device.type
+    with torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.bf16):
+        c_all = net.encode(frames.contiguous(memory_format=torch.channels_last)).float()  # (M, k)
+    c = c_all[idx]  # (B, T+1, k)
+    x = frames[idx]
+    t1 = idx.shape[1]
+    uu = u[..., None] if (u is not None and net.b is not None) else None
+    a = fit_a(c, uu, net.b, n=min(cfg.fit_steps, t1 - 1), ridge=cfg.ridge)  # (B, k, k), fp32
+    c_hat = rollout(a, c[:, 0], t1, uu, net.b)  # (B, T+1, k)
+    with torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.bf16):
+        pred = net.decode(c_hat).float()  # (B, T+1, C, H, W)
+    loss = ((pred[:, :-1] - x[:, :-1]) ** 2).mean() + ((pred[:, 1:] - x[:, 1:]) ** 2).mean()
+    if cfg.latent_weight > 0:
+        loss = loss + cfg.latent_weight * ((c_hat[:, 1:] - c[:, 1:]) ** 2).mean()
+    return loss
 
 
-def _batches(windows: list[tuple[int, int]], size: int, gen: torch.Generator | None):
-    order = torch.randperm(len(windows), generator=gen).tolist() if gen is not None else range(len(windows))
-    idx = list(order)
-    for s in range(0, len(idx), size):
-        yield [windows[i] for i in idx[s: s + size]]
-
-
-def _gather(episodes: list[EpisodeArrays], wins, window: int, norm: Normaliser, device):
-    x, u = gather(episodes, wins, window)
-    return norm.apply(x.to(device)), u.to(device)
+def batches(windows: list[tuple[int, int]], cfg: TrainConfig, gen: torch.Generator | None):
+    """Batches of ``cfg.batch`` windows made of groups of ``cfg.group`` consecutive ones (shuffled by group)."""
+    groups = [windows[s: s + cfg.group] for s in range(0, len(windows), cfg.group)]
+    order = torch.randperm(len(groups), generator=gen).tolist() if gen is not None else range(len(groups))
+    per = max(1, cfg.batch // cfg.group)
+    order = list(order)
+    for s in range(0, len(order), per):
+        yield [w for g in order[s: s + per] for w in groups[g]]
 
 
 def save_atomic(obj: dict, path: Path) -> None:
@@ -86,60 +84,122 @@ def save_atomic(obj: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def train(model: KoopmanAutoencoder, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
-          norm: Normaliser, cfg: TrainConfig, out_dir: Path, meta: dict, resume: bool = False,
-          device: str = "cpu", on_epoch=None) -> dict:
-    """Train ``model`` in place; returns the history. Checkpoint: ``out_dir/checkpoint.pt``."""
+def resume_key(meta: dict) -> str:
+    """What a checkpoint must share with a run to continue it: all but the budget (epochs, minutes)."""
+    m = json.loads(json.dumps(meta))
+    m.pop("history", None)
+    for k in ("epochs", "max_minutes"):
+        m.get("learn_config", {}).get("train", {}).pop(k, None)
+    return json.dumps(m, sort_keys=True)
+
+
+def _progress(enabled: bool) -> Progress:
+    return Progress(TextColumn("[bold]{task.description}"), BarColumn(), TaskProgressColumn(),
+                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                    console=Console(file=sys.stderr), disable=not enabled)
+
+
+def evaluate_loss(net: KoopmanAutoencoder, episodes, windows, norm, cfg: TrainConfig, device) -> float:
+    net.eval()
+    with torch.no_grad():
+        vals = [(window_loss(net, *batch_frames(episodes, w, cfg.window, norm, device), cfg).item(), len(w))
+                for w in batches(windows, cfg, None)]
+    return float(sum(v * n for v, n in vals) / max(1, sum(n for _, n in vals)))
+
+
+def train(model: KoopmanModel, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
+          cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
+          progress: bool = False, on_epoch=None) -> dict:
+    """Train ``model`` in place (ending with its best validation weights); returns the history."""
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / "checkpoint.pt"
+    net, norm = model.net, model.norm
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    model.to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    net.to(device).to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.patience)
+    meta = resume_key(model.meta)
     hist = {"epoch": [], "train": [], "val": [], "lr": [], "wall_s": []}
-    start, best, decays = 0, float("inf"), 0
-    if resume:
+    start, best, decays, best_state, wall0 = 0, float("inf"), 0, None, 0.0
+    if resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=True, map_location=device)
-        if ck["meta"] != json.dumps(meta, sort_keys=True):
-            raise ValueError(f"{ckpt_path}: written for another config or data set; train afresh or use the same")
-        model.load_state_dict(ck["model"])
+        if ck["meta"] != meta:
+            raise ValueError(f"{ckpt_path}: written for another config or data set; train afresh "
+                             "(a new --out) or use the same config and data")
+        net.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
         gen.set_state(ck["gen"])
         torch.set_rng_state(ck["rng"])
-        hist, start, best, decays = ck["hist"], ck["epoch"], ck["best"], ck["decays"]
-    t0 = time.perf_counter()
-    for epoch in range(start, cfg.epochs):
-        model.train()
-        losses = []
-        for wins in _batches(split["train"], cfg.batch, gen):
-            x, u = _gather(episodes, wins, cfg.window, norm, device)
-            loss = window_loss(model, x, u, cfg)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
-            opt.step()
-            losses.append(loss.item())
-        model.eval()
-        with torch.no_grad():
-            val = [window_loss(model, *_gather(episodes, w, cfg.window, norm, device), cfg).item()
-                   for w in _batches(split["val"] or split["train"], cfg.batch, None)]
-        v = float(np.mean(val))
-        lr = opt.param_groups[0]["lr"]
-        sched.step(v)
-        if opt.param_groups[0]["lr"] < lr:
-            decays += 1
-        best = min(best, v)
-        for k, x in zip(hist, (epoch + 1, float(np.mean(losses)), v, lr, time.perf_counter() - t0)):
-            hist[k].append(x)
-        save_atomic({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                     "gen": gen.get_state(), "rng": torch.get_rng_state(), "hist": hist, "epoch": epoch + 1,
-                     "best": best, "decays": decays, "meta": json.dumps(meta, sort_keys=True),
-                     "norm_mean": torch.from_numpy(norm.mean), "norm_std": torch.from_numpy(norm.std),
-                     "train_config": json.dumps(asdict(cfg))}, ckpt_path)
-        if on_epoch is not None:
-            on_epoch(epoch + 1, hist)
-        if decays >= cfg.max_decays:
-            break
+        hist, start, best, decays, best_state = ck["hist"], ck["epoch"], ck["best"], ck["decays"], ck["best_model"]
+        wall0 = hist["wall_s"][-1] if hist["wall_s"] else 0.0
+    val_windows = split["val"] or split["train"]
+    n_batches = len(list(batches(split["train"], cfg, None)))
+    t0 = time.perf_counter() - wall0
+    stopped = decays >= cfg.max_decays or (cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes)
+    with _progress(progress) as bar:
+        task = bar.add_task("training", total=cfg.epochs * n_batches, completed=start * n_batches,
+                            info=f"epoch {start}/{cfg.epochs}")
+        for epoch in range(start, cfg.epochs):
+            if stopped:
+                break
+            net.train()
+            losses = []
+            for wins in batches(split["train"], cfg, gen):
+                loss = window_loss(net, *batch_frames(episodes, wins, cfg.window, norm, device), cfg)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
+                opt.step()
+                losses.append(loss.item())
+                v_last = f"{hist['val'][-1]:.4f}" if hist["val"] else "-"
+                bar.update(task, advance=1, info=f"epoch {epoch + 1}/{cfg.epochs}  loss {np.mean(losses):.4f}  "
+                                                 f"val {v_last}  lr {opt.param_groups[0]['lr']:.2g}")
+                if cfg.max_minutes > 0 and time.perf_counter() - t0 > 60 * cfg.max_minutes:
+                    stopped = True
+                    break
+            v = evaluate_loss(net, episodes, val_windows, norm, cfg, device)
+            lr = opt.param_groups[0]["lr"]
+            sched.step(v)
+            if opt.param_groups[0]["lr"] < lr:
+                decays += 1
+            if v < best:
+                best = v
+                best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
+                model.save(out_dir)  # the best model so far is always on disk
+            for k, x in zip(hist, (epoch + 1, float(np.mean(losses)), v, lr, time.perf_counter() - t0)):
+                hist[k].append(x)
+            save_atomic({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                         "gen": gen.get_state(), "rng": torch.get_rng_state(), "hist": hist, "epoch": epoch + 1,
+                         "best": best, "decays": decays, "best_model": best_state, "meta": meta}, ckpt_path)
+            if on_epoch is not None:
+                on_epoch(epoch + 1, hist)
+            stopped = stopped or decays >= cfg.max_decays
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    model.meta["history"] = hist
+    model.save(out_dir)
     return hist
+
+
+def loss_figure(hist: dict, path: Path) -> Path:
+    """Training and validation loss per epoch (log scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=150)
+    ax.semilogy(hist["epoch"], hist["train"], "o-", ms=3, label="training")
+    ax.semilogy(hist["epoch"], hist["val"], "s-", ms=3, label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel(r"$\|X-\hat X\|^2+\|Y-\hat Y\|^2$ (standardised)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

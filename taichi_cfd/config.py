@@ -375,8 +375,12 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
-    """Load a TOML config (or the defaults when ``path`` is None) and apply overrides."""
+# Sections of the same TOML file that belong to the packages downstream (learn, mpc).
+OTHER_SECTIONS = ("model", "train", "eval", "mpc", "pcontrol")
+
+
+def load_raw(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
+    """The TOML file as a dict of sections (``{}`` when ``path`` is None), overrides applied."""
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
@@ -386,4 +390,10 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
             data = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{p}: not valid TOML: {e}") from None
-    return Config.from_dict(apply_overrides(data, overrides))
+    return apply_overrides(data, overrides)
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load the flow sections of a TOML config (defaults when ``path`` is None), overrides applied."""
+    data = load_raw(path, overrides)
+    return Config.from_dict({k: v for k, v in data.items() if k not in OTHER_SECTIONS})

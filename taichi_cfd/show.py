@@ -33,25 +33,24 @@ def summary_rows(ep: Episode) -> list[tuple[str, str]]:
     return rows
 
 
-def vorticity(ep: Episode, frames: np.ndarray) -> np.ndarray:
-    """(F, H, W) vorticity on the observation grid, from the momentum channels if needed."""
-    ch = ep.channels
-    x0, x1, y0, y1 = ep.attrs["grid_extent"]
-    h, w = ep.snapshots.shape[2:]
+def vorticity_of(snaps: np.ndarray, channels: list[str], extent) -> np.ndarray:
+    """(..., C, H, W) snapshots -> (..., H, W) vorticity dv/dx - du/dy in U/D on the grid ``extent``."""
+    if "vorticity" in channels:
+        return snaps[..., channels.index("vorticity"), :, :]
+    x0, x1, y0, y1 = extent
+    h, w = snaps.shape[-2:]
     dx, dy = (x1 - x0) / (w - 1), (y1 - y0) / (h - 1)
-    out = []
-    for k in frames:
-        s = ep.snapshots[int(k)]
-        if "vorticity" in ch:
-            out.append(s[ch.index("vorticity")])
-            continue
-        if "ux" in ch:
-            u, v = s[ch.index("ux")], s[ch.index("uy")]
-        else:
-            rho = s[ch.index("rho")] if "rho" in ch else 1.0
-            u, v = s[ch.index("mx")] / rho, s[ch.index("my")] / rho
-        out.append(np.gradient(v, dx, axis=1) - np.gradient(u, dy, axis=0))
-    return np.array(out)
+    if "ux" in channels:
+        u, v = snaps[..., channels.index("ux"), :, :], snaps[..., channels.index("uy"), :, :]
+    else:
+        rho = snaps[..., channels.index("rho"), :, :] if "rho" in channels else 1.0
+        u, v = snaps[..., channels.index("mx"), :, :] / rho, snaps[..., channels.index("my"), :, :] / rho
+    return np.gradient(v, dx, axis=-1) - np.gradient(u, dy, axis=-2)
+
+
+def vorticity(ep: Episode, frames: np.ndarray) -> np.ndarray:
+    """(F, H, W) vorticity of the given snapshots of an episode."""
+    return np.array([vorticity_of(ep.snapshots[int(k)], ep.channels, ep.attrs["grid_extent"]) for k in frames])
 
 
 def channels_figure(ep: Episode, index: int, path: Path) -> Path:

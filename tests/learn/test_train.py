@@ -2,9 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from learn.data import EpisodeArrays, Normaliser, split_windows
-from learn.model import KoopmanAutoencoder
-from learn.train import TrainConfig, train
+from learn.config import LearnConfig, ModelConfig, TrainConfig
+from learn.data import EpisodeArrays, Normaliser, gather, split_windows
+from learn.dynamics import KoopmanModel, load_model
+from learn.train import batch_frames, batches, train
 
 
 def _episode(n=60, seed=0):
@@ -18,32 +19,60 @@ def _episode(n=60, seed=0):
     return EpisodeArrays(path=None, frames=f, u=u, channels=["a", "b"], content_hash="x")
 
 
-def _setup(tmp_path, epochs):
+def _setup(epochs, bf16=False):
     eps = [_episode()]
-    split = split_windows([60], window=9, stride=2, fractions=(0.7, 0.3, 0.0))
+    tc = TrainConfig(window=9, stride=2, batch=4, group=2, epochs=epochs, lr=2e-3, seed=1, bf16=bf16,
+                     fractions=(0.7, 0.3, 0.0))
+    cfg = LearnConfig(model=ModelConfig(widths=(8, 8), latent=8), train=tc)
+    split = split_windows([60], window=9, stride=2, fractions=tc.fractions)
     norm = Normaliser.fit(eps, split["train"], 9)
-    cfg = TrainConfig(window=9, stride=2, batch=4, epochs=epochs, lr=2e-3, seed=1)
     torch.manual_seed(0)
-    model = KoopmanAutoencoder(2, 16, 32, widths=(8, 8), latent=8, inputs=1)
-    return eps, split, norm, cfg, model
+    model = KoopmanModel.build(cfg, ["a", "b"], (16, 32), {"data": {"hashes": ["x"]}}, norm)
+    return eps, split, tc, model
 
 
-def test_tiny_training_lowers_the_loss(tmp_path):
-    eps, split, norm, cfg, model = _setup(tmp_path, 8)
-    hist = train(model, eps, split, norm, cfg, tmp_path, meta={"data": "x"})
+def test_batches_encode_each_shared_frame_once():
+    eps, split, tc, model = _setup(1)
+    wins = next(iter(batches(split["train"], tc, None)))
+    frames, idx, u = batch_frames(eps, wins, tc.window, model.norm, "cpu")
+    x, uu = gather(eps, wins, tc.window)
+    assert frames.shape[0] == len({(e, i + k) for e, i in wins for k in range(tc.window)}) < idx.numel()
+    torch.testing.assert_close(frames[idx], model.norm.apply(x))  # the same windows, frame for frame
+    torch.testing.assert_close(u, uu)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_tiny_training_lowers_the_loss(tmp_path, bf16):
+    eps, split, tc, model = _setup(8, bf16)
+    hist = train(model, eps, split, tc, tmp_path)
     assert hist["train"][-1] < 0.8 * hist["train"][0]
-    assert (tmp_path / "checkpoint.pt").exists()
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "model.pt").exists()
 
 
 def test_checkpoint_resume_continues_the_same_run(tmp_path):
-    eps, split, norm, cfg, model = _setup(tmp_path, 4)
-    full = train(model, eps, split, norm, cfg, tmp_path / "a", meta={"data": "x"})
-    eps, split, norm, cfg2, model2 = _setup(tmp_path, 2)
-    train(model2, eps, split, norm, cfg2, tmp_path / "b", meta={"data": "x"})
-    eps, split, norm, cfg, model3 = _setup(tmp_path, 4)
-    resumed = train(model3, eps, split, norm, cfg, tmp_path / "b", meta={"data": "x"}, resume=True)
+    eps, split, tc, model = _setup(4)
+    full = train(model, eps, split, tc, tmp_path / "a")
+    eps, split, tc2, model2 = _setup(2)
+    train(model2, eps, split, tc2, tmp_path / "b")
+    eps, split, tc, model3 = _setup(4)
+    resumed = train(model3, eps, split, tc, tmp_path / "b", resume=True)
     np.testing.assert_allclose(resumed["train"], full["train"], rtol=1e-5)
     ck = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
-    assert ck["epoch"] == 4 and ck["norm_mean"].shape == (2,)
+    assert ck["epoch"] == 4
+    eps, split, tc, model4 = _setup(4)
+    model4.meta["data"] = {"hashes": ["other"]}
     with pytest.raises(ValueError, match="another config or data set"):
-        train(model3, eps, split, norm, cfg, tmp_path / "b", meta={"data": "other"}, resume=True)
+        train(model4, eps, split, tc, tmp_path / "b", resume=True)
+
+
+def test_saved_model_predicts_the_same_after_loading(tmp_path):
+    eps, split, tc, model = _setup(2)
+    train(model, eps, split, tc, tmp_path)
+    again = load_model(tmp_path)
+    x = torch.from_numpy(eps[0].frames[:12])
+    u = torch.from_numpy(eps[0].u[:12])[None]
+    for m in (model, again):
+        c = m.encode(x)[None]
+        m.pred = m.decode(m.rollout(m.fit_dynamics(c[:, :9], u), u, 12))
+    torch.testing.assert_close(model.pred, again.pred)
+    assert model.pred.shape == (1, 12, 2, 16, 32)

@@ -59,6 +59,6 @@ def test_set_overrides_go_through_validation_and_round_trip():
 
 def test_unknown_section_and_missing_file():
     with pytest.raises(ConfigError, match="unknown config section"):
-        load_config(None, ["train.epochs=3"])
+        load_config(None, ["trian.epochs=3"])
     with pytest.raises(ConfigError, match="not found"):
         load_config("configs/nope.toml")

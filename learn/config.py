@@ -1,0 +1,139 @@
+"""Frozen, validated configuration of the learned model, its training and its evaluation.
+
+Sections ``[model]``, ``[train]`` and ``[eval]`` of the same TOML file that holds the
+flow (``taichi_cfd.config``); the input resolution and channels come from its
+``[observation]`` section, so a model and the data it reads are described in one place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from taichi_cfd.config import ConfigError, build_section
+
+MODEL_KINDS = ("koopman",)
+SPLITS = ("time", "episode")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The autoencoder (REFERENCE.md 1)."""
+
+    kind: str = "koopman"
+    """Which dynamics model: 'koopman' (Morton et al. 2018)."""
+    widths: tuple[int, ...] = (16, 32, 64, 64)
+    """Filters per stride-2 level; the paper: 256, 128, 64, 32, 16 on 128 x 256 inputs."""
+    latent: int = 32
+    """Size of the latent state c."""
+    forced: bool = True
+    """Learn a global input matrix B (c_{t+1} = A c_t + B u_t); False: unforced, no B."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        if self.kind not in MODEL_KINDS:
+            raise ConfigError(f"model.kind = {self.kind!r} is not one of {', '.join(MODEL_KINDS)}")
+        if not self.widths or min(self.widths) < 1:
+            raise ConfigError(f"model.widths = {self.widths}: give at least one positive width")
+        if self.latent < 1:
+            raise ConfigError(f"model.latent = {self.latent} must be >= 1")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (Adam, clipping, halving on plateau; REFERENCE.md 1)."""
+
+    window: int = 33
+    """Frames per window, T + 1 (the paper: 33)."""
+    stride: int = 1
+    """Offset between staggered windows, snapshots."""
+    batch: int = 8
+    """Windows per batch."""
+    group: int = 4
+    """Consecutive windows drawn together; the frames they share are encoded once."""
+    epochs: int = 50
+    lr: float = 7.5e-4
+    weight_decay: float = 1e-4
+    """L2 weight regularisation (Adam weight decay)."""
+    clip: float = 5.0
+    """Global gradient-norm clip."""
+    patience: int = 2
+    """Epochs without validation improvement before the learning rate is halved."""
+    max_decays: int = 3
+    """Early stop after this many halvings (the paper: 3)."""
+    max_minutes: float = 0.0
+    """Stop after this wall time (0: no limit); the best weights so far are kept."""
+    fit_fraction: float = 0.5
+    """A is fitted on this fraction of the T transitions (the paper: half)."""
+    ridge: float = 1.0
+    """Ridge lambda of the least-squares fit of A."""
+    latent_weight: float = 0.0
+    """Weight of an optional latent-prediction term ||c^ - g(x)||^2 (0: the paper's loss)."""
+    split: str = "time"
+    """Split by contiguous 'time' blocks of each episode or by whole 'episode's."""
+    fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    """Train, validation and test fractions."""
+    bf16: bool = True
+    """bfloat16 autocast for the convolutions on the CPU (AMX); the least squares stay fp32."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "fractions", tuple(float(f) for f in self.fractions))
+        if self.window < 3:
+            raise ConfigError(f"train.window = {self.window} must be >= 3")
+        if not 0 < self.fit_fraction <= 1:
+            raise ConfigError(f"train.fit_fraction = {self.fit_fraction} must lie in (0, 1]")
+        if self.stride < 1 or self.batch < 1 or self.group < 1 or self.epochs < 1:
+            raise ConfigError("train.stride, train.batch, train.group and train.epochs must be >= 1")
+        if self.split not in SPLITS:
+            raise ConfigError(f"train.split = {self.split!r} is not one of {', '.join(SPLITS)}")
+        if len(self.fractions) != 3 or min(self.fractions) < 0 or abs(sum(self.fractions) - 1) > 1e-6:
+            raise ConfigError(f"train.fractions = {self.fractions}: three non-negative numbers summing to 1")
+        if self.lr <= 0 or self.ridge < 0 or self.weight_decay < 0 or self.clip <= 0:
+            raise ConfigError("train.lr and train.clip must be > 0, train.ridge and train.weight_decay >= 0")
+
+    @property
+    def fit_steps(self) -> int:
+        """Transitions A is fitted on: fit_fraction of T = window - 1."""
+        return max(1, round(self.fit_fraction * (self.window - 1)))
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The paper's prediction protocol."""
+
+    sequences: int = 20
+    """Test sequences, evenly spaced over the test data."""
+    history: int = 16
+    """Transitions the dynamics are fitted on before predicting (the paper: 16)."""
+    horizons: tuple[int, ...] = (32, 64, 128)
+    """Prediction lengths in steps."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "horizons", tuple(sorted(int(h) for h in self.horizons)))
+        if self.sequences < 1 or self.history < 1:
+            raise ConfigError("eval.sequences and eval.history must be >= 1")
+        if not self.horizons or self.horizons[0] <= self.history:
+            raise ConfigError(f"eval.horizons {self.horizons} must all exceed eval.history = {self.history}")
+
+
+SECTIONS = {"model": ModelConfig, "train": TrainConfig, "eval": EvalConfig}
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    model: ModelConfig = ModelConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "LearnConfig":
+        return cls(**{name: build_section(SECTIONS[name], data.get(name, {}), name) for name in SECTIONS})
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)

@@ -1,0 +1,238 @@
+"""The paper's prediction protocol, for any ``DynamicsModel``.
+
+``eval.sequences`` test sequences of L = max(horizons) + 1 snapshots, evenly spaced over the
+test data. Each model encodes the first ``history`` + 1 frames, fits its dynamics on those
+``history`` transitions, rolls out L steps from the first frame under the recorded inputs
+and decodes. Errors per step t (t = 0 is the first frame), in physical units:
+
+    rel_err(t)   = L1(x^_t - x_t) / L1(x_t)                    (the paper's metric)
+    fluct_err(t) = L1(x^_t - x_t) / L1(x_t - x_mean)            (x_mean: time-mean test field)
+    probe_err(t) = mean_p |v^_p - v_p| / rms_t(v_p - mean v_p)  (y-velocity at the probes)
+
+Mean and std over the sequences. A horizon h summarises steps 1..h: ``_mean`` averages the
+across-sequence mean over them, ``_max`` is its largest value. Data a model was trained on
+(same content hash) is used only from its test block, so no test sequence overlaps training.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learn.config import EvalConfig
+from learn.data import EpisodeArrays
+from learn.dynamics import DynamicsModel, ModelError, check_data
+from taichi_cfd.show import vorticity_of
+
+
+def unseen_range(ep: EpisodeArrays, models: list[DynamicsModel]) -> tuple[int, int]:
+    """Snapshots [lo, hi) of an episode that no model saw in training."""
+    n = len(ep.frames)
+    lo = 0
+    for m in models:
+        info = m.meta.get("data", {})
+        if ep.content_hash and ep.content_hash in info.get("hashes", []):
+            fr = info.get("fractions", (0.8, 0.1, 0.1))
+            if info.get("split", "time") == "episode":
+                raise ModelError(f"{ep.path}: this episode was part of the model's training set; "
+                                 "evaluate on another episode")
+            lo = max(lo, int(round((fr[0] + fr[1]) * n)))
+    return lo, n
+
+
+def sequence_starts(ranges: list[tuple[int, int]], length: int, count: int) -> list[tuple[int, int]]:
+    """``count`` (episode, start) pairs evenly spaced over all sequences of ``length`` that fit."""
+    cand = [(e, s) for e, (lo, hi) in enumerate(ranges) for s in range(lo, hi - length + 1)]
+    if not cand:
+        return []
+    pick = np.unique(np.round(np.linspace(0, len(cand) - 1, min(count, len(cand)))).astype(int))
+    return [cand[i] for i in pick]
+
+
+def probe_sampler(ep: EpisodeArrays, h: int, w: int):
+    """Bilinear weights from the observation grid to the probe points; None without probes."""
+    if ep.probe_xy is None or len(ep.probe_xy) == 0:
+        return None
+    x0, x1, y0, y1 = ep.extent
+    fi = (ep.probe_xy[:, 0] - x0) / (x1 - x0) * (w - 1)
+    fj = (ep.probe_xy[:, 1] - y0) / (y1 - y0) * (h - 1)
+    i0 = np.clip(np.floor(fi).astype(int), 0, w - 2)
+    j0 = np.clip(np.floor(fj).astype(int), 0, h - 2)
+    wx, wy = fi - i0, fj - j0
+
+    def sample(f: np.ndarray) -> np.ndarray:  # (..., H, W) -> (..., P)
+        return ((1 - wx) * (1 - wy) * f[..., j0, i0] + wx * (1 - wy) * f[..., j0, i0 + 1]
+                + (1 - wx) * wy * f[..., j0 + 1, i0] + wx * wy * f[..., j0 + 1, i0 + 1])
+    return sample
+
+
+def y_velocity(x: np.ndarray, channels: list[str]) -> np.ndarray | None:
+    """(..., C, H, W) -> (..., H, W) v / U, or None when the channels do not give it."""
+    if "uy" in channels:
+        return x[..., channels.index("uy"), :, :]
+    if "my" in channels:
+        rho = x[..., channels.index("rho"), :, :] if "rho" in channels else 1.0
+        return x[..., channels.index("my"), :, :] / rho
+    return None
+
+
+def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int, steps: int) -> torch.Tensor:
+    """frames (S, >= history + 1, C, H, W), u (S, >= steps) -> predictions (S, steps, C, H, W), physical."""
+    c = model.encode(frames[:, : history + 1])
+    dyn = model.fit_dynamics(c, u[:, :history])
+    return model.decode(model.rollout(dyn, u, steps))
+
+
+def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig,
+             chunk: int = 4) -> dict:
+    """Errors of every model on the same test sequences; returns per-step arrays and the summary."""
+    if not models:
+        raise ValueError("no models to evaluate")
+    ms = list(models.values())
+    for ep in episodes:
+        for m in ms:
+            check_data(m, ep.channels, ep.frames.shape[2:], str(ep.path))
+    ranges = [unseen_range(ep, ms) for ep in episodes]
+    avail = max(hi - lo for lo, hi in ranges)
+    horizons = [h for h in cfg.horizons if h + 1 <= avail]
+    if not horizons:
+        raise ModelError(f"the test data hold at most {avail} unseen snapshots per episode; the shortest "
+                         f"horizon {cfg.horizons[0]} needs {cfg.horizons[0] + 1}: simulate a longer test episode")
+    length = horizons[-1] + 1
+    starts = sequence_starts(ranges, length, cfg.sequences)
+    ch = episodes[0].channels
+    # the time-mean field and the probe statistics of the test data, for the normalised errors
+    mean_field = {e: ep.frames[lo:hi].mean(0) for e, (ep, (lo, hi)) in enumerate(zip(episodes, ranges))}
+    samplers = {e: probe_sampler(ep, *ep.frames.shape[2:]) for e, ep in enumerate(episodes)}
+    probe_scale = {}
+    for e, ep in enumerate(episodes):
+        v = y_velocity(ep.frames[ranges[e][0]: ranges[e][1]], ch)
+        if samplers[e] is not None and v is not None:
+            pv = samplers[e](v)  # (N, P)
+            probe_scale[e] = np.sqrt(((pv - pv.mean(0)) ** 2).mean(0)) + 1e-12
+    errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in models}
+    sample = None
+    for s0 in range(0, len(starts), chunk):
+        part = starts[s0: s0 + chunk]
+        truth = np.stack([episodes[e].frames[s: s + length] for e, s in part])  # (S, L, C, H, W)
+        u = torch.from_numpy(np.stack([episodes[e].u[s: s + length] for e, s in part]))
+        for name, m in models.items():
+            pred = predict(m, torch.from_numpy(truth), u, cfg.history, length).cpu().numpy()
+            d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
+            errs[name]["rel"][s0: s0 + len(part)] = d / np.abs(truth).sum(axis=(2, 3, 4))
+            fl = np.stack([np.abs(truth[j] - mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
+            errs[name]["fluct"][s0: s0 + len(part)] = d / fl
+            for j, (e, _) in enumerate(part):
+                if e in probe_scale:
+                    vp = samplers[e](y_velocity(pred[j], ch))
+                    vt = samplers[e](y_velocity(truth[j], ch))
+                    errs[name]["probe"][s0 + j] = (np.abs(vp - vt) / probe_scale[e]).mean(-1)
+                else:
+                    errs[name]["probe"][s0 + j] = np.nan
+            if s0 == 0:  # the first sequence, for the animation
+                sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
+                                    "extent": episodes[part[0][0]].extent, "start": part[0]}
+                sample["pred"][name] = pred[0]
+    summary = {}
+    for name, e in errs.items():
+        summary[name] = {}
+        for h in horizons:
+            rel = e["rel"].mean(0)[1: h + 1]
+            fl = e["fluct"].mean(0)[1: h + 1]
+            pr = e["probe"].mean(0)[1: h + 1]
+            summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
+                                     "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
+                                     "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr))}
+    return {"errors": errs, "summary": summary, "horizons": horizons, "sequences": len(starts),
+            "length": length, "history": cfg.history, "sample": sample, "starts": starts}
+
+
+def write_csv(result: dict, path: Path) -> Path:
+    """errors.csv: t, error_<m>_mean, error_<m>_std, fluct_<m>_mean, fluct_<m>_std, probe_<m>_mean, probe_<m>_std."""
+    cols, data = ["t"], [np.arange(result["length"])]
+    for name, e in result["errors"].items():
+        for key, label in (("rel", "error"), ("fluct", "fluct"), ("probe", "probe")):
+            cols += [f"{label}_{name}_mean", f"{label}_{name}_std"]
+            data += [e[key].mean(0), e[key].std(0)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for row in zip(*data):
+            w.writerow([int(row[0])] + [f"{x:.6g}" for x in row[1:]])
+    os.replace(tmp, path)
+    return path
+
+
+def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
+    """The paper's figures: mean relative error with shaded std per horizon, plus the fluctuation error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for h in result["horizons"]:
+        fig, axes = plt.subplots(1, 2, figsize=(9, 3.3), dpi=150)
+        t = np.arange(h + 1)
+        for k, (name, e) in enumerate(result["errors"].items()):
+            for ax, key, scale in ((axes[0], "rel", 100), (axes[1], "fluct", 100)):
+                m, s = e[key].mean(0)[: h + 1] * scale, e[key].std(0)[: h + 1] * scale
+                ax.plot(t, m, color=f"C{k}", label=name)
+                ax.fill_between(t, np.maximum(m - s, 0), m + s, color=f"C{k}", alpha=0.25, lw=0)
+        axes[0].set_ylabel("relative error $L_1(\\hat x-x)/L_1(x)$ [%]")
+        axes[1].set_ylabel("fluctuation error $L_1(\\hat x-x)/L_1(x-\\bar x)$ [%]")
+        for ax in axes:
+            ax.axvline(result["history"], color="0.5", ls=":", lw=0.8)
+            ax.set_xlabel("time step")
+            ax.set_xlim(0, h)
+            ax.set_ylim(bottom=0)
+            ax.grid(alpha=0.3)
+        axes[0].legend()
+        fig.suptitle(f"{title} {h}-step prediction, {result['sequences']} sequences "
+                     f"(dynamics from the first {result['history']} steps)".strip())
+        fig.tight_layout()
+        p = folder / f"error_{h}.png"
+        fig.savefig(p)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def prediction_gif(result: dict, path: Path, fps: int = 10, dpi: int = 72) -> Path:
+    """Predicted (each model) beside true vorticity for the first test sequence."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    smp = result["sample"]
+    ch, ext = smp["channels"], smp["extent"]
+    panels = [("truth", vorticity_of(smp["truth"], ch, ext))]
+    panels += [(name, vorticity_of(p, ch, ext)) for name, p in smp["pred"].items()]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6, 2.3 * len(panels)), squeeze=False)
+    ims = []
+    for ax, (name, wz) in zip(axes[:, 0], panels):
+        ims.append(ax.imshow(wz[0], origin="lower", extent=ext, cmap="RdBu_r", vmin=-3, vmax=3))
+        ax.add_patch(plt.Circle((0, 0), 0.5, color="0.3"))
+        ax.set_ylabel(name)
+    title = axes[0, 0].set_title("")
+
+    def draw(i):
+        for im, (_, wz) in zip(ims, panels):
+            im.set_data(wz[i])
+        phase = "fit" if i <= result["history"] else "prediction"
+        title.set_text(f"step {i} ({phase}), u = {smp['u'][i]:+.2f}")
+        return (*ims, title)
+
+    fig.tight_layout()
+    FuncAnimation(fig, draw, frames=len(panels[0][1]), blit=False).save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)
+    return path

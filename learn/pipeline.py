@@ -1,0 +1,89 @@
+"""What ``koop train`` and ``koop evaluate`` do: files in, a model folder or results out."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learn.config import EvalConfig, LearnConfig
+from learn.data import Normaliser, load_episodes, split_windows
+from learn.dynamics import MODELS, ModelError, load_model
+from learn.evaluate import error_figures, evaluate, prediction_gif, write_csv
+from learn.train import loss_figure, train
+from taichi_cfd.config import Config
+from taichi_cfd.datafile import DataFileError, package_version
+
+
+def write_json_atomic(path: Path, obj: dict) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    tmp.replace(path)
+    return path
+
+
+def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
+                device: str = "cpu", progress: bool = True) -> dict:
+    """Train ``cfg.model.kind`` on the episode files; the model folder is ``out_dir``."""
+    obs = sim_cfg.observation
+    try:
+        episodes = load_episodes(data, channels=list(obs.channels), grid_shape=(obs.ny, obs.nx))
+    except DataFileError as e:
+        raise DataFileError(f"{e} (the config's [observation] section; simulate with it or change it)") from None
+    tc = cfg.train
+    lengths = [len(ep.frames) for ep in episodes]
+    split = split_windows(lengths, tc.window, tc.stride, tc.fractions, by=tc.split)
+    if not split["train"]:
+        raise DataFileError(f"{', '.join(map(str, data))}: {sum(lengths)} snapshots give no training window of "
+                            f"{tc.window} frames; record more snapshots or lower train.window")
+    norm = Normaliser.fit(episodes, split["train"], tc.window)
+    meta = {"data": {"files": [str(p) for p in data], "hashes": [ep.content_hash for ep in episodes],
+                     "snapshots": lengths, "split": tc.split, "fractions": list(tc.fractions),
+                     "windows": {k: len(v) for k, v in split.items()}},
+            "observation": obs.__dict__ | {"channels": list(obs.channels)}, "re": sim_cfg.flow.re,
+            "version": package_version(), "torch": torch.__version__}
+    torch.manual_seed(tc.seed)
+    model = MODELS[cfg.model.kind].build(cfg, list(obs.channels), (obs.ny, obs.nx), meta, norm)
+    t0 = time.perf_counter()
+    hist = train(model, episodes, split, tc, out_dir, resume=resume, device=device, progress=progress)
+    wall = time.perf_counter() - t0
+    fig = loss_figure(hist, Path(out_dir) / "loss.png")
+    best = int(np.argmin(hist["val"])) if hist["val"] else -1
+    return {"model": cfg.model.kind, "out": str(out_dir), "epochs": len(hist["epoch"]),
+            "best_epoch": hist["epoch"][best] if hist["val"] else 0,
+            "val_loss": hist["val"][best] if hist["val"] else float("nan"),
+            "train_loss": hist["train"][-1] if hist["train"] else float("nan"),
+            "windows": meta["data"]["windows"], "wall_s": hist["wall_s"][-1] if hist["wall_s"] else wall,
+            "figure": str(fig)}
+
+
+def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg: EvalConfig | None = None,
+                   device: str = "cpu", animation: bool = True) -> dict:
+    """Evaluate saved models on the episode files; writes errors.csv, figures, summary.json."""
+    models = {}
+    for d in model_dirs:
+        m = load_model(d, device)
+        name = m.name if m.name not in models else f"{m.name}_{len(models)}"
+        models[name] = m
+    first = next(iter(models.values()))
+    cfg = cfg or LearnConfig.from_dict(first.meta["learn_config"]).eval
+    try:
+        episodes = load_episodes(data)
+    except DataFileError as e:
+        raise ModelError(str(e)) from None
+    t0 = time.perf_counter()
+    r = evaluate(models, episodes, cfg)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {"csv": str(write_csv(r, out_dir / "errors.csv")),
+             "figures": [str(p) for p in error_figures(r, out_dir)]}
+    if animation:
+        files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
+    summary = {"models": r["summary"], "sequences": r["sequences"], "history": r["history"],
+               "horizons": r["horizons"], "data": [str(p) for p in data], "files": files,
+               "wall_s": time.perf_counter() - t0}
+    write_json_atomic(out_dir / "summary.json", summary)
+    return summary

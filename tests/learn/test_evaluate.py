@@ -1,0 +1,78 @@
+import csv
+
+import numpy as np
+import pytest
+
+from learn.config import EvalConfig
+from learn.data import EpisodeArrays
+from learn.dynamics import DynamicsModel, ModelError
+from learn.evaluate import error_figures, evaluate, sequence_starts, unseen_range, write_csv
+
+
+class Persistence:
+    """The simplest model behind the interface: the latent is the frame, the prediction repeats frame 1."""
+
+    name = "persistence"
+
+    def __init__(self, channels, grid, hashes=()):
+        self.meta = {"channels": channels, "grid": list(grid), "data": {"hashes": list(hashes),
+                                                                       "fractions": [0.5, 0.25, 0.25]}}
+        self.shape = (len(channels), *grid)
+
+    def encode(self, x):
+        return x.reshape(*x.shape[:-3], -1)
+
+    def fit_dynamics(self, c, u):
+        return c[:, 0]
+
+    def rollout(self, dyn, u, steps):
+        return dyn[:, None].expand(-1, steps, -1)
+
+    def decode(self, c):
+        return c.reshape(*c.shape[:-1], *self.shape)
+
+
+def _episode(n=40, h="h"):
+    rng = np.random.default_rng(1)
+    f = (1.0 + 0.1 * rng.standard_normal((n, 2, 4, 6))).astype(np.float32)
+    return EpisodeArrays(path="e.h5", frames=f, u=np.zeros(n, np.float32), channels=["rho", "my"],
+                         content_hash=h, extent=(-1.0, 1.0, -1.0, 1.0), probe_xy=np.array([[0.0, 0.0]]))
+
+
+def test_relative_error_matches_a_hand_computation(tmp_path):
+    ep = _episode()
+    m = Persistence(["rho", "my"], (4, 6))
+    assert isinstance(m, DynamicsModel)
+    r = evaluate({"persistence": m}, [ep], EvalConfig(sequences=3, history=2, horizons=(4, 8)))
+    starts = [s for _, s in r["starts"]]
+    assert starts == [0, 16, 31] and r["length"] == 9
+    for k, s in enumerate(starts):
+        x = ep.frames[s: s + 9].astype(np.float64)
+        want = np.abs(x - x[0]).sum(axis=(1, 2, 3)) / np.abs(x).sum(axis=(1, 2, 3))
+        np.testing.assert_allclose(r["errors"]["persistence"]["rel"][k], want, rtol=1e-5)
+        fl = np.abs(x - ep.frames.mean(0)).sum(axis=(1, 2, 3))
+        np.testing.assert_allclose(r["errors"]["persistence"]["fluct"][k], want * np.abs(x).sum(axis=(1, 2, 3)) / fl,
+                                   rtol=1e-5)
+    mean = r["errors"]["persistence"]["rel"].mean(0)
+    s4 = r["summary"]["persistence"]["4"]
+    assert s4["rel_err_mean"] == pytest.approx(mean[1:5].mean()) and s4["rel_err_max"] == pytest.approx(mean[1:5].max())
+    path = write_csv(r, tmp_path / "errors.csv")
+    rows = list(csv.reader(path.open()))
+    assert rows[0][:3] == ["t", "error_persistence_mean", "error_persistence_std"] and len(rows) == 10
+    assert all(p.stat().st_size > 5000 for p in error_figures(r, tmp_path))
+
+
+def test_training_data_is_used_only_from_its_test_block():
+    ep = _episode(h="seen")
+    m = Persistence(["rho", "my"], (4, 6), hashes=["seen"])
+    assert unseen_range(ep, [m]) == (30, 40)
+    assert unseen_range(_episode(h="new"), [m]) == (0, 40)
+    assert sequence_starts([(30, 40)], 9, 20) == [(0, 30), (0, 31)]
+    with pytest.raises(ModelError, match="simulate a longer test episode"):
+        evaluate({"p": m}, [ep], EvalConfig(sequences=2, history=2, horizons=(16,)))
+
+
+def test_data_of_another_grid_is_refused():
+    m = Persistence(["rho", "my"], (8, 6))
+    with pytest.raises(ModelError, match="trained on another observation grid"):
+        evaluate({"p": m}, [_episode()], EvalConfig(sequences=2, history=2, horizons=(4,)))

@@ -299,6 +299,8 @@ def train(
             ("training loss", r["train_loss"], None, "last epoch"), ("validation loss", r["val_loss"], None, "best"),
             ("loss curve", r["figure"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
     err.print(_table(f"koop train ({learn_cfg.model.kind})", rows))
+    for w in r["warnings"]:
+        err.print(f"[yellow]warning:[/yellow] {escape(w)}", soft_wrap=True)
     if json_:
         _emit_json(r)
 
@@ -358,7 +360,7 @@ def bench_train_cmd(
     for c in ("config", "input", "precision", "frames/s", "windows/s", "s per epoch"):
         t.add_column(c)
     for name, r in results.items():
-        for prec in ("fp32", "bf16"):
+        for prec in ("fp32", "bf16", "bf16_unshared"):
             p = r[prec]
             t.add_row(name, r["input"], prec, f"{p['frames_per_s']:.1f}", f"{p['windows_per_s']:.2f}",
                       f"{r['train_windows'] / p['windows_per_s']:.0f} ({r['train_windows']} windows)")
@@ -373,25 +375,43 @@ def demo(
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder.")] = Path("runs/demo"),
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
+    test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode.")] = 200,
+    forced_snapshots: Annotated[int, typer.Option(help="Snapshots of the forced training episode.")] = 600,
+    device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
-    """Every stage that exists so far: a quick DFG 2D-1 check, unforced and forced data sets, figures."""
-    from taichi_cfd import demo as d
+    """The whole loop so far: validation, data sets, training, evaluation; report.md in the run folder.
+
+    Each stage is skipped when its inputs are unchanged; an interrupted demo resumes.
+    """
+    from demo import PAPER, run_demo
     from taichi_cfd import validate as v
 
-    cfg = _config(config, set_)
+    cfg, learn_cfg = _configs(config, set_)
     _init(cfg)
-    summary = d.run_demo(cfg, out_dir, validate_cells=validate_cells)
+    _torch_setup(device, cfg.solver.threads)
+    try:
+        summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
+                           forced_snapshots=forced_snapshots, device=device, progress=not quiet,
+                           log=lambda m: err.print(escape(m), soft_wrap=True))
+    except KeyboardInterrupt:
+        err.print(f"[yellow]interrupted:[/yellow] run the same command again to continue in {out_dir}", soft_wrap=True)
+        raise typer.Exit(130)
     s, val = summary["solver"], summary["validation"]
     rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
             ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
             (f"Re {s['re']:g} St", s["st"], None, f"blockage-corrected {s['st_corrected']:.4f}"),
             (f"Re {s['re']:g} C_D mean", s["cd_mean"], None, ""),
             ("solver MLUPS", s["mlups"], None, "while recording")]
-    for name, info in summary["data"].items():
-        rows.append((f"data set {name}", info["snapshots"], None, f"{info['path']} ({info['file_mb']:.1f} MB)"))
+    for name, hs in summary["prediction"].items():
+        for h, e in hs.items():
+            paper = PAPER["unforced_128"] if "unforced" in name else PAPER["forced_64"]
+            rows.append((f"{name} {h} steps: rel. / fluct. error [%]",
+                         f"{100 * e['rel_err_mean']:.3f} / {100 * e['fluct_err_mean']:.1f}", None, paper))
     rows += [(f"wall time {k} [s]", w, None, "") for k, w in summary["wall_s"].items()]
     err.print(_table(f"koop demo -> {out_dir}", rows))
+    err.print(f"report: {out_dir / 'report.md'}", soft_wrap=True)
     if json_:
         _emit_json(summary)
 

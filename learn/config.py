@@ -75,6 +75,9 @@ class TrainConfig:
     """Split by contiguous 'time' blocks of each episode or by whole 'episode's."""
     fractions: tuple[float, float, float] = (0.8, 0.1, 0.1)
     """Train, validation and test fractions."""
+    normalise: str = "field"
+    """'field': subtract the training frames' time-mean field point by point and divide by the
+    per-channel std of the fluctuations; 'channel': per-channel mean and std (the paper)."""
     bf16: bool = True
     """bfloat16 autocast for the convolutions on the CPU (AMX); the least squares stay fp32."""
     seed: int = 0
@@ -87,6 +90,8 @@ class TrainConfig:
             raise ConfigError(f"train.fit_fraction = {self.fit_fraction} must lie in (0, 1]")
         if self.stride < 1 or self.batch < 1 or self.group < 1 or self.epochs < 1:
             raise ConfigError("train.stride, train.batch, train.group and train.epochs must be >= 1")
+        if self.normalise not in ("channel", "field"):
+            raise ConfigError(f"train.normalise = {self.normalise!r} is not one of channel, field")
         if self.split not in SPLITS:
             raise ConfigError(f"train.split = {self.split!r} is not one of {', '.join(SPLITS)}")
         if len(self.fractions) != 3 or min(self.fractions) < 0 or abs(sum(self.fractions) - 1) > 1e-6:

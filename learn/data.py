@@ -80,33 +80,49 @@ def split_windows(lengths: list[int], window: int, stride: int = 1, fractions=(0
 
 @dataclass(frozen=True)
 class Normaliser:
-    """Per-channel standardisation x' = (x - mean) / std, shapes (C,)."""
+    """Standardisation x' = (x - mean) / std with std per channel (C,).
+
+    ``mean`` is per channel (C,) - the paper's standardisation - or per point (C, H, W), the
+    time-mean field, so that the network sees the fluctuations about it at unit variance.
+    """
 
     mean: np.ndarray
     std: np.ndarray
 
     @classmethod
-    def fit(cls, episodes: list[EpisodeArrays], windows: list[tuple[int, int]], window: int) -> "Normaliser":
+    def fit(cls, episodes: list[EpisodeArrays], windows: list[tuple[int, int]], window: int,
+            mode: str = "channel") -> "Normaliser":
+        if mode not in ("channel", "field"):
+            raise ValueError(f"normalisation {mode!r}: use 'channel' or 'field'")
         frames = sorted({(e, i + k) for e, i in windows for k in range(window)})
-        c = episodes[0].frames.shape[1]
-        s1, s2, n = np.zeros(c), np.zeros(c), 0
+        shape = episodes[0].frames.shape[1:]
+        s1, s2 = np.zeros(shape), np.zeros(shape)
         for e, i in frames:  # float64 sums, frame by frame
-            f = episodes[e].frames[i].reshape(c, -1).astype(np.float64)
-            s1 += f.sum(1)
-            s2 += (f * f).sum(1)
-            n += f.shape[1]
-        mean = s1 / n
-        std = np.sqrt(np.maximum(s2 / n - mean**2, 0.0))
+            f = episodes[e].frames[i].astype(np.float64)
+            s1 += f
+            s2 += f * f
+        n = len(frames)
+        field_mean = s1 / n  # (C, H, W)
+        if mode == "field":  # variance of the fluctuations about the time-mean field
+            var = (s2 / n - field_mean**2).mean(axis=(1, 2))
+            mean = field_mean
+        else:
+            mean = field_mean.mean(axis=(1, 2))
+            var = (s2 / n).mean(axis=(1, 2)) - mean**2
+        std = np.sqrt(np.maximum(var, 0.0))
         return cls(mean.astype(np.float32), np.where(std > 0, std, 1.0).astype(np.float32))
 
+    def _ms(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        m = torch.as_tensor(self.mean, device=x.device)
+        m = m[:, None, None] if m.ndim == 1 else m
+        return m, torch.as_tensor(self.std, device=x.device)[:, None, None]
+
     def apply(self, x: torch.Tensor) -> torch.Tensor:  # (..., C, H, W)
-        m = torch.as_tensor(self.mean, device=x.device)[:, None, None]
-        s = torch.as_tensor(self.std, device=x.device)[:, None, None]
+        m, s = self._ms(x)
         return (x - m) / s
 
     def invert(self, x: torch.Tensor) -> torch.Tensor:
-        m = torch.as_tensor(self.mean, device=x.device)[:, None, None]
-        s = torch.as_tensor(self.std, device=x.device)[:, None, None]
+        m, s = self._ms(x)
         return x * s + m
 
 

@@ -186,8 +186,10 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
                 m, s = e[key].mean(0)[: h + 1] * scale, e[key].std(0)[: h + 1] * scale
                 ax.plot(t, m, color=f"C{k}", label=name)
                 ax.fill_between(t, np.maximum(m - s, 0), m + s, color=f"C{k}", alpha=0.25, lw=0)
-        axes[0].set_ylabel("relative error $L_1(\\hat x-x)/L_1(x)$ [%]")
-        axes[1].set_ylabel("fluctuation error $L_1(\\hat x-x)/L_1(x-\\bar x)$ [%]")
+        axes[0].set_ylabel("relative error [%]")
+        axes[0].set_title("$L_1(\\hat x-x)\\,/\\,L_1(x)$", fontsize=10)
+        axes[1].set_ylabel("fluctuation error [%]")
+        axes[1].set_title("$L_1(\\hat x-x)\\,/\\,L_1(x-\\bar x)$", fontsize=10)
         for ax in axes:
             ax.axvline(result["history"], color="0.5", ls=":", lw=0.8)
             ax.set_xlabel("time step")

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -15,14 +14,7 @@ from learn.dynamics import MODELS, ModelError, load_model
 from learn.evaluate import error_figures, evaluate, prediction_gif, write_csv
 from learn.train import loss_figure, train
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, package_version
-
-
-def write_json_atomic(path: Path, obj: dict) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
-    tmp.replace(path)
-    return path
+from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic
 
 
 def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
@@ -39,7 +31,11 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if not split["train"]:
         raise DataFileError(f"{', '.join(map(str, data))}: {sum(lengths)} snapshots give no training window of "
                             f"{tc.window} frames; record more snapshots or lower train.window")
-    norm = Normaliser.fit(episodes, split["train"], tc.window)
+    warnings = []
+    if not split["val"]:
+        warnings.append(f"no validation window of {tc.window} frames fits the validation block(s); the plateau "
+                        "and early stop use the training loss (raise train.fractions[1] or record more)")
+    norm = Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
     meta = {"data": {"files": [str(p) for p in data], "hashes": [ep.content_hash for ep in episodes],
                      "snapshots": lengths, "split": tc.split, "fractions": list(tc.fractions),
                      "windows": {k: len(v) for k, v in split.items()}},
@@ -57,7 +53,7 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
             "val_loss": hist["val"][best] if hist["val"] else float("nan"),
             "train_loss": hist["train"][-1] if hist["train"] else float("nan"),
             "windows": meta["data"]["windows"], "wall_s": hist["wall_s"][-1] if hist["wall_s"] else wall,
-            "figure": str(fig)}
+            "figure": str(fig), "warnings": warnings}
 
 
 def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg: EvalConfig | None = None,

@@ -49,6 +49,16 @@ def package_version() -> str:
         return "0+unknown"
 
 
+def write_json_atomic(path: Path, obj: dict) -> Path:
+    """Write JSON to a temp file in the same folder, then rename it over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    os.replace(tmp, path)
+    return path
+
+
 def partial_path(path: Path) -> Path:
     return path.with_name(path.name + ".partial")
 

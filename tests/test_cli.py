@@ -45,18 +45,55 @@ def test_validate_dfg1_json_and_figure(tmp_path):
     assert (tmp_path / "dfg1.png").stat().st_size > 10_000
 
 
-def test_demo_tiny(tmp_path):
-    r = runner.invoke(app, ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--validate-cells", "10",
-                            "--set", "sim.snapshots=12", "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "forcing.kind='chirp'",
-                            "--json"])
+TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set", "train.window=9",
+              "--set", "train.epochs=2", "--set", "train.batch=4", "--set", "train.group=2",
+              "--set", "eval.history=4", "--set", "eval.horizons=[8]", "--set", "eval.sequences=3"]
+
+
+def test_demo_tiny_runs_every_stage_then_skips_them(tmp_path):
+    args = ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--validate-cells", "10",
+            "--test-snapshots", "14", "--forced-snapshots", "24", "--set", "sim.snapshots=24", "--set", "sim.warmup_min=20",
+            "--set", "sim.warmup_max=30", "--set", "forcing.kind='chirp'", *TINY_LEARN, "--json", "--quiet"]
+    r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
-    assert {"solver", "validation", "data", "wall_s"} <= set(d)
+    assert {"solver", "validation", "prediction", "wall_s"} <= set(d)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["data"]["forced"]["snapshots"] == d["data"]["forced"]["snapshots"] == 12
+    assert summary["data"]["forced"]["snapshots"] == 24
     assert summary["data"]["forced"]["warmup_t"] == 0.0  # continued from the unforced episode
-    for name in ("dfg1.png", "unforced_channels.png", "forced_vorticity.gif"):
-        assert (tmp_path / name).stat().st_size > 10_000
+    assert set(summary["prediction"]) == {"koopman_unforced", "koopman_forced"}
+    assert set(summary["prediction"]["koopman_forced"]["8"]) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean",
+                                                                 "fluct_err_max"}
+    for name in ("dfg1.png", "unforced_channels.png", "forced_vorticity.gif", "model_forced/loss.png",
+                 "eval_unforced/error_8.png", "eval_forced/prediction.gif", "report.md"):
+        assert (tmp_path / name).stat().st_size > 1000, name
+    again = runner.invoke(app, args)  # unchanged inputs: every stage is skipped
+    assert again.exit_code == 0, again.output
+    assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k != "total")
+
+
+def test_train_and_evaluate_on_tiny_data(tmp_path):
+    ep = tmp_path / "e.h5"
+    r = runner.invoke(app, ["sim", "--config", "configs/tiny.toml", "--out", str(ep), "--snapshots", "30",
+                            "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=20", "--set", "forcing.kind='chirp'", "--quiet"])
+    assert r.exit_code == 0, r.output
+    model = tmp_path / "m"
+    r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(model),
+                            *TINY_LEARN, "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert d["epochs"] == 2 and (model / "model.pt").exists() and (model / "loss.png").exists()
+    r = runner.invoke(app, ["evaluate", "--model", str(model), "--data", str(ep), "--out", str(tmp_path / "ev"),
+                            "--set", "eval.horizons=[2]", "--set", "eval.history=1", "--json"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert "2" in d["models"]["koopman"] and (tmp_path / "ev" / "errors.csv").exists()
+    # data of another grid is refused, naming the file
+    r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(model),
+                            "--set", "observation.nx=32", "--quiet"])
+    assert r.exit_code == 1 and "differs" in r.output and "e.h5" in r.output
+    r = runner.invoke(app, ["evaluate", "--model", str(tmp_path / "nothing"), "--data", str(ep)])
+    assert r.exit_code == 1 and "train a model first" in r.output
 
 
 def test_sim_and_show(tmp_path):

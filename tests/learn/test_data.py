@@ -37,6 +37,11 @@ def test_normaliser_from_training_frames(tmp_path):
     np.testing.assert_allclose(z.mean(dim=(0, 2, 3)).numpy(), 0, atol=1e-5)
     np.testing.assert_allclose(z.std(dim=(0, 2, 3), unbiased=False).numpy(), 1, atol=1e-4)
     assert torch.allclose(norm.invert(z), x, atol=1e-5)
+    field = Normaliser.fit(eps, [(0, 0)], window=50, mode="field")
+    z = field.apply(x)  # fluctuations about the time-mean field, unit variance per channel
+    np.testing.assert_allclose(z.mean(dim=0).numpy(), 0, atol=1e-5)
+    np.testing.assert_allclose(z.std(dim=(0, 2, 3), unbiased=False).numpy(), 1, atol=1e-4)
+    assert torch.allclose(field.invert(z), x, atol=1e-5)
     xb, ub = gather(eps, [(0, 3), (0, 10)], 5)
     assert xb.shape == (2, 5, 2, 8, 16) and ub.shape == (2, 5)
     assert torch.allclose(ub[1], torch.tensor([1.0, 1.1, 1.2, 1.3, 1.4]))

@@ -12,7 +12,8 @@ continues from its checkpoint):
    final state;
    ``sim_steps``      random steps (inputs never seen in training) from the forced final state;
 4. ``figures``        channels and vorticity animations of the two training episodes;
-5. ``train_unforced`` / ``train_forced``: Deep Koopman without and with B;
+5. ``train_unforced`` / ``train_forced``: Deep Koopman without and with B (the unforced
+   model gets half of ``train.max_minutes``);
 6. ``eval_unforced`` / ``eval_forced``: the paper's protocol on the test episodes;
 7. ``report.md`` and ``summary.json``.
 """
@@ -129,6 +130,8 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
     for name, forced_model, train_file, test_file in (("unforced", False, "unforced", "unforced_test"),
                                                       ("forced", True, "forced", "steps")):
         lc = replace(learn_cfg, model=replace(learn_cfg.model, forced=forced_model))
+        if not forced_model:  # the unforced limit cycle is the easier problem: half the time budget
+            lc = replace(lc, train=replace(lc.train, max_minutes=lc.train.max_minutes / 2))
         folder = out / f"model_{name}"
         data = [out / f"{train_file}.h5"]
         trained[name] = st.run(

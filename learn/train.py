@@ -173,7 +173,8 @@ def train(model: KoopmanModel, episodes: list[EpisodeArrays], split: dict[str, l
                 hist[k].append(x)
             save_atomic({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
                          "gen": gen.get_state(), "rng": torch.get_rng_state(), "hist": hist, "epoch": epoch + 1,
-                         "best": best, "decays": decays, "best_model": best_state, "meta": meta}, ckpt_path)
+                         "best": best, "decays": decays, "best_model": best_state, "meta": meta,
+                         "norm_mean": torch.from_numpy(norm.mean), "norm_std": torch.from_numpy(norm.std)}, ckpt_path)
             if progress:  # one line per epoch, also in logs where the bar is not drawn
                 bar.console.print(f"epoch {epoch + 1}: loss {hist['train'][-1]:.5f}  val {v:.5f}  lr {lr:.2g}  "
                                   f"{hist['wall_s'][-1]:.0f} s")

@@ -58,7 +58,7 @@ def test_checkpoint_resume_continues_the_same_run(tmp_path):
     resumed = train(model3, eps, split, tc, tmp_path / "b", resume=True)
     np.testing.assert_allclose(resumed["train"], full["train"], rtol=1e-5)
     ck = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
-    assert ck["epoch"] == 4
+    assert ck["epoch"] == 4 and ck["norm_std"].shape == (2,) and '"hashes": ["x"]' in ck["meta"]
     eps, split, tc, model4 = _setup(4)
     model4.meta["data"] = {"hashes": ["other"]}
     with pytest.raises(ValueError, match="another config or data set"):

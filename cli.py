@@ -61,9 +61,20 @@ def _init(cfg) -> None:
     init_taichi(cfg.solver.arch, cfg.solver.threads, cfg.solver.precision)
 
 
+def _finite(x):
+    """JSON has no NaN or Infinity: those become null, recursively."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
 def _emit_json(obj: dict) -> None:
     clean = {k: v for k, v in obj.items() if not k.startswith("_")}
-    print(json.dumps(clean, default=lambda x: None if isinstance(x, float) and not math.isfinite(x) else float(x)))
+    print(json.dumps(_finite(json.loads(json.dumps(clean, default=float))), allow_nan=False))
 
 
 def _band(value: float, ref: tuple[float, float] | None) -> str:
@@ -273,6 +284,7 @@ def train(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Model folder.")] = Path("runs/model"),
     model: Annotated[ModelKind, typer.Option("--model", help="Dynamics model (model.kind).")] = ModelKind.koopman,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the folder's checkpoint.pt.")] = False,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start from this model folder's weights.")] = None,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
@@ -285,7 +297,8 @@ def train(
     sim_cfg, learn_cfg = _configs(config, set_, (f"model.kind='{model.value}'",))
     _torch_setup(device, sim_cfg.solver.threads)
     try:
-        r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet)
+        r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet,
+                        init=init)
     except (DataFileError, ModelError, ValueError) as e:
         err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
         raise typer.Exit(1)
@@ -314,6 +327,8 @@ def evaluate(
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")] = Path("runs/evaluate"),
     device: DeviceOpt = "cpu",
     animation: Annotated[bool, typer.Option(help="Write the predicted vs true vorticity GIF.")] = True,
+    max_radius: Annotated[Optional[float], typer.Option(
+        help="Clip eigenvalues of the fitted A to this modulus (default: the model's; 0: as fitted).")] = None,
     json_: JsonOpt = False,
 ) -> None:
     """The paper's protocol: predict test sequences, errors per step over 32, 64, 128 steps."""
@@ -323,7 +338,8 @@ def evaluate(
     eval_cfg = _configs(config, set_)[1].eval if (config or set_) else None
     _torch_setup(device, 2)
     try:
-        r = evaluate_files(list(model_dirs), list(data), out_dir, eval_cfg, device=device, animation=animation)
+        r = evaluate_files(list(model_dirs), list(data), out_dir, eval_cfg, device=device, animation=animation,
+                           max_radius=max_radius)
     except ModelError as e:
         err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
         raise typer.Exit(1)

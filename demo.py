@@ -14,7 +14,8 @@ continues from its checkpoint):
 4. ``figures``        channels and vorticity animations of the two training episodes;
 5. ``train_unforced`` / ``train_forced``: Deep Koopman without and with B (the unforced
    model gets half of ``train.max_minutes``);
-6. ``eval_unforced`` / ``eval_forced``: the paper's protocol on the test episodes;
+6. ``eval_unforced`` / ``eval_forced``: the paper's protocol on the test episodes
+   (``eval_forced_asfitted``: the forced model without the eigenvalue clip of A);
 7. ``report.md`` and ``summary.json``.
 """
 
@@ -142,6 +143,12 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
         evaluated[name] = st.run(
             f"eval_{name}", {"eval": lc.eval.__dict__}, [folder, *test], [out / f"eval_{name}" / "errors.csv"],
             lambda: evaluate_files([folder], test, out / f"eval_{name}", lc.eval, device=device))
+        if forced_model:  # the same model with A as fitted (the paper), no eigenvalue clip
+            evaluated[f"{name}_asfitted"] = st.run(
+                f"eval_{name}_asfitted", {"eval": lc.eval.__dict__}, [folder, *test],
+                [out / f"eval_{name}_asfitted" / "errors.csv"],
+                lambda: evaluate_files([folder], test, out / f"eval_{name}_asfitted", lc.eval, device=device,
+                                       animation=False, max_radius=0.0))
 
     eps = blockage_epsilon(cfg.flow.blockage, unforced["cd_mean"])
     solver = {"re": cfg.flow.re, "st": unforced["st"], "st_corrected": unforced["st"] / (1 + eps),
@@ -182,7 +189,8 @@ def report(s: dict, evaluated: dict) -> str:
              "| data | horizon | rel. error mean | rel. error max | fluct. error mean | fluct. error max | paper |",
              "|---|---|---|---|---|---|---|"]
     for name, label, paper in (("unforced", "unforced Re 50 (continuation)", PAPER["unforced_128"]),
-                               ("forced", "forced, unseen step inputs", PAPER["forced_64"])):
+                               ("forced", "forced, unseen step inputs", PAPER["forced_64"]),
+                               ("forced_asfitted", "forced, unseen steps, A as fitted", PAPER["forced_64"])):
         for h, e in evaluated[name]["models"]["koopman"].items():
             lines.append(f"| {label} | {h} | {_pct(e['rel_err_mean'])} | {_pct(e['rel_err_max'])} | "
                          f"{_pct(e['fluct_err_mean'])} | {_pct(e['fluct_err_max'])} | {paper} |")

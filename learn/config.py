@@ -30,6 +30,9 @@ class ModelConfig:
     """Size of the latent state c."""
     forced: bool = True
     """Learn a global input matrix B (c_{t+1} = A c_t + B u_t); False: unforced, no B."""
+    max_radius: float = 1.0
+    """At prediction (not in training), eigenvalues of the fitted A beyond this modulus are
+    scaled back onto it, so no latent mode grows; 0 uses A as fitted (the paper)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -39,6 +42,8 @@ class ModelConfig:
             raise ConfigError(f"model.widths = {self.widths}: give at least one positive width")
         if self.latent < 1:
             raise ConfigError(f"model.latent = {self.latent} must be >= 1")
+        if self.max_radius < 0:
+            raise ConfigError(f"model.max_radius = {self.max_radius} must be >= 0 (0: no clipping)")
 
 
 @dataclass(frozen=True)

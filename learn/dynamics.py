@@ -9,7 +9,9 @@ history of latents and inputs, rolls them out under given inputs and decodes the
     x_hat = model.decode(c_hat)         # (..., k) -> (..., C, H, W) physical
 
 ``KoopmanModel`` is the Deep Koopman model: c_{t+1} = A c_t + B u_t with A fitted by ridge
-least squares on the history and the global B learned in training. Models are saved as a
+least squares on the history and the global B learned in training; eigenvalues of A beyond
+``model.max_radius`` are scaled back onto it (a 16-step history cannot tell slow growth
+from noise, and one growing mode ruins a 128-step prediction). Models are saved as a
 folder: ``model.pt`` (weights, normaliser and metadata as tensors and strings, loaded with
 ``weights_only=True``) and ``model.json`` (the same metadata, readable).
 """
@@ -26,7 +28,7 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import Normaliser
-from learn.linear import fit_a, rollout
+from learn.linear import clip_spectral_radius, fit_a, rollout
 from learn.model import KoopmanAutoencoder
 
 
@@ -64,6 +66,7 @@ class KoopmanModel:
 
     def __init__(self, net: KoopmanAutoencoder, norm: Normaliser, config: LearnConfig, meta: dict):
         self.net, self.norm, self.config, self.meta = net, norm, config, meta
+        self.max_radius = config.model.max_radius  # eigenvalue clip at prediction; 0: A as fitted
 
     @classmethod
     def build(cls, config: LearnConfig, channels: list[str], grid: tuple[int, int], meta: dict,
@@ -91,6 +94,8 @@ class KoopmanModel:
         b = self.net.b
         uu = u[:, :n, None].to(c) if (b is not None and u is not None) else None
         a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=self.config.train.ridge)
+        if self.max_radius > 0:
+            a = clip_spectral_radius(a, self.max_radius)
         return LinearDynamics(a, b if uu is not None else None, c[:, 0])
 
     @torch.no_grad()

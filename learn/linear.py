@@ -50,3 +50,21 @@ def rollout(a: torch.Tensor, c1: torch.Tensor, steps: int, inputs: torch.Tensor 
             c = c + inputs[:, t] @ b.T
         out.append(c)
     return torch.stack(out, dim=1)
+
+
+def clip_spectral_radius(a: torch.Tensor, radius: float) -> torch.Tensor:
+    """A (batch, k, k) with every eigenvalue of modulus > ``radius`` scaled onto that circle.
+
+    A = V diag(lambda) V^-1 -> V diag(lambda') V^-1, lambda' = lambda min(1, radius / |lambda|),
+    in complex128; conjugate pairs stay pairs, so the result is real. Matrices already inside
+    are returned unchanged.
+    """
+    lam, v = torch.linalg.eig(a.double())
+    mag = lam.abs()
+    out = a.clone()
+    grow = (mag > radius).any(-1)  # (batch,)
+    if grow.any():
+        lam2 = torch.where(mag > radius, lam * (radius / mag), lam)[grow]
+        vg = v[grow]
+        out[grow] = (vg @ torch.diag_embed(lam2) @ torch.linalg.inv(vg)).real.to(a.dtype)
+    return out

@@ -10,7 +10,7 @@ import torch
 
 from learn.config import EvalConfig, LearnConfig
 from learn.data import Normaliser, load_episodes, split_windows
-from learn.dynamics import MODELS, ModelError, load_model
+from learn.dynamics import MODELS, ModelError, check_data, load_model
 from learn.evaluate import error_figures, evaluate, prediction_gif, write_csv
 from learn.train import loss_figure, train
 from taichi_cfd.config import Config
@@ -18,8 +18,13 @@ from taichi_cfd.datafile import DataFileError, package_version, write_json_atomi
 
 
 def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
-                device: str = "cpu", progress: bool = True) -> dict:
-    """Train ``cfg.model.kind`` on the episode files; the model folder is ``out_dir``."""
+                device: str = "cpu", progress: bool = True, init: Path | None = None) -> dict:
+    """Train ``cfg.model.kind`` on the episode files; the model folder is ``out_dir``.
+
+    ``init``: a model folder of the same architecture to start from (its weights and its
+    normaliser; an input matrix B it lacks starts at zero), e.g. a forced model from an
+    unforced one.
+    """
     obs = sim_cfg.observation
     try:
         episodes = load_episodes(data, channels=list(obs.channels), grid_shape=(obs.ny, obs.nx))
@@ -35,14 +40,29 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if not split["val"]:
         warnings.append(f"no validation window of {tc.window} frames fits the validation block(s); the plateau "
                         "and early stop use the training loss (raise train.fractions[1] or record more)")
-    norm = Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
+    start = load_model(init) if init is not None else None
+    if start is not None:
+        check_data(start, list(obs.channels), (obs.ny, obs.nx), str(init))
+        norm = start.norm
+    else:
+        norm = Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
     meta = {"data": {"files": [str(p) for p in data], "hashes": [ep.content_hash for ep in episodes],
                      "snapshots": lengths, "split": tc.split, "fractions": list(tc.fractions),
                      "windows": {k: len(v) for k, v in split.items()}},
             "observation": obs.__dict__ | {"channels": list(obs.channels)}, "re": sim_cfg.flow.re,
             "version": package_version(), "torch": torch.__version__}
     torch.manual_seed(tc.seed)
+    if start is not None:
+        meta["init"] = {"from": str(init), "data": start.meta.get("data", {}).get("hashes", [])}
     model = MODELS[cfg.model.kind].build(cfg, list(obs.channels), (obs.ny, obs.nx), meta, norm)
+    if start is not None:
+        state = {k: v for k, v in start.net.state_dict().items() if k != "b"}
+        try:
+            missing, unexpected = model.net.load_state_dict(state, strict=False)
+        except RuntimeError:  # tensors of other shapes
+            missing, unexpected = ["?"], ["?"]
+        if unexpected or set(missing) - {"b"}:
+            raise ModelError(f"{init}: another architecture (model.widths / model.latent) than the config's")
     t0 = time.perf_counter()
     hist = train(model, episodes, split, tc, out_dir, resume=resume, device=device, progress=progress)
     wall = time.perf_counter() - t0
@@ -57,11 +77,16 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
 
 
 def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg: EvalConfig | None = None,
-                   device: str = "cpu", animation: bool = True) -> dict:
-    """Evaluate saved models on the episode files; writes errors.csv, figures, summary.json."""
+                   device: str = "cpu", animation: bool = True, max_radius: float | None = None) -> dict:
+    """Evaluate saved models on the episode files; writes errors.csv, figures, summary.json.
+
+    ``max_radius`` overrides the models' eigenvalue clip (0: the fitted A as it is).
+    """
     models = {}
     for d in model_dirs:
         m = load_model(d, device)
+        if max_radius is not None:
+            m.max_radius = max_radius
         name = m.name if m.name not in models else f"{m.name}_{len(models)}"
         models[name] = m
     first = next(iter(models.values()))
@@ -79,7 +104,8 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     if animation:
         files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
     summary = {"models": r["summary"], "sequences": r["sequences"], "history": r["history"],
-               "horizons": r["horizons"], "data": [str(p) for p in data], "files": files,
+               "horizons": r["horizons"], "max_radius": {k: getattr(m, "max_radius", None) for k, m in models.items()},
+               "data": [str(p) for p in data], "files": files,
                "wall_s": time.perf_counter() - t0}
     write_json_atomic(out_dir / "summary.json", summary)
     return summary

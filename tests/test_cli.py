@@ -61,7 +61,7 @@ def test_demo_tiny_runs_every_stage_then_skips_them(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["data"]["forced"]["snapshots"] == 24
     assert summary["data"]["forced"]["warmup_t"] == 0.0  # continued from the unforced episode
-    assert set(summary["prediction"]) == {"koopman_unforced", "koopman_forced"}
+    assert set(summary["prediction"]) == {"koopman_unforced", "koopman_forced", "koopman_forced_asfitted"}
     assert set(summary["prediction"]["koopman_forced"]["8"]) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean",
                                                                  "fluct_err_max"}
     for name in ("dfg1.png", "unforced_channels.png", "forced_vorticity.gif", "model_forced/loss.png",
@@ -88,6 +88,13 @@ def test_train_and_evaluate_on_tiny_data(tmp_path):
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
     assert "2" in d["models"]["koopman"] and (tmp_path / "ev" / "errors.csv").exists()
+    # a model can start from another's weights (here a forced one from the forced model, without B)
+    r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "m2"),
+                            "--init", str(model), *TINY_LEARN, "--set", "model.forced=false", "--quiet"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "m3"),
+                            "--init", str(model), *TINY_LEARN, "--set", "model.latent=5", "--quiet"])
+    assert r.exit_code == 1 and "another architecture" in r.output
     # data of another grid is refused, naming the file
     r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(model),
                             "--set", "observation.nx=32", "--quiet"])

@@ -1,5 +1,8 @@
 """Least squares recovers known linear latent dynamics; the rollout applies B u every step."""
 
+import math
+
+import pytest
 import torch
 
 from learn.linear import fit_a, rollout
@@ -63,3 +66,18 @@ def test_rollout_applies_b_u_at_every_step_including_the_first():
     assert torch.equal(out[0, :, 0], torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0], dtype=torch.float64))
     a, b, u, c = _system(m=1)
     assert torch.allclose(rollout(a.expand(3, -1, -1), c[:, 0], 40, u, b), c, atol=1e-10)
+
+
+def test_spectral_clip_scales_only_the_growing_eigenvalues():
+    from learn.linear import clip_spectral_radius
+
+    th = 0.3
+    rot = 1.1 * torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    a = torch.zeros(2, 3, 3)
+    a[0, :2, :2], a[0, 2, 2] = rot, 0.5  # eigenvalues 1.1 e^{+-i th} and 0.5
+    a[1] = torch.diag(torch.tensor([0.9, -0.2, 0.3]))  # already inside: unchanged
+    out = clip_spectral_radius(a, 1.0)
+    lam = torch.linalg.eigvals(out[0].double())
+    assert sorted(lam.abs().tolist()) == pytest.approx([0.5, 1.0, 1.0], abs=1e-6)
+    assert sorted(lam.angle().abs().tolist()) == pytest.approx([0.0, th, th], abs=1e-6)  # phases kept
+    assert torch.equal(out[1], a[1]) and out.dtype == a.dtype

@@ -360,7 +360,7 @@ def evaluate(
 @bench_app.command("train")
 def bench_train_cmd(
     configs: Annotated[Optional[list[Path]], typer.Option("--config", "-c", help="Configs to time (repeatable).")] = None,
-    batches: Annotated[int, typer.Option(help="Timed training batches per setting.")] = 3,
+    batches: Annotated[int, typer.Option(help="Timed training batches per setting (after one warm-up).")] = 2,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
 ) -> None:

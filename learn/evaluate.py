@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -160,8 +159,8 @@ def write_csv(result: dict, path: Path) -> Path:
             cols += [f"{label}_{name}_mean", f"{label}_{name}_std"]
             data += [e[key].mean(0), e[key].std(0)]
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w", newline="") as f:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
         for row in zip(*data):

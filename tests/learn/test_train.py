@@ -76,3 +76,13 @@ def test_saved_model_predicts_the_same_after_loading(tmp_path):
         m.pred = m.decode(m.rollout(m.fit_dynamics(c[:, :9], u), u, 12))
     torch.testing.assert_close(model.pred, again.pred)
     assert model.pred.shape == (1, 12, 2, 16, 32)
+
+
+def test_shipped_configs_hold_valid_learning_sections():
+    from learn.config import SECTIONS
+    from taichi_cfd.config import load_raw
+
+    for name, widths in (("quick", (16, 32, 64, 64)), ("paper", (256, 128, 64, 32, 16))):
+        raw = load_raw(f"configs/{name}.toml")
+        cfg = LearnConfig.from_dict({k: v for k, v in raw.items() if k in SECTIONS})
+        assert cfg.model.widths == widths and cfg.train.window == 33 and cfg.eval.horizons == (32, 64, 128)

@@ -13,7 +13,9 @@ def test_defaults_are_the_documented_case():
     assert cfg.flow.re == 50 and cfg.flow.cells_per_d == 20
     assert u.tau == pytest.approx(0.62) and u.steps_per_tc == pytest.approx(200)
     assert cfg.flow.blockage == pytest.approx(1 / 14)
-    assert cfg.observation.nx == 256 and cfg.observation.ny == 128
+    assert cfg.observation.nx == 128 and cfg.observation.ny == 64  # half the paper's grid, same extent
+    paper = load_config("configs/paper.toml")
+    assert paper.observation.nx == 256 and paper.observation.ny == 128  # the paper's 128 x 256
 
 
 def test_config_is_frozen():

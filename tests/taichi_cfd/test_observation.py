@@ -42,7 +42,7 @@ def test_snapshot_channels_and_free_stream_inside_cylinder(setup):
     u = cfg.flow.units.u_lu
     rho = np.ones((g.nx, g.ny))
     snap = obs.snapshot(rho, np.full_like(rho, u), np.zeros_like(rho))
-    assert snap.shape == (4, 128, 256) and snap.dtype == np.float32
+    assert snap.shape == (4, 64, 128) and snap.dtype == np.float32
     np.testing.assert_allclose(snap[0], 1.0)
     np.testing.assert_allclose(snap[1], 1.0, rtol=1e-6)  # x-momentum in rho_0 U
     np.testing.assert_allclose(snap[2], 0.0)

@@ -26,6 +26,7 @@ class RunProgress:
         self._desc = description
         self._t0 = self._s0 = None
         self.steps = 0
+        self._next_line = 0.0  # where no live bar can be drawn (a log file), a line every 10 %
 
     def __enter__(self) -> "RunProgress":
         self._p.__enter__()
@@ -37,7 +38,11 @@ class RunProgress:
         self.steps = steps
         dt = time.perf_counter() - self._t0
         rate = f"{steps / dt:,.0f} steps/s  {steps * self.cells / dt / 1e6:5.1f} MLUPS" if dt > 0 else ""
-        self._p.update(self._task, completed=t, total=total_t or self.total_t, rate=(rate + "  " + note).strip())
+        total = total_t or self.total_t
+        self._p.update(self._task, completed=t, total=total, rate=(rate + "  " + note).strip())
+        if self.enabled and not self._p.console.is_terminal and t >= self._next_line:
+            self._p.console.print(f"{self._desc}: t = {t:.1f} / {total:.0f} D/U  {rate}  {note}".rstrip())
+            self._next_line = t + 0.1 * total
 
     @property
     def wall_s(self) -> float:

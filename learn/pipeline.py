@@ -26,6 +26,8 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     unforced one.
     """
     obs = sim_cfg.observation
+    if resume and not (Path(out_dir) / "checkpoint.pt").exists():
+        raise ModelError(f"{Path(out_dir) / 'checkpoint.pt'}: nothing to resume; train without --resume")
     try:
         episodes = load_episodes(data, channels=list(obs.channels), grid_shape=(obs.ny, obs.nx))
     except DataFileError as e:

@@ -99,6 +99,9 @@ def test_train_and_evaluate_on_tiny_data(tmp_path):
     r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(model),
                             "--set", "observation.nx=32", "--quiet"])
     assert r.exit_code == 1 and "differs" in r.output and "e.h5" in r.output
+    r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "m4"),
+                            "--resume", "--quiet"])
+    assert r.exit_code == 1 and "nothing to resume" in r.output
     r = runner.invoke(app, ["evaluate", "--model", str(tmp_path / "nothing"), "--data", str(ep)])
     assert r.exit_code == 1 and "train a model first" in r.output
 

@@ -262,6 +262,7 @@ def show(
 
 class ModelKind(str, Enum):
     koopman = "koopman"
+    dmd = "dmd"
 
 
 DeviceOpt = Annotated[str, typer.Option("--device", help="torch device: cpu, cuda, ...")]

@@ -14,7 +14,7 @@ from typing import Any
 
 from taichi_cfd.config import ConfigError, build_section
 
-MODEL_KINDS = ("koopman",)
+MODEL_KINDS = ("koopman", "dmd")
 SPLITS = ("time", "episode")
 
 
@@ -23,11 +23,11 @@ class ModelConfig:
     """The autoencoder (REFERENCE.md 1)."""
 
     kind: str = "koopman"
-    """Which dynamics model: 'koopman' (Morton et al. 2018)."""
+    """Which dynamics model: 'koopman' (Morton et al. 2018) or 'dmd' (DMDc on POD coefficients)."""
     widths: tuple[int, ...] = (16, 32, 64, 64)
     """Filters per stride-2 level; the paper: 256, 128, 64, 32, 16 on 128 x 256 inputs."""
     latent: int = 32
-    """Size of the latent state c."""
+    """Size of the latent state c (for 'dmd': the number of POD modes r)."""
     forced: bool = True
     """Learn a global input matrix B (c_{t+1} = A c_t + B u_t); False: unforced, no B."""
     max_radius: float = 1.0

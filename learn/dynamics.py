@@ -77,6 +77,31 @@ class KoopmanModel:
                 "learn_config": config.to_dict()}
         return cls(net, norm, config, meta)
 
+    @classmethod
+    def train_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
+                  resume: bool = False, device: str = "cpu", progress: bool = False,
+                  init: "KoopmanModel | None" = None) -> tuple["KoopmanModel", dict]:
+        """Build (optionally from ``init``'s weights; a B it lacks starts at zero) and train; the folder is ``out_dir``."""
+        from learn.train import train  # the trainer knows this class, not the other way round
+
+        grid = (meta["observation"]["ny"], meta["observation"]["nx"])
+        model = cls.build(config, list(meta["observation"]["channels"]), grid, meta, norm)
+        if init is not None:
+            state = {k: v for k, v in init.net.state_dict().items() if k != "b"}
+            try:
+                missing, unexpected = model.net.load_state_dict(state, strict=False)
+            except RuntimeError:  # tensors of other shapes
+                missing, unexpected = ["?"], ["?"]
+            if unexpected or set(missing) - {"b"}:
+                raise ModelError("the --init model has another architecture (model.widths / model.latent) "
+                                 "than the config's")
+        hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
+        return model, hist
+
+    def to(self, device: str) -> "KoopmanModel":
+        self.net.to(device)
+        return self
+
     @property
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
@@ -134,7 +159,11 @@ class KoopmanModel:
         return model
 
 
-MODELS: dict[str, type] = {"koopman": KoopmanModel}
+def model_classes() -> dict[str, type]:
+    """The registry: model.kind -> class (each has train_new, from_blob and the interface)."""
+    from learn.dmd import DMDModel  # imported here: learn.dmd builds on this module
+
+    return {"koopman": KoopmanModel, "dmd": DMDModel}
 
 
 def load_model(folder: str | Path, device: str = "cpu") -> DynamicsModel:
@@ -147,12 +176,10 @@ def load_model(folder: str | Path, device: str = "cpu") -> DynamicsModel:
         meta = json.loads(blob["meta"])
     except Exception as e:  # a foreign or damaged file
         raise ModelError(f"{path}: not a koop model file ({e})") from None
-    kind = meta.get("kind")
-    if kind not in MODELS:
-        raise ModelError(f"{path}: model kind {kind!r} is not one of {', '.join(MODELS)}")
-    model = MODELS[kind].from_blob(blob, meta)
-    model.net.to(device)
-    return model
+    kind, classes = meta.get("kind"), model_classes()
+    if kind not in classes:
+        raise ModelError(f"{path}: model kind {kind!r} is not one of {', '.join(classes)}")
+    return classes[kind].from_blob(blob, meta).to(device)
 
 
 def check_data(model: DynamicsModel, channels: list[str], grid: tuple[int, int], source: str) -> None:

@@ -10,9 +10,9 @@ import torch
 
 from learn.config import EvalConfig, LearnConfig
 from learn.data import Normaliser, load_episodes, split_windows
-from learn.dynamics import MODELS, ModelError, check_data, load_model
+from learn.dynamics import ModelError, check_data, load_model, model_classes
 from learn.evaluate import error_figures, evaluate, prediction_gif, write_csv
-from learn.train import loss_figure, train
+from learn.train import loss_figure
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic
 
@@ -56,17 +56,9 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     torch.manual_seed(tc.seed)
     if start is not None:
         meta["init"] = {"from": str(init), "data": start.meta.get("data", {}).get("hashes", [])}
-    model = MODELS[cfg.model.kind].build(cfg, list(obs.channels), (obs.ny, obs.nx), meta, norm)
-    if start is not None:
-        state = {k: v for k, v in start.net.state_dict().items() if k != "b"}
-        try:
-            missing, unexpected = model.net.load_state_dict(state, strict=False)
-        except RuntimeError:  # tensors of other shapes
-            missing, unexpected = ["?"], ["?"]
-        if unexpected or set(missing) - {"b"}:
-            raise ModelError(f"{init}: another architecture (model.widths / model.latent) than the config's")
     t0 = time.perf_counter()
-    hist = train(model, episodes, split, tc, out_dir, resume=resume, device=device, progress=progress)
+    model, hist = model_classes()[cfg.model.kind].train_new(
+        cfg, episodes, split, norm, meta, Path(out_dir), resume=resume, device=device, progress=progress, init=start)
     wall = time.perf_counter() - t0
     fig = loss_figure(hist, Path(out_dir) / "loss.png")
     best = int(np.argmin(hist["val"])) if hist["val"] else -1

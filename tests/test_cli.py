@@ -88,6 +88,17 @@ def test_train_and_evaluate_on_tiny_data(tmp_path):
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
     assert "2" in d["models"]["koopman"] and (tmp_path / "ev" / "errors.csv").exists()
+    # the DMD baseline trains in closed form and is evaluated beside it through the same interface
+    r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "dmd"),
+                            "--model", "dmd", *TINY_LEARN, "--json", "--quiet"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["evaluate", "--model", str(model), "--model", str(tmp_path / "dmd"), "--data", str(ep),
+                            "--out", str(tmp_path / "ev2"), "--set", "eval.horizons=[2]", "--set", "eval.history=1",
+                            "--no-animation", "--json"])
+    assert r.exit_code == 0, r.output
+    assert set(_last_json(r.stdout)["models"]) == {"koopman", "dmd"}
+    header = (tmp_path / "ev2" / "errors.csv").read_text().splitlines()[0]
+    assert "error_koopman_mean" in header and "error_dmd_mean" in header
     # a model can start from another's weights (here a forced one from the forced model, without B)
     r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "m2"),
                             "--init", str(model), *TINY_LEARN, "--set", "model.forced=false", "--quiet"])

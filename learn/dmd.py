@@ -1,0 +1,132 @@
+"""DMD with control on POD coefficients: the classical linear answer (issue: baselines).
+
+Training frames, normalised and flattened, z_t (D,); the first r right singular vectors of
+the training matrix Z (N, D) are the POD modes Phi (r, D); coefficients a_t = Phi z_t. One
+global linear model a_{t+1} = A a_t + B u_t is fitted by least squares over every pair of
+consecutive training frames:
+
+    [A B] = argmin sum_t ||a_{t+1} - A a_t - B u_t||^2 = A1 [A0; U0]^+ .
+
+Behind the ``DynamicsModel`` interface the history only supplies the initial state (A and B
+are global); ``max_radius`` clips A's eigenvalues at prediction like the Koopman model.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learn.config import LearnConfig
+from learn.data import EpisodeArrays, Normaliser
+from learn.dynamics import LinearDynamics, ModelError
+from learn.linear import clip_spectral_radius, rollout
+
+
+class DMDModel:
+    name = "dmd"
+
+    def __init__(self, modes: torch.Tensor, a: torch.Tensor, b: torch.Tensor | None, norm: Normaliser,
+                 config: LearnConfig, meta: dict):
+        self.modes, self.a, self.b, self.norm, self.config, self.meta = modes, a, b, norm, config, meta
+        self.shape = (len(meta["channels"]), *meta["grid"])  # (C, H, W)
+        self.max_radius = config.model.max_radius
+
+    @classmethod
+    def fit(cls, config: LearnConfig, episodes: list[EpisodeArrays], frames: list[tuple[int, int]],
+            norm: Normaliser, meta: dict) -> "DMDModel":
+        """POD of the given training frames (episode, index), then least squares on their consecutive pairs."""
+        r, forced = config.model.latent, config.model.forced
+        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
+        _, _, vt = torch.linalg.svd(z, full_matrices=False)  # z (N, D) = U S Vt
+        modes = vt[:r]  # (r, D)
+        coef = z @ modes.T  # (N, r)
+        pos = {f: k for k, f in enumerate(frames)}
+        pairs = [(pos[(e, i)], pos[(e, i + 1)]) for e, i in frames if (e, i + 1) in pos]
+        src, dst = zip(*pairs)
+        x0 = coef[list(src)]  # (P, r)
+        if forced:
+            u0 = torch.tensor([float(episodes[frames[k][0]].u[frames[k][1]]) for k in src], dtype=torch.float64)
+            x0 = torch.cat([x0, u0[:, None]], dim=1)  # (P, r + 1)
+        ab = torch.linalg.lstsq(x0, coef[list(dst)]).solution.T  # (r, r [+ 1])
+        a, b = ab[:, :r], (ab[:, r:] if forced else None)
+        meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(),
+                "pod_energy": float((torch.linalg.svdvals(z)[:r] ** 2).sum() / (z**2).sum())}
+        return cls(modes.float(), a.float(), None if b is None else b.float(), norm, config, meta)
+
+    @classmethod
+    def train_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
+                  resume: bool = False, device: str = "cpu", progress: bool = False, init=None) -> tuple["DMDModel", dict]:
+        """Closed-form fit on the training frames; the one-step error on train and validation frames as history."""
+        if init is not None:
+            raise ModelError("--init applies to trained networks, not to DMD")
+        t0 = time.perf_counter()
+        window = config.train.window
+        obs = meta["observation"]
+        meta = {**meta, "channels": list(obs["channels"]), "grid": [obs["ny"], obs["nx"]]}
+        frames = {k: sorted({(e, i + j) for e, i in split[k] for j in range(window)}) for k in ("train", "val")}
+        model = cls.fit(config, episodes, frames["train"], norm, meta)
+        errs = [model.one_step_error(episodes, frames[k] or frames["train"]) for k in ("train", "val")]
+        hist = {"epoch": [1], "train": [errs[0]], "val": [errs[1]], "lr": [0.0], "wall_s": [time.perf_counter() - t0]}
+        model.meta["history"] = hist
+        model.save(out_dir)
+        return model, hist
+
+    def one_step_error(self, episodes: list[EpisodeArrays], frames: list[tuple[int, int]]) -> float:
+        """Mean squared one-step prediction error on normalised frames (the decoded a_{t+1} vs z_{t+1})."""
+        pos = set(frames)
+        pairs = [(e, i) for e, i in frames if (e, i + 1) in pos]
+        x0 = torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in pairs]))
+        x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in pairs]))
+        u = torch.tensor([[float(episodes[e].u[i])] for e, i in pairs])
+        c = self.encode(x0)
+        c1 = c @ self.a.T + (u @ self.b.T if self.b is not None else 0.0)
+        return float(((self.norm.apply(self.decode(c1)) - self.norm.apply(x1)) ** 2).mean())
+
+    def to(self, device: str) -> "DMDModel":
+        return self  # a few small matrices: stays on the CPU
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:  # (..., C, H, W) -> (..., r)
+        z = self.norm.apply(x.float())
+        return z.reshape(*x.shape[:-3], -1) @ self.modes.T
+
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> LinearDynamics:
+        a = self.a.expand(c.shape[0], -1, -1)
+        if self.max_radius > 0:
+            a = clip_spectral_radius(a.contiguous(), self.max_radius)
+        return LinearDynamics(a, self.b if u is not None else None, c[:, 0])
+
+    def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
+        uu = u[:, :steps - 1, None].to(dyn.c1) if dyn.b is not None else None
+        return rollout(dyn.a, dyn.c1, steps, uu, dyn.b)
+
+    def decode(self, c: torch.Tensor) -> torch.Tensor:  # (..., r) -> (..., C, H, W)
+        z = (c.float() @ self.modes).reshape(*c.shape[:-1], *self.shape)
+        return self.norm.invert(z)
+
+    def save(self, folder: Path) -> Path:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        blob = {"modes": self.modes, "a": self.a, "b": self.b if self.b is not None else torch.zeros(0),
+                "norm_mean": torch.from_numpy(self.norm.mean), "norm_std": torch.from_numpy(self.norm.std),
+                "meta": json.dumps(self.meta, sort_keys=True)}
+        tmp = folder / "model.pt.tmp"
+        torch.save(blob, tmp)
+        os.replace(tmp, folder / "model.pt")
+        tmp = folder / "model.json.tmp"
+        tmp.write_text(json.dumps(self.meta, indent=2, sort_keys=True))
+        os.replace(tmp, folder / "model.json")
+        return folder / "model.pt"
+
+    @classmethod
+    def from_blob(cls, blob: dict, meta: dict) -> "DMDModel":
+        cfg = LearnConfig.from_dict(meta["learn_config"])
+        norm = Normaliser(blob["norm_mean"].numpy(), blob["norm_std"].numpy())
+        b = blob["b"] if blob["b"].numel() else None
+        model = cls(blob["modes"], blob["a"], b, norm, cfg, meta)
+        model.shape = (len(meta["channels"]), *meta["grid"])
+        return model

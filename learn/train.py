@@ -85,9 +85,11 @@ def save_atomic(obj: dict, path: Path) -> None:
 
 
 def resume_key(meta: dict) -> str:
-    """What a checkpoint must share with a run to continue it: all but the budget (epochs, minutes)."""
+    """What a checkpoint must share with a run to continue it: all but the budget (epochs, minutes)
+    and the spelling of the data paths (the data are identified by their content hashes)."""
     m = json.loads(json.dumps(meta))
     m.pop("history", None)
+    m.get("data", {}).pop("files", None)
     for k in ("epochs", "max_minutes"):
         m.get("learn_config", {}).get("train", {}).pop(k, None)
     return json.dumps(m, sort_keys=True)

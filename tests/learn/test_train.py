@@ -86,3 +86,13 @@ def test_shipped_configs_hold_valid_learning_sections():
         raw = load_raw(f"configs/{name}.toml")
         cfg = LearnConfig.from_dict({k: v for k, v in raw.items() if k in SECTIONS})
         assert cfg.model.widths == widths and cfg.train.window == 33 and cfg.eval.horizons == (32, 64, 128)
+
+
+def test_resume_key_ignores_the_budget_and_the_spelling_of_paths():
+    from learn.train import resume_key
+
+    a = {"data": {"files": ["runs/demo/f.h5"], "hashes": ["h"]}, "learn_config": {"train": {"epochs": 5, "lr": 1}}}
+    b = {"data": {"files": ["/abs/runs/demo/f.h5"], "hashes": ["h"]}, "learn_config": {"train": {"epochs": 9, "lr": 1}}}
+    assert resume_key(a) == resume_key(b)
+    b["data"]["hashes"] = ["other"]
+    assert resume_key(a) != resume_key(b)

@@ -13,8 +13,6 @@ are global); ``max_radius`` clips A's eigenvalues at prediction like the Koopman
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from pathlib import Path
 
@@ -23,7 +21,7 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dynamics import LinearDynamics, ModelError
+from learn.dynamics import LinearDynamics, ModelError, save_folder
 from learn.linear import clip_spectral_radius, rollout
 
 
@@ -109,18 +107,10 @@ class DMDModel:
         return self.norm.invert(z)
 
     def save(self, folder: Path) -> Path:
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        blob = {"modes": self.modes, "a": self.a, "b": self.b if self.b is not None else torch.zeros(0),
-                "norm_mean": torch.from_numpy(self.norm.mean), "norm_std": torch.from_numpy(self.norm.std),
-                "meta": json.dumps(self.meta, sort_keys=True)}
-        tmp = folder / "model.pt.tmp"
-        torch.save(blob, tmp)
-        os.replace(tmp, folder / "model.pt")
-        tmp = folder / "model.json.tmp"
-        tmp.write_text(json.dumps(self.meta, indent=2, sort_keys=True))
-        os.replace(tmp, folder / "model.json")
-        return folder / "model.pt"
+        return save_folder(folder, {"modes": self.modes, "a": self.a,
+                                    "b": self.b if self.b is not None else torch.zeros(0),
+                                    "norm_mean": torch.from_numpy(self.norm.mean),
+                                    "norm_std": torch.from_numpy(self.norm.std)}, self.meta)
 
     @classmethod
     def from_blob(cls, blob: dict, meta: dict) -> "DMDModel":

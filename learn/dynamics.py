@@ -30,6 +30,23 @@ from learn.config import LearnConfig
 from learn.data import Normaliser
 from learn.linear import clip_spectral_radius, fit_a, rollout
 from learn.model import KoopmanAutoencoder
+from taichi_cfd.datafile import write_json_atomic
+
+
+def save_atomic(obj: dict, path: Path) -> None:
+    """torch.save to a temp file beside ``path``, then rename over it."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def save_folder(folder: Path, blob: dict, meta: dict) -> Path:
+    """A model folder: ``model.pt`` (the blob plus the metadata as JSON text) and ``model.json``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_atomic({**blob, "meta": json.dumps(meta, sort_keys=True)}, folder / "model.pt")
+    write_json_atomic(folder / "model.json", meta)
+    return folder / "model.pt"
 
 
 class ModelError(ValueError):
@@ -138,17 +155,8 @@ class KoopmanModel:
 
     # -- files -------------------------------------------------------------------------
     def save(self, folder: Path) -> Path:
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        blob = {"state": self.net.state_dict(), "norm_mean": torch.from_numpy(self.norm.mean),
-                "norm_std": torch.from_numpy(self.norm.std), "meta": json.dumps(self.meta, sort_keys=True)}
-        tmp = folder / "model.pt.tmp"
-        torch.save(blob, tmp)
-        os.replace(tmp, folder / "model.pt")
-        tmp = folder / "model.json.tmp"
-        tmp.write_text(json.dumps(self.meta, indent=2, sort_keys=True))
-        os.replace(tmp, folder / "model.json")
-        return folder / "model.pt"
+        return save_folder(folder, {"state": self.net.state_dict(), "norm_mean": torch.from_numpy(self.norm.mean),
+                                    "norm_std": torch.from_numpy(self.norm.std)}, self.meta)
 
     @classmethod
     def from_blob(cls, blob: dict, meta: dict) -> "KoopmanModel":

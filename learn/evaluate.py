@@ -120,19 +120,21 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         part = starts[s0: s0 + chunk]
         truth = np.stack([episodes[e].frames[s: s + length] for e, s in part])  # (S, L, C, H, W)
         u = torch.from_numpy(np.stack([episodes[e].u[s: s + length] for e, s in part]))
+        # the truth side of every error, once per chunk: L1(x), L1(x - x_mean), probe v
+        l1 = np.abs(truth).sum(axis=(2, 3, 4))  # (S, L)
+        fl = np.stack([np.abs(truth[j] - mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
+        vt = [samplers[e](y_velocity(truth[j], ch)) if e in probe_scale else None for j, (e, _) in enumerate(part)]
         for name, m in models.items():
             pred = predict(m, torch.from_numpy(truth), u, cfg.history, length).cpu().numpy()
             d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
-            errs[name]["rel"][s0: s0 + len(part)] = d / np.abs(truth).sum(axis=(2, 3, 4))
-            fl = np.stack([np.abs(truth[j] - mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
+            errs[name]["rel"][s0: s0 + len(part)] = d / l1
             errs[name]["fluct"][s0: s0 + len(part)] = d / fl
             for j, (e, _) in enumerate(part):
-                if e in probe_scale:
-                    vp = samplers[e](y_velocity(pred[j], ch))
-                    vt = samplers[e](y_velocity(truth[j], ch))
-                    errs[name]["probe"][s0 + j] = (np.abs(vp - vt) / probe_scale[e]).mean(-1)
-                else:
+                if vt[j] is None:
                     errs[name]["probe"][s0 + j] = np.nan
+                else:
+                    vp = samplers[e](y_velocity(pred[j], ch))
+                    errs[name]["probe"][s0 + j] = (np.abs(vp - vt[j]) / probe_scale[e]).mean(-1)
             if s0 == 0:  # the first sequence, for the animation
                 sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
                                     "extent": episodes[part[0][0]].extent, "start": part[0]}

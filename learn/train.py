@@ -20,7 +20,6 @@ validation weights are saved as the model folder (``model.pt``, ``model.json``).
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -32,7 +31,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dynamics import KoopmanModel
+from learn.dynamics import KoopmanModel, save_atomic
 from learn.linear import fit_a, rollout
 from learn.model import KoopmanAutoencoder
 
@@ -76,12 +75,6 @@ def batches(windows: list[tuple[int, int]], cfg: TrainConfig, gen: torch.Generat
     order = list(order)
     for s in range(0, len(order), per):
         yield [w for g in order[s: s + per] for w in groups[g]]
-
-
-def save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def resume_key(meta: dict) -> str:

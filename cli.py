@@ -262,7 +262,12 @@ def show(
 
 class ModelKind(str, Enum):
     koopman = "koopman"
+    takeishi = "takeishi"
+    vbf = "vbf"
     dmd = "dmd"
+
+
+MODELS_DIR = Path("runs/models")  # koop train's default parent folder: runs/models/<kind>
 
 
 DeviceOpt = Annotated[str, typer.Option("--device", help="torch device: cpu, cuda, ...")]
@@ -282,7 +287,7 @@ def train(
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Episode file from koop sim (repeatable).")],
     config: ConfigOpt = Path("configs/quick.toml"),
     set_: SetOpt = None,
-    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Model folder.")] = Path("runs/model"),
+    out_dir: Annotated[Optional[Path], typer.Option("--out", "-o", help="Model folder (default: runs/models/<model>).")] = None,
     model: Annotated[ModelKind, typer.Option("--model", help="Dynamics model (model.kind).")] = ModelKind.koopman,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the folder's checkpoint.pt.")] = False,
     init: Annotated[Optional[Path], typer.Option("--init", help="Start from this model folder's weights.")] = None,
@@ -296,6 +301,7 @@ def train(
     from taichi_cfd.datafile import DataFileError
 
     sim_cfg, learn_cfg = _configs(config, set_, (f"model.kind='{model.value}'",))
+    out_dir = out_dir or MODELS_DIR / model.value
     _torch_setup(device, sim_cfg.solver.threads)
     try:
         r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet,
@@ -321,8 +327,11 @@ def train(
 
 @app.command()
 def evaluate(
-    model_dirs: Annotated[list[Path], typer.Option("--model", "-m", help="Model folder from koop train (repeatable).")],
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Test episode file (repeatable).")],
+    models: Annotated[Optional[str], typer.Option(
+        "--models", help="Comma-separated model folders, or names of folders in runs/models "
+                         "(e.g. koopman,takeishi,vbf,dmd).")] = None,
+    model_dirs: Annotated[Optional[list[Path]], typer.Option("--model", "-m", help="A model folder (repeatable).")] = None,
     config: ConfigOpt = None,
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Results folder.")] = Path("runs/evaluate"),
@@ -337,14 +346,22 @@ def evaluate(
     from learn.pipeline import evaluate_files
 
     eval_cfg = _configs(config, set_)[1].eval if (config or set_) else None
+    folders = list(model_dirs or [])
+    for entry in filter(None, (m.strip() for m in (models or "").split(","))):
+        folders.append(Path(entry) if Path(entry).is_dir() or "/" in entry else MODELS_DIR / entry)
+    if not folders:
+        err.print("[red]no model: give --models koopman,dmd (folders in runs/models or paths) or --model DIR[/red]",
+                  soft_wrap=True)
+        raise typer.Exit(2)
     _torch_setup(device, 2)
     try:
-        r = evaluate_files(list(model_dirs), list(data), out_dir, eval_cfg, device=device, animation=animation,
+        r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
                            max_radius=max_radius)
     except ModelError as e:
         err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
         raise typer.Exit(1)
-    t = Table(title=f"koop evaluate: {r['sequences']} sequences, dynamics from {r['history']} steps")
+    fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
+    t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}")
     for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
               "fluct. error max [%]", "probe v error mean"):
         t.add_column(c)
@@ -353,7 +370,14 @@ def evaluate(
             t.add_row(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}",
                       f"{100 * e['fluct_err_mean']:.1f}", f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
     err.print(t)
-    err.print(f"results: {out_dir} (errors.csv, {', '.join(Path(f).name for f in r['files']['figures'])})", soft_wrap=True)
+    tab = Table(title="mean error at single steps [%]: relative / fluctuation")
+    steps = list(next(iter(r["table"].values())))
+    for c in ["model", *(f"step {k}" for k in steps)]:
+        tab.add_column(c)
+    for name, row in r["table"].items():
+        tab.add_row(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
+    err.print(tab)
+    err.print(f"results: {out_dir} (errors.csv, table.md, {', '.join(Path(f).name for f in r['files']['figures'])})", soft_wrap=True)
     if json_:
         _emit_json(r)
 
@@ -394,6 +418,7 @@ def demo(
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
     test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode.")] = 200,
     forced_snapshots: Annotated[int, typer.Option(help="Snapshots of the forced training episode.")] = 600,
+    baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each.")] = 1.5,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
@@ -410,7 +435,7 @@ def demo(
     _torch_setup(device, cfg.solver.threads)
     try:
         summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
-                           forced_snapshots=forced_snapshots, device=device, progress=not quiet,
+                           forced_snapshots=forced_snapshots, baseline_minutes=baseline_minutes, device=device, progress=not quiet,
                            log=lambda m: err.print(escape(m), soft_wrap=True))
     except KeyboardInterrupt:
         err.print(f"[yellow]interrupted:[/yellow] run the same command again to continue in {out_dir}", soft_wrap=True)
@@ -421,11 +446,12 @@ def demo(
             (f"Re {s['re']:g} St", s["st"], None, f"blockage-corrected {s['st_corrected']:.4f}"),
             (f"Re {s['re']:g} C_D mean", s["cd_mean"], None, ""),
             ("solver MLUPS", s["mlups"], None, "while recording")]
-    for name, hs in summary["prediction"].items():
-        for h, e in hs.items():
-            paper = PAPER["unforced_128"] if "unforced" in name else PAPER["forced_64"]
-            rows.append((f"{name} {h} steps: rel. / fluct. error [%]",
-                         f"{100 * e['rel_err_mean']:.3f} / {100 * e['fluct_err_mean']:.1f}", None, paper))
+    for name, hs in summary["prediction"].items():  # the longest horizon unforced, 64 steps forced
+        h = max(hs, key=int) if "unforced" in name else ("64" if "64" in hs else min(hs, key=int))
+        paper = PAPER["unforced_128"] if "unforced" in name else PAPER["forced_64"]
+        rows.append((f"{name} {h} steps: rel. / fluct. error [%]",
+                     f"{100 * hs[h]['rel_err_mean']:.3f} / {100 * hs[h]['fluct_err_mean']:.1f}", None,
+                     paper if name.startswith("koopman") else ""))
     rows += [(f"wall time {k} [s]", w, None, "") for k, w in summary["wall_s"].items()]
     err.print(_table(f"koop demo -> {out_dir}", rows))
     err.print(f"report: {out_dir / 'report.md'}", soft_wrap=True)

@@ -13,9 +13,11 @@ continues from its checkpoint):
    ``sim_steps``      random steps (inputs never seen in training) from the forced final state;
 4. ``figures``        channels and vorticity animations of the two training episodes;
 5. ``train_unforced`` / ``train_forced``: Deep Koopman without and with B (the unforced
-   model gets half of ``train.max_minutes``);
-6. ``eval_unforced`` / ``eval_forced``: the paper's protocol on the test episodes
-   (``eval_forced_asfitted``: the forced model without the eigenvalue clip of A);
+   model gets half of ``train.max_minutes``), then the baselines on the same data and split
+   (``train_<data>_takeishi``, ``_vbf`` with ``baseline_minutes`` each, ``_dmd`` in closed form);
+6. ``eval_unforced`` / ``eval_forced``: the paper's protocol on the test episodes, all four
+   models in one evaluation (``eval_forced_asfitted``: the forced Deep Koopman model without
+   the eigenvalue clip of A);
 7. ``report.md`` and ``summary.json``.
 """
 
@@ -29,6 +31,7 @@ from pathlib import Path
 from typing import Callable
 
 from learn.config import LearnConfig
+from learn.evaluate import table_markdown
 from learn.pipeline import evaluate_files, train_files
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config
@@ -41,6 +44,7 @@ from taichi_cfd.signals import blockage_epsilon
 PAPER = {"st": "0.123 (Williamson 1996 fit)", "cd_mean": "1.40-1.45 (unconfined, approx.)",
          "unforced_128": "mean relative error < 0.2 % over 128 steps (Koopman)",
          "forced_64": "errors stay bounded over 64 steps"}
+MODELS = ("koopman", "takeishi", "vbf", "dmd")  # every model the demo trains and compares
 
 
 class Stages:
@@ -90,8 +94,8 @@ def _episode(cfg: Config, path: Path, progress: bool) -> dict:
 
 
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells: int = 20,
-             test_snapshots: int = 200, forced_snapshots: int | None = None, device: str = "cpu", progress: bool = True,
-             log: Callable[[str], None] = print) -> dict:
+             test_snapshots: int = 200, forced_snapshots: int | None = None, baseline_minutes: float = 1.5,
+             device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     st = Stages(out, log)
@@ -130,34 +134,39 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
     trained, evaluated = {}, {}
     for name, forced_model, train_file, test_file in (("unforced", False, "unforced", "unforced_test"),
                                                       ("forced", True, "forced", "steps")):
-        lc = replace(learn_cfg, model=replace(learn_cfg.model, forced=forced_model))
-        if not forced_model:  # the unforced limit cycle is the easier problem: half the time budget
-            lc = replace(lc, train=replace(lc.train, max_minutes=lc.train.max_minutes / 2))
-        folder = out / f"model_{name}"
-        data = [out / f"{train_file}.h5"]
-        trained[name] = st.run(
-            f"train_{name}", {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
-            lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
-                                device=device, progress=progress))
-        test = [out / f"{test_file}.h5"]
+        data, test = [out / f"{train_file}.h5"], [out / f"{test_file}.h5"]
+        folders = {}
+        for kind in MODELS:
+            lc = replace(learn_cfg, model=replace(learn_cfg.model, kind=kind, forced=forced_model))
+            minutes = lc.train.max_minutes / (1 if forced_model else 2)  # the limit cycle is easier: half
+            lc = replace(lc, train=replace(lc.train, max_minutes=minutes if kind == "koopman" else baseline_minutes))
+            folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
+            stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
+            trained[stage.removeprefix("train_")] = st.run(
+                stage, {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
+                lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
+                                    device=device, progress=progress))
         evaluated[name] = st.run(
-            f"eval_{name}", {"eval": lc.eval.__dict__}, [folder, *test], [out / f"eval_{name}" / "errors.csv"],
-            lambda: evaluate_files([folder], test, out / f"eval_{name}", lc.eval, device=device))
-        if forced_model:  # the same model with A as fitted (the paper), no eigenvalue clip
+            f"eval_{name}", {"eval": learn_cfg.eval.__dict__, "models": MODELS}, [*folders.values(), *test],
+            [out / f"eval_{name}" / "errors.csv"],
+            lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", learn_cfg.eval, device=device))
+        if forced_model:  # the Koopman model with A as fitted (the paper), no eigenvalue clip
             evaluated[f"{name}_asfitted"] = st.run(
-                f"eval_{name}_asfitted", {"eval": lc.eval.__dict__}, [folder, *test],
+                f"eval_{name}_asfitted", {"eval": learn_cfg.eval.__dict__}, [folders["koopman"], *test],
                 [out / f"eval_{name}_asfitted" / "errors.csv"],
-                lambda: evaluate_files([folder], test, out / f"eval_{name}_asfitted", lc.eval, device=device,
-                                       animation=False, max_radius=0.0))
+                lambda: evaluate_files([folders["koopman"]], test, out / f"eval_{name}_asfitted", learn_cfg.eval,
+                                       device=device, animation=False, max_radius=0.0))
 
     eps = blockage_epsilon(cfg.flow.blockage, unforced["cd_mean"])
     solver = {"re": cfg.flow.re, "st": unforced["st"], "st_corrected": unforced["st"] / (1 + eps),
               "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
-    prediction = {f"koopman_{name}": r["models"]["koopman"] for name, r in evaluated.items()}
+    prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
     wall = {**st.wall, "total": time.perf_counter() - t_all}
     summary = {"solver": solver, "validation": validation, "prediction": prediction,
                "data": {"unforced": unforced, "forced": forced},
-               "training": {k: {x: r[x] for x in ("epochs", "best_epoch", "val_loss", "wall_s")} for k, r in trained.items()},
+               "training": {k: {x: r[x] for x in ("model", "epochs", "best_epoch", "val_loss", "wall_s")}
+                            for k, r in trained.items()},
+               "baseline_minutes": baseline_minutes,
                "wall_s": wall, "config": cfg.to_dict(), "learn_config": learn_cfg.to_dict()}
     write_json_atomic(out / "summary.json", summary)
     (out / "report.md").write_text(report(summary, evaluated))
@@ -182,23 +191,29 @@ def report(s: dict, evaluated: dict) -> str:
              f"| Re {sol['re']:g} mean C_D | {sol['cd_mean']:.3f} | {PAPER['cd_mean']} |",
              f"| solver throughput | {sol['mlups']:.1f} MLUPS | |", "",
              "![DFG 2D-1](dfg1.png)", "", "![unforced vorticity](unforced_vorticity.gif)", "",
-             "## Prediction (Deep Koopman)", "",
+             "## Prediction", "",
              "Relative error L1(x^ - x) / L1(x) (the paper's metric) and fluctuation-normalised error "
-             "L1(x^ - x) / L1(x - mean x), mean over steps 1..h of the mean over 20 test sequences; "
-             "dynamics fitted on the first 16 steps.", "",
-             "| data | horizon | rel. error mean | rel. error max | fluct. error mean | fluct. error max | paper |",
-             "|---|---|---|---|---|---|---|"]
+             "L1(x^ - x) / L1(x - mean x), mean over steps 1..h of the mean over 20 test sequences. "
+             "Deep Koopman and DMD fit their dynamics on the first 16 steps; Takeishi on the first 32 and "
+             "the VBF reconstructs 32 steps before it predicts (the paper's protocol). Training budgets: "
+             f"Deep Koopman {s['learn_config']['train']['max_minutes'] / 2:g} min unforced and "
+             f"{s['learn_config']['train']['max_minutes']:g} min forced; Takeishi and the VBF "
+             f"{s['baseline_minutes']:g} min each; DMD closed form.", ""]
     for name, label, paper in (("unforced", "unforced Re 50 (continuation)", PAPER["unforced_128"]),
-                               ("forced", "forced, unseen step inputs", PAPER["forced_64"]),
-                               ("forced_asfitted", "forced, unseen steps, A as fitted", PAPER["forced_64"])):
-        for h, e in evaluated[name]["models"]["koopman"].items():
-            lines.append(f"| {label} | {h} | {_pct(e['rel_err_mean'])} | {_pct(e['rel_err_max'])} | "
-                         f"{_pct(e['fluct_err_mean'])} | {_pct(e['fluct_err_max'])} | {paper} |")
-    lines += [""]
-    for name in ("unforced", "forced"):
-        lines += [f"### {name}", "", f"![loss](model_{name}/loss.png)", ""]
+                               ("forced", "forced, unseen step inputs", PAPER["forced_64"])):
+        lines += [f"### {label}", "", "Mean error [%] at single steps:", "", table_markdown(evaluated[name]), "",
+                  "| model | horizon | rel. error mean | rel. error max | fluct. error mean | fluct. error max |",
+                  "|---|---|---|---|---|---|"]
+        for model, hs in evaluated[name]["models"].items():
+            for h, e in hs.items():
+                lines.append(f"| {model} | {h} | {_pct(e['rel_err_mean'])} | {_pct(e['rel_err_max'])} | "
+                             f"{_pct(e['fluct_err_mean'])} | {_pct(e['fluct_err_max'])} |")
+        lines += ["", f"Paper: {paper}.", ""]
         lines += [f"![error](eval_{name}/{Path(f).name})" for f in evaluated[name]["files"]["figures"]]
-        lines += ["", f"![prediction](eval_{name}/prediction.gif)", ""]
+        lines += ["", f"![prediction](eval_{name}/prediction.gif)", "", f"![loss](model_{name}/loss.png)", ""]
+    e = evaluated["forced_asfitted"]["models"]["koopman"]
+    lines += ["Deep Koopman, forced, A as fitted (no eigenvalue clip): " + ", ".join(
+        f"{h} steps {_pct(x['rel_err_mean'])} / {_pct(x['fluct_err_mean'])}" for h, x in e.items()) + ".", ""]
     lines += ["## Wall time", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {w:.0f} |" for k, w in s["wall_s"].items()]
     return "\n".join(lines) + "\n"

@@ -19,7 +19,8 @@ import torch
 from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.model import KoopmanAutoencoder
-from learn.train import batch_frames, batches, window_loss
+from learn.koopman import koopman_loss
+from learn.train import batch_frames, batches
 from taichi_cfd.config import Config
 
 
@@ -47,7 +48,7 @@ def bench_train(sim_cfg: Config, cfg: LearnConfig, n_batches: int = 3, device: s
         times = []
         for k in range(n_batches + 1):  # the first step warms up (allocations, oneDNN kernels)
             t0 = time.perf_counter()
-            loss = window_loss(net, frames, idx, u, run_cfg)
+            loss = koopman_loss(net, frames, idx, u, run_cfg, tc.fit_steps)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

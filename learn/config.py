@@ -14,7 +14,7 @@ from typing import Any
 
 from taichi_cfd.config import ConfigError, build_section
 
-MODEL_KINDS = ("koopman", "dmd")
+MODEL_KINDS = ("koopman", "takeishi", "vbf", "dmd")
 SPLITS = ("time", "episode")
 
 
@@ -23,16 +23,23 @@ class ModelConfig:
     """The autoencoder (REFERENCE.md 1)."""
 
     kind: str = "koopman"
-    """Which dynamics model: 'koopman' (Morton et al. 2018) or 'dmd' (DMDc on POD coefficients)."""
+    """Which dynamics model: 'koopman' (Morton et al. 2018), 'takeishi' (Takeishi et al. 2017),
+    'vbf' (Deep Variational Bayes Filter, Karl et al. 2017) or 'dmd' (DMDc on POD coefficients)."""
     widths: tuple[int, ...] = (16, 32, 64, 64)
     """Filters per stride-2 level; the paper: 256, 128, 64, 32, 16 on 128 x 256 inputs."""
     latent: int = 32
-    """Size of the latent state c (for 'dmd': the number of POD modes r)."""
+    """Size of the latent state c (for 'dmd': the number of POD modes r; for 'vbf': z and the features)."""
     forced: bool = True
     """Learn a global input matrix B (c_{t+1} = A c_t + B u_t); False: unforced, no B."""
     max_radius: float = 1.0
     """At prediction (not in training), eigenvalues of the fitted A beyond this modulus are
     scaled back onto it, so no latent mode grows; 0 uses A as fitted (the paper)."""
+    noise: int = 32
+    """VBF: size of the process noise w."""
+    mixtures: int = 4
+    """VBF: K, the base matrices A_k, B_k, C_k mixed at every step (Karl et al.: 4)."""
+    hidden: int = 128
+    """VBF: width of the LSTM and of the one-hidden-layer networks."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -42,6 +49,8 @@ class ModelConfig:
             raise ConfigError(f"model.widths = {self.widths}: give at least one positive width")
         if self.latent < 1:
             raise ConfigError(f"model.latent = {self.latent} must be >= 1")
+        if min(self.noise, self.mixtures, self.hidden) < 1:
+            raise ConfigError("model.noise, model.mixtures and model.hidden must be >= 1")
         if self.max_radius < 0:
             raise ConfigError(f"model.max_radius = {self.max_radius} must be >= 0 (0: no clipping)")
 
@@ -83,6 +92,8 @@ class TrainConfig:
     normalise: str = "field"
     """'field': subtract the training frames' time-mean field point by point and divide by the
     per-channel std of the fluctuations; 'channel': per-channel mean and std (the paper)."""
+    kl_anneal: float = 4.0
+    """VBF: epochs over which the KL weight rises linearly from 0.01 to 1."""
     bf16: bool = True
     """bfloat16 autocast for the convolutions on the CPU (AMX); the least squares stay fp32."""
     seed: int = 0
@@ -101,6 +112,8 @@ class TrainConfig:
             raise ConfigError(f"train.split = {self.split!r} is not one of {', '.join(SPLITS)}")
         if len(self.fractions) != 3 or min(self.fractions) < 0 or abs(sum(self.fractions) - 1) > 1e-6:
             raise ConfigError(f"train.fractions = {self.fractions}: three non-negative numbers summing to 1")
+        if self.kl_anneal < 0:
+            raise ConfigError(f"train.kl_anneal = {self.kl_anneal} must be >= 0")
         if self.lr <= 0 or self.ridge < 0 or self.weight_decay < 0 or self.clip <= 0:
             raise ConfigError("train.lr and train.clip must be > 0, train.ridge and train.weight_decay >= 0")
 
@@ -120,9 +133,14 @@ class EvalConfig:
     """Transitions the dynamics are fitted on before predicting (the paper: 16)."""
     horizons: tuple[int, ...] = (32, 64, 128)
     """Prediction lengths in steps."""
+    table_steps: tuple[int, ...] = (16, 32, 64, 128)
+    """Steps at which the comparison table reports the mean errors."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "horizons", tuple(sorted(int(h) for h in self.horizons)))
+        object.__setattr__(self, "table_steps", tuple(sorted(int(t) for t in self.table_steps)))
+        if not self.table_steps or self.table_steps[0] < 1:
+            raise ConfigError(f"eval.table_steps = {self.table_steps}: give steps >= 1")
         if self.sequences < 1 or self.history < 1:
             raise ConfigError("eval.sequences and eval.history must be >= 1")
         if not self.horizons or self.horizons[0] <= self.history:

@@ -27,6 +27,7 @@ from learn.linear import clip_spectral_radius, rollout
 
 class DMDModel:
     name = "dmd"
+    history = None  # A and B are global: the history only gives the initial state
 
     def __init__(self, modes: torch.Tensor, a: torch.Tensor, b: torch.Tensor | None, norm: Normaliser,
                  config: LearnConfig, meta: dict):

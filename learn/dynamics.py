@@ -8,12 +8,14 @@ history of latents and inputs, rolls them out under given inputs and decodes the
     c_hat = model.rollout(dyn, u, T)    # (B, T, k): latents of frames 1..T of the history's start
     x_hat = model.decode(c_hat)         # (..., k) -> (..., C, H, W) physical
 
-``KoopmanModel`` is the Deep Koopman model: c_{t+1} = A c_t + B u_t with A fitted by ridge
-least squares on the history and the global B learned in training; eigenvalues of A beyond
-``model.max_radius`` are scaled back onto it (a 16-step history cannot tell slow growth
-from noise, and one growing mode ruins a 128-step prediction). Models are saved as a
-folder: ``model.pt`` (weights, normaliser and metadata as tensors and strings, loaded with
-``weights_only=True``) and ``model.json`` (the same metadata, readable).
+``encode`` may return features rather than the state itself (the VBF's recognition inputs);
+``history`` says how many transitions a model fits on at test time (None: ``eval.history``).
+The models: ``learn.koopman`` (Deep Koopman, Morton et al. 2018, and the Takeishi et al.
+2017 baseline), ``learn.vbf`` (Deep Variational Bayes Filter, Karl et al. 2017) and
+``learn.dmd`` (DMDc on POD coefficients); ``model_classes`` is the registry by
+``model.kind``. Models are saved as a folder: ``model.pt`` (weights, normaliser and metadata
+as tensors and strings, loaded with ``weights_only=True``) and ``model.json`` (the same
+metadata, readable).
 """
 
 from __future__ import annotations
@@ -28,8 +30,6 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import Normaliser
-from learn.linear import clip_spectral_radius, fit_a, rollout
-from learn.model import KoopmanAutoencoder
 from taichi_cfd.datafile import write_json_atomic
 
 
@@ -57,6 +57,7 @@ class ModelError(ValueError):
 class DynamicsModel(Protocol):
     name: str
     meta: dict
+    history: int | None
 
     def encode(self, x: torch.Tensor) -> torch.Tensor: ...
 
@@ -76,20 +77,35 @@ class LinearDynamics:
     c1: torch.Tensor
 
 
-class KoopmanModel:
-    """Deep Koopman with control (Morton et al. 2018) behind the ``DynamicsModel`` interface."""
+class NetworkModel:
+    """A trained network behind the interface: weights, normaliser, config and metadata.
 
-    name = "koopman"
+    Subclasses give ``name``, ``make_net`` (a module with ``encoder`` and ``decoder``, for a
+    config, channels and grid), ``loss`` (the training objective of a batch, see
+    ``learn.train``), ``fit_dynamics`` and ``rollout``. ``history``: the transitions the model fits its dynamics on at test time (None:
+    the evaluation's ``eval.history``).
+    """
 
-    def __init__(self, net: KoopmanAutoencoder, norm: Normaliser, config: LearnConfig, meta: dict):
+    name = "network"
+    history: int | None = None
+
+    def __init__(self, net: torch.nn.Module, norm: Normaliser, config: LearnConfig, meta: dict):
         self.net, self.norm, self.config, self.meta = net, norm, config, meta
         self.max_radius = config.model.max_radius  # eigenvalue clip at prediction; 0: A as fitted
 
     @classmethod
+    def make_net(cls, config: LearnConfig, channels: int, grid: tuple[int, int]) -> torch.nn.Module:
+        raise NotImplementedError
+
+    def loss(self, frames: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None, cfg,
+             progress: float | None = None) -> torch.Tensor:
+        """Training objective for windows ``frames[idx]``; ``progress`` = epochs done (None: validation)."""
+        raise NotImplementedError
+
+    @classmethod
     def build(cls, config: LearnConfig, channels: list[str], grid: tuple[int, int], meta: dict,
-              norm: Normaliser) -> "KoopmanModel":
-        m = config.model
-        net = KoopmanAutoencoder(len(channels), grid[0], grid[1], m.widths, m.latent, 1 if m.forced else 0)
+              norm: Normaliser) -> "NetworkModel":
+        net = cls.make_net(config, len(channels), tuple(grid))
         meta = {**meta, "kind": cls.name, "channels": list(channels), "grid": list(grid),
                 "learn_config": config.to_dict()}
         return cls(net, norm, config, meta)
@@ -97,13 +113,15 @@ class KoopmanModel:
     @classmethod
     def train_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
                   resume: bool = False, device: str = "cpu", progress: bool = False,
-                  init: "KoopmanModel | None" = None) -> tuple["KoopmanModel", dict]:
-        """Build (optionally from ``init``'s weights; a B it lacks starts at zero) and train; the folder is ``out_dir``."""
+                  init: "NetworkModel | None" = None) -> tuple["NetworkModel", dict]:
+        """Build (optionally from ``init``'s weights; an input matrix B it lacks starts at zero) and train."""
         from learn.train import train  # the trainer knows this class, not the other way round
 
         grid = (meta["observation"]["ny"], meta["observation"]["nx"])
         model = cls.build(config, list(meta["observation"]["channels"]), grid, meta, norm)
         if init is not None:
+            if not isinstance(init, NetworkModel) or init.name != cls.name:
+                raise ModelError(f"--init needs a {cls.name} model folder, got {getattr(init, 'name', '?')}")
             state = {k: v for k, v in init.net.state_dict().items() if k != "b"}
             try:
                 missing, unexpected = model.net.load_state_dict(state, strict=False)
@@ -115,7 +133,7 @@ class KoopmanModel:
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 
-    def to(self, device: str) -> "KoopmanModel":
+    def to(self, device: str) -> "NetworkModel":
         self.net.to(device)
         return self
 
@@ -125,41 +143,26 @@ class KoopmanModel:
 
     @torch.no_grad()
     def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., C, H, W) physical -> (..., k) by ``net.encoder``, 256 frames at a time."""
         self.net.eval()
         x = self.norm.apply(x.to(self.device, torch.float32))
-        return torch.cat([self.net.encode(part) for part in torch.split(x, 256)])
-
-    @torch.no_grad()
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> LinearDynamics:
-        """A from all n transitions of the history c (B, n + 1, k), inputs u (B, >= n)."""
-        n = c.shape[1] - 1
-        b = self.net.b
-        uu = u[:, :n, None].to(c) if (b is not None and u is not None) else None
-        a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=self.config.train.ridge)
-        if self.max_radius > 0:
-            a = clip_spectral_radius(a, self.max_radius)
-        return LinearDynamics(a, b if uu is not None else None, c[:, 0])
-
-    @torch.no_grad()
-    def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
-        uu = u[:, :steps - 1, None].to(dyn.c1) if dyn.b is not None else None
-        return rollout(dyn.a, dyn.c1, steps, uu, dyn.b)
+        flat = x.reshape(-1, *x.shape[-3:])
+        return torch.cat([self.net.encoder(part) for part in torch.split(flat, 256)]).reshape(*x.shape[:-3], -1)
 
     @torch.no_grad()
     def decode(self, c: torch.Tensor) -> torch.Tensor:
+        """(..., k) -> (..., C, H, W) physical by ``net.decoder``."""
         self.net.eval()
-        lead = c.shape[:-1]
         flat = c.reshape(-1, c.shape[-1]).to(self.device)
-        x = torch.cat([self.net.decode(part) for part in torch.split(flat, 256)])
-        return self.norm.invert(x).reshape(*lead, *x.shape[1:])
+        x = torch.cat([self.net.decoder(part) for part in torch.split(flat, 256)])
+        return self.norm.invert(x).reshape(*c.shape[:-1], *x.shape[1:])
 
-    # -- files -------------------------------------------------------------------------
     def save(self, folder: Path) -> Path:
         return save_folder(folder, {"state": self.net.state_dict(), "norm_mean": torch.from_numpy(self.norm.mean),
                                     "norm_std": torch.from_numpy(self.norm.std)}, self.meta)
 
     @classmethod
-    def from_blob(cls, blob: dict, meta: dict) -> "KoopmanModel":
+    def from_blob(cls, blob: dict, meta: dict) -> "NetworkModel":
         cfg = LearnConfig.from_dict(meta["learn_config"])
         norm = Normaliser(blob["norm_mean"].numpy(), blob["norm_std"].numpy())
         model = cls.build(cfg, meta["channels"], tuple(meta["grid"]), meta, norm)
@@ -169,9 +172,11 @@ class KoopmanModel:
 
 def model_classes() -> dict[str, type]:
     """The registry: model.kind -> class (each has train_new, from_blob and the interface)."""
-    from learn.dmd import DMDModel  # imported here: learn.dmd builds on this module
+    from learn.dmd import DMDModel  # imported here: the models build on this module
+    from learn.koopman import KoopmanModel, TakeishiModel
+    from learn.vbf import VBFModel
 
-    return {"koopman": KoopmanModel, "dmd": DMDModel}
+    return {"koopman": KoopmanModel, "takeishi": TakeishiModel, "vbf": VBFModel, "dmd": DMDModel}
 
 
 def load_model(folder: str | Path, device: str = "cpu") -> DynamicsModel:

@@ -1,16 +1,18 @@
 """The paper's prediction protocol, for any ``DynamicsModel``.
 
 ``eval.sequences`` test sequences of L = max(horizons) + 1 snapshots, evenly spaced over the
-test data. Each model encodes the first ``history`` + 1 frames, fits its dynamics on those
-``history`` transitions, rolls out L steps from the first frame under the recorded inputs
-and decodes. Errors per step t (t = 0 is the first frame), in physical units:
+test data. Each model encodes the first n + 1 frames, fits its dynamics on those n
+transitions (n = the model's own ``history`` where it has one - Takeishi and the VBF: 32,
+the paper's protocol - else ``eval.history``, 16), rolls out L steps from the first frame
+under the recorded inputs and decodes; every model is called through the same interface. Errors per step t (t = 0 is the first frame), in physical units:
 
     rel_err(t)   = L1(x^_t - x_t) / L1(x_t)                    (the paper's metric)
     fluct_err(t) = L1(x^_t - x_t) / L1(x_t - x_mean)            (x_mean: time-mean test field)
     probe_err(t) = mean_p |v^_p - v_p| / rms_t(v_p - mean v_p)  (y-velocity at the probes)
 
 Mean and std over the sequences. A horizon h summarises steps 1..h: ``_mean`` averages the
-across-sequence mean over them, ``_max`` is its largest value. Data a model was trained on
+across-sequence mean over them, ``_max`` is its largest value; the table gives the
+across-sequence mean at single steps (``eval.table_steps``). Data a model was trained on
 (same content hash) is used only from its test block, so no test sequence overlaps training.
 """
 
@@ -80,6 +82,11 @@ def y_velocity(x: np.ndarray, channels: list[str]) -> np.ndarray | None:
     return None
 
 
+def model_history(model: DynamicsModel, default: int) -> int:
+    """Transitions the model fits its dynamics on: its own ``history``, else the evaluation's."""
+    return getattr(model, "history", None) or default
+
+
 def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int, steps: int) -> torch.Tensor:
     """frames (S, >= history + 1, C, H, W), u (S, >= steps) -> predictions (S, steps, C, H, W), physical."""
     c = model.encode(frames[:, : history + 1])
@@ -103,6 +110,10 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         raise ModelError(f"the test data hold at most {avail} unseen snapshots per episode; the shortest "
                          f"horizon {cfg.horizons[0]} needs {cfg.horizons[0] + 1}: simulate a longer test episode")
     length = horizons[-1] + 1
+    hist = {name: model_history(m, cfg.history) for name, m in models.items()}
+    if max(hist.values()) >= length:
+        raise ModelError(f"a model fits its dynamics on {max(hist.values())} steps; the longest horizon "
+                         f"{horizons[-1]} must exceed it (eval.horizons)")
     starts = sequence_starts(ranges, length, cfg.sequences)
     ch = episodes[0].channels
     # the time-mean field and the probe statistics of the test data, for the normalised errors
@@ -125,7 +136,7 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         fl = np.stack([np.abs(truth[j] - mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
         vt = [samplers[e](y_velocity(truth[j], ch)) if e in probe_scale else None for j, (e, _) in enumerate(part)]
         for name, m in models.items():
-            pred = predict(m, torch.from_numpy(truth), u, cfg.history, length).cpu().numpy()
+            pred = predict(m, torch.from_numpy(truth), u, hist[name], length).cpu().numpy()
             d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
             errs[name]["rel"][s0: s0 + len(part)] = d / l1
             errs[name]["fluct"][s0: s0 + len(part)] = d / fl
@@ -139,8 +150,11 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
                 sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
                                     "extent": episodes[part[0][0]].extent, "start": part[0]}
                 sample["pred"][name] = pred[0]
-    summary = {}
+    summary, table = {}, {}
     for name, e in errs.items():
+        rel, fl = e["rel"].mean(0), e["fluct"].mean(0)
+        steps = [t for t in cfg.table_steps if t < length] or [length - 1]  # the last step if none fits
+        table[name] = {str(t): {"rel_err": float(rel[t]), "fluct_err": float(fl[t])} for t in steps}
         summary[name] = {}
         for h in horizons:
             rel = e["rel"].mean(0)[1: h + 1]
@@ -149,8 +163,19 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
             summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
                                      "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
                                      "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr))}
-    return {"errors": errs, "summary": summary, "horizons": horizons, "sequences": len(starts),
-            "length": length, "history": cfg.history, "sample": sample, "starts": starts}
+    return {"errors": errs, "summary": summary, "table": table, "horizons": horizons, "sequences": len(starts),
+            "length": length, "history": hist, "sample": sample, "starts": starts}
+
+
+def table_markdown(result: dict) -> str:
+    """The comparison table: mean relative and fluctuation errors [%] at single steps, one row per model."""
+    steps = list(next(iter(result["table"].values())))
+    head = ["model", "history"] + [f"rel {t}" for t in steps] + [f"fluct {t}" for t in steps]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, tab in result["table"].items():
+        cells = [name, str(result["history"][name])] + [f"{100 * tab[t]['rel_err']:.3g}" for t in steps]
+        rows.append("| " + " | ".join(cells + [f"{100 * tab[t]['fluct_err']:.3g}" for t in steps]) + " |")
+    return "\n".join(rows) + "\n"
 
 
 def write_csv(result: dict, path: Path) -> Path:
@@ -192,14 +217,16 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
         axes[1].set_ylabel("fluctuation error [%]")
         axes[1].set_title("$L_1(\\hat x-x)\\,/\\,L_1(x-\\bar x)$", fontsize=10)
         for ax in axes:
-            ax.axvline(result["history"], color="0.5", ls=":", lw=0.8)
+            for n in sorted(set(result["history"].values())):  # where each model's fitted steps end
+                ax.axvline(n, color="0.5", ls=":", lw=0.8)
             ax.set_xlabel("time step")
             ax.set_xlim(0, h)
             ax.set_ylim(bottom=0)
             ax.grid(alpha=0.3)
         axes[0].legend()
+        fits = ", ".join(f"{k} {n}" for k, n in result["history"].items())
         fig.suptitle(f"{title} {h}-step prediction, {result['sequences']} sequences "
-                     f"(dynamics from the first {result['history']} steps)".strip())
+                     f"(steps fitted: {fits})".strip(), fontsize=10)
         fig.tight_layout()
         p = folder / f"error_{h}.png"
         fig.savefig(p)
@@ -231,7 +258,7 @@ def prediction_gif(result: dict, path: Path, fps: int = 10, dpi: int = 72) -> Pa
     def draw(i):
         for im, (_, wz) in zip(ims, panels):
             im.set_data(wz[i])
-        phase = "fit" if i <= result["history"] else "prediction"
+        phase = "fit" if i <= min(result["history"].values()) else "prediction"
         title.set_text(f"step {i} ({phase}), u = {smp['u'][i]:+.2f}")
         return (*ims, title)
 

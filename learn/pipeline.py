@@ -11,7 +11,7 @@ import torch
 from learn.config import EvalConfig, LearnConfig
 from learn.data import Normaliser, load_episodes, split_windows
 from learn.dynamics import ModelError, check_data, load_model, model_classes
-from learn.evaluate import error_figures, evaluate, prediction_gif, write_csv
+from learn.evaluate import error_figures, evaluate, prediction_gif, table_markdown, write_csv
 from learn.train import loss_figure
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic
@@ -93,11 +93,15 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     r = evaluate(models, episodes, cfg)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = {"csv": str(write_csv(r, out_dir / "errors.csv")),
+    table = out_dir / "table.md"
+    tmp = table.with_name(table.name + ".tmp")
+    tmp.write_text(table_markdown(r))
+    tmp.replace(table)
+    files = {"csv": str(write_csv(r, out_dir / "errors.csv")), "table": str(table),
              "figures": [str(p) for p in error_figures(r, out_dir)]}
     if animation:
         files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
-    summary = {"models": r["summary"], "sequences": r["sequences"], "history": r["history"],
+    summary = {"models": r["summary"], "table": r["table"], "sequences": r["sequences"], "history": r["history"],
                "horizons": r["horizons"], "max_radius": {k: getattr(m, "max_radius", None) for k, m in models.items()},
                "data": [str(p) for p in data], "files": files,
                "wall_s": time.perf_counter() - t0}

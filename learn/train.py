@@ -1,15 +1,9 @@
-"""Training of the Deep Koopman model (REFERENCE.md 1) on ``koop sim`` windows.
+"""The trainer of every network model (``learn.koopman``, ``learn.vbf``) on ``koop sim`` windows.
 
-Per window of T + 1 frames x_1..x_{T+1}: encode c_t = g(x_t), fit A by ridge least squares
-on the first ``fit_fraction`` of the T transitions given the global B, roll out
-c^_1 = c_1, c^_{t+1} = A c^_t + B u_t over all T steps, decode, and minimise
-
-    ||X - X^||^2 + ||Y - Y^||^2,   X = x_1..x_T,  Y = x_2..x_{T+1}      (mean squares)
-
-on standardised frames, plus optionally ``latent_weight`` ||c^ - c||^2. Batches are built
-from ``group`` consecutive windows at a time and every distinct frame of a batch is encoded
-once (consecutive windows share T of their T + 1 frames). Convolutions run under bf16
-autocast with channels-last tensors when asked; the least squares and the rollout stay fp32.
+The model gives the objective (``model.loss``); this module feeds it batches and runs the
+optimisation. Batches are built from ``group`` consecutive windows of T + 1 frames at a time
+and every distinct frame of a batch is normalised and passed once (consecutive windows share
+T of their T + 1 frames), with an index (B, T + 1) into them.
 
 Adam with L2 weight decay, global-norm clipping, halving the learning rate on a validation
 plateau, early stop after ``max_decays`` halvings or ``max_minutes``. Every epoch writes
@@ -31,9 +25,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dynamics import KoopmanModel, save_atomic
-from learn.linear import fit_a, rollout
-from learn.model import KoopmanAutoencoder
+from learn.dynamics import NetworkModel, save_atomic
 
 
 def batch_frames(episodes: list[EpisodeArrays], wins: list[tuple[int, int]], window: int, norm: Normaliser,
@@ -45,26 +37,6 @@ def batch_frames(episodes: list[EpisodeArrays], wins: list[tuple[int, int]], win
     idx = torch.tensor([[pos[(e, i + k)] for k in range(window)] for e, i in wins])
     u = torch.from_numpy(np.stack([episodes[e].u[i: i + window] for e, i in wins]))
     return norm.apply(f.to(device)), idx.to(device), u.to(device)
-
-
-def window_loss(net: KoopmanAutoencoder, frames: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None,
-                cfg: TrainConfig) -> torch.Tensor:
-    """The paper's loss for windows ``frames[idx]`` (B, T+1, C, H, W) with inputs u (B, T+1)."""
-    dev = frames.device.type
-    with torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.bf16):
-        c_all = net.encode(frames.contiguous(memory_format=torch.channels_last)).float()  # (M, k)
-    c = c_all[idx]  # (B, T+1, k)
-    x = frames[idx]
-    t1 = idx.shape[1]
-    uu = u[..., None] if (u is not None and net.b is not None) else None
-    a = fit_a(c, uu, net.b, n=min(cfg.fit_steps, t1 - 1), ridge=cfg.ridge)  # (B, k, k), fp32
-    c_hat = rollout(a, c[:, 0], t1, uu, net.b)  # (B, T+1, k)
-    with torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.bf16):
-        pred = net.decode(c_hat).float()  # (B, T+1, C, H, W)
-    loss = ((pred[:, :-1] - x[:, :-1]) ** 2).mean() + ((pred[:, 1:] - x[:, 1:]) ** 2).mean()
-    if cfg.latent_weight > 0:
-        loss = loss + cfg.latent_weight * ((c_hat[:, 1:] - c[:, 1:]) ** 2).mean()
-    return loss
 
 
 def batches(windows: list[tuple[int, int]], cfg: TrainConfig, gen: torch.Generator | None):
@@ -94,15 +66,16 @@ def _progress(enabled: bool) -> Progress:
                     console=Console(file=sys.stderr), disable=not enabled)
 
 
-def evaluate_loss(net: KoopmanAutoencoder, episodes, windows, norm, cfg: TrainConfig, device) -> float:
-    net.eval()
+def evaluate_loss(model: NetworkModel, episodes, windows, cfg: TrainConfig, device) -> float:
+    """The model's loss over ``windows`` in evaluation mode (batch statistics frozen, no sampling)."""
+    model.net.eval()
     with torch.no_grad():
-        vals = [(window_loss(net, *batch_frames(episodes, w, cfg.window, norm, device), cfg).item(), len(w))
+        vals = [(model.loss(*batch_frames(episodes, w, cfg.window, model.norm, device), cfg).item(), len(w))
                 for w in batches(windows, cfg, None)]
     return float(sum(v * n for v, n in vals) / max(1, sum(n for _, n in vals)))
 
 
-def train(model: KoopmanModel, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
+def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
           cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
           progress: bool = False, on_epoch=None) -> dict:
     """Train ``model`` in place (ending with its best validation weights); returns the history."""
@@ -142,8 +115,9 @@ def train(model: KoopmanModel, episodes: list[EpisodeArrays], split: dict[str, l
                 break
             net.train()
             losses = []
-            for wins in batches(split["train"], cfg, gen):
-                loss = window_loss(net, *batch_frames(episodes, wins, cfg.window, norm, device), cfg)
+            for k, wins in enumerate(batches(split["train"], cfg, gen)):
+                loss = model.loss(*batch_frames(episodes, wins, cfg.window, norm, device), cfg,
+                                  progress=epoch + k / n_batches)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
@@ -155,7 +129,7 @@ def train(model: KoopmanModel, episodes: list[EpisodeArrays], split: dict[str, l
                 if cfg.max_minutes > 0 and time.perf_counter() - t0 > 60 * cfg.max_minutes:
                     stopped = True
                     break
-            v = evaluate_loss(net, episodes, val_windows, norm, cfg, device)
+            v = evaluate_loss(model, episodes, val_windows, cfg, device)
             lr = opt.param_groups[0]["lr"]
             sched.step(v)
             if opt.param_groups[0]["lr"] < lr:

@@ -61,12 +61,16 @@ def test_demo_tiny_runs_every_stage_then_skips_them(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["data"]["forced"]["snapshots"] == 24
     assert summary["data"]["forced"]["warmup_t"] == 0.0  # continued from the unforced episode
-    assert set(summary["prediction"]) == {"koopman_unforced", "koopman_forced", "koopman_forced_asfitted"}
+    assert set(summary["prediction"]) == {f"{m}_{d}" for m in ("koopman", "takeishi", "vbf", "dmd")
+                                          for d in ("unforced", "forced")} | {"koopman_forced_asfitted"}
+    assert summary["training"]["forced_vbf"]["model"] == "vbf"
     assert set(summary["prediction"]["koopman_forced"]["8"]) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean",
                                                                  "fluct_err_max"}
     for name in ("dfg1.png", "unforced_channels.png", "forced_vorticity.gif", "model_forced/loss.png",
-                 "eval_unforced/error_8.png", "eval_forced/prediction.gif", "report.md"):
+                 "eval_unforced/error_8.png", "eval_forced/prediction.gif",
+                 "model_unforced_takeishi/model.pt", "report.md"):
         assert (tmp_path / name).stat().st_size > 1000, name
+    assert "| vbf | 8 |" in (tmp_path / "eval_forced" / "table.md").read_text()  # its history: the whole window
     again = runner.invoke(app, args)  # unchanged inputs: every stage is skipped
     assert again.exit_code == 0, again.output
     assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k != "total")
@@ -92,13 +96,25 @@ def test_train_and_evaluate_on_tiny_data(tmp_path):
     r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "dmd"),
                             "--model", "dmd", *TINY_LEARN, "--json", "--quiet"])
     assert r.exit_code == 0, r.output
-    r = runner.invoke(app, ["evaluate", "--model", str(model), "--model", str(tmp_path / "dmd"), "--data", str(ep),
+    r = runner.invoke(app, ["evaluate", "--models", f"{model},{tmp_path / 'dmd'}", "--data", str(ep),
                             "--out", str(tmp_path / "ev2"), "--set", "eval.horizons=[2]", "--set", "eval.history=1",
                             "--no-animation", "--json"])
     assert r.exit_code == 0, r.output
     assert set(_last_json(r.stdout)["models"]) == {"koopman", "dmd"}
     header = (tmp_path / "ev2" / "errors.csv").read_text().splitlines()[0]
     assert "error_koopman_mean" in header and "error_dmd_mean" in header
+    # the paper's baselines train through the same command; they fit on a whole window (8 steps here),
+    # so a test sequence must be longer than that
+    for kind in ("takeishi", "vbf"):
+        r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out",
+                                str(tmp_path / kind), "--model", kind, *TINY_LEARN, "--json", "--quiet"])
+        assert r.exit_code == 0, r.output
+        assert _last_json(r.stdout)["model"] == kind
+    r = runner.invoke(app, ["evaluate", "--models", f"{tmp_path / 'takeishi'},{tmp_path / 'vbf'}", "--data", str(ep),
+                            "--set", "eval.horizons=[2]", "--set", "eval.history=1", "--out", str(tmp_path / "ev3")])
+    assert r.exit_code == 1 and "fits its dynamics on 8 steps" in r.output
+    r = runner.invoke(app, ["evaluate", "--data", str(ep)])
+    assert r.exit_code == 2 and "no model" in r.output
     # a model can start from another's weights (here a forced one from the forced model, without B)
     r = runner.invoke(app, ["train", "--config", "configs/tiny.toml", "--data", str(ep), "--out", str(tmp_path / "m2"),
                             "--init", str(model), *TINY_LEARN, "--set", "model.forced=false", "--quiet"])

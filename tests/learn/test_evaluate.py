@@ -13,6 +13,7 @@ class Persistence:
     """The simplest model behind the interface: the latent is the frame, the prediction repeats frame 1."""
 
     name = "persistence"
+    history = None  # the evaluation's eval.history
 
     def __init__(self, channels, grid, hashes=()):
         self.meta = {"channels": channels, "grid": list(grid), "data": {"hashes": list(hashes),

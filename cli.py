@@ -418,7 +418,7 @@ def demo(
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
     test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode.")] = 200,
     forced_snapshots: Annotated[int, typer.Option(help="Snapshots of the forced training episode.")] = 600,
-    baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each.")] = 1.5,
+    baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each.")] = 2.0,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,

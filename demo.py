@@ -94,7 +94,7 @@ def _episode(cfg: Config, path: Path, progress: bool) -> dict:
 
 
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells: int = 20,
-             test_snapshots: int = 200, forced_snapshots: int | None = None, baseline_minutes: float = 1.5,
+             test_snapshots: int = 200, forced_snapshots: int | None = None, baseline_minutes: float = 2.0,
              device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

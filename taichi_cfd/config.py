@@ -135,6 +135,9 @@ class SolverConfig:
     """Taichi backend: 'cpu', or 'cuda' / 'vulkan' / 'metal' where present."""
     threads: int = 2
     """CPU threads for the Taichi CPU backend."""
+    lanes: int = 16
+    """CPU: nodes per SIMD block of the bulk kernel (16 fp32 = one AVX-512 register, 8 for
+    AVX2); 1 = scalar code, which compiles ~7x faster (smoke tests). Other archs use 1."""
     check_every: float = 1.0
     """Divergence check interval in convective times D/U."""
     max_density_deviation: float = 0.2
@@ -147,6 +150,8 @@ class SolverConfig:
         _choice("solver.arch", self.arch, ARCHS)
         if self.threads < 1:
             raise ConfigError(f"solver.threads = {self.threads} must be >= 1")
+        if not 1 <= self.lanes <= 64:
+            raise ConfigError(f"solver.lanes = {self.lanes} must lie in 1..64 (16 for AVX-512, 8 for AVX2, 1 scalar)")
         if not 0 < self.trt_magic < 1:
             raise ConfigError(f"solver.trt_magic = {self.trt_magic} must lie in (0, 1); 3/16 or 1/4 are usual")
         if self.check_every <= 0:

@@ -12,7 +12,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -35,6 +38,23 @@ def _save_npz_atomic(path: Path, **arrays) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
+
+
+@contextmanager
+def deferred_interrupt():
+    """Hold Ctrl-C until the block ends (then raise it), so that a snapshot row or a
+    checkpoint is written whole; a no-op outside the main thread, where signals cannot be set."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda *_: caught.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            raise KeyboardInterrupt
 
 
 def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
@@ -127,16 +147,18 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
             for k in range(k0, sim.snapshots):
                 rho, ux, uy = s.fields()
                 cd, cl, _ = s.forces()
-                writer.append(obs.snapshot(rho, ux, uy), float(us[k]), s.t - t_rec0, cd, cl,
-                              obs.probes(ux, uy), obs.residual(s.t - t_rec0, rho, ux, uy))
+                with deferred_interrupt():  # a row is written whole or not at all
+                    writer.append(obs.snapshot(rho, ux, uy), float(us[k]), s.t - t_rec0, cd, cl,
+                                  obs.probes(ux, uy), obs.residual(s.t - t_rec0, rho, ux, uy))
                 s.set_input(float(us[k]))
                 s.step(interval_steps)
                 if (k + 1) % sim.checkpoint_every == 0 and k + 1 < sim.snapshots:
-                    writer.flush()
-                    pt, pmx, pmy = obs.residual_state()
-                    _save_npz_atomic(ckpt, **s.get_state(), rows=k + 1, t_rec0=t_rec0,
-                                     prev_t=pt, prev_mx=pmx, prev_my=pmy, warm=json.dumps(warm),
-                                     config=cfg.to_json())
+                    with deferred_interrupt():
+                        writer.flush()
+                        pt, pmx, pmy = obs.residual_state()
+                        _save_npz_atomic(ckpt, **s.get_state(), rows=k + 1, t_rec0=t_rec0,
+                                         prev_t=pt, prev_mx=pmx, prev_my=pmy, warm=json.dumps(warm),
+                                         config=cfg.to_json())
                 p.update(s.t - t_rec0, s.it, note=f"{k + 1}/{sim.snapshots} snapshots, u = {us[k]:+.2f}")
                 if on_snapshot is not None:
                     on_snapshot(k)

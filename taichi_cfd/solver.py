@@ -56,6 +56,7 @@ class Solver:
         self.freeslip = flow.case == "unconfined" and flow.lateral == "freeslip"
         self.convective = flow.outlet == "convective"
         self.u_lu = self.units.u_lu
+        self.lanes = sol.lanes if sol.arch == "cpu" else 1  # SIMD blocks are a CPU matter
 
         self.f = [ti.field(self.dtype, shape=(Q, self.nx, self.ny)) for _ in range(2)]
         nb = len(g.nodes)
@@ -146,11 +147,23 @@ class Solver:
 
     @ti.func
     def _bulk(self, src: ti.template(), dst: ti.template()):
-        for i, j in ti.ndrange((1, self.nx - 1), (1, self.ny - 1)):
-            f = ti.Vector([src[k, i - CX[k], j - CY[k]] for k in ti.static(range(Q))])
-            fc = self._collide(f)
-            for k in ti.static(range(Q)):
-                dst[k, i, j] = fc[k]
+        # Blocks of ``lanes`` consecutive nodes along j (the contiguous axis), written out lane
+        # by lane: identical straight-line code on consecutive addresses, which LLVM's SLP
+        # vectoriser turns into SIMD (scalar Taichi code is not vectorised on the CPU); the
+        # last ragged nodes of each column go one at a time.
+        nb = (self.ny - 2) // self.lanes
+        for i, b in ti.ndrange((1, self.nx - 1), nb):
+            for lane in ti.static(range(self.lanes)):
+                self._pull_collide(src, dst, i, 1 + b * self.lanes + lane)
+        for i, j in ti.ndrange((1, self.nx - 1), (1 + nb * self.lanes, self.ny - 1)):
+            self._pull_collide(src, dst, i, j)
+
+    @ti.func
+    def _pull_collide(self, src: ti.template(), dst: ti.template(), i, j):
+        f = ti.Vector([src[k, i - CX[k], j - CY[k]] for k in ti.static(range(Q))])
+        fc = self._collide(f)
+        for k in ti.static(range(Q)):
+            dst[k, i, j] = fc[k]
 
     @ti.func
     def _node(self, src: ti.template(), i, j):

@@ -30,8 +30,12 @@ DFG_U_MEAN_SI, DFG_D_SI = 0.2, 0.1  # m/s and m for 2D-1, to report dp in Pa (rh
 
 
 def dfg_config(re: float, cells_per_d: int, u_lattice: float, extra: tuple[str, ...] = ()) -> Config:
+    # no snapshots are recorded, but the config asks for a whole number of steps per snapshot:
+    # ~0.5 D/U rounded to one (steps per D/U = cells_per_d / u_lattice need not be an integer)
+    per_tc = cells_per_d / u_lattice
     return load_config(None, [
         "flow.case='dfg'", f"flow.re={re}", f"flow.cells_per_d={cells_per_d}", f"flow.u_lattice={u_lattice}",
+        f"sim.snapshot_interval={max(1, round(0.5 * per_tc)) / per_tc!r}",
         "observation.x_min=-1.5", "observation.y_min=-1.5", "observation.y_max=1.5", *extra])
 
 

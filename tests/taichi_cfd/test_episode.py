@@ -107,3 +107,18 @@ def test_sfd_base_flow_at_re50_is_steady_while_plain_run_sheds(taichi, tmp_path)
     assert base["converged"] and base["asymmetry"] < 1e-3 and abs(base["cl"]) < 1e-3
     plain = run_steady(cfg, tmp_path / "plain.h5", sfd=False, kick=True, progress=False)  # same kick, no SFD
     assert not plain["converged"] and plain["lift_amplitude_last"] > 0.02
+
+
+def test_ctrl_c_inside_a_row_write_is_held_until_the_row_is_complete():
+    import os
+    import signal
+
+    from taichi_cfd.episode import deferred_interrupt
+
+    steps = []
+    with pytest.raises(KeyboardInterrupt):
+        with deferred_interrupt():
+            os.kill(os.getpid(), signal.SIGINT)  # delivered at once, held by the block
+            steps.append("rest of the row")
+    assert steps == ["rest of the row"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored

@@ -12,6 +12,7 @@ CASES = {
     "unconfined-bgk-convective-compressible": ("small_unconfined", ("solver.collision='bgk'", "flow.outlet='convective'",
                                                                      "solver.equilibrium='compressible'")),
     "dfg-trt-noslip": ("small_dfg", ()),
+    "unconfined-trt-scalar": ("small_unconfined", ("solver.lanes=1",)),  # the default blocks of 16 vs none
 }
 
 

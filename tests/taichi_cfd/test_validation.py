@@ -39,3 +39,9 @@ def test_unconfined_shedding_onset_and_strouhal(taichi):
     assert r["runs"]["45"]["sigma"] < 0 < r["runs"]["50"]["sigma"]
     assert abs(r["st_corrected"] / r["st_williamson"] - 1) < 0.05
     assert 44.0 <= r["re_c_effective"] <= 50.0
+
+
+def test_dfg_config_accepts_a_resolution_with_a_fractional_number_of_steps_per_d_over_u():
+    cfg = v.dfg_config(100.0, 80, 0.03)  # 2666.67 steps per D/U
+    n = cfg.sim.snapshot_interval * cfg.flow.units.steps_per_tc
+    assert abs(n - 1333) < 1e-6 and cfg.flow.cells_per_d == 80

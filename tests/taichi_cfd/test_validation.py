@@ -45,3 +45,12 @@ def test_dfg_config_accepts_a_resolution_with_a_fractional_number_of_steps_per_d
     cfg = v.dfg_config(100.0, 80, 0.03)  # 2666.67 steps per D/U
     n = cfg.sim.snapshot_interval * cfg.flow.units.steps_per_tc
     assert abs(n - 1333) < 1e-6 and cfg.flow.cells_per_d == 80
+
+
+@pytest.mark.slow
+def test_dfg2_re100_at_80_cells_per_d_is_in_the_published_bands(taichi):
+    """At 80 cells per D and U = 0.03 (Ma 0.052) all three DFG 2D-2 numbers are in the bands."""
+    r = v.dfg2(cells_per_d=80, u_lattice=0.03, progress=False)
+    assert 0.295 <= r["st"] <= 0.305  # Schafer & Turek 1996, 2D-2
+    assert 3.22 <= r["cd_max"] <= 3.24  # Schafer & Turek 1996, 2D-2
+    assert 0.99 <= r["cl_max"] <= 1.01  # Schafer & Turek 1996, 2D-2

@@ -43,8 +43,10 @@ def _save_npz_atomic(path: Path, **arrays) -> None:
 @contextmanager
 def deferred_interrupt():
     """Hold Ctrl-C until the block ends (then raise it), so that a snapshot row or a
-    checkpoint is written whole; a no-op outside the main thread, where signals cannot be set."""
-    if threading.current_thread() is not threading.main_thread():
+    checkpoint is written whole. Only where Ctrl-C raises KeyboardInterrupt (Python's default
+    handler, in the main thread); a process that ignores SIGINT keeps ignoring it."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
         yield
         return
     caught = []

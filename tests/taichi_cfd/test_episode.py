@@ -115,10 +115,19 @@ def test_ctrl_c_inside_a_row_write_is_held_until_the_row_is_complete():
 
     from taichi_cfd.episode import deferred_interrupt
 
-    steps = []
-    with pytest.raises(KeyboardInterrupt):
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN under nohup / CI, Python's handler in a terminal
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        steps = []
+        with pytest.raises(KeyboardInterrupt):
+            with deferred_interrupt():
+                os.kill(os.getpid(), signal.SIGINT)  # delivered at once, held by the block
+                steps.append("rest of the row")
+        assert steps == ["rest of the row"]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a process that ignores Ctrl-C keeps ignoring it
         with deferred_interrupt():
-            os.kill(os.getpid(), signal.SIGINT)  # delivered at once, held by the block
-            steps.append("rest of the row")
-    assert steps == ["rest of the row"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+            os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)

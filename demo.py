@@ -35,7 +35,7 @@ from learn.evaluate import table_markdown
 from learn.pipeline import evaluate_files, train_files
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, open_episode, package_version, write_json_atomic
+from taichi_cfd.datafile import DataFileError, open_episode, package_version, write_json_atomic, write_text_atomic
 from taichi_cfd.episode import checkpoint_path, run_episode
 from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
@@ -169,7 +169,7 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
                "baseline_minutes": baseline_minutes,
                "wall_s": wall, "config": cfg.to_dict(), "learn_config": learn_cfg.to_dict()}
     write_json_atomic(out / "summary.json", summary)
-    (out / "report.md").write_text(report(summary, evaluated))
+    write_text_atomic(out / "report.md", report(summary, evaluated))
     return summary
 
 

@@ -22,7 +22,7 @@ import torch
 from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.dynamics import LinearDynamics, ModelError, save_folder
-from learn.linear import clip_spectral_radius, rollout
+from learn.linear import clip_spectral_radius
 
 
 class DMDModel:
@@ -100,8 +100,7 @@ class DMDModel:
         return LinearDynamics(a, self.b if u is not None else None, c[:, 0])
 
     def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
-        uu = u[:, :steps - 1, None].to(dyn.c1) if dyn.b is not None else None
-        return rollout(dyn.a, dyn.c1, steps, uu, dyn.b)
+        return dyn.rollout(u, steps)
 
     def decode(self, c: torch.Tensor) -> torch.Tensor:  # (..., r) -> (..., C, H, W)
         z = (c.float() @ self.modes).reshape(*c.shape[:-1], *self.shape)
@@ -118,6 +117,4 @@ class DMDModel:
         cfg = LearnConfig.from_dict(meta["learn_config"])
         norm = Normaliser(blob["norm_mean"].numpy(), blob["norm_std"].numpy())
         b = blob["b"] if blob["b"].numel() else None
-        model = cls(blob["modes"], blob["a"], b, norm, cfg, meta)
-        model.shape = (len(meta["channels"]), *meta["grid"])
-        return model
+        return cls(blob["modes"], blob["a"], b, norm, cfg, meta)

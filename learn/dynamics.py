@@ -30,6 +30,7 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import Normaliser
+from learn.linear import rollout
 from taichi_cfd.datafile import write_json_atomic
 
 
@@ -75,6 +76,11 @@ class LinearDynamics:
     a: torch.Tensor
     b: torch.Tensor | None
     c1: torch.Tensor
+
+    def rollout(self, u: torch.Tensor | None, steps: int) -> torch.Tensor:
+        """(B, steps, k) from c_1 under the inputs u (B, >= steps - 1); B u only where B exists."""
+        uu = u[:, :steps - 1, None].to(self.c1) if self.b is not None else None
+        return rollout(self.a, self.c1, steps, uu, self.b)
 
 
 class NetworkModel:

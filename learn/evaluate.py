@@ -152,14 +152,13 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
                 sample["pred"][name] = pred[0]
     summary, table = {}, {}
     for name, e in errs.items():
-        rel, fl = e["rel"].mean(0), e["fluct"].mean(0)
+        mean = {k: v.mean(0) for k, v in e.items()}  # (L,) across-sequence means
         steps = [t for t in cfg.table_steps if t < length] or [length - 1]  # the last step if none fits
-        table[name] = {str(t): {"rel_err": float(rel[t]), "fluct_err": float(fl[t])} for t in steps}
+        table[name] = {str(t): {"rel_err": float(mean["rel"][t]), "fluct_err": float(mean["fluct"][t])}
+                       for t in steps}
         summary[name] = {}
         for h in horizons:
-            rel = e["rel"].mean(0)[1: h + 1]
-            fl = e["fluct"].mean(0)[1: h + 1]
-            pr = e["probe"].mean(0)[1: h + 1]
+            rel, fl, pr = (mean[k][1: h + 1] for k in ("rel", "fluct", "probe"))
             summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
                                      "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
                                      "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr))}

@@ -87,8 +87,7 @@ class KoopmanModel(NetworkModel):
 
     @torch.no_grad()
     def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
-        uu = u[:, :steps - 1, None].to(dyn.c1) if dyn.b is not None else None
-        return rollout(dyn.a, dyn.c1, steps, uu, dyn.b)
+        return dyn.rollout(u, steps)
 
 
 class TakeishiModel(KoopmanModel):

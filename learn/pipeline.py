@@ -14,7 +14,7 @@ from learn.dynamics import ModelError, check_data, load_model, model_classes
 from learn.evaluate import error_figures, evaluate, prediction_gif, table_markdown, write_csv
 from learn.train import loss_figure
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic
+from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
 
 
 def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
@@ -93,11 +93,8 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     r = evaluate(models, episodes, cfg)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = out_dir / "table.md"
-    tmp = table.with_name(table.name + ".tmp")
-    tmp.write_text(table_markdown(r))
-    tmp.replace(table)
-    files = {"csv": str(write_csv(r, out_dir / "errors.csv")), "table": str(table),
+    files = {"csv": str(write_csv(r, out_dir / "errors.csv")),
+             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(r))),
              "figures": [str(p) for p in error_figures(r, out_dir)]}
     if animation:
         files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))

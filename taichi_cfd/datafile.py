@@ -49,14 +49,18 @@ def package_version() -> str:
         return "0+unknown"
 
 
-def write_json_atomic(path: Path, obj: dict) -> Path:
-    """Write JSON to a temp file in the same folder, then rename it over ``path``."""
+def write_text_atomic(path: Path, text: str) -> Path:
+    """Write text to a temp file in the same folder, then rename it over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=float))
+    tmp.write_text(text)
     os.replace(tmp, path)
     return path
+
+
+def write_json_atomic(path: Path, obj: dict) -> Path:
+    return write_text_atomic(path, json.dumps(obj, indent=2, default=float))
 
 
 def partial_path(path: Path) -> Path:

@@ -17,6 +17,12 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Simulate, learn and control unsteady cylinder flow (Morton et al. 2018).")
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput measurements.")
 app.add_typer(bench_app, name="bench")
+mpc_app = typer.Typer(invoke_without_command=True, help="Model predictive control with a learned model; "
+                      "`koop mpc analyze RUN` finds the wake point the inputs follow.")
+app.add_typer(mpc_app, name="mpc")
+pcontrol_app = typer.Typer(invoke_without_command=True, help="Proportional control u = K v(probe) / U; "
+                           "`compare` plots runs together, `sweep` maps sensor position x gain.")
+app.add_typer(pcontrol_app, name="pcontrol")
 err = Console(stderr=True)  # messages: err.print(..., soft_wrap=True) keeps paths on one line
 out = Console()
 
@@ -53,6 +59,44 @@ def _configs(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, 
     except ConfigError as e:
         err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
         raise typer.Exit(2)
+
+
+def _control_config(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, ...] = ()):
+    """The [mpc] and [pcontrol] sections of the same TOML file."""
+    from mpc.config import SECTIONS as CONTROL_SECTIONS
+    from mpc.config import ControlConfig
+    from taichi_cfd.config import ConfigError, load_raw
+
+    try:
+        raw = load_raw(path, [*extra, *(sets or [])])
+        return ControlConfig.from_dict({k: v for k, v in raw.items() if k in CONTROL_SECTIONS})
+    except ConfigError as e:
+        err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
+        raise typer.Exit(2)
+
+
+class _Refused:
+    """One place for the errors a user can act on: print the message, exit 1 (no traceback)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        from learn.dynamics import ModelError
+        from mpc.controller import ControlError
+        from taichi_cfd.config import ConfigError
+        from taichi_cfd.datafile import DataFileError
+        from taichi_cfd.solver import SimulationDiverged
+
+        if kind is not None and issubclass(kind, (ModelError, ControlError, ConfigError, DataFileError,
+                                                  SimulationDiverged)):
+            err.print(f"[red]{escape(str(exc))}[/red]", soft_wrap=True)
+            raise typer.Exit(2 if issubclass(kind, ConfigError) else 1)
+        if kind is not None and issubclass(kind, KeyboardInterrupt):
+            err.print("[yellow]interrupted:[/yellow] the intervals so far are in the run folder (marked truncated); "
+                      "continue with --resume", soft_wrap=True)
+            raise typer.Exit(130)
+        return False
 
 
 def _init(cfg) -> None:
@@ -408,6 +452,169 @@ def bench_train_cmd(
     err.print(t)
     if json_:
         _emit_json(results)
+
+
+StartOpt = Annotated[Path, typer.Option("--start", help="Episode file whose final state starts the loop "
+                                         "(default: a developed Re 50 shedding state, simulated once).")]
+
+
+def _loop_rows(r: dict) -> list:
+    rows = [("lift ratio", r["lift_ratio"], None, f"last {r['window']} intervals vs uncontrolled"),
+            ("residual ratio", r["residual_ratio"], None, "mean |momentum residual|, same intervals"),
+            ("lift amplitude", r["lift_amplitude"], None, f"uncontrolled {r['lift_amplitude_reference']:.4f}"),
+            ("max |u|", r["max_abs_u"], None, ""), ("intervals", r["steps"], None, ""),
+            ("solver ms / interval", r["solver_ms_per_interval"], None, "")]
+    if "controller_ms_per_step" in r:
+        rows += [("controller ms / interval", r["controller_ms_per_step"], None,
+                  f"{100 * r['controller_ms_per_step'] / r['solver_ms_per_interval']:.1f} % of the solver's"),
+                 ("QP ms (median)", r["qp_ms_median"], None, r["policy"]["plugin"]),
+                 ("QP failures", r["qp_failures"], None, "u = 0 for those intervals")]
+    return rows + [("run folder", r["out"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
+
+
+@mpc_app.callback()
+def mpc(
+    ctx: typer.Context,
+    model: Annotated[Optional[Path], typer.Option("--model", "-m", help="Model folder (koopman, takeishi or dmd).")] = None,
+    goal: Annotated[Optional[Path], typer.Option("--goal", help="Goal state file (koop sim --steady --re 45, or --base-flow).")] = None,
+    start: StartOpt = Path("runs/start/shedding.h5"),
+    steps: Annotated[Optional[int], typer.Option(help="Control intervals (mpc.steps).")] = None,
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/mpc/run"),
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Close the loop: every interval encode, refit A, solve the QP, apply u_0 to the running solver."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if model is None or goal is None:
+        err.print("[red]koop mpc needs --model DIR and --goal FILE (e.g. koop sim --steady --re 45 --out "
+                  "runs/goal/steady_re45.h5)[/red]", soft_wrap=True)
+        raise typer.Exit(2)
+    from mpc.run import run_mpc
+
+    cfg = _config(config, set_)
+    cc = _control_config(config, set_, (f"mpc.steps={steps}",) if steps is not None else ())
+    _init(cfg)
+    _torch_setup("cpu", 1)
+    with _Refused():
+        r = run_mpc(cfg, cc.mpc, model, goal, start, out_dir, resume=resume, progress=not quiet)
+    err.print(_table(f"koop mpc ({r['policy']['model']}, R = {r['policy']['r']:g} ||B||^2, "
+                     f"u_max {r['policy']['u_max']:g})", _loop_rows(r)))
+    if json_:
+        _emit_json(r)
+
+
+@mpc_app.command("analyze")
+def mpc_analyze(
+    run: Annotated[Path, typer.Argument(help="A koop mpc run folder.")],
+    max_lag: Annotated[int, typer.Option(help="Largest lag (intervals) between v and u searched.")] = 8,
+    json_: JsonOpt = False,
+) -> None:
+    """The wake point whose v the MPC inputs follow (best lag) and the gain K of u = K v / U."""
+    from mpc.analyze import analyze_run
+
+    with _Refused():
+        r = analyze_run(run, max_lag=max_lag)
+    rows = [("d* behind the rear surface [D]", r["d_star_behind_rear"], None, "paper ~1.64"),
+            ("x / D, y / D", f"{r['x_over_d']:.2f}, {r['y_over_d']:.2f}", None, "paper 2.14, 0.02"),
+            ("gain K", r["gain"], None, "paper 0.4"), ("correlation", r["correlation"], None, ""),
+            ("lag [intervals]", r["lag"], None, ""), ("figure", r["figure"], None, "")]
+    err.print(_table(f"koop mpc analyze {run}", rows))
+    if json_:
+        _emit_json(r)
+
+
+@bench_app.command("mpc")
+def bench_mpc_cmd(
+    model: Annotated[Optional[Path], typer.Option("--model", "-m", help="Model folder; without one, a random stable "
+                                                  "32-state system.")] = None,
+    run: Annotated[Optional[Path], typer.Option("--run", help="A koop mpc run folder whose QPs are replayed.")] = None,
+    solves: Annotated[int, typer.Option(help="QPs in the sequence.")] = 200,
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Every QP plugin on the same recorded sequence of QPs: ms per solve, iterations, deviation."""
+    from benchmarks.mpc import bench_mpc
+
+    cc = _control_config(config, set_)
+    _torch_setup("cpu", 1)
+    with _Refused():
+        r = bench_mpc(cc.mpc, model=model, run=run, solves=solves)
+    t = Table(title=f"koop bench mpc: {r['solves']} QPs of {r['horizon']} inputs ({r['source']})")
+    for c in ("plugin", "ms median", "ms p95", "iterations (median)", "max |u - u_ref|", "failures"):
+        t.add_column(c)
+    for name, p in r["plugins"].items():
+        t.add_row(name, f"{p['ms_median']:.3f}", f"{p['ms_p95']:.3f}", f"{p['iterations_median']:g}",
+                  f"{p['max_deviation']:.2e}", str(p["failures"]))
+    err.print(t)
+    if json_:
+        _emit_json(r)
+
+
+@pcontrol_app.callback()
+def pcontrol(
+    ctx: typer.Context,
+    probe: Annotated[Optional[str], typer.Option(help="Sensor: d*, d*/2, 2d* or X,Y in D (pcontrol.probe).")] = None,
+    gain: Annotated[Optional[float], typer.Option(help="K in u = K v / U (pcontrol.gain).")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Control intervals (pcontrol.steps).")] = None,
+    every_step: Annotated[bool, typer.Option("--every-step", help="Update u at every solver step.")] = False,
+    from_mpc: Annotated[Optional[Path], typer.Option("--from-mpc", help="Take d* and K from `koop mpc analyze RUN`.")] = None,
+    start: StartOpt = Path("runs/start/shedding.h5"),
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/pcontrol/run"),
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Run u = clip(K v(probe) / U, +-u_max) in closed loop beside the uncontrolled run."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from mpc.analyze import load_analysis
+    from mpc.loop import ensure_start
+    from mpc.pcontrol import run_pcontrol
+
+    extra = tuple(x for x in (f"pcontrol.steps={steps}" if steps is not None else "",
+                              "pcontrol.every_step=true" if every_step else "") if x)
+    cfg = _config(config, set_)
+    cc = _control_config(config, set_, extra)
+    _init(cfg)
+    with _Refused():
+        xy = None
+        if from_mpc is not None:
+            a = load_analysis(from_mpc)
+            xy, gain = (a["x_over_d"], a["y_over_d"]), gain if gain is not None else a["gain"]
+        if probe is not None:
+            from mpc.config import parse_probe
+            xy = parse_probe(probe)
+        start = ensure_start(cfg, start, progress=not quiet)
+        r = run_pcontrol(cfg, cc.pcontrol, start, out_dir, gain=gain, probe=xy, resume=resume, progress=not quiet)
+    rows = [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),
+            ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval")]
+    err.print(_table("koop pcontrol", rows + _loop_rows(r)))
+    if json_:
+        _emit_json(r)
+
+
+@pcontrol_app.command("compare")
+def pcontrol_compare(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders of koop pcontrol (or koop mpc).")],
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Figure (PNG).")] = Path("runs/pcontrol/compare.png"),
+) -> None:
+    """Residuals against t of several runs on one plot (the paper's figure 6)."""
+    from mpc.figures import compare_figure
+
+    with _Refused():
+        for r in runs:
+            from mpc.loop import load_summary
+            load_summary(r)
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        fig = compare_figure(runs, out_path)
+    err.print(f"figure: {fig}", soft_wrap=True)
 
 
 @app.command()

@@ -27,6 +27,7 @@ from learn.linear import clip_spectral_radius
 
 class DMDModel:
     name = "dmd"
+    linear_dynamics = True  # MPC can use it
     history = None  # A and B are global: the history only gives the initial state
 
     def __init__(self, modes: torch.Tensor, a: torch.Tensor, b: torch.Tensor | None, norm: Normaliser,
@@ -93,7 +94,8 @@ class DMDModel:
         z = self.norm.apply(x.float())
         return z.reshape(*x.shape[:-3], -1) @ self.modes.T
 
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> LinearDynamics:
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None) -> LinearDynamics:
+        """The global A and B (``ridge`` is unused: nothing is refitted)."""
         a = self.a.expand(c.shape[0], -1, -1)
         if self.max_radius > 0:
             a = clip_spectral_radius(a.contiguous(), self.max_radius)

@@ -61,6 +61,7 @@ class KoopmanModel(NetworkModel):
 
     name = "koopman"
     recursive = True
+    linear_dynamics = True  # fit_dynamics gives c_{t+1} = A c_t + B u_t (MPC can use it)
 
     @classmethod
     def make_net(cls, config: LearnConfig, channels: int, grid: tuple[int, int]) -> KoopmanAutoencoder:
@@ -75,12 +76,14 @@ class KoopmanModel(NetworkModel):
         return koopman_loss(self.net, frames, idx, u, cfg, self.fit_steps(cfg), self.recursive)
 
     @torch.no_grad()
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> LinearDynamics:
-        """A from all n transitions of the history c (B, n + 1, k), inputs u (B, >= n)."""
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None) -> LinearDynamics:
+        """A from all n transitions of the history c (B, n + 1, k), inputs u (B, >= n), given the
+        global B; ridge lambda ``ridge`` (default: the training's ``train.ridge``)."""
         n = c.shape[1] - 1
         b = self.net.b
         uu = u[:, :n, None].to(c) if (b is not None and u is not None) else None
-        a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=self.config.train.ridge)
+        lam = self.config.train.ridge if ridge is None else ridge
+        a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=lam)
         if self.max_radius > 0:
             a = clip_spectral_radius(a, self.max_radius)
         return LinearDynamics(a, b if uu is not None else None, c[:, 0])

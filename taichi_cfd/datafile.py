@@ -11,6 +11,7 @@ Layout (N snapshots, C channels, H x W observation grid, P probes)::
     residual   (N, 2) float64         x- and y-momentum residuals (PyFR definition)
     row_hash   (N,)   bytes           SHA-256 of each snapshot row; content_hash hashes them
     final_state (Q, nx, ny)           solver populations after the last snapshot (to continue)
+    control/<name> (N,) float64       closed-loop episodes: the controller's columns (qp_ms, ...)
 
     attrs: format, format_version, kind (episode | steady | base_flow), config (JSON),
            channels (JSON), grid_extent [x_min, x_max, y_min, y_max], grid_shape [H, W],
@@ -71,8 +72,10 @@ class EpisodeWriter:
     """Append snapshots to ``PATH.partial``; ``close(truncated)`` renames it to ``PATH``."""
 
     def __init__(self, path: str | Path, channels: tuple[str, ...], grid_shape: tuple[int, int],
-                 probe_xy: np.ndarray, attrs: dict, resume_rows: int | None = None):
+                 probe_xy: np.ndarray, attrs: dict, resume_rows: int | None = None,
+                 columns: tuple[str, ...] = ()):
         self.path = Path(path)
+        self.columns = tuple(columns)  # controller columns, control/<name> (N,)
         self.tmp = partial_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         c, (h, w), p = len(channels), grid_shape, len(probe_xy)
@@ -83,7 +86,7 @@ class EpisodeWriter:
                 raise DataFileError(f"{self.tmp}: nothing to resume (no partial file)")
             self.f = h5py.File(self.tmp, "r+")
             self.n = resume_rows
-            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES):
+            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control):
                 if self.f[name].shape[0] < resume_rows:
                     raise DataFileError(f"{self.tmp}: field {name!r} has fewer rows than the checkpoint")
                 self.f[name].resize(resume_rows, axis=0)
@@ -97,6 +100,8 @@ class EpisodeWriter:
         self.f.create_dataset("probes", (0, p, 2), maxshape=(None, p, 2), dtype="f8", chunks=(1024, p, 2))
         self.f.create_dataset("residual", (0, 2), maxshape=(None, 2), dtype="f8", chunks=(1024, 2))
         self.f.create_dataset("row_hash", (0,), maxshape=(None,), dtype="S64", chunks=(1024,))
+        for name in self._control:
+            self.f.create_dataset(name, (0,), maxshape=(None,), dtype="f8", chunks=(1024,))
         self.f.create_dataset("probe_xy", data=np.asarray(probe_xy, float))
         a = self.f.attrs
         a["format"], a["format_version"], a["version"] = FORMAT, FORMAT_VERSION, package_version()
@@ -106,11 +111,17 @@ class EpisodeWriter:
         for k, v in attrs.items():
             a[k] = v
 
+    @property
+    def _control(self) -> list[str]:
+        return [f"control/{c}" for c in self.columns]
+
     def append(self, snapshot: np.ndarray, u: float, t: float, cd: float, cl: float,
-               probes: np.ndarray, residual: np.ndarray) -> None:
+               probes: np.ndarray, residual: np.ndarray, control: dict[str, float] | None = None) -> None:
         k = self.n
-        for name in ("snapshots", "probes", "residual", "row_hash", *SERIES):
+        for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control):
             self.f[name].resize(k + 1, axis=0)
+        for c in self.columns:
+            self.f[f"control/{c}"][k] = float((control or {}).get(c, np.nan))
         snap = np.ascontiguousarray(snapshot, dtype=np.float32)
         self.f["snapshots"][k] = snap
         row = np.array([u, t, cd, cl], float)
@@ -156,6 +167,8 @@ class Episode:
     residual: np.ndarray
     attrs: dict
     file: h5py.File
+    control: dict[str, np.ndarray] | None = None
+    """Controller columns (N,) by name (closed-loop episodes), else empty."""
 
     @property
     def channels(self) -> list[str]:
@@ -222,5 +235,6 @@ def open_episode(path: str | Path) -> Episode:
     except DataFileError:
         f.close()
         raise
+    control = {k: f["control"][k][...] for k in f["control"]} if "control" in f else {}
     return Episode(path=path, snapshots=snaps, probes=probes, probe_xy=pxy, residual=res,
-                   attrs=dict(f.attrs), file=f, **series)
+                   attrs=dict(f.attrs), file=f, control=control, **series)

@@ -16,6 +16,7 @@ import signal
 import threading
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -83,85 +84,215 @@ def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
     return {"warmup_t": s.t, "developed": developed, "warmup_cl_amplitude": amp}
 
 
+@dataclass(frozen=True)
+class Observation:
+    """What a policy sees after each snapshot interval (physical units, see ``observation``).
+
+    ``snapshot`` (C, H, W) on the observation grid, or None at the substeps of a policy
+    that acts more often than once per interval; ``probes`` (P, 2) velocities (u, v) / U.
+    """
+
+    k: int
+    t: float
+    snapshot: np.ndarray | None
+    probes: np.ndarray
+    cd: float
+    cl: float
+    residual: np.ndarray | None
+
+
+class Policy:
+    """u_k = act(observation k), held over the next interval (or ``substeps`` shorter ones).
+
+    ``columns`` names the per-interval values ``act`` reports beside u (controller columns
+    of the episode file); ``state`` / ``set_state`` carry what the policy remembers across a
+    checkpoint, as arrays, so a resumed closed loop continues bit for bit.
+    """
+
+    columns: tuple[str, ...] = ()
+    substeps: int = 1
+    """Actions per snapshot interval: 1 = once per interval; n > 1 = also at n - 1 equally
+    spaced solver steps inside it, from the probes alone (``Observation.snapshot`` None)."""
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        raise NotImplementedError
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        pass
+
+    def describe(self) -> dict:
+        """The policy's settings, stored in the episode file."""
+        return {"kind": type(self).__name__}
+
+
+class SignalPolicy(Policy):
+    """An open-loop forcing signal as a policy: u_k = inputs(forcing, t_k)."""
+
+    def __init__(self, forcing, times: np.ndarray):
+        self.forcing = forcing
+        self.us = inputs(forcing, times)
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        return float(self.us[obs.k]), {}
+
+    def describe(self) -> dict:
+        return {"kind": "signal", "signal": self.forcing.kind}
+
+
+class FlowRunner:
+    """The solver seen from a controller: ``observe()`` and ``step(u)`` per snapshot interval.
+
+    Times are D/U from the start of recording (``t0``). Used by ``run_episode`` (files) and
+    by the Gymnasium environment (no files), so both step the flow the same way.
+    """
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.solver = Solver(cfg)
+        self.observer = Observer(self.solver.geometry, cfg.observation, self.solver.units)
+        self.interval_steps = self.solver.units.steps(cfg.sim.snapshot_interval)
+        self.t0 = 0.0
+        self.step_s = 0.0  # wall time spent advancing the flow in ``step``
+
+    @property
+    def t(self) -> float:
+        return self.solver.t - self.t0
+
+    def start(self, state: np.ndarray | None) -> None:
+        """Populations ``state`` (or the current flow), then one interval that primes the residual."""
+        s = self.solver
+        if state is not None:
+            if state.shape != (9, s.nx, s.ny):
+                raise DataFileError(f"a start state for a {state.shape[1]} x {state.shape[2]} grid; this config "
+                                    f"has {s.nx} x {s.ny}")
+            s.set_state({"f": state, "it": 0, "u": 0.0})
+        self.observer.residual(-self.interval_steps / s.units.steps_per_tc, *s.fields())
+        s.step(self.interval_steps)
+        self.t0 = s.t
+
+    def observe(self, k: int, full: bool = True) -> Observation:
+        """Observation at the current time; ``full`` False: probes and forces only (no residual)."""
+        rho, ux, uy = self.solver.fields()
+        cd, cl, _ = self.solver.forces()
+        probes = self.observer.probes(ux, uy)
+        if not full:
+            return Observation(k, self.t, None, probes, cd, cl, None)
+        return Observation(k, self.t, self.observer.snapshot(rho, ux, uy), probes, cd, cl,
+                           self.observer.residual(self.t, rho, ux, uy))
+
+    def step(self, u: float, policy: Policy | None = None, k: int = 0) -> None:
+        """Hold u over one interval; a policy with ``substeps`` > 1 re-acts inside it."""
+        s = self.solver
+        t0 = time.perf_counter()
+        s.set_input(u)
+        n = policy.substeps if policy is not None else 1
+        if n <= 1:
+            s.step(self.interval_steps)
+        else:
+            edges = np.linspace(0, self.interval_steps, n + 1).round().astype(int)
+            for a, b in zip(edges[:-1], edges[1:]):
+                if a > 0:
+                    s.set_input(policy.act(self.observe(k, full=False))[0])
+                s.step(int(b - a))
+        self.step_s += time.perf_counter() - t0
+
+    def state(self) -> dict:
+        pt, pmx, pmy = self.observer.residual_state()
+        return {**self.solver.get_state(), "t_rec0": self.t0, "prev_t": pt, "prev_mx": pmx, "prev_my": pmy}
+
+    def set_state(self, c) -> None:
+        self.solver.set_state({"f": c["f"], "it": int(c["it"]), "u": float(c["u"]), "force": c["force"]})
+        self.t0 = float(c["t_rec0"])
+        self.observer.set_residual_state(c["prev_t"], c["prev_mx"], c["prev_my"])
+
+
 def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bool = True,
-                on_snapshot: Callable[[int], None] | None = None) -> dict:
+                on_snapshot: Callable[[int], None] | None = None, policy: Policy | None = None,
+                label: str = "recording") -> dict:
     """Record one episode to ``out`` (HDF5); returns the run summary.
 
-    ``on_snapshot(k)`` is called after row k is written (tests interrupt through it).
+    ``policy`` chooses the input after each snapshot (default: the config's forcing signal,
+    open loop); its ``columns`` are stored per row under ``control/``. ``on_snapshot(k)`` is
+    called after row k is written (tests interrupt through it).
     """
     out = Path(out)
     sim, o = cfg.sim, cfg.observation
     ckpt = checkpoint_path(out)
     t_start = time.perf_counter()
-    s = Solver(cfg)
-    obs = Observer(s.geometry, o, s.units)
+    run = FlowRunner(cfg)
+    s, obs = run.solver, run.observer
     times = np.arange(sim.snapshots) * sim.snapshot_interval
-    us = inputs(cfg.forcing, times)
-    interval_steps = s.units.steps(sim.snapshot_interval)
+    policy = policy or SignalPolicy(cfg.forcing, times)
     attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
-             "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval}
+             "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
+             "policy": json.dumps(policy.describe(), sort_keys=True, default=float)}
+
+    def writer_for(rows: int | None) -> EpisodeWriter:
+        return EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, resume_rows=rows,
+                             columns=policy.columns)
 
     if resume:
         if not ckpt.is_file():
             raise DataFileError(f"{ckpt}: no checkpoint to resume from; start the run without --resume")
         c = np.load(ckpt, allow_pickle=False)
-        if str(c["config"]) != cfg.to_json():
-            raise DataFileError(f"{ckpt}: the checkpoint was written with another config; resume with the same one")
-        s.set_state({"f": c["f"], "it": int(c["it"]), "u": float(c["u"]), "force": c["force"]})
-        k0, t_rec0 = int(c["rows"]), float(c["t_rec0"])
-        obs.set_residual_state(c["prev_t"], c["prev_mx"], c["prev_my"])
+        if str(c["config"]) != cfg.to_json() or str(c["policy"]) != attrs["policy"]:
+            raise DataFileError(f"{ckpt}: the checkpoint was written with another config or controller; "
+                                "resume with the same one")
+        run.set_state(c)
+        policy.set_state({k[7:]: c[k] for k in c.files if k.startswith("policy_")})
+        k0 = int(c["rows"])
         warm = json.loads(str(c["warm"]))
-        writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, resume_rows=k0)
+        writer = writer_for(k0)
     else:
         for stale in (ckpt, partial_path(out)):
             stale.unlink(missing_ok=True)
         if sim.initial:
             with open_episode(sim.initial) as src:
                 state = src.final_state()
-            if state.shape != (9, s.nx, s.ny):
-                raise DataFileError(f"{sim.initial}: field 'final_state' is for a {state.shape[1]} x {state.shape[2]} "
-                                    f"grid, this config has {s.nx} x {s.ny}")
-            s.set_state({"f": state, "it": 0, "u": 0.0})
+            try:
+                run.start(state)
+            except DataFileError as e:
+                raise DataFileError(f"{sim.initial}: field 'final_state': {e}") from None
             warm = {"warmup_t": 0.0, "developed": True, "warmup_cl_amplitude": math.nan, "initial": sim.initial}
         else:
             warm = warm_up(s, cfg, progress)
-        # one more interval primes the residual, so that row 0 has a finite one
-        obs.residual(-interval_steps / s.units.steps_per_tc, *s.fields())  # times relative to the recording
-        s.step(interval_steps)
-        k0, t_rec0 = 0, s.t
-        writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)
+            run.start(None)  # one more interval primes the residual, so that row 0 has a finite one
+        k0 = 0
+        writer = writer_for(None)
 
     def summary(rows: int) -> dict:
         f = writer.f
-        t, cd, cl = f["t"][:rows], f["cd"][:rows], f["cl"][:rows]
+        t, cd, cl, u = f["t"][:rows], f["cd"][:rows], f["cl"][:rows], f["u"][:rows]
         res = f["residual"][rows - 1] if rows else [math.nan, math.nan]
         return {"path": str(out), "snapshots": rows, "st": strouhal(t, cl) if rows > 2 else math.nan,
                 "cd_mean": float(np.mean(cd)) if rows else math.nan,
                 "cl_amplitude": amplitude(t, cl) if rows else math.nan,
                 "residual_last": [float(x) for x in res], "t_recorded": float(rows * sim.snapshot_interval),
-                "u_min": float(np.min(us[:rows])) if rows else math.nan,
-                "u_max": float(np.max(us[:rows])) if rows else math.nan, **warm}
+                "u_min": float(np.min(u)) if rows else math.nan,
+                "u_max": float(np.max(u)) if rows else math.nan, **warm}
 
     k, it0, t_rec_wall = k0, s.it, time.perf_counter()
     try:
-        with RunProgress("recording", float(times[-1] + sim.snapshot_interval), s.geometry.cells,
+        with RunProgress(label, float(times[-1] + sim.snapshot_interval), s.geometry.cells,
                          s.units.steps_per_tc, progress) as p:
             for k in range(k0, sim.snapshots):
-                rho, ux, uy = s.fields()
-                cd, cl, _ = s.forces()
+                ob = run.observe(k)
+                u, info = policy.act(ob)
                 with deferred_interrupt():  # a row is written whole or not at all
-                    writer.append(obs.snapshot(rho, ux, uy), float(us[k]), s.t - t_rec0, cd, cl,
-                                  obs.probes(ux, uy), obs.residual(s.t - t_rec0, rho, ux, uy))
-                s.set_input(float(us[k]))
-                s.step(interval_steps)
+                    writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info)
+                run.step(u, policy, k)
                 if (k + 1) % sim.checkpoint_every == 0 and k + 1 < sim.snapshots:
                     with deferred_interrupt():
                         writer.flush()
-                        pt, pmx, pmy = obs.residual_state()
-                        _save_npz_atomic(ckpt, **s.get_state(), rows=k + 1, t_rec0=t_rec0,
-                                         prev_t=pt, prev_mx=pmx, prev_my=pmy, warm=json.dumps(warm),
-                                         config=cfg.to_json())
-                p.update(s.t - t_rec0, s.it, note=f"{k + 1}/{sim.snapshots} snapshots, u = {us[k]:+.2f}")
+                        extra = {f"policy_{n}": v for n, v in policy.state().items()}
+                        _save_npz_atomic(ckpt, **run.state(), rows=k + 1, warm=json.dumps(warm),
+                                         config=cfg.to_json(), policy=attrs["policy"], **extra)
+                note = " ".join(f"{n} = {v:.3g}" for n, v in list(info.items())[:3])
+                p.update(ob.t + sim.snapshot_interval, s.it,
+                         note=f"{k + 1}/{sim.snapshots} snapshots, u = {u:+.2f} {note}".rstrip())
                 if on_snapshot is not None:
                     on_snapshot(k)
     except KeyboardInterrupt:
@@ -171,6 +302,8 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         raise
     info = summary(writer.n)
     info["wall_s"] = time.perf_counter() - t_start
+    info["solver_s"] = run.step_s  # advancing the flow only (this process's intervals)
+    info["intervals_run"] = sim.snapshots - k0
     info["mlups"] = (s.it - it0) * s.geometry.cells / (time.perf_counter() - t_rec_wall) / 1e6
     writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
     ckpt.unlink(missing_ok=True)

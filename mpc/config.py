@@ -1,0 +1,125 @@
+"""Frozen, validated configuration of the controllers: ``[mpc]`` and ``[pcontrol]``.
+
+Inputs are u = Omega D / U (REFERENCE.md 3); the original code's bound 0.1 in its units is
+u_max ~ 0.42 here, and its P-law omega = 0.4 v keeps its gain as u = 0.4 v / U.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from taichi_cfd.config import ConfigError, build_section
+
+# HPIPM is left out: it needs the stage-wise (sparse) form, and CasADi 3.8.2's interface
+# crashes (SIGSEGV) when given the condensed dense QP.
+PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
+
+# The paper's probe (x, y) = (2.14, 0.02) D, 1.64 D behind the rear surface at x = 0.5 D;
+# d*/2 and 2 d* are measured from the rear surface too (REFERENCE.md 4).
+REAR = 0.5
+D_STAR = (2.14, 0.02)
+NAMED_PROBES = {"d*": D_STAR, "d*/2": (REAR + (D_STAR[0] - REAR) / 2, D_STAR[1]),
+                "2d*": (REAR + 2 * (D_STAR[0] - REAR), D_STAR[1])}
+
+
+def _finite(section: str, obj) -> None:
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{section}.{f.name} = {v} must be a finite number")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Model predictive control over the learned latent dynamics (REFERENCE.md 1 and 7)."""
+
+    horizon: int = 16
+    """T: predicted states c_1..c_T under inputs u_0..u_{T-1} (the paper: 16)."""
+    history: int = 16
+    """Transitions of the latest snapshots A is refitted on each interval (the code: 17 snapshots, 16 inputs);
+    the first ``history`` intervals run with u = 0."""
+    r: float = 1.0
+    """Input weight, relative: R = r ||B||^2, so r = 1 prices one unit of input like the latent
+    displacement it causes in one step (the paper's R = 2e5 was in its own latent and input units)."""
+    u_max: float = 0.42
+    """|u_t| <= u_max (the code's 0.1 in its units)."""
+    ridge: float = 10.0
+    """Ridge lambda of the online refit of A (the code: 10)."""
+    max_radius: float = 0.0
+    """Eigenvalue clip of the refitted A (0: A as fitted, the paper); set it explicitly."""
+    plugin: str = "qpoases"
+    """CasADi QP plugin: qpoases, osqp, daqp, proxqp or highs."""
+    tol: float = 1e-9
+    """Solver tolerance (OSQP eps_abs / eps_rel, ...) - tight enough for the plugins to agree to 1e-6."""
+    steps: int = 750
+    """Control intervals of ``koop mpc`` (the paper's figure: 754)."""
+
+    def __post_init__(self) -> None:
+        _finite("mpc", self)
+        if self.plugin not in PLUGINS:
+            hint = " (hpipm needs the stage-wise QP, not the condensed one)" if self.plugin == "hpipm" else ""
+            raise ConfigError(f"mpc.plugin = {self.plugin!r} is not one of {', '.join(PLUGINS)}{hint}")
+        for name in ("horizon", "history", "steps"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ConfigError(f"mpc.{name} = {getattr(self, name)!r} must be an integer >= 1")
+        if self.r < 0 or self.ridge < 0 or self.max_radius < 0:
+            raise ConfigError("mpc.r, mpc.ridge and mpc.max_radius must be >= 0")
+        if not 0 < self.u_max <= 3:
+            raise ConfigError(f"mpc.u_max = {self.u_max} must lie in (0, 3] (the paper: ~0.42)")
+        if not 0 < self.tol < 1e-2:
+            raise ConfigError(f"mpc.tol = {self.tol} must lie in (0, 1e-2)")
+
+
+@dataclass(frozen=True)
+class PControlConfig:
+    """The proportional law u = clip(K v(probe) / U, +-u_max) (the paper's section 5.2)."""
+
+    gain: float = 0.4
+    """K (the paper: 0.4)."""
+    probe: str = "d*"
+    """d*, d*/2, 2d* (REFERENCE.md 4) or 'X,Y' in D."""
+    u_max: float = 0.42
+    """|u| <= u_max, the MPC's bound."""
+    steps: int = 600
+    """Control intervals (the paper's figure: 601)."""
+    every_step: bool = False
+    """Update u at every solver step instead of once per snapshot interval (the paper's rate)."""
+
+    def __post_init__(self) -> None:
+        _finite("pcontrol", self)
+        parse_probe(self.probe)
+        if not 0 < self.u_max <= 3:
+            raise ConfigError(f"pcontrol.u_max = {self.u_max} must lie in (0, 3]")
+        if not isinstance(self.steps, int) or self.steps < 1:
+            raise ConfigError(f"pcontrol.steps = {self.steps!r} must be an integer >= 1")
+
+
+def parse_probe(text: str) -> tuple[float, float]:
+    """'d*' | 'd*/2' | '2d*' | 'X,Y' -> (x, y) in D."""
+    if text in NAMED_PROBES:
+        return NAMED_PROBES[text]
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"probe {text!r}: give d*, d*/2, 2d* or X,Y in D (e.g. 2.14,0.02)") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ConfigError(f"probe {text!r}: coordinates must be finite")
+    return (x, y)
+
+
+SECTIONS = {"mpc": MPCConfig, "pcontrol": PControlConfig}
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    mpc: MPCConfig = MPCConfig()
+    pcontrol: PControlConfig = PControlConfig()
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ControlConfig":
+        return cls(**{name: build_section(SECTIONS[name], data.get(name, {}), name) for name in SECTIONS})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

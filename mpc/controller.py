@@ -1,0 +1,130 @@
+"""The controllers as episode policies: MPC over a learned linear latent model, and the P-law.
+
+Both see only what ``taichi_cfd.episode.Observation`` carries (a snapshot on the
+observation grid, probe velocities, forces) and return u = Omega D / U for the next interval.
+
+MPC, every interval k (REFERENCE.md 1 and 7):
+
+    c_k = g(x_k)                                 encode the newest snapshot      (k,)
+    A   = ridge LS on (c_{j+1} - B u_j) vs c_j   over the last ``history`` transitions
+    U*  = argmin QP(A, B, c_k, c_goal)           condensed, |u| <= u_max        (T,)
+    u_k = U*_0                                   (u = 0 while the buffer fills, or when the QP fails)
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from mpc.config import MPCConfig
+from mpc.qp import BoxQP, condense
+from taichi_cfd.episode import Observation, Policy
+
+
+class ControlError(ValueError):
+    """A model, goal or probe a controller cannot use; says what to do instead."""
+
+
+def require_linear(model) -> None:
+    if not getattr(model, "linear_dynamics", False):
+        raise ControlError(f"model kind {getattr(model, 'name', '?')!r} has no linear latent dynamics "
+                           "c_{t+1} = A c_t + B u_t (the VBF's transitions are state-dependent mixtures): "
+                           "use a koopman, takeishi or dmd model for MPC")
+    if getattr(model, "b", None) is None and getattr(getattr(model, "net", None), "b", None) is None:
+        raise ControlError(f"the {model.name} model was trained without inputs (model.forced = false): "
+                           "train it on forced data with model.forced = true")
+
+
+class MPCPolicy(Policy):
+    """MPC with the latent model ``model`` towards ``goal`` (C, H, W) in physical units."""
+
+    columns = ("qp_ms", "controller_ms", "qp_ok", "cost", "iterations")
+
+    def __init__(self, model, goal: np.ndarray, cfg: MPCConfig, warm_start: bool = True):
+        require_linear(model)
+        self.model, self.cfg, self.warm_start = model, cfg, warm_start
+        model.max_radius = cfg.max_radius  # explicit: the [mpc] option, never the model's default
+        self.b = (model.b if getattr(model, "b", None) is not None else model.net.b).detach().double().numpy()
+        self.b = self.b.reshape(-1)  # (k,)
+        self.r = cfg.r * float(self.b @ self.b)  # R = r ||B||^2
+        self.c_goal = self._encode(goal)
+        self.qp = BoxQP(cfg.horizon, cfg.u_max, cfg.plugin, cfg.tol)
+        k = len(self.c_goal)
+        self.latents = np.zeros((0, k))  # the last history + 1 latents
+        self.inputs = np.zeros(0)  # the inputs after each of them
+        self.prev = np.zeros(cfg.horizon)  # the last QP solution, for the warm start
+        self.failures: list[tuple[int, str]] = []
+
+    def _encode(self, x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return self.model.encode(torch.from_numpy(np.asarray(x, np.float32))[None])[0].double().numpy()
+
+    def refit(self, latents: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """A (k, k) from latents (n + 1, k) and inputs (n,) by the model's fit with the MPC's ridge."""
+        with torch.inference_mode():
+            c = torch.from_numpy(latents).float()[None]
+            u = torch.from_numpy(inputs).float()[None]
+            dyn = self.model.fit_dynamics(c, u, ridge=self.cfg.ridge)
+        return dyn.a[0].double().numpy()
+
+    def plan(self, c0: np.ndarray, a: np.ndarray):
+        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.r)
+        u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
+        return self.qp.solve(h, g, u0)
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        t0 = time.perf_counter()
+        c = self._encode(obs.snapshot)
+        n = self.cfg.history
+        self.latents = np.vstack([self.latents, c])[-(n + 1):]
+        cost = float(np.linalg.norm(c - self.c_goal))
+        u, qp_ms, ok, iters = 0.0, 0.0, 1.0, 0
+        if len(self.latents) == n + 1:  # inputs[-n:] are those after latents[:-1]
+            sol = self.plan(c, self.refit(self.latents, self.inputs[-n:]))
+            qp_ms, iters = sol.ms, sol.iterations
+            if sol.ok:
+                u, self.prev = float(sol.u[0]), sol.u
+            else:
+                ok = 0.0
+                self.prev = np.zeros(self.cfg.horizon)
+                self.failures.append((obs.k, sol.status))
+        self.inputs = np.append(self.inputs, u)[-n:]
+        return u, {"qp_ms": qp_ms, "controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ok": ok,
+                   "cost": cost, "iterations": float(iters)}
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"latents": self.latents, "inputs": self.inputs, "prev": self.prev}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        if state:
+            self.latents, self.inputs, self.prev = state["latents"], state["inputs"], state["prev"]
+
+    def describe(self) -> dict:
+        return {"kind": "mpc", "model": self.model.name, **self.cfg.__dict__}
+
+
+class PPolicy(Policy):
+    """u = clip(K v(probe) / U, +-u_max) from probe ``index`` of the observation.
+
+    ``substeps`` > 1 updates u that many times per snapshot interval (``every_step``: at every
+    solver step) instead of once.
+    """
+
+    columns = ("v_probe",)
+
+    def __init__(self, index: int, probe_xy: tuple[float, float], gain: float, u_max: float, substeps: int = 1):
+        self.index, self.probe_xy, self.gain, self.u_max = index, probe_xy, gain, u_max
+        self.substeps = substeps
+
+    def law(self, v: float) -> float:
+        return float(np.clip(self.gain * v, -self.u_max, self.u_max))
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        v = float(obs.probes[self.index, 1])  # v / U at the probe
+        return self.law(v), {"v_probe": v}
+
+    def describe(self) -> dict:
+        return {"kind": "pcontrol", "probe": list(self.probe_xy), "gain": self.gain, "u_max": self.u_max,
+                "substeps": self.substeps}

@@ -1,0 +1,102 @@
+"""The paper's control figures (its figures 5 and 6) from a closed-loop run folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpc.loop import residual_norm  # noqa: E402
+from taichi_cfd.datafile import open_episode  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def loop_figures(run: Path, name: str) -> list[str]:
+    """residual (and scaled cost) against t; lift beside the uncontrolled run; x-momentum at four times."""
+    run = Path(run)
+    summary = json.loads((run / "summary.json").read_text())
+    out = []
+    with open_episode(run / "episode.h5") as ep, open_episode(summary["reference"]) as ref:
+        n = len(ep.t)
+        t, tr = ep.t, ref.t[:n]
+        fig, ax = plt.subplots(figsize=(6.5, 3.2))
+        for c, label in ((0, "x-momentum"), (1, "y-momentum")):
+            ax.plot(t, ep.residual[:, c] / ref.residual[:n, c].max(), label=f"{label} residual")
+        if ep.control and "cost" in ep.control:
+            cost = ep.control["cost"]
+            ax.plot(t, cost / cost.max(), "k--", lw=1, label="cost ||g(x) - g(x_goal)|| (scaled)")
+        ax.plot(tr, residual_norm(ref.residual[:n]) / residual_norm(ref.residual[:n]).max(), color="0.6", lw=0.8,
+                label="uncontrolled |residual|")
+        ax.set(xlabel="t [D/U]", ylabel="scaled", title=f"{name}: residuals")
+        ax.legend(fontsize=7)
+        out.append(str(_save(fig, run / f"{name}_residual.png")))
+
+        fig, ax = plt.subplots(2, 1, figsize=(6.5, 4.2), sharex=True)
+        ax[0].plot(tr, ref.cl[:n], color="0.6", lw=0.8, label="uncontrolled")
+        ax[0].plot(t, ep.cl, label="controlled")
+        ax[0].set(ylabel="C_L", title=f"{name}: lift, lift ratio {summary['lift_ratio']:.3f} over the last "
+                                      f"{summary['window']} intervals")
+        ax[0].legend(fontsize=7)
+        ax[1].step(t, ep.u, where="post")
+        ax[1].set(xlabel="t [D/U]", ylabel="u = Omega D / U")
+        out.append(str(_save(fig, run / f"{name}_lift.png")))
+
+        ch = ep.channels
+        c = ch.index("mx") if "mx" in ch else ch.index("ux") if "ux" in ch else 0
+        ext = [float(v) for v in ep.attrs["grid_extent"]]
+        idx = np.linspace(0, n - 1, 4).round().astype(int)
+        fig, axs = plt.subplots(4, 1, figsize=(6, 7.5), sharex=True)
+        for a, i in zip(axs, idx):
+            a.imshow(ep.snapshots[i, c], origin="lower", extent=ext, cmap="RdBu_r", vmin=0.0, vmax=1.5)
+            a.set_title(f"t = {t[i]:.0f} D/U", fontsize=8)
+            a.set_ylabel("y/D")
+        axs[-1].set_xlabel("x/D")
+        fig.suptitle(f"{name}: {ch[c]} snapshots")
+        out.append(str(_save(fig, run / f"{name}_snapshots.png")))
+    return out
+
+
+def inputs_figure(run: Path, v: np.ndarray, gain: float, xy: tuple[float, float], lag: int) -> str:
+    """MPC inputs against K v(d*) (the paper's figure 6, left)."""
+    run = Path(run)
+    with open_episode(run / "episode.h5") as ep:
+        t, u = ep.t, ep.u
+    fig, ax = plt.subplots(figsize=(6.5, 3))
+    ax.step(t, u, where="post", label="MPC input u")
+    vv = np.full_like(u, np.nan)
+    vv[lag:] = gain * v[: len(u) - lag]
+    ax.plot(t, vv, "--", label=f"{gain:.2f} v({xy[0]:.2f}, {xy[1]:.2f}) / U, lag {lag}")
+    ax.set(xlabel="t [D/U]", ylabel="u", title="MPC inputs and the proportional law")
+    ax.legend(fontsize=7)
+    return str(_save(fig, run / "mpc_inputs.png"))
+
+
+def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
+    """Residuals against t for several runs on one plot (the paper's figure 6, right)."""
+    fig, ax = plt.subplots(figsize=(6.5, 3.2))
+    ref_drawn = False
+    for k, run in enumerate(runs):
+        s = json.loads((Path(run) / "summary.json").read_text())
+        with open_episode(Path(run) / "episode.h5") as ep:
+            label = labels[k] if labels else f"probe x = {s.get('probe_xy', ['?'])[0]:.2f} D, K = {s.get('gain', '?')}"
+            ax.plot(ep.t, residual_norm(ep.residual), label=f"{label} (lift ratio {s['lift_ratio']:.2f})")
+            if not ref_drawn:
+                with open_episode(s["reference"]) as ref:
+                    n = len(ep.t)
+                    ax.plot(ref.t[:n], residual_norm(ref.residual[:n]), color="0.6", lw=0.8, label="uncontrolled")
+                ref_drawn = True
+    ax.set(xlabel="t [D/U]", ylabel="|momentum residual|", yscale="log", title="proportional control")
+    ax.legend(fontsize=7)
+    return _save(fig, Path(out))

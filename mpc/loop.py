@@ -1,0 +1,170 @@
+"""Closed-loop runs: a policy drives the solver from a developed shedding state, beside the
+uncontrolled run from the same start (the reference, cached by content hash).
+
+Files of a run folder: ``episode.h5`` (the episode file, with the controller's columns under
+``control/``), ``<name>.csv`` (one row per interval), ``summary.json``, the figures.
+
+Metrics over the last ``window`` intervals (100):
+
+    lift_ratio     = amplitude(C_L) / amplitude(C_L of the reference)      amplitude: half the peak-to-peak
+    residual_ratio = mean |r| / mean |r of the reference|                 r: (x, y)-momentum residual
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from taichi_cfd.config import Config, ObservationConfig
+from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
+from taichi_cfd.episode import Policy, checkpoint_path, run_episode
+from taichi_cfd.signals import amplitude
+
+WINDOW = 100  # intervals the ratios are taken over (the issue: the last 100)
+
+
+def loop_config(cfg: Config, start: str | Path, steps: int, probes: tuple | None = None) -> Config:
+    """The flow config of a closed loop: ``steps`` intervals from ``start``'s final state, no forcing."""
+    obs = cfg.observation if probes is None else replace(cfg.observation, probes=tuple(probes))
+    return replace(cfg, sim=replace(cfg.sim, snapshots=steps, initial=str(start)),
+                   forcing=replace(cfg.forcing, kind="none"), observation=obs)
+
+
+DEFAULT_START = Path("runs/start/shedding.h5")
+
+
+def ensure_start(cfg: Config, path: Path, progress: bool = True) -> Path:
+    """``path``, or - for the default start only, when it is missing - a developed Re shedding
+    state simulated once with ``cfg`` (warm-up until the lift peaks settle, then 16 snapshots)."""
+    path = Path(path)
+    if path.exists() or path != DEFAULT_START:
+        return path
+    c = replace(cfg, sim=replace(cfg.sim, snapshots=16, initial=""), forcing=replace(cfg.forcing, kind="none"))
+    run_episode(c, path, progress=progress, label="start state")
+    return path
+
+
+def check_start(cfg: Config, path: str | Path, what: str = "start") -> None:
+    """Refuse a start or goal file of another grid, extent or channel set, naming the field."""
+    with open_episode(path) as ep:
+        o = cfg.observation
+        grid = tuple(int(v) for v in ep.attrs["grid_shape"])
+        if grid != (o.ny, o.nx):
+            raise DataFileError(f"{path} ({what}): attribute 'grid_shape' is {grid[0]} x {grid[1]}, the config's "
+                                f"observation grid is {o.ny} x {o.nx}")
+        ext = [float(v) for v in ep.attrs["grid_extent"]]
+        if not np.allclose(ext, [o.x_min, o.x_max, o.y_min, o.y_max]):
+            raise DataFileError(f"{path} ({what}): attribute 'grid_extent' is {ext}, the config's is "
+                                f"{[o.x_min, o.x_max, o.y_min, o.y_max]}")
+        if list(ep.channels) != list(o.channels):
+            raise DataFileError(f"{path} ({what}): attribute 'channels' is {ep.channels}, the config's is "
+                                f"{list(o.channels)}")
+        if what == "start":
+            ep.final_state()  # raises if missing
+            flow = ep.config.get("flow", {})
+            mine = cfg.flow.__dict__
+            for k in ("cells_per_d", "x_min", "x_max", "y_half", "case"):
+                if k in flow and flow[k] != mine[k]:
+                    raise DataFileError(f"{path} ({what}): its flow.{k} = {flow[k]!r} differs from the config's "
+                                        f"{mine[k]!r}: simulate the start with this config")
+
+
+def goal_snapshot(cfg: Config, path: str | Path) -> np.ndarray:
+    """The last snapshot (C, H, W) of a goal file (``koop sim --steady`` / ``--base-flow``)."""
+    check_start(cfg, path, "goal")
+    with open_episode(path) as ep:
+        return ep.snapshots[-1]
+
+
+def reference_run(cfg: Config, cache: Path, progress: bool = True) -> Path:
+    """The uncontrolled run of ``cfg`` (a loop config), cached under ``cache`` by a hash of
+    the config and the start file's content. Its probes are the default ones whatever the
+    loop observes, so that every controller from one start shares one reference."""
+    cfg = replace(cfg, observation=replace(cfg.observation, probes=ObservationConfig().probes))
+    with open_episode(cfg.sim.initial) as ep:
+        start_hash = str(ep.attrs.get("content_hash", ""))
+    key = hashlib.sha256((cfg.to_json().replace(cfg.sim.initial, "") + start_hash).encode()).hexdigest()[:16]
+    path = Path(cache) / f"reference_{key}.h5"
+    if path.exists():
+        return path
+    resume = checkpoint_path(path).exists()
+    try:
+        run_episode(cfg, path, resume=resume, progress=progress, label="uncontrolled reference")
+    except DataFileError:
+        run_episode(cfg, path, progress=progress, label="uncontrolled reference")
+    return path
+
+
+def residual_norm(res: np.ndarray) -> np.ndarray:
+    return np.hypot(res[:, 0], res[:, 1])
+
+
+def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
+    """lift_ratio, residual_ratio, max_abs_u over the last ``window`` intervals of both runs."""
+    with open_episode(run) as ep, open_episode(reference) as ref:
+        n = min(len(ep.cl), len(ref.cl))
+        w = min(window, n)
+        sl = slice(n - w, n)
+        lift, lift_ref = amplitude(None, ep.cl[sl]), amplitude(None, ref.cl[sl])
+        res, res_ref = residual_norm(ep.residual[sl]).mean(), residual_norm(ref.residual[sl]).mean()
+        return {"lift_ratio": float(lift / lift_ref), "residual_ratio": float(res / res_ref),
+                "lift_amplitude": float(lift), "lift_amplitude_reference": float(lift_ref),
+                "residual_mean": float(res), "residual_mean_reference": float(res_ref),
+                "max_abs_u": float(np.max(np.abs(ep.u[:n]))), "steps": int(n), "window": int(w),
+                "cd_mean": float(np.mean(ep.cd[sl])), "cd_mean_reference": float(np.mean(ref.cd[sl]))}
+
+
+def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None) -> Path:
+    """One row per interval: t, u, residual_x, residual_y, cd, cl, v at every probe, the controller's columns."""
+    with open_episode(run) as ep:
+        cols = {"t": ep.t, "u": ep.u, "residual_x": ep.residual[:, 0], "residual_y": ep.residual[:, 1],
+                "cd": ep.cd, "cl": ep.cl}
+        for p, (x, y) in enumerate(ep.probe_xy):
+            cols[f"v_{x:.2f}_{y:.2f}"] = ep.probes[:, p, 1]
+        cols.update(ep.control or {})
+    cols.update(extra or {})
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(list(cols))
+        for row in zip(*cols.values()):
+            w.writerow([f"{float(v):.8g}" for v in row])
+    os.replace(tmp, path)
+    return path
+
+
+def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,
+             progress: bool = True, cache: Path | None = None) -> dict:
+    """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ref = reference_run(cfg, cache or out_dir.parent / "reference", progress)
+    episode = out_dir / "episode.h5"
+    info = run_episode(cfg, episode, resume=resume, progress=progress, policy=policy, label=name)
+    m = metrics(episode, ref)
+    with open_episode(episode) as ep:
+        ctrl = ep.control or {}
+    summary = {**m, "out": str(out_dir), "episode": str(episode), "reference": str(ref),
+               "solver_ms_per_interval": 1e3 * info["solver_s"] / max(info["intervals_run"], 1),
+               "wall_s": info["wall_s"], "policy": policy.describe()}
+    if "controller_ms" in ctrl:
+        active = ctrl["qp_ms"] > 0
+        summary["controller_ms_per_step"] = float(np.mean(ctrl["controller_ms"][active])) if active.any() else 0.0
+        summary["qp_ms_median"] = float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0
+        summary["qp_failures"] = int(np.sum(ctrl["qp_ok"] == 0))
+    write_csv(episode, out_dir / f"{name}.csv")
+    write_json_atomic(out_dir / "summary.json", summary)
+    return summary
+
+
+def load_summary(run: Path) -> dict:
+    path = Path(run) / "summary.json"
+    if not path.is_file():
+        raise DataFileError(f"{path} not found: is {run} a koop mpc / koop pcontrol run folder?")
+    return json.loads(path.read_text())

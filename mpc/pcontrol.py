@@ -1,0 +1,51 @@
+"""``koop pcontrol``: u = clip(K v(probe) / U, +-u_max) from one wake sensor (the paper's section 5.2)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from mpc.config import PControlConfig, parse_probe
+from mpc.controller import ControlError, PPolicy
+from mpc.loop import check_start, loop_config, run_loop
+from taichi_cfd.config import Config
+
+
+def check_probe(cfg: Config, xy: tuple[float, float]) -> None:
+    """Refuse a probe outside the observation grid (hence the domain) or inside the cylinder."""
+    o = cfg.observation
+    x, y = xy
+    if not (o.x_min <= x <= o.x_max and o.y_min <= y <= o.y_max):
+        raise ControlError(f"probe ({x:g}, {y:g}) D is off the observation grid: x must lie in [{o.x_min:g}, "
+                           f"{o.x_max:g}] and y in [{o.y_min:g}, {o.y_max:g}] D")
+    if math.hypot(x, y) <= 0.5:
+        raise ControlError(f"probe ({x:g}, {y:g}) D lies inside the cylinder (radius 0.5 D at the origin): "
+                           "use a point in the wake, e.g. d* = 2.14,0.02")
+
+
+def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
+                    probe: str | tuple[float, float] | None = None) -> tuple[PPolicy, tuple]:
+    """The P-law policy and the probes to observe (the config's, plus the sensor)."""
+    xy = parse_probe(probe or pc.probe) if not isinstance(probe, tuple) else probe
+    check_probe(cfg, xy)
+    probes = list(cfg.observation.probes)
+    if xy not in probes:
+        probes.append(xy)
+    k = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
+    policy = PPolicy(probes.index(xy), xy, pc.gain if gain is None else gain, pc.u_max, substeps=k)
+    return policy, tuple(probes)
+
+
+def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, gain: float | None = None,
+                 probe: str | tuple[float, float] | None = None, resume: bool = False, progress: bool = True,
+                 cache: Path | None = None) -> dict:
+    policy, probes = pcontrol_policy(cfg, pc, gain, probe)
+    check_start(cfg, start)
+    lc = loop_config(cfg, start, pc.steps, probes)
+    s = run_loop(lc, policy, out_dir, "pcontrol", resume=resume, progress=progress, cache=cache)
+    s.update({"probe_xy": list(policy.probe_xy), "gain": policy.gain, "every_step": pc.every_step})
+    from mpc.figures import loop_figures
+    s["figures"] = loop_figures(Path(out_dir), "pcontrol")
+    from taichi_cfd.datafile import write_json_atomic
+    write_json_atomic(Path(out_dir) / "summary.json", s)
+    return s

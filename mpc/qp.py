@@ -1,0 +1,125 @@
+"""The input-constrained MPC problem over c_{t+1} = A c_t + B u_t, condensed to a QP in u alone.
+
+    minimise   sum_{t=1..T} (c_t - c_goal)' Q (c_t - c_goal) + R sum_{t=0..T-1} u_t^2
+    subject to c_0 given, c_{t+1} = A c_t + B u_t, |u_t| <= u_max           (Q = I)
+
+With c_t = A^t c_0 + sum_{j<t} A^{t-1-j} B u_j, the stacked states are C = F c_0 + G U
+(F (T k, k), G (T k, T) block lower-triangular), and the problem is the dense QP
+
+    minimise 1/2 U' H U + g' U,   H = 2 (G' G + R I),   g = 2 G' (F c_0 - 1 (x) c_goal),
+    subject to -u_max <= U <= u_max.
+
+H changes every interval (A is refitted); its sparsity (dense T x T) does not, so the CasADi
+``conic`` is built once and called with new numbers, warm-started from the previous
+solution shifted by one.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from mpc.config import PLUGINS
+
+
+def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,
+             r: float) -> tuple[np.ndarray, np.ndarray]:
+    """(H (T, T), g (T,)) of the condensed QP; a (k, k), b (k,) or (k, 1), c0 and c_goal (k,)."""
+    k = a.shape[0]
+    b = np.asarray(b, float).reshape(k)
+    f = np.empty((horizon, k, k))  # F_t = A^{t+1}, t = 0..T-1 (state c_{t+1})
+    ab = np.empty((horizon, k))  # A^t B
+    p, q = np.eye(k), b.copy()
+    for t in range(horizon):
+        p = a @ p
+        f[t], ab[t] = p, q
+        q = a @ q
+    g_mat = np.zeros((horizon, k, horizon))  # c_{t+1} = F_t c0 + sum_{j<=t} A^{t-j} B u_j
+    for t in range(horizon):
+        for j in range(t + 1):
+            g_mat[t, :, j] = ab[t - j]
+    g_mat = g_mat.reshape(horizon * k, horizon)
+    free = (f @ c0 - c_goal).reshape(horizon * k)  # F c0 - 1 (x) c_goal
+    h = 2.0 * (g_mat.T @ g_mat + r * np.eye(horizon))
+    return h, 2.0 * g_mat.T @ free
+
+
+def plugin_options(plugin: str, tol: float) -> dict:
+    """Quiet, tight options per plugin (REFERENCE.md 7)."""
+    if plugin == "qpoases":
+        return {"printLevel": "none", "error_on_fail": False}
+    if plugin == "osqp":
+        return {"osqp": {"verbose": False, "eps_abs": tol, "eps_rel": tol, "max_iter": 100000, "polish": False},
+                "error_on_fail": False}
+    if plugin == "proxqp":
+        return {"proxqp": {"eps_abs": tol, "eps_rel": 0.0}, "error_on_fail": False}
+    if plugin == "highs":
+        return {"highs": {"output_flag": False}, "error_on_fail": False}
+    if plugin == "daqp":
+        return {"error_on_fail": False}
+    raise ValueError(f"unknown QP plugin {plugin!r}; choose from {', '.join(PLUGINS)}")
+
+
+@contextmanager
+def quiet_stdout():
+    """Silence C-level writes to stdout (qpOASES prints a licence banner when built), so that
+    ``--json`` output stays the last line."""
+    sys.stdout.flush()
+    saved, null = os.dup(1), os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 1)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
+
+
+@dataclass
+class Solution:
+    u: np.ndarray  # (T,)
+    ok: bool
+    status: str
+    ms: float
+    iterations: int
+
+
+class BoxQP:
+    """min 1/2 U'HU + g'U s.t. |U| <= u_max, built once for T variables, solved many times."""
+
+    def __init__(self, horizon: int, u_max: float, plugin: str = "qpoases", tol: float = 1e-9):
+        if plugin not in PLUGINS:
+            raise ValueError(f"unknown QP plugin {plugin!r}; choose from {', '.join(PLUGINS)}")
+        self.horizon, self.u_max, self.plugin = horizon, u_max, plugin
+        # the bounds as one constraint row per input (every plugin takes general constraints;
+        # OSQP and HPIPM handle simple bounds only that way)
+        with quiet_stdout():
+            self.solver = ca.conic("mpc", plugin, {"h": ca.Sparsity.dense(horizon, horizon),
+                                                    "a": ca.Sparsity.diag(horizon)}, plugin_options(plugin, tol))
+        self.bound = np.full(horizon, u_max)
+
+    def solve(self, h: np.ndarray, g: np.ndarray, u0: np.ndarray | None = None) -> Solution:
+        t0 = time.perf_counter()
+        args = dict(h=h, g=g, a=ca.DM.eye(self.horizon), lba=-self.bound, uba=self.bound,
+                    lbx=-self.bound, ubx=self.bound)
+        if u0 is not None:
+            args["x0"] = np.clip(u0, -self.u_max, self.u_max)
+        try:
+            out = self.solver(**args)
+            stats = self.solver.stats()
+            u = np.asarray(out["x"], float).reshape(-1)
+            ok = bool(stats.get("success", False)) and bool(np.isfinite(u).all())
+            status = str(stats.get("return_status", "unknown"))
+            iters = int(stats.get("iter_count", stats.get("n_iter", -1)) or -1)
+        except RuntimeError as e:  # a plugin that raises instead of reporting
+            u, ok, status, iters = np.zeros(self.horizon), False, f"exception: {e}".splitlines()[0], -1
+        # accept only feasible answers (a loose solver may overshoot the bound a little)
+        if ok and np.max(np.abs(u)) > self.u_max * (1 + 1e-6):
+            ok, status = False, f"{status}; bound violated by {np.max(np.abs(u)) - self.u_max:.2e}"
+        return Solution(u if ok else np.zeros(self.horizon), ok, status, 1e3 * (time.perf_counter() - t0), iters)

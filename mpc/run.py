@@ -1,0 +1,33 @@
+"""``koop mpc``: the trained model, the QP and the solver in one process, from a shedding start."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from learn.dynamics import check_data, load_model
+from mpc.config import MPCConfig
+from mpc.controller import MPCPolicy
+from mpc.figures import loop_figures
+from mpc.loop import check_start, ensure_start, goal_snapshot, loop_config, run_loop
+from taichi_cfd.config import Config
+from taichi_cfd.datafile import write_json_atomic
+
+
+def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path, out_dir: Path,
+            resume: bool = False, progress: bool = True, cache: Path | None = None) -> dict:
+    """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, figures, summary.json."""
+    model = load_model(model_dir)
+    o = cfg.observation
+    check_data(model, list(o.channels), (o.ny, o.nx), str(model_dir))
+    x_goal = goal_snapshot(cfg, goal)
+    start = ensure_start(cfg, start, progress)
+    check_start(cfg, start)
+    policy = MPCPolicy(model, x_goal, mc)
+    s = run_loop(loop_config(cfg, start, mc.steps), policy, out_dir, "mpc", resume=resume, progress=progress,
+                 cache=cache)
+    s.update({"model": str(model_dir), "plugin": mc.plugin, "goal": str(goal), "start": str(start),
+              "qp_failure_log": [{"interval": k, "status": st} for k, st in policy.failures]})
+    write_json_atomic(Path(out_dir) / "summary.json", s)
+    s["figures"] = loop_figures(Path(out_dir), "mpc")
+    write_json_atomic(Path(out_dir) / "summary.json", s)
+    return s

@@ -2,7 +2,7 @@
 
 Over every observation-grid point (x, y) behind the cylinder and every lag l = 0..L intervals,
 the correlation of u_k with v_{k-l}(x, y) over the controlled intervals; at the best point and
-lag, K of u = K v / U by least squares (through the origin). v = my / rho (or the uy channel).
+lag (the smallest lag among near-ties), K of u = K v / U by least squares (through the origin). v = my / rho (or the uy channel).
 """
 
 from __future__ import annotations
@@ -40,25 +40,35 @@ def correlate(u: np.ndarray, v: np.ndarray, max_lag: int) -> tuple[np.ndarray, n
     return corr, gain
 
 
-def analyze_run(run: Path, max_lag: int = 8, skip: int = 16) -> dict:
-    """The analysis of a koop mpc run folder; writes analysis.json and mpc_inputs.png there."""
+def analyze_run(run: Path, max_lag: int = 8) -> dict:
+    """The analysis of a koop mpc run folder (or a koop pcontrol one: a known answer); writes
+    analysis.json and mpc_inputs.png there. The first ``mpc.history`` intervals (u = 0 while
+    the buffer fills) are left out."""
     run = Path(run)
     path = run / "episode.h5"
+    from mpc.loop import load_summary
+
+    policy = load_summary(run)["policy"]
+    if policy.get("kind") not in ("mpc", "pcontrol"):
+        raise DataFileError(f"{run}: not a closed-loop run (policy {policy.get('kind')!r}); give a koop mpc run folder")
+    skip = int(policy.get("history", 0))
     with open_episode(path) as ep:
-        if "controller_ms" not in (ep.control or {}):
-            raise DataFileError(f"{path}: not an MPC episode (no control/ columns); give a koop mpc run folder")
         v_all = v_field(ep.snapshots[...], ep.channels).astype(np.float64)  # (N, H, W)
         u, v = ep.u[skip:], v_all[skip:]
         x0, x1, y0, y1 = (float(a) for a in ep.attrs["grid_extent"])
-    if len(u) < max_lag + 10 or np.ptp(u) == 0:
-        raise DataFileError(f"{path}: {len(u)} controlled intervals with inputs in [{u.min():.3g}, {u.max():.3g}] "
-                            "are too few or constant to correlate; run MPC longer")
+    if len(u) < max_lag + 5 or np.ptp(u) == 0:
+        raise DataFileError(f"{path}: {len(u)} controlled intervals (inputs constant: {bool(len(u) and np.ptp(u) == 0)}) "
+                            f"are too few to correlate over lags 0..{max_lag}; run MPC longer or lower --max-lag")
     h, w = v.shape[1:]
     xs, ys = np.linspace(x0, x1, w), np.linspace(y0, y1, h)
     corr, gain = correlate(u, v, max_lag)
     behind = (xs[None, :] > REAR + 1e-9) & np.ones((h, 1), bool)  # wake points only
     score = np.where(behind[None], np.abs(corr), -1.0)
-    lag, i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    # the wake is a travelling wave, so v(x, t - l) ~ v(x + c l, t): among lags whose best
+    # correlation is within 1e-3 of the overall best, take the smallest (the nearest point in time)
+    best = score.reshape(len(score), -1).max(axis=1)  # (L + 1,)
+    lag = int(np.flatnonzero(best >= best.max() - 1e-3)[0])
+    i, j = np.unravel_index(int(np.argmax(score[lag])), score.shape[1:])
     x, y = float(xs[j]), float(ys[i])
     r = {"x_over_d": x, "y_over_d": y, "d_star_behind_rear": x - REAR, "gain": float(gain[lag, i, j]),
          "correlation": float(corr[lag, i, j]), "lag": int(lag), "intervals": int(len(u)), "run": str(run)}

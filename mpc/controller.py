@@ -1,4 +1,4 @@
-"""The controllers as episode policies: MPC over a learned linear latent model, and the P-law.
+"""MPC over a learned linear latent model, as an episode policy (the P-law: ``taichi_cfd.policy``).
 
 Both see only what ``taichi_cfd.episode.Observation`` carries (a snapshot on the
 observation grid, probe velocities, forces) and return u = Omega D / U for the next interval.
@@ -20,7 +20,7 @@ import torch
 
 from mpc.config import MPCConfig
 from mpc.qp import BoxQP, condense
-from taichi_cfd.episode import Observation, Policy
+from taichi_cfd.policy import Observation, Policy
 
 
 class ControlError(ValueError):
@@ -103,28 +103,3 @@ class MPCPolicy(Policy):
 
     def describe(self) -> dict:
         return {"kind": "mpc", "model": self.model.name, **self.cfg.__dict__}
-
-
-class PPolicy(Policy):
-    """u = clip(K v(probe) / U, +-u_max) from probe ``index`` of the observation.
-
-    ``substeps`` > 1 updates u that many times per snapshot interval (``every_step``: at every
-    solver step) instead of once.
-    """
-
-    columns = ("v_probe",)
-
-    def __init__(self, index: int, probe_xy: tuple[float, float], gain: float, u_max: float, substeps: int = 1):
-        self.index, self.probe_xy, self.gain, self.u_max = index, probe_xy, gain, u_max
-        self.substeps = substeps
-
-    def law(self, v: float) -> float:
-        return float(np.clip(self.gain * v, -self.u_max, self.u_max))
-
-    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
-        v = float(obs.probes[self.index, 1])  # v / U at the probe
-        return self.law(v), {"v_probe": v}
-
-    def describe(self) -> dict:
-        return {"kind": "pcontrol", "probe": list(self.probe_xy), "gain": self.gain, "u_max": self.u_max,
-                "substeps": self.substeps}

@@ -6,9 +6,10 @@ import math
 from pathlib import Path
 
 from mpc.config import PControlConfig, parse_probe
-from mpc.controller import ControlError, PPolicy
+from mpc.controller import ControlError
 from mpc.loop import check_start, loop_config, run_loop
 from taichi_cfd.config import Config
+from taichi_cfd.policy import PPolicy
 
 
 def check_probe(cfg: Config, xy: tuple[float, float]) -> None:

@@ -105,7 +105,11 @@ class BoxQP:
         self.bound = np.full(horizon, u_max)
 
     def solve(self, h: np.ndarray, g: np.ndarray, u0: np.ndarray | None = None) -> Solution:
+        """The minimiser, checked: finite data, |u| <= u_max, and a projected-gradient residual
+        ||u - clip(u - (H u + g) / L)|| <= 1e-6 (1 + ||u||), L = ||H||_F; else u = 0 and the status."""
         t0 = time.perf_counter()
+        if not (np.isfinite(h).all() and np.isfinite(g).all()):
+            return Solution(np.zeros(self.horizon), False, "non-finite QP data (H or g)", 0.0, 0)
         args = dict(h=h, g=g, a=ca.DM.eye(self.horizon), lba=-self.bound, uba=self.bound,
                     lbx=-self.bound, ubx=self.bound)
         if u0 is not None:
@@ -122,4 +126,9 @@ class BoxQP:
         # accept only feasible answers (a loose solver may overshoot the bound a little)
         if ok and np.max(np.abs(u)) > self.u_max * (1 + 1e-6):
             ok, status = False, f"{status}; bound violated by {np.max(np.abs(u)) - self.u_max:.2e}"
+        if ok:
+            lip = float(np.linalg.norm(h)) or 1.0
+            kkt = float(np.linalg.norm(u - np.clip(u - (h @ u + g) / lip, -self.u_max, self.u_max)))
+            if kkt > 1e-6 * (1 + float(np.linalg.norm(u))):
+                ok, status = False, f"{status}; inaccurate (projected-gradient residual {kkt:.1e})"
         return Solution(u if ok else np.zeros(self.horizon), ok, status, 1e3 * (time.perf_counter() - t0), iters)

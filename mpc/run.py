@@ -14,7 +14,7 @@ from taichi_cfd.datafile import write_json_atomic
 
 
 def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path, out_dir: Path,
-            resume: bool = False, progress: bool = True, cache: Path | None = None) -> dict:
+            resume: bool = False, progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
     """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, figures, summary.json."""
     model = load_model(model_dir)
     o = cfg.observation
@@ -24,7 +24,7 @@ def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path
     check_start(cfg, start)
     policy = MPCPolicy(model, x_goal, mc)
     s = run_loop(loop_config(cfg, start, mc.steps), policy, out_dir, "mpc", resume=resume, progress=progress,
-                 cache=cache)
+                 cache=cache, on_snapshot=on_snapshot)
     s.update({"model": str(model_dir), "plugin": mc.plugin, "goal": str(goal), "start": str(start),
               "qp_failure_log": [{"interval": k, "status": st} for k, st in policy.failures]})
     write_json_atomic(Path(out_dir) / "summary.json", s)

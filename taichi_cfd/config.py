@@ -30,7 +30,7 @@ COLLISIONS = ("bgk", "trt")
 EQUILIBRIA = ("incompressible", "compressible")
 PRECISIONS = ("fp32", "fp64")
 ARCHS = ("cpu", "cuda", "vulkan", "metal")
-SIGNAL_KINDS = ("none", "constant", "chirp", "steps", "file")
+SIGNAL_KINDS = ("none", "constant", "chirp", "steps", "multisine", "file", "feedback")
 CHANNELS = ("rho", "mx", "my", "energy", "ux", "uy", "p", "vorticity")
 # DFG 2D benchmark (Schafer & Turek 1996), lengths in cylinder diameters D = 0.1 m.
 DFG_LENGTH, DFG_HEIGHT, DFG_CENTRE = 22.0, 4.1, (2.0, 2.0)
@@ -203,7 +203,7 @@ class ForcingConfig:
     """The input signal of an episode (section ``[forcing]``)."""
 
     kind: str = "none"
-    """One of none, constant, chirp, steps, file."""
+    """One of none, constant, chirp, steps, multisine, file, feedback (closed loop, see taichi_cfd.policy)."""
     amplitude: float = 1.0
     """Peak |u| of constant, chirp and steps (REFERENCE.md 3: the paper's 0.3 is u ~ 1.27)."""
     u_max: float = 1.5
@@ -224,12 +224,24 @@ class ForcingConfig:
     """Seed of the steps signal."""
     path: str = ""
     """CSV file for kind = 'file'."""
+    tones: int = 12
+    """Multisine: number of frequencies evenly spaced in [f_lo, f_hi]."""
+    gain_lo: float = -1.0
+    """Feedback: smallest gain K of u = K v(probe) / U (drawn per segment)."""
+    gain_hi: float = 1.0
+    """Feedback: largest gain K."""
+    dither: float = 0.05
+    """Feedback: uniform random input added per interval, |.| <= dither (exploration)."""
 
     def __post_init__(self) -> None:
         _choice("forcing.kind", self.kind, SIGNAL_KINDS)
         if self.u_max <= 0:
             raise ConfigError(f"forcing.u_max = {self.u_max} must be > 0")
-        if self.kind in ("constant", "chirp", "steps") and abs(self.amplitude) > self.u_max:
+        if not isinstance(self.tones, int) or self.tones < 1:
+            raise ConfigError(f"forcing.tones = {self.tones!r} must be an integer >= 1")
+        if not self.gain_lo <= self.gain_hi or self.dither < 0:
+            raise ConfigError("forcing: need gain_lo <= gain_hi and dither >= 0")
+        if self.kind in ("constant", "chirp", "steps", "multisine") and abs(self.amplitude) > self.u_max:
             raise ConfigError(f"forcing.amplitude = {self.amplitude} exceeds forcing.u_max = {self.u_max}")
         if not 0 <= self.f_lo <= self.f_hi:
             raise ConfigError(f"forcing: need 0 <= f_lo <= f_hi, got {self.f_lo}, {self.f_hi}")

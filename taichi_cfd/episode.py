@@ -16,7 +16,6 @@ import signal
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, EpisodeWriter, open_episode, partial_path
-from taichi_cfd.forcing import inputs
+from taichi_cfd.policy import Observation, Policy, policy_for
 from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
 from taichi_cfd.signals import amplitude, peaks, strouhal
@@ -82,64 +81,6 @@ def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
     s.set_input(0.0)
     amp = amplitude(None, np.array(cl_hist[-100:])) if cl_hist else math.nan
     return {"warmup_t": s.t, "developed": developed, "warmup_cl_amplitude": amp}
-
-
-@dataclass(frozen=True)
-class Observation:
-    """What a policy sees after each snapshot interval (physical units, see ``observation``).
-
-    ``snapshot`` (C, H, W) on the observation grid, or None at the substeps of a policy
-    that acts more often than once per interval; ``probes`` (P, 2) velocities (u, v) / U.
-    """
-
-    k: int
-    t: float
-    snapshot: np.ndarray | None
-    probes: np.ndarray
-    cd: float
-    cl: float
-    residual: np.ndarray | None
-
-
-class Policy:
-    """u_k = act(observation k), held over the next interval (or ``substeps`` shorter ones).
-
-    ``columns`` names the per-interval values ``act`` reports beside u (controller columns
-    of the episode file); ``state`` / ``set_state`` carry what the policy remembers across a
-    checkpoint, as arrays, so a resumed closed loop continues bit for bit.
-    """
-
-    columns: tuple[str, ...] = ()
-    substeps: int = 1
-    """Actions per snapshot interval: 1 = once per interval; n > 1 = also at n - 1 equally
-    spaced solver steps inside it, from the probes alone (``Observation.snapshot`` None)."""
-
-    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
-        raise NotImplementedError
-
-    def state(self) -> dict[str, np.ndarray]:
-        return {}
-
-    def set_state(self, state: dict[str, np.ndarray]) -> None:
-        pass
-
-    def describe(self) -> dict:
-        """The policy's settings, stored in the episode file."""
-        return {"kind": type(self).__name__}
-
-
-class SignalPolicy(Policy):
-    """An open-loop forcing signal as a policy: u_k = inputs(forcing, t_k)."""
-
-    def __init__(self, forcing, times: np.ndarray):
-        self.forcing = forcing
-        self.us = inputs(forcing, times)
-
-    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
-        return float(self.us[obs.k]), {}
-
-    def describe(self) -> dict:
-        return {"kind": "signal", "signal": self.forcing.kind}
 
 
 class FlowRunner:
@@ -225,7 +166,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
     run = FlowRunner(cfg)
     s, obs = run.solver, run.observer
     times = np.arange(sim.snapshots) * sim.snapshot_interval
-    policy = policy or SignalPolicy(cfg.forcing, times)
+    policy = policy or policy_for(cfg.forcing, times, len(o.probes))
     attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
              "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
              "policy": json.dumps(policy.describe(), sort_keys=True, default=float)}

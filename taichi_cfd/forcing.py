@@ -11,7 +11,12 @@ checkpoint sees exactly the inputs an uninterrupted one would. All are clipped t
              rest of length ``rest`` (the paper's frequency sweep with unforced stretches)
 - steps:     random piecewise-constant levels, uniform in [-A, A], each held for a random
              time in [hold_min, hold_max] (held-out testing)
+- multisine: band-limited random multisine, sum_j sin(2 pi f_j t + phi_j) over ``tones``
+             frequencies evenly spaced in [f_lo, f_hi] with random phases (seed), scaled so
+             that its peak over the episode is the amplitude
 - file:      a CSV of inputs, one per snapshot interval (column 'u', or the only column)
+- feedback:  closed loop, switched P-feedback (``taichi_cfd.policy.FeedbackPolicy``); as a
+             signal it is 0
 """
 
 from __future__ import annotations
@@ -47,6 +52,15 @@ def steps(t: np.ndarray, c: ForcingConfig) -> np.ndarray:
     return np.asarray(levels)[np.searchsorted(edges, t, side="right") - 1]
 
 
+def multisine(t: np.ndarray, c: ForcingConfig) -> np.ndarray:
+    rng = np.random.default_rng(c.seed)
+    f = np.linspace(c.f_lo, c.f_hi, c.tones)
+    phase = rng.uniform(0, 2 * math.pi, c.tones)
+    y = np.sin(2 * math.pi * f[None, :] * np.asarray(t, float)[:, None] + phase).sum(axis=1)
+    peak = np.max(np.abs(y)) if len(y) else 1.0
+    return c.amplitude * y / (peak if peak > 0 else 1.0)
+
+
 def from_file(t: np.ndarray, c: ForcingConfig) -> np.ndarray:
     with open(c.path, newline="") as fh:
         rows = list(csv.reader(fh))
@@ -75,7 +89,9 @@ SIGNALS = {
     "constant": lambda t, c: np.full_like(t, c.amplitude, dtype=float),
     "chirp": chirp,
     "steps": steps,
+    "multisine": multisine,
     "file": from_file,
+    "feedback": lambda t, c: np.zeros_like(t, dtype=float),
 }
 
 

@@ -1,0 +1,141 @@
+"""Policies: what chooses the input u = Omega D / U after each snapshot interval.
+
+An episode hands its policy an ``Observation`` after every snapshot and holds the u it returns
+over the next interval. Open-loop forcing signals are policies (``SignalPolicy``); so are the
+closed-loop laws that need no model: the proportional law u = clip(K v(probe) / U, +-u_max)
+(``PPolicy``, the paper's section 5.2) and its switched, randomised form for data campaigns
+(``FeedbackPolicy``). Model-based controllers (MPC) live in ``mpc`` and build on ``Policy``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_cfd.config import ForcingConfig
+from taichi_cfd.forcing import inputs
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a policy sees after each snapshot interval (physical units, see ``observation``).
+
+    ``snapshot`` (C, H, W) on the observation grid, or None at the substeps of a policy
+    that acts more often than once per interval; ``probes`` (P, 2) velocities (u, v) / U.
+    """
+
+    k: int
+    t: float
+    snapshot: np.ndarray | None
+    probes: np.ndarray
+    cd: float
+    cl: float
+    residual: np.ndarray | None
+
+
+class Policy:
+    """u_k = act(observation k), held over the next interval (or ``substeps`` shorter ones).
+
+    ``columns`` names the per-interval values ``act`` reports beside u (controller columns
+    of the episode file); ``state`` / ``set_state`` carry what the policy remembers across a
+    checkpoint, as arrays, so a resumed closed loop continues bit for bit.
+    """
+
+    columns: tuple[str, ...] = ()
+    substeps: int = 1
+    """Actions per snapshot interval: 1 = once per interval; n > 1 = also at n - 1 equally
+    spaced solver steps inside it, from the probes alone (``Observation.snapshot`` None)."""
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        raise NotImplementedError
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        pass
+
+    def describe(self) -> dict:
+        """The policy's settings, stored in the episode file."""
+        return {"kind": type(self).__name__}
+
+
+class SignalPolicy(Policy):
+    """An open-loop forcing signal as a policy: u_k = inputs(forcing, t_k)."""
+
+    def __init__(self, forcing, times: np.ndarray):
+        self.forcing = forcing
+        self.us = inputs(forcing, times)
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        return float(self.us[obs.k]), {}
+
+    def describe(self) -> dict:
+        return {"kind": "signal", "signal": self.forcing.kind}
+
+
+class PPolicy(Policy):
+    """u = clip(K v(probe) / U, +-u_max) from probe ``index`` of the observation.
+
+    ``substeps`` > 1 updates u that many times per snapshot interval (``every_step``: at every
+    solver step) instead of once.
+    """
+
+    columns = ("v_probe",)
+
+    def __init__(self, index: int, probe_xy: tuple[float, float], gain: float, u_max: float, substeps: int = 1):
+        self.index, self.probe_xy, self.gain, self.u_max = index, tuple(probe_xy), gain, u_max
+        self.substeps = substeps
+
+    def law(self, v: float) -> float:
+        return float(np.clip(self.gain * v, -self.u_max, self.u_max))
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        v = float(obs.probes[self.index, 1])  # v / U at the probe
+        return self.law(v), {"v_probe": v}
+
+    def describe(self) -> dict:
+        return {"kind": "pcontrol", "probe": list(self.probe_xy), "gain": self.gain, "u_max": self.u_max,
+                "substeps": self.substeps}
+
+
+class FeedbackPolicy(Policy):
+    """Switched proportional feedback for data campaigns: segments held for a random time in
+    [hold_min, hold_max] D/U, each either off (u = 0) or the P-law with K uniform in
+    [gain_lo, gain_hi] at a random one of the observed probes; plus a uniform dither in
+    [-dither, dither] per interval. Every draw is made up front from ``seed``, so that a
+    resumed episode sees the same law (the policy keeps no other state)."""
+
+    columns = ("gain", "probe_index")
+
+    def __init__(self, c: ForcingConfig, times: np.ndarray, probes: int):
+        rng = np.random.default_rng(c.seed)
+        t_end = float(times[-1]) if len(times) else 0.0
+        edges, gains, index = [0.0], [], []
+        while edges[-1] <= t_end:
+            edges.append(edges[-1] + rng.uniform(c.hold_min, c.hold_max))
+            on = rng.uniform() < 0.7
+            gains.append(rng.uniform(c.gain_lo, c.gain_hi) if on else 0.0)
+            index.append(int(rng.integers(probes)))
+        seg = np.searchsorted(edges, times, side="right") - 1
+        self.gain, self.index = np.asarray(gains)[seg], np.asarray(index)[seg]  # (N,) each
+        self.dither = rng.uniform(-c.dither, c.dither, len(times))
+        self.u_max, self.c = c.u_max, c
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        k = obs.k
+        v = float(obs.probes[self.index[k], 1])
+        u = float(np.clip(self.gain[k] * v + self.dither[k], -self.u_max, self.u_max))
+        return u, {"gain": float(self.gain[k]), "probe_index": float(self.index[k])}
+
+    def describe(self) -> dict:
+        return {"kind": "feedback", "seed": self.c.seed, "gain": [self.c.gain_lo, self.c.gain_hi],
+                "dither": self.c.dither, "hold": [self.c.hold_min, self.c.hold_max]}
+
+
+def policy_for(c: ForcingConfig, times: np.ndarray, probes: int = 3) -> Policy:
+    """The config's ``[forcing]`` as a policy: a signal, or (kind 'feedback') switched P-feedback."""
+    if c.kind == "feedback":
+        return FeedbackPolicy(c, times, probes)
+    return SignalPolicy(c, times)

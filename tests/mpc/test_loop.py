@@ -1,0 +1,133 @@
+"""Closed loops on the tiny config: MPC with a tiny trained model, the P-law, resume, refusals."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from learn.dynamics import load_model
+from mpc.config import NAMED_PROBES, MPCConfig
+from mpc.controller import ControlError, MPCPolicy
+from taichi_cfd.datafile import open_episode
+from taichi_cfd.policy import Observation, PPolicy
+
+runner = CliRunner()
+TINY = ["--config", "configs/tiny.toml"]
+TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set", "train.window=9",
+              "--set", "train.epochs=2", "--set", "train.batch=4", "--set", "train.group=2"]
+MPC_SETS = ["--set", "mpc.horizon=6", "--set", "mpc.history=6", "--set", "sim.checkpoint_every=5"]
+
+
+def _ok(args):
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    return json.loads(r.stdout.strip().splitlines()[-1]) if "--json" in args else r
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A tiny chirp episode (start state and training data), a tiny model, a Re 45 goal."""
+    d = tmp_path_factory.mktemp("loop")
+    _ok(["sim", *TINY, "--out", str(d / "start.h5"), "--snapshots", "40", "--set", "sim.warmup_min=20",
+         "--set", "sim.warmup_max=30", "--set", "forcing.kind='chirp'", "--set", "forcing.amplitude=0.5", "--quiet"])
+    _ok(["train", *TINY, *TINY_LEARN, "--data", str(d / "start.h5"), "--out", str(d / "model"), "--quiet"])
+    _ok(["sim", *TINY, "--steady", "--re", "45", "--out", str(d / "goal.h5"), "--set", "sim.steady_max=20", "--quiet"])
+    return d
+
+
+def test_refit_from_the_buffer_equals_fit_dynamics(tiny):
+    model = load_model(tiny / "model")
+    with open_episode(tiny / "goal.h5") as g:
+        goal = g.snapshots[-1]
+    cfg = MPCConfig(horizon=6, history=6)
+    pol = MPCPolicy(model, goal, cfg)
+    with open_episode(tiny / "start.h5") as ep:
+        for k in range(10):
+            pol.act(Observation(k, float(ep.t[k]), ep.snapshots[k], ep.probes[k], 0.0, 0.0, None))
+        lat = model.encode(torch.from_numpy(ep.snapshots[3:10]))  # the 7 newest latents
+    u = torch.from_numpy(pol.inputs[-6:]).float()[None]
+    a = model.fit_dynamics(lat[None], u, ridge=cfg.ridge).a[0].double().numpy()
+    assert np.allclose(pol.latents, lat.double().numpy(), atol=1e-6)
+    assert np.allclose(pol.refit(pol.latents, pol.inputs[-6:]), a, atol=1e-5)
+
+
+def test_mpc_cli_runs_writes_its_files_and_respects_the_bound(tiny):
+    out = tiny / "mpc"
+    d = _ok(["mpc", "--model", str(tiny / "model"), "--goal", str(tiny / "goal.h5"), "--start", str(tiny / "start.h5"),
+             "--steps", "14", *TINY, *MPC_SETS, "--set", "mpc.u_max=0.3", "--out", str(out), "--json", "--quiet"])
+    for key in ("lift_ratio", "residual_ratio", "max_abs_u", "controller_ms_per_step", "solver_ms_per_interval",
+                "qp_failures", "steps", "model", "plugin", "out"):
+        assert key in d
+    assert d["steps"] == 14 and d["max_abs_u"] <= 0.3 + 1e-9
+    with open_episode(out / "episode.h5") as ep:
+        assert np.all(ep.u[:6] == 0)  # the buffer fills first
+        assert set(ep.control) >= {"qp_ms", "controller_ms", "cost", "qp_ok"}
+    header = (out / "mpc.csv").read_text().splitlines()[0].split(",")
+    assert {"t", "u", "residual_x", "residual_y", "cd", "cl", "cost", "qp_ms"} <= set(header)
+    assert (out / "mpc_residual.png").stat().st_size > 5000
+
+
+def test_mpc_interrupted_then_resumed_equals_an_uninterrupted_run(tiny):
+    from mpc.run import run_mpc
+    from taichi_cfd.config import load_config
+
+    cfg = load_config("configs/tiny.toml", ["sim.checkpoint_every=5"])
+    mc = MPCConfig(horizon=6, history=6, steps=14)
+    args = (cfg, mc, tiny / "model", tiny / "goal.h5", tiny / "start.h5")
+    run_mpc(*args, tiny / "whole", progress=False)
+
+    def stop(k):
+        if k == 11:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        run_mpc(*args, tiny / "cut", progress=False, on_snapshot=stop)
+    _ok(["mpc", "--model", str(tiny / "model"), "--goal", str(tiny / "goal.h5"), "--start", str(tiny / "start.h5"),
+         "--steps", "14", *TINY, *MPC_SETS, "--out", str(tiny / "cut"), "--resume", "--quiet"])
+    with open_episode(tiny / "whole" / "episode.h5") as a, open_episode(tiny / "cut" / "episode.h5") as b:
+        assert a.attrs["content_hash"] == b.attrs["content_hash"]
+        assert np.array_equal(a.u, b.u) and np.array_equal(a.snapshots[...], b.snapshots[...])
+        assert np.array_equal(a.control["cost"], b.control["cost"])
+
+
+def test_vbf_and_unforced_models_are_refused(tiny):
+    class Fake:
+        name = "vbf"
+    with pytest.raises(ControlError, match="linear"):
+        MPCPolicy(Fake(), None, MPCConfig())
+
+
+def test_pcontrol_law_clips_and_keeps_the_sign():
+    p = PPolicy(1, NAMED_PROBES["d*"], gain=0.4, u_max=0.42)
+    probes = np.array([[1.0, 9.0], [1.0, 0.5], [1.0, 0.0]])
+    u, info = p.act(Observation(0, 0.0, None, probes, 0.0, 0.0, None))
+    assert u == pytest.approx(0.2) and info["v_probe"] == 0.5  # u = K v / U
+    probes[1, 1] = -5.0
+    assert p.act(Observation(0, 0.0, None, probes, 0.0, 0.0, None))[0] == -0.42  # clipped
+
+
+def test_named_probes_are_measured_from_the_rear_surface():
+    assert NAMED_PROBES["d*"] == (2.14, 0.02)  # the paper's code
+    assert NAMED_PROBES["d*/2"][0] == pytest.approx(0.5 + 1.64 / 2)
+    assert NAMED_PROBES["2d*"][0] == pytest.approx(0.5 + 2 * 1.64)
+
+
+def test_pcontrol_cli_runs_and_refuses_bad_probes(tiny):
+    d = _ok(["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "12", "--start", str(tiny / "start.h5"), *TINY,
+             "--out", str(tiny / "p"), "--json", "--quiet"])
+    assert {"lift_ratio", "residual_ratio", "max_abs_u", "steps", "out", "probe_xy", "gain"} <= set(d)
+    assert d["probe_xy"] == [2.14, 0.02] and d["max_abs_u"] <= 0.42
+    with open_episode(tiny / "p" / "episode.h5") as ep:  # u_k = clip(0.4 v_k)
+        assert np.allclose(ep.u, np.clip(0.4 * ep.control["v_probe"], -0.42, 0.42))
+    # known answer for the analysis: the inputs are 0.4 v(d*), so at lag 0 it finds d* (to a grid spacing) and K
+    a = _ok(["mpc", "analyze", str(tiny / "p"), "--max-lag", "0", "--json"])
+    assert a["correlation"] > 0.99 and a["lag"] == 0
+    assert abs(a["x_over_d"] - 2.14) < 0.2 and abs(a["y_over_d"]) < 0.15
+    assert a["gain"] == pytest.approx(0.4, rel=0.1)
+    for probe, phrase in (("0.1,0.1", "inside the cylinder"), ("20,0", "off the observation grid"),
+                          ("abc", "X,Y")):
+        r = runner.invoke(app, ["pcontrol", "--probe", probe, "--start", str(tiny / "start.h5"), *TINY,
+                                "--out", str(tiny / "bad")])
+        assert r.exit_code != 0 and phrase in r.output, r.output

@@ -1,0 +1,78 @@
+"""The condensed MPC QP on known linear systems: closed form, bounds, plugins, warm start."""
+
+import numpy as np
+import pytest
+
+from mpc.config import PLUGINS, MPCConfig
+from mpc.qp import BoxQP, condense
+
+K, T = 6, 16
+
+
+def system(seed=0, radius=0.98):
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(K, K))
+    a *= radius / max(abs(np.linalg.eigvals(a)))
+    return a, rng.normal(size=K), rng.normal(size=K), rng.normal(size=K) * 0.1
+
+
+def brute_cost(a, b, c0, cg, u, r):
+    """sum_{t=1..T} |c_t - c_goal|^2 + r sum u_t^2 by simulating c_{t+1} = A c_t + B u_t."""
+    c, cost = c0, 0.0
+    for t in range(len(u)):
+        c = a @ c + b * u[t]
+        cost += np.sum((c - cg) ** 2) + r * u[t] ** 2
+    return cost
+
+
+def test_condensed_cost_equals_the_simulated_cost():
+    a, b, c0, cg = system()
+    h, g = condense(a, b, c0, cg, T, 0.3)
+    u = np.random.default_rng(1).normal(size=T)
+    const = brute_cost(a, b, c0, cg, np.zeros(T), 0.3)
+    assert 0.5 * u @ h @ u + g @ u + const == pytest.approx(brute_cost(a, b, c0, cg, u, 0.3), rel=1e-10)
+
+
+@pytest.mark.parametrize("plugin", PLUGINS)
+def test_unconstrained_solution_matches_the_closed_form(plugin):
+    a, b, c0, cg = system()
+    h, g = condense(a, b, c0, cg, T, 0.05)
+    closed = -np.linalg.solve(h, g)  # U* = -H^-1 g
+    s = BoxQP(T, 10 * np.abs(closed).max() + 1, plugin).solve(h, g)
+    assert s.ok, s.status
+    assert np.max(np.abs(s.u - closed)) < 1e-6
+
+
+@pytest.mark.parametrize("plugin", PLUGINS)
+def test_bound_is_respected_and_plugins_agree(plugin):
+    a, b, c0, cg = system(2)
+    h, g = condense(a, b, 5 * c0, cg, T, 1e-3)
+    u_max = 0.25 * np.abs(np.linalg.solve(h, g)).max()
+    ref = BoxQP(T, u_max, "qpoases").solve(h, g)
+    s = BoxQP(T, u_max, plugin).solve(h, g)
+    assert s.ok and np.max(np.abs(s.u)) <= u_max * (1 + 1e-9)
+    assert np.any(np.abs(ref.u) >= u_max * (1 - 1e-9))  # the bound is active
+    assert np.max(np.abs(s.u - ref.u)) < 1e-6
+
+
+def test_warm_start_gives_the_same_answer():
+    a, b, c0, cg = system(3)
+    h, g = condense(a, b, 4 * c0, cg, T, 1e-2)
+    qp = BoxQP(T, 0.5, "qpoases")
+    cold = qp.solve(h, g).u
+    warm = qp.solve(h, g, u0=np.roll(cold, -1)).u
+    assert np.max(np.abs(cold - warm)) < 1e-9
+
+
+def test_failed_solve_gives_zero_input_and_a_status():
+    a, b, c0, cg = system()
+    h, g = condense(a, b, c0, cg, T, 0.1)
+    s = BoxQP(T, 0.5, "qpoases").solve(h * np.nan, g)
+    assert not s.ok and np.all(s.u == 0) and s.status
+
+
+def test_hpipm_is_refused_with_the_reason():
+    from taichi_cfd.config import ConfigError
+
+    with pytest.raises(ConfigError, match="stage-wise"):
+        MPCConfig(plugin="hpipm")

@@ -267,6 +267,44 @@ def sim(
 
 
 @app.command()
+def campaign(
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder for the episode files and manifest.json.")] = Path("runs/campaign"),
+    scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler (default: a LocalCluster).")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="LocalCluster workers (default: cores / solver.threads).")] = None,
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Run a campaign of episodes as Dask tasks; one episode file each plus manifest.json (resumable)."""
+    from taichi_cfd.campaign import expand, run_campaign
+    from taichi_cfd.config import ConfigError, load_raw
+
+    try:
+        raw = load_raw(config, set_ or [])
+        specs = expand(raw.get("campaign", {}))
+    except ConfigError as e:
+        err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
+        raise typer.Exit(2)
+    with _Refused():
+        m = run_campaign(raw, specs, out_dir, scheduler=scheduler, workers=workers, progress=not quiet,
+                         log=lambda msg: err.print(escape(msg), soft_wrap=True))
+    t = Table(title=f"koop campaign -> {out_dir}")
+    for c in ("episode", "status", "snapshots", "wall s", "resumed"):
+        t.add_column(c)
+    for e in m["episodes"].values():
+        t.add_row(e["name"], e["status"], str(e.get("snapshots", "")), f"{e.get('wall_s', 0):.0f}",
+                  str(e.get("resumed", "")))
+    err.print(t)
+    failed = [e["name"] for e in m["episodes"].values() if e["status"] != "done"]
+    if json_:
+        _emit_json(m)
+    if failed:
+        err.print(f"[red]{len(failed)} episode(s) not done: {', '.join(failed)}; run the same command again[/red]")
+        raise typer.Exit(1)
+
+
+@app.command()
 def show(
     path: Annotated[Path, typer.Argument(help="An episode file written by koop sim.")],
     out_dir: Annotated[Optional[Path], typer.Option("--out", help="Folder for the figures (default: beside the file).")] = None,

@@ -17,6 +17,16 @@ from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
 
 
+def expand_manifests(data: list[Path]) -> list[Path]:
+    """Episode files, with each ``manifest.json`` of a campaign replaced by its finished episodes."""
+    from taichi_cfd.campaign import MANIFEST, manifest_files
+
+    out = []
+    for p in data:
+        out.extend(manifest_files(Path(p)) if Path(p).name == MANIFEST else [Path(p)])
+    return out
+
+
 def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
                 device: str = "cpu", progress: bool = True, init: Path | None = None) -> dict:
     """Train ``cfg.model.kind`` on the episode files; the model folder is ``out_dir``.
@@ -26,6 +36,7 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     unforced one.
     """
     obs = sim_cfg.observation
+    data = expand_manifests(data)
     if resume and not (Path(out_dir) / "checkpoint.pt").exists():
         raise ModelError(f"{Path(out_dir) / 'checkpoint.pt'}: nothing to resume; train without --resume")
     try:

@@ -393,7 +393,7 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
 
 
 # Sections of the same TOML file that belong to the packages downstream (learn, mpc).
-OTHER_SECTIONS = ("model", "train", "eval", "mpc", "pcontrol")
+OTHER_SECTIONS = ("model", "train", "eval", "mpc", "pcontrol", "campaign")
 
 
 def load_raw(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:

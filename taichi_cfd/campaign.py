@@ -1,0 +1,238 @@
+"""``koop campaign``: many episodes as Dask distributed tasks, one ``koop sim`` file each.
+
+A campaign is the ``[campaign]`` section of a TOML file: a list of episodes, each a name and
+the overrides (``section.field = value``) that turn the file's flow config into that episode,
+and/or a generator ``kinds x amplitudes x seeds``::
+
+    [campaign]
+    snapshots = 300
+    initial = "runs/start/shedding.h5"        # start state of every episode ("" = warm up)
+    [campaign.generate]
+    kinds = ["chirp", "multisine", "steps"]
+    amplitudes = [0.5, 1.0]
+    seeds = [1, 2]
+    [[campaign.episodes]]
+    name = "feedback_1"
+    set = { "forcing.kind" = "feedback", "forcing.seed" = 1 }
+
+Every episode runs through ``run_episode`` (the function ``koop sim`` calls) on a worker of a
+``dask.distributed`` cluster - a ``LocalCluster`` of cores / ``solver.threads`` worker
+processes by default, or the scheduler at ``--scheduler ADDRESS``. Each worker initialises
+its own Taichi runtime; results come back as files on the shared output folder, never as
+arrays. ``manifest.json`` records each episode's settings, path, content hash and status, and
+is rewritten atomically as episodes finish. Re-running skips finished episodes (file present,
+hash as recorded) and resumes interrupted ones from their checkpoints; a worker killed
+mid-episode has its task retried by the scheduler, which resumes from the checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from taichi_cfd.config import ConfigError, Config, apply_overrides, SECTIONS
+
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode: its name (the file stem) and the overrides of the base config."""
+
+    name: str
+    overrides: tuple[str, ...] = ()
+    policy: dict = field(default_factory=dict, hash=False)
+    """A closed-loop law instead of the config's forcing: {"kind": "pcontrol", "probe": [x, y], "gain": K}."""
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps([self.name, self.overrides, self.policy], sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _toml_value(v) -> str:
+    return json.dumps(v) if not isinstance(v, bool) else ("true" if v else "false")
+
+
+def expand(section: dict) -> list[EpisodeSpec]:
+    """The ``[campaign]`` section -> episode specs (generator first, then the listed episodes)."""
+    if not isinstance(section, dict):
+        raise ConfigError("[campaign] must be a table")
+    known = {"snapshots", "initial", "generate", "episodes"}
+    if set(section) - known:
+        raise ConfigError(f"unknown field(s) {sorted(set(section) - known)} in [campaign]; known: {sorted(known)}")
+    common = []
+    if "snapshots" in section:
+        common.append(f"sim.snapshots={_toml_value(section['snapshots'])}")
+    if "initial" in section:
+        common.append(f"sim.initial={_toml_value(section['initial'])}")
+    specs = []
+    gen = section.get("generate")
+    if gen:
+        for k in ("kinds", "amplitudes", "seeds"):
+            if not isinstance(gen.get(k), list) or not gen[k]:
+                raise ConfigError(f"campaign.generate.{k} must be a non-empty list")
+        for kind, amp, seed in itertools.product(gen["kinds"], gen["amplitudes"], gen["seeds"]):
+            specs.append(EpisodeSpec(f"{kind}_a{amp:g}_s{seed}", tuple(common + [
+                f"forcing.kind={_toml_value(kind)}", f"forcing.amplitude={amp}", f"forcing.seed={seed}"])))
+    for i, ep in enumerate(section.get("episodes", [])):
+        if not isinstance(ep, dict) or not isinstance(ep.get("set", {}), dict):
+            raise ConfigError(f"campaign.episodes[{i}] must be a table with a name and a 'set' table")
+        name = str(ep.get("name") or f"episode_{i}")
+        sets = tuple(f"{k}={_toml_value(v)}" for k, v in ep.get("set", {}).items())
+        specs.append(EpisodeSpec(name, tuple(common) + sets))
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"campaign episode names repeat: {sorted({n for n in names if names.count(n) > 1})}")
+    if not specs:
+        raise ConfigError("[campaign] has no episodes: give [campaign.generate] or [[campaign.episodes]]")
+    return specs
+
+
+def episode_config(base: dict, spec: EpisodeSpec) -> Config:
+    """The resolved flow config of one episode (validated: a bad episode is refused before any run)."""
+    raw = apply_overrides({k: v for k, v in base.items() if k in SECTIONS}, spec.overrides)
+    try:
+        return Config.from_dict(raw)
+    except ConfigError as e:
+        raise ConfigError(f"campaign episode {spec.name!r}: {e}") from None
+
+
+_TAICHI: tuple | None = None  # the runtime settings of this worker process
+
+
+def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
+    """Run (or resume) one episode on this process; returns its manifest entry. Runs on a worker."""
+    global _TAICHI
+    from taichi_cfd.datafile import open_episode
+    from taichi_cfd.episode import checkpoint_path, run_episode
+    from taichi_cfd.runtime import init_taichi
+
+    cfg = episode_config(base, spec)
+    settings = (cfg.solver.arch, cfg.solver.threads, cfg.solver.precision)
+    if _TAICHI != settings:
+        init_taichi(*settings)
+        _TAICHI = settings
+    path = Path(out_dir) / f"{spec.name}.h5"
+    policy = None
+    if spec.policy:
+        from taichi_cfd.policy import PPolicy
+
+        xy = tuple(spec.policy["probe"])
+        probes = list(cfg.observation.probes)
+        policy = PPolicy(probes.index(xy), xy, float(spec.policy["gain"]), float(spec.policy["u_max"]))
+    t0 = time.perf_counter()
+    resume = checkpoint_path(path).exists()
+    running = Path(out_dir) / ".running" / f"{spec.name}.pid"  # which process runs what, while it runs
+    running.parent.mkdir(exist_ok=True)
+    running.write_text(str(os.getpid()))
+    try:
+        info = run_episode(cfg, path, resume=resume, progress=False, policy=policy)
+    except Exception:
+        if not resume:
+            raise
+        info = run_episode(cfg, path, progress=False, policy=policy)  # a stale checkpoint: start afresh
+    finally:
+        running.unlink(missing_ok=True)
+    with open_episode(path) as ep:
+        digest = str(ep.attrs["content_hash"])
+    return {"name": spec.name, "key": spec.key, "overrides": list(spec.overrides), "policy": spec.policy,
+            "path": str(path), "content_hash": digest, "status": "done", "snapshots": info["snapshots"],
+            "resumed": resume, "wall_s": time.perf_counter() - t0, "worker_pid": os.getpid()}
+
+
+def read_manifest(out_dir: Path) -> dict:
+    path = Path(out_dir) / MANIFEST
+    if not path.exists():
+        return {"episodes": {}}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path}: not valid JSON ({e}); move it away to start the campaign afresh") from None
+
+
+def finished(entry: dict | None, spec: EpisodeSpec) -> bool:
+    """A manifest entry that is done, for these settings, with its file present and unchanged."""
+    if not entry or entry.get("status") != "done" or entry.get("key") != spec.key:
+        return False
+    from taichi_cfd.datafile import DataFileError, open_episode
+
+    try:
+        with open_episode(entry["path"]) as ep:
+            return str(ep.attrs.get("content_hash")) == entry["content_hash"] and not ep.truncated
+    except DataFileError:
+        return False
+
+
+def default_workers(threads: int) -> int:
+    return max(1, (os.cpu_count() or 1) // max(threads, 1))
+
+
+def run_campaign(base: dict, specs: list[EpisodeSpec], out_dir: Path, scheduler: str | None = None,
+                 workers: int | None = None, progress: bool = True, log=print) -> dict:
+    """Run every unfinished episode on Dask; returns the manifest (also ``out_dir/manifest.json``)."""
+    from dask.distributed import Client, LocalCluster, as_completed
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from taichi_cfd.datafile import write_json_atomic
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfgs = [episode_config(base, s) for s in specs]  # every episode validated before any runs
+    manifest = read_manifest(out_dir)
+    manifest["config"] = {k: v for k, v in base.items() if k in SECTIONS}
+    entries = manifest.setdefault("episodes", {})
+    todo = [s for s in specs if not finished(entries.get(s.name), s)]
+    for s in specs:
+        if s in todo:
+            entries[s.name] = {"name": s.name, "key": s.key, "overrides": list(s.overrides), "policy": s.policy,
+                               "path": str(out_dir / f"{s.name}.h5"), "status": "pending"}
+    write_json_atomic(out_dir / MANIFEST, manifest)
+    skipped = len(specs) - len(todo)
+    if skipped:
+        log(f"[campaign] {skipped} of {len(specs)} episodes already finished: skipped")
+    if not todo:
+        return manifest
+    threads = cfgs[0].solver.threads
+    t0 = time.perf_counter()
+    if scheduler:
+        client, cluster = Client(scheduler), None
+    else:
+        n = workers or min(default_workers(threads), len(todo))
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=40)
+        client = Client(cluster)
+    try:
+        log(f"[campaign] {len(todo)} episodes on {len(client.scheduler_info()['workers'])} Dask workers; "
+            f"dashboard {client.dashboard_link}")
+        owner = {client.submit(run_one, base, s, str(out_dir), key=f"episode-{s.key}", retries=3, pure=False): s
+                 for s in todo}
+        cols = (TextColumn("[bold]campaign"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                TimeRemainingColumn(), TextColumn("{task.fields[last]}"))
+        with Progress(*cols, disable=not progress) as bar:
+            task = bar.add_task("campaign", total=len(todo), last="")
+            for fut in as_completed(list(owner)):
+                name = owner[fut].name
+                try:
+                    entries[name] = fut.result()
+                except Exception as e:  # a failed episode is recorded, the others go on
+                    entries[name] = {**entries[name], "status": "failed", "error": str(e).splitlines()[0]}
+                write_json_atomic(out_dir / MANIFEST, manifest)
+                bar.update(task, advance=1, last=f"{name}: {entries[name]['status']}")
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    manifest["wall_s"] = time.perf_counter() - t0
+    write_json_atomic(out_dir / MANIFEST, manifest)
+    return manifest
+
+
+def manifest_files(path: Path, status: str = "done") -> list[Path]:
+    """The episode files of a manifest (for ``koop train --data DIR/manifest.json``)."""
+    m = read_manifest(Path(path).parent) if Path(path).name == MANIFEST else read_manifest(Path(path))
+    return [Path(e["path"]) for e in m["episodes"].values() if e.get("status") == status]

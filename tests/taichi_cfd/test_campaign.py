@@ -1,0 +1,68 @@
+"""Campaigns on a Dask LocalCluster: expansion, manifest resume, a worker killed mid-episode."""
+
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from taichi_cfd.campaign import EpisodeSpec, expand, read_manifest, run_campaign
+from taichi_cfd.config import ConfigError, load_raw
+from taichi_cfd.datafile import open_episode
+
+
+def test_generator_expands_kinds_amplitudes_seeds_and_refuses_repeats():
+    specs = expand({"snapshots": 10, "generate": {"kinds": ["chirp", "steps"], "amplitudes": [0.5], "seeds": [1, 2]}})
+    assert [s.name for s in specs] == ["chirp_a0.5_s1", "chirp_a0.5_s2", "steps_a0.5_s1", "steps_a0.5_s2"]
+    assert "forcing.seed=2" in specs[1].overrides and "sim.snapshots=10" in specs[1].overrides
+    with pytest.raises(ConfigError, match="repeat"):
+        expand({"episodes": [{"name": "a"}, {"name": "a"}]})
+    with pytest.raises(ConfigError, match="no episodes"):
+        expand({})
+
+
+def _base():
+    raw = load_raw("configs/tiny.toml", ["sim.warmup_min=10", "sim.warmup_max=12", "sim.checkpoint_every=4",
+                                         "solver.threads=1"])
+    return raw
+
+
+SPECS = [EpisodeSpec(f"e{i}", ("sim.snapshots=16", "forcing.kind='steps'", f"forcing.seed={i}")) for i in range(3)]
+
+
+def test_campaign_kill_a_worker_mid_episode_then_resume_skips_finished(tmp_path):
+    """3 episodes on 2 workers; the worker running e0 is killed after its first checkpoint: the
+    scheduler retries it, the manifest ends complete, every file is valid and whole."""
+    out = tmp_path / "c"
+    killed = []
+
+    def killer():
+        ck = out / "e0.h5.ckpt.npz"
+        t0 = time.time()
+        while time.time() - t0 < 240 and not ck.exists():
+            time.sleep(0.05)
+        pid_file = out / ".running" / "e0.pid"
+        if ck.exists() and pid_file.exists():
+            pid = int(pid_file.read_text())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    th = threading.Thread(target=killer, daemon=True)
+    th.start()
+    m = run_campaign(_base(), SPECS, out, workers=2, progress=False, log=lambda *_: None)
+    th.join(timeout=5)
+    assert killed, "the worker was not killed mid-episode"
+    assert all(e["status"] == "done" for e in m["episodes"].values()), m
+    assert m["episodes"]["e0"]["resumed"] and m["episodes"]["e0"]["worker_pid"] != killed[0]
+    for e in m["episodes"].values():
+        with open_episode(e["path"]) as ep:
+            assert not ep.truncated and len(ep.u) == 16 and ep.attrs["content_hash"] == e["content_hash"]
+    # an uninterrupted run of the same episode gives the same bits
+    m2 = run_campaign(_base(), SPECS[:1], tmp_path / "c2", workers=1, progress=False, log=lambda *_: None)
+    assert m2["episodes"]["e0"]["content_hash"] == m["episodes"]["e0"]["content_hash"]
+    # re-running skips every finished episode
+    t0 = time.time()
+    again = run_campaign(_base(), SPECS, out, workers=2, progress=False, log=lambda *_: None)
+    assert time.time() - t0 < 10 and again["episodes"]["e1"]["wall_s"] == m["episodes"]["e1"]["wall_s"]
+    assert read_manifest(out)["episodes"].keys() == {"e0", "e1", "e2"}

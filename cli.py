@@ -655,6 +655,47 @@ def pcontrol_compare(
     err.print(f"figure: {fig}", soft_wrap=True)
 
 
+@pcontrol_app.command("sweep")
+def pcontrol_sweep(
+    x: Annotated[str, typer.Option("--x", help="Sensor x / D: start:stop:step or a comma list.")] = "1:5:0.25",
+    gain: Annotated[str, typer.Option("--gain", help="Gains K: start:stop:step or a comma list.")] = "-1.5:1.5:0.1",
+    re: Annotated[Optional[float], typer.Option("--re", help="Reynolds number (the start state must be at it).")] = None,
+    start: StartOpt = Path("runs/start/shedding.h5"),
+    steps: Annotated[Optional[int], typer.Option(help="Control intervals per case (pcontrol.steps).")] = None,
+    scheduler: Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler.")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="LocalCluster workers (default: cores / solver.threads).")] = None,
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Sweep folder.")] = Path("runs/pcontrol/sweep"),
+    json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+) -> None:
+    """Every (sensor x, gain) pair as an episode on Dask; a heatmap of the lift ratio (resumable)."""
+    from mpc.loop import ensure_start
+    from mpc.sweep import parse_range, run_sweep
+    from taichi_cfd.config import load_raw
+
+    extra = tuple(v for v in (f"flow.re={re}" if re is not None else "",
+                              f"pcontrol.steps={steps}" if steps is not None else "") if v)
+    cfg = _config(config, set_, extra)
+    cc = _control_config(config, set_, extra)
+    raw = load_raw(config, [*extra, *(set_ or [])])
+    _init(cfg)
+    with _Refused():
+        xs, ks = parse_range(x, "x"), parse_range(gain, "gain")
+        start = ensure_start(cfg, start, progress=not quiet)
+        r = run_sweep(cfg, raw, cc.pcontrol, start, xs, ks, out_dir, scheduler=scheduler, workers=workers,
+                      progress=not quiet, log=lambda m: err.print(escape(m), soft_wrap=True))
+    b = r["best_case"]
+    rows = [("cases", r["cases"], None, f"Re {r['re']:g}, {r['steps']} intervals each"),
+            ("suppressing cases", r["suppressing_cases"], None, "lift ratio <= 0.2"),
+            ("best case", f"x = {b['x']:g} D, K = {b['gain']:g}", None, f"lift ratio {b['lift_ratio']:.3f}"),
+            ("map", r["figure"], None, "")]
+    err.print(_table("koop pcontrol sweep", rows))
+    if json_:
+        _emit_json(r)
+
+
 @app.command()
 def demo(
     config: ConfigOpt = Path("configs/quick.toml"),

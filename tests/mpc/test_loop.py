@@ -131,3 +131,19 @@ def test_pcontrol_cli_runs_and_refuses_bad_probes(tiny):
         r = runner.invoke(app, ["pcontrol", "--probe", probe, "--start", str(tiny / "start.h5"), *TINY,
                                 "--out", str(tiny / "bad")])
         assert r.exit_code != 0 and phrase in r.output, r.output
+
+
+def test_pcontrol_sweep_2x2_on_a_local_cluster_resumes_after_a_file_is_deleted(tiny):
+    args = ["pcontrol", "sweep", "--x", "2,3", "--gain", "0,0.4", "--steps", "12", "--workers", "2",
+            "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(tiny / "sweep"),
+            "--json", "--quiet"]
+    d = _ok(args)
+    assert d["cases"] == 4 and np.array(d["lift_ratio"]).shape == (2, 2)
+    assert (tiny / "sweep" / "sweep_map.png").stat().st_size > 5000
+    lift = np.array(d["lift_ratio"])
+    assert np.allclose(lift[:, 0], 1.0, atol=1e-6)  # K = 0 is the uncontrolled run
+    (tiny / "sweep" / "cases" / "x3_K+0.4.h5").unlink()
+    d2 = _ok(args)
+    m = json.loads((tiny / "sweep" / "cases" / "manifest.json").read_text())
+    assert m["episodes"]["x3_K+0.4"]["status"] == "done" and (tiny / "sweep" / "cases" / "x3_K+0.4.h5").exists()
+    assert d2["lift_ratio"] == d["lift_ratio"]  # the re-run case gives the same bits

@@ -1,0 +1,99 @@
+"""``koop pcontrol sweep``: the P-law at every (sensor x, gain K) pair, as a Dask campaign.
+
+Each case is one closed-loop episode (sensor at (x, y_probe), u = clip(K v / U, +-u_max)) from
+the same start, run by ``taichi_cfd.campaign`` (a LocalCluster by default, resumable: a case
+whose file is finished is not re-run). The map is the lift ratio of each case against the
+shared uncontrolled reference, over the last 100 intervals; a case suppresses when the ratio
+is <= 0.2 (the issue's criterion).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from mpc.config import D_STAR, PControlConfig
+from mpc.loop import check_start, loop_config, metrics, reference_run
+from mpc.pcontrol import check_probe
+from taichi_cfd.campaign import EpisodeSpec, run_campaign
+from taichi_cfd.config import Config, ConfigError
+from taichi_cfd.datafile import write_json_atomic
+
+SUPPRESSED = 0.2
+
+
+def parse_range(text: str, name: str) -> np.ndarray:
+    """'a:b:step' (b included) or 'v1,v2,...' -> values."""
+    try:
+        if ":" in text:
+            a, b, st = (float(v) for v in text.split(":"))
+            if st <= 0 or b < a:
+                raise ValueError
+            return np.round(np.arange(a, b + st / 2, st), 10)
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ConfigError(f"--{name} {text!r}: give start:stop:step (stop included, step > 0) or a comma list") from None
+
+
+def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.ndarray, gains: np.ndarray,
+              out_dir: Path, y: float = D_STAR[1], scheduler: str | None = None, workers: int | None = None,
+              progress: bool = True, log=print) -> dict:
+    out_dir = Path(out_dir)
+    check_start(cfg, start)
+    for x in xs:
+        check_probe(cfg, (float(x), y))
+    probes = list(cfg.observation.probes)
+    specs = []
+    for x in xs:
+        xy = (float(x), float(y))
+        pr = probes + ([xy] if xy not in probes else [])
+        for k in gains:
+            sets = (f"sim.snapshots={pc.steps}", f"sim.initial={json.dumps(str(start))}", "forcing.kind='none'",
+                    f"observation.probes={json.dumps([list(p) for p in pr])}")
+            specs.append(EpisodeSpec(f"x{x:g}_K{k:+g}", sets, {"kind": "pcontrol", "probe": list(xy),
+                                                                  "gain": float(k), "u_max": pc.u_max}))
+    lc = loop_config(cfg, start, pc.steps)
+    ref = reference_run(lc, out_dir / "reference", progress)
+    m = run_campaign(raw, specs, out_dir / "cases", scheduler=scheduler, workers=workers, progress=progress, log=log)
+    lift = np.full((len(xs), len(gains)), np.nan)
+    for i, x in enumerate(xs):
+        for j, k in enumerate(gains):
+            e = m["episodes"][f"x{x:g}_K{k:+g}"]
+            if e["status"] == "done":
+                lift[i, j] = metrics(Path(e["path"]), ref)["lift_ratio"]
+    ok = lift <= SUPPRESSED
+    best = np.unravel_index(int(np.nanargmin(lift)), lift.shape)
+    summary = {"re": cfg.flow.re, "x": xs.tolist(), "gain": gains.tolist(), "y": y, "lift_ratio": lift.tolist(),
+               "cases": int(lift.size), "suppressing_cases": int(ok.sum()),
+               "best_case": {"x": float(xs[best[0]]), "gain": float(gains[best[1]]), "lift_ratio": float(lift[best])},
+               "suppressing_gain_range_by_x": {f"{x:g}": ([float(gains[ok[i]].min()), float(gains[ok[i]].max())]
+                                                         if ok[i].any() else None) for i, x in enumerate(xs)},
+               "steps": pc.steps, "reference": str(ref), "out": str(out_dir)}
+    summary["figure"] = str(sweep_figure(summary, out_dir / "sweep_map.png"))
+    write_json_atomic(out_dir / "sweep.json", summary)
+    return summary
+
+
+def sweep_figure(s: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xs, ks, lift = np.array(s["x"]), np.array(s["gain"]), np.array(s["lift_ratio"])
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    im = ax.pcolormesh(ks, xs, np.clip(lift, 0, 2), shading="nearest", cmap="viridis", vmin=0, vmax=2)
+    if len(xs) > 1 and len(ks) > 1:
+        ax.contour(ks, xs, lift, levels=[SUPPRESSED], colors="w", linewidths=1.5)
+    ax.plot([0.4], [D_STAR[0]], "r*", ms=12, label="paper: d*, K = 0.4")
+    ax.set(xlabel="gain K", ylabel="sensor x / D", title=f"Re {s['re']:g}: lift ratio (white: {SUPPRESSED})")
+    fig.colorbar(im, ax=ax, label="lift amplitude / uncontrolled")
+    ax.legend(fontsize=7, loc="upper right")
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    tmp.replace(path)
+    return path

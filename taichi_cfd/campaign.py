@@ -102,21 +102,14 @@ def episode_config(base: dict, spec: EpisodeSpec) -> Config:
         raise ConfigError(f"campaign episode {spec.name!r}: {e}") from None
 
 
-_TAICHI: tuple | None = None  # the runtime settings of this worker process
-
-
 def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
     """Run (or resume) one episode on this process; returns its manifest entry. Runs on a worker."""
-    global _TAICHI
     from taichi_cfd.datafile import open_episode
     from taichi_cfd.episode import checkpoint_path, run_episode
-    from taichi_cfd.runtime import init_taichi
+    from taichi_cfd.runtime import ensure_taichi
 
     cfg = episode_config(base, spec)
-    settings = (cfg.solver.arch, cfg.solver.threads, cfg.solver.precision)
-    if _TAICHI != settings:
-        init_taichi(*settings)
-        _TAICHI = settings
+    ensure_taichi(cfg.solver.arch, cfg.solver.threads, cfg.solver.precision)  # once per worker process
     path = Path(out_dir) / f"{spec.name}.h5"
     policy = None
     if spec.policy:

@@ -25,3 +25,17 @@ def default_precision() -> str:
     from taichi.lang import impl
 
     return "fp64" if impl.get_runtime().default_fp == ti.f64 else "fp32"
+
+
+_CURRENT: tuple | None = None  # the settings this process's runtime was initialised with by ensure_taichi
+
+
+def ensure_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32") -> None:
+    """Initialise Taichi once per process for these settings (a Dask worker, a Gymnasium env);
+    re-initialising would free the fields of solvers that already exist, so it happens only
+    when the settings change."""
+    global _CURRENT
+    settings = (arch, threads, precision)
+    if _CURRENT != settings:
+        init_taichi(*settings)
+        _CURRENT = settings

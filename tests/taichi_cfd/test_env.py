@@ -1,0 +1,83 @@
+"""The Gymnasium environment: the API checker, a vector of two, and the same flow as koop pcontrol."""
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+from typer.testing import CliRunner  # noqa: E402
+
+from cli import app  # noqa: E402
+from taichi_cfd.datafile import open_episode  # noqa: E402
+
+TINY_SETS = ("sim.warmup_min=10", "sim.warmup_max=12")
+
+
+@pytest.fixture(scope="module")
+def start(tmp_path_factory):
+    d = tmp_path_factory.mktemp("env")
+    r = CliRunner().invoke(app, ["sim", "--config", "configs/tiny.toml", "--out", str(d / "start.h5"), "--snapshots", "4",
+                                 "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--quiet"])
+    assert r.exit_code == 0, r.output
+    return d / "start.h5"
+
+
+def make(start, **kw):
+    import taichi_cfd.env  # noqa: F401  registers koop/Cylinder-v0
+
+    return gym.make("koop/Cylinder-v0", config="configs/tiny.toml", start=str(start), max_episode_steps=6, **kw)
+
+
+def test_env_passes_the_gymnasium_checker(start):
+    from gymnasium.utils.env_checker import check_env
+
+    env = make(start)
+    check_env(env.unwrapped, skip_render_check=True)
+    x, info = env.reset(seed=1)
+    assert x.dtype == np.float32 and x.shape == env.observation_space.shape
+    x, r, term, trunc, info = env.step(np.array([0.3], np.float32))
+    assert r <= 0 and not term and {"t", "cd", "cl", "residual"} <= set(info)
+    for _ in range(5):
+        *_, term, trunc, _ = env.step(env.action_space.sample())
+    assert trunc  # max_episode_steps
+
+
+@pytest.mark.parametrize("obs,shape", [("forces", (2,)), ("snapshot", (4, 32, 64))])
+def test_observation_kinds(start, obs, shape):
+    env = make(start, obs=obs, reward="residual")
+    x, _ = env.reset(seed=0)
+    assert x.shape == shape
+    x, r, *_ = env.step(np.zeros(1, np.float32))
+    assert np.isfinite(r) and r < 0
+
+
+def test_async_vector_env_with_two_environments(start):
+    import taichi_cfd.env  # noqa: F401
+
+    # spawn, not fork: a forked child would inherit the parent's Taichi runtime threads
+    vec = gym.vector.AsyncVectorEnv([lambda: make(start) for _ in range(2)], context="spawn")
+    try:
+        x, _ = vec.reset(seed=[1, 2])
+        assert x.shape == (2, 22)
+        x, r, term, trunc, _ = vec.step(np.zeros((2, 1), np.float32))
+        assert r.shape == (2,) and np.all(np.isfinite(r))
+    finally:
+        vec.close()
+
+
+def test_p_law_through_the_env_gives_the_pcontrol_lift_history(start, tmp_path):
+    r = CliRunner().invoke(app, ["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "8", "--start", str(start),
+                                 "--config", "configs/tiny.toml", "--out", str(tmp_path / "p"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    with open_episode(tmp_path / "p" / "episode.h5") as ep:
+        cl_ref, u_ref = ep.cl.copy(), ep.u.copy()
+    env = make(start, probes=((1.32, 0.02), (2.14, 0.02), (3.78, 0.02)))
+    x, info = env.reset(seed=0, options={"phase": 0})
+    cl, us = [info["cl"]], []
+    for _ in range(7):
+        u = float(np.clip(0.4 * info["probes"][1, 1], -0.42, 0.42))  # u = K v(d*) / U
+        us.append(u)
+        x, _, _, _, info = env.step(np.array([u]))
+        cl.append(info["cl"])
+    assert np.array_equal(np.array(us), u_ref[:7])
+    assert np.array_equal(np.array(cl), cl_ref[:8])

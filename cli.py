@@ -703,29 +703,36 @@ def demo(
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder.")] = Path("runs/demo"),
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
     test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode.")] = 200,
-    forced_snapshots: Annotated[int, typer.Option(help="Snapshots of the forced training episode.")] = 600,
-    baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each.")] = 2.0,
+    campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
+    control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
+    baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each (0: skip them).")] = 0.0,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
-    """The whole loop so far: validation, data sets, training, evaluation; report.md in the run folder.
+    """The whole loop: validation, data and a control campaign, training, prediction, MPC and P-control.
 
-    Each stage is skipped when its inputs are unchanged; an interrupted demo resumes.
+    Each stage is skipped when its inputs and code are unchanged; an interrupted demo resumes.
+    report.md, report.html and summary.json in the run folder.
     """
     from demo import PAPER, run_demo
     from taichi_cfd import validate as v
+    from taichi_cfd.config import load_raw
 
+    if test_snapshots < 2 or control_steps < 1 or not 0 < campaign_scale <= 10 or baseline_minutes < 0:
+        err.print("[red]demo: need --test-snapshots >= 2, --control-steps >= 1, 0 < --campaign-scale <= 10 and "
+                  "--baseline-minutes >= 0[/red]", soft_wrap=True)
+        raise typer.Exit(2)
     cfg, learn_cfg = _configs(config, set_)
+    cc = _control_config(config, set_)
+    raw = load_raw(config, set_ or [])
     _init(cfg)
     _torch_setup(device, cfg.solver.threads)
-    try:
+    with _Refused():
         summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
-                           forced_snapshots=forced_snapshots, baseline_minutes=baseline_minutes, device=device, progress=not quiet,
+                           baseline_minutes=baseline_minutes, control=cc, raw=raw, campaign_scale=campaign_scale,
+                           control_steps=control_steps, device=device, progress=not quiet,
                            log=lambda m: err.print(escape(m), soft_wrap=True))
-    except KeyboardInterrupt:
-        err.print(f"[yellow]interrupted:[/yellow] run the same command again to continue in {out_dir}", soft_wrap=True)
-        raise typer.Exit(130)
     s, val = summary["solver"], summary["validation"]
     rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
             ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
@@ -734,13 +741,20 @@ def demo(
             ("solver MLUPS", s["mlups"], None, "while recording")]
     for name, hs in summary["prediction"].items():  # the longest horizon unforced, 64 steps forced
         h = max(hs, key=int) if "unforced" in name else ("64" if "64" in hs else min(hs, key=int))
-        paper = PAPER["unforced_128"] if "unforced" in name else PAPER["forced_64"]
-        rows.append((f"{name} {h} steps: rel. / fluct. error [%]",
-                     f"{100 * hs[h]['rel_err_mean']:.3f} / {100 * hs[h]['fluct_err_mean']:.1f}", None,
-                     paper if name.startswith("koopman") else ""))
+        rows.append((f"{name} {h} steps: fluct. / rel. error [%]",
+                     f"{100 * hs[h]['fluct_err_mean']:.1f} / {100 * hs[h]['rel_err_mean']:.3f}", None, ""))
+    for name in ("mpc", "mpc_dmd"):
+        m = summary[name]
+        rows.append((f"{name}: lift / residual ratio", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}", None,
+                     PAPER["mpc"] if name == "mpc" else ""))
+    a = summary["analysis"]
+    rows.append(("d* behind rear, K", f"{a['d_star_behind_rear']:.2f} D, {a['gain']:.3f}", None, PAPER["analysis"]))
+    for p, m in summary["pcontrol"].items():
+        rows.append((f"P-law at {p}: lift / residual ratio", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}",
+                     None, PAPER["pcontrol"] if p == "d*" else ""))
     rows += [(f"wall time {k} [s]", w, None, "") for k, w in summary["wall_s"].items()]
     err.print(_table(f"koop demo -> {out_dir}", rows))
-    err.print(f"report: {out_dir / 'report.md'}", soft_wrap=True)
+    err.print(f"report: {out_dir / 'report.md'} and report.html", soft_wrap=True)
     if json_:
         _emit_json(summary)
 

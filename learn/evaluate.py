@@ -10,6 +10,11 @@ under the recorded inputs and decodes; every model is called through the same in
     fluct_err(t) = L1(x^_t - x_t) / L1(x_t - x_mean)            (x_mean: time-mean test field)
     probe_err(t) = mean_p |v^_p - v_p| / rms_t(v_p - mean v_p)  (y-velocity at the probes)
 
+Beside the models, two reference predictors scored by the same protocol (a metric means
+something only next to what a trivial answer scores on it): ``mean_field``, the time-mean field
+of the training data (the first model's field normaliser; else the test data's, and it says so),
+and ``persistence``, the last history frame held (x^_t = x_min(t, n), n = ``eval.history``).
+
 Mean and std over the sequences. A horizon h summarises steps 1..h: ``_mean`` averages the
 across-sequence mean over them, ``_max`` is its largest value; the table gives the
 across-sequence mean at single steps (``eval.table_steps``). Data a model was trained on
@@ -94,8 +99,18 @@ def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history
     return model.decode(model.rollout(dyn, u, steps))
 
 
+def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarray, n: int) -> dict:
+    """name -> f(truth (S, L, C, H, W)) -> prediction of the same shape."""
+    train_mean = next((m.norm.mean for m in models.values()
+                       if getattr(getattr(m, "norm", None), "mean", np.zeros(1)).ndim == 3), None)
+    mean = train_mean if train_mean is not None else mean_field
+    hold = lambda x: np.concatenate([x[:, : n + 1], np.repeat(x[:, n: n + 1], x.shape[1] - n - 1, axis=1)], axis=1)
+    return {"mean_field": lambda x: np.broadcast_to(mean, x.shape),
+            "persistence": hold}, ("training data" if train_mean is not None else "test data (no field normaliser)")
+
+
 def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig,
-             chunk: int = 4) -> dict:
+             chunk: int = 4, references: bool = True) -> dict:
     """Errors of every model on the same test sequences; returns per-step arrays and the summary."""
     if not models:
         raise ValueError("no models to evaluate")
@@ -125,7 +140,11 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         if samplers[e] is not None and v is not None:
             pv = samplers[e](v)  # (N, P)
             probe_scale[e] = np.sqrt(((pv - pv.mean(0)) ** 2).mean(0)) + 1e-12
-    errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in models}
+    refs, mean_source = reference_predictors(models, mean_field[0], cfg.history) if references else ({}, None)
+    predictors = {name: (lambda x, uu, m=m, n=hist[name]: predict(m, torch.from_numpy(x), uu, n, length).cpu().numpy())
+                  for name, m in models.items()}
+    predictors.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})
+    errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in predictors}
     sample = None
     for s0 in range(0, len(starts), chunk):
         part = starts[s0: s0 + chunk]
@@ -135,8 +154,8 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         l1 = np.abs(truth).sum(axis=(2, 3, 4))  # (S, L)
         fl = np.stack([np.abs(truth[j] - mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
         vt = [samplers[e](y_velocity(truth[j], ch)) if e in probe_scale else None for j, (e, _) in enumerate(part)]
-        for name, m in models.items():
-            pred = predict(m, torch.from_numpy(truth), u, hist[name], length).cpu().numpy()
+        for name, f in predictors.items():
+            pred = f(truth, u)
             d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
             errs[name]["rel"][s0: s0 + len(part)] = d / l1
             errs[name]["fluct"][s0: s0 + len(part)] = d / fl
@@ -146,7 +165,7 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
                 else:
                     vp = samplers[e](y_velocity(pred[j], ch))
                     errs[name]["probe"][s0 + j] = (np.abs(vp - vt[j]) / probe_scale[e]).mean(-1)
-            if s0 == 0:  # the first sequence, for the animation
+            if s0 == 0 and name in models:  # the first sequence, for the animation
                 sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
                                     "extent": episodes[part[0][0]].extent, "start": part[0]}
                 sample["pred"][name] = pred[0]
@@ -162,8 +181,21 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
             summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
                                      "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
                                      "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr))}
+    # sequences whose frames do not overlap: an honest count of independent samples per horizon
+    independent = {str(h): _disjoint(starts, h + 1) for h in horizons}
     return {"errors": errs, "summary": summary, "table": table, "horizons": horizons, "sequences": len(starts),
-            "length": length, "history": hist, "sample": sample, "starts": starts}
+            "length": length, "history": {**hist, **{n: (0 if n == "mean_field" else cfg.history) for n in refs}},
+            "sample": sample, "starts": starts,
+            "independent_sequences": independent, "mean_field_from": mean_source}
+
+
+def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
+    """Most sequences of ``length`` frames among ``starts`` that share no frame (greedy by start)."""
+    count, last = 0, {}
+    for e, s in sorted(starts):
+        if s >= last.get(e, -10**9):
+            count, last[e] = count + 1, s + length
+    return count
 
 
 def table_markdown(result: dict) -> str:

@@ -110,6 +110,7 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     if animation:
         files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
     summary = {"models": r["summary"], "table": r["table"], "sequences": r["sequences"], "history": r["history"],
+               "independent_sequences": r["independent_sequences"], "mean_field_from": r["mean_field_from"],
                "horizons": r["horizons"], "max_radius": {k: getattr(m, "max_radius", None) for k, m in models.items()},
                "data": [str(p) for p in data], "files": files,
                "wall_s": time.perf_counter() - t0}

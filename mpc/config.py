@@ -40,9 +40,11 @@ class MPCConfig:
     history: int = 16
     """Transitions of the latest snapshots A is refitted on each interval (the code: 17 snapshots, 16 inputs);
     the first ``history`` intervals run with u = 0."""
-    r: float = 1.0
+    r: float = 300.0
     """Input weight, relative: R = r ||B||^2, so r = 1 prices one unit of input like the latent
-    displacement it causes in one step (the paper's R = 2e5 was in its own latent and input units)."""
+    displacement it causes in one step (the paper's R = 2e5 was in its own latent and input units).
+    Measured on the quick config (docs/control.md): r = 1 and 30 saturate the inputs and raise
+    the lift; 300 and 3000 suppress the shedding."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0

@@ -216,6 +216,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 "u_max": float(np.max(u)) if rows else math.nan, **warm}
 
     k, it0, t_rec_wall = k0, s.it, time.perf_counter()
+    recent_cl: list[float] = []  # for the progress line: the lift amplitude over the last period
     try:
         with RunProgress(label, float(times[-1] + sim.snapshot_interval), s.geometry.cells,
                          s.units.steps_per_tc, progress) as p:
@@ -231,9 +232,11 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                         extra = {f"policy_{n}": v for n, v in policy.state().items()}
                         _save_npz_atomic(ckpt, **run.state(), rows=k + 1, warm=json.dumps(warm),
                                          config=cfg.to_json(), policy=attrs["policy"], **extra)
-                note = " ".join(f"{n} = {v:.3g}" for n, v in list(info.items())[:3])
-                p.update(ob.t + sim.snapshot_interval, s.it,
-                         note=f"{k + 1}/{sim.snapshots} snapshots, u = {u:+.2f} {note}".rstrip())
+                recent_cl.append(ob.cl)
+                note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(None, recent_cl[-16:]):.3g}"
+                if "qp_ms" in info:
+                    note += f"  QP {info['qp_ms']:.2f} ms"
+                p.update(ob.t + sim.snapshot_interval, s.it, note=f"{k + 1}/{sim.snapshots}  {note}")
                 if on_snapshot is not None:
                     on_snapshot(k)
     except KeyboardInterrupt:

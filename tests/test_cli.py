@@ -52,28 +52,48 @@ TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set"
 
 def test_demo_tiny_runs_every_stage_then_skips_them(tmp_path):
     args = ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--validate-cells", "10",
-            "--test-snapshots", "14", "--forced-snapshots", "24", "--set", "sim.snapshots=24", "--set", "sim.warmup_min=20",
-            "--set", "sim.warmup_max=30", "--set", "forcing.kind='chirp'", *TINY_LEARN, "--json", "--quiet"]
+            "--test-snapshots", "14", "--campaign-scale", "1", "--control-steps", "12", "--set", "sim.snapshots=24",
+            "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "mpc.horizon=6",
+            "--set", "mpc.history=6", *TINY_LEARN, "--json", "--quiet"]
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
-    assert {"solver", "validation", "prediction", "wall_s"} <= set(d)
+    assert {"solver", "validation", "prediction", "mpc", "mpc_dmd", "analysis", "pcontrol", "wall_s"} <= set(d)
+    assert set(d["prediction"]) == {f"{m}_{k}" for m in ("koopman", "dmd", "mean_field", "persistence")
+                                    for k in ("unforced", "forced")}
+    assert set(d["prediction"]["koopman_forced"]["8"]) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean",
+                                                           "fluct_err_max"}
+    assert set(d["pcontrol"]) == {"d*", "d*/2", "2d*"} and d["mpc"]["max_abs_u"] <= 0.42 + 1e-9
+    assert {"d_star_behind_rear", "x_over_d", "gain", "correlation"} <= set(d["analysis"])
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["data"]["forced"]["snapshots"] == 24
-    assert summary["data"]["forced"]["warmup_t"] == 0.0  # continued from the unforced episode
-    assert set(summary["prediction"]) == {f"{m}_{d}" for m in ("koopman", "takeishi", "vbf", "dmd")
-                                          for d in ("unforced", "forced")} | {"koopman_forced_asfitted"}
-    assert summary["training"]["forced_vbf"]["model"] == "vbf"
-    assert set(summary["prediction"]["koopman_forced"]["8"]) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean",
-                                                                 "fluct_err_max"}
-    for name in ("dfg1.png", "unforced_channels.png", "forced_vorticity.gif", "model_forced/loss.png",
-                 "eval_unforced/error_8.png", "eval_forced/prediction.gif",
-                 "model_unforced_takeishi/model.pt", "report.md"):
+    assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 2
+    for name in ("dfg1.png", "unforced_channels.png", "model_forced/loss.png", "eval_forced/error_8.png",
+                 "mpc/mpc_lift.png", "mpc_dmd/mpc_residual.png", "pcontrol_residuals.png", "report.md", "report.html"):
         assert (tmp_path / name).stat().st_size > 1000, name
-    assert "| vbf | 8 |" in (tmp_path / "eval_forced" / "table.md").read_text()  # its history: the whole window
-    again = runner.invoke(app, args)  # unchanged inputs: every stage is skipped
+    html = (tmp_path / "report.html").read_text()
+    assert "data:image/png;base64," in html and "<table>" in html  # opens offline
+    again = runner.invoke(app, args)  # unchanged inputs and code: every stage is skipped
     assert again.exit_code == 0, again.output
     assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k != "total")
+
+
+def test_demo_stage_reruns_when_a_source_file_it_runs_changes(tmp_path):
+    from demo import Stages
+
+    root = tmp_path / "src"
+    for pkg in ("taichi_cfd", "learn", "mpc"):
+        (root / pkg).mkdir(parents=True)
+        (root / pkg / "a.py").write_text("x = 1\n")
+    (root / "demo.py").write_text("")
+    calls = []
+    def run(st, name, code):
+        return st.run(name, {}, [], [], lambda: calls.append(name) or {}, code=code)
+    st = Stages(tmp_path, log=lambda m: None, root=root)
+    run(st, "sim", "sim"), run(st, "train", "learn")
+    (root / "learn" / "a.py").write_text("x = 2\n")  # a learning file changes
+    st = Stages(tmp_path, log=lambda m: None, root=root)
+    run(st, "sim", "sim"), run(st, "train", "learn")
+    assert calls == ["sim", "train", "train"]  # the simulation did not depend on it
 
 
 def test_train_and_evaluate_on_tiny_data(tmp_path):

@@ -230,7 +230,8 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
                              lambda: run_mpc(cfg, mc, folder, goal, start, out / name, progress=progress,
                                              cache=out / "reference"), code="control")
     analysis = st.run("analysis", {}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
-                      lambda: analyze_run(out / "mpc"), code="control")
+                      lambda: analyze_run(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3)),
+                      code="control")
     pc = replace(control.pcontrol, steps=control_steps)
     for probe in PROBES:
         folder = out / f"pcontrol_{probe.replace('*', 'star').replace('/', '_')}"

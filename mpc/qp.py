@@ -103,6 +103,7 @@ class BoxQP:
             self.solver = ca.conic("mpc", plugin, {"h": ca.Sparsity.dense(horizon, horizon),
                                                     "a": ca.Sparsity.diag(horizon)}, plugin_options(plugin, tol))
         self.bound = np.full(horizon, u_max)
+        self._quiet_next = True
 
     def solve(self, h: np.ndarray, g: np.ndarray, u0: np.ndarray | None = None) -> Solution:
         """The minimiser, checked: finite data, |u| <= u_max, and a projected-gradient residual
@@ -115,7 +116,12 @@ class BoxQP:
         if u0 is not None:
             args["x0"] = np.clip(u0, -self.u_max, self.u_max)
         try:
-            out = self.solver(**args)
+            if self._quiet_next:  # qpOASES prints its banner at the first solve
+                with quiet_stdout():
+                    out = self.solver(**args)
+                self._quiet_next = False
+            else:
+                out = self.solver(**args)
             stats = self.solver.stats()
             u = np.asarray(out["x"], float).reshape(-1)
             ok = bool(stats.get("success", False)) and bool(np.isfinite(u).all())

@@ -52,7 +52,7 @@ TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set"
 
 def test_demo_tiny_runs_every_stage_then_skips_them(tmp_path):
     args = ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--validate-cells", "10",
-            "--test-snapshots", "14", "--campaign-scale", "1", "--control-steps", "12", "--set", "sim.snapshots=24",
+            "--test-snapshots", "14", "--campaign-scale", "1", "--control-steps", "20", "--set", "sim.snapshots=24",
             "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "mpc.horizon=6",
             "--set", "mpc.history=6", *TINY_LEARN, "--json", "--quiet"]
     r = runner.invoke(app, args)

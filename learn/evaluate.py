@@ -141,6 +141,8 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
             pv = samplers[e](v)  # (N, P)
             probe_scale[e] = np.sqrt(((pv - pv.mean(0)) ** 2).mean(0)) + 1e-12
     refs, mean_source = reference_predictors(models, mean_field[0], cfg.history) if references else ({}, None)
+    if set(refs) & set(models):
+        raise ModelError(f"model names {sorted(set(refs) & set(models))} are taken by the reference predictors")
     predictors = {name: (lambda x, uu, m=m, n=hist[name]: predict(m, torch.from_numpy(x), uu, n, length).cpu().numpy())
                   for name, m in models.items()}
     predictors.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})

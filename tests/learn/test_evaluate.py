@@ -44,22 +44,23 @@ def test_relative_error_matches_a_hand_computation(tmp_path):
     ep = _episode()
     m = Persistence(["rho", "my"], (4, 6))
     assert isinstance(m, DynamicsModel)
-    r = evaluate({"persistence": m}, [ep], EvalConfig(sequences=3, history=2, horizons=(4, 8)))
+    r = evaluate({"first_frame": m}, [ep], EvalConfig(sequences=3, history=2, horizons=(4, 8)))
     starts = [s for _, s in r["starts"]]
     assert starts == [0, 16, 31] and r["length"] == 9
     for k, s in enumerate(starts):
         x = ep.frames[s: s + 9].astype(np.float64)
         want = np.abs(x - x[0]).sum(axis=(1, 2, 3)) / np.abs(x).sum(axis=(1, 2, 3))
-        np.testing.assert_allclose(r["errors"]["persistence"]["rel"][k], want, rtol=1e-5)
+        np.testing.assert_allclose(r["errors"]["first_frame"]["rel"][k], want, rtol=1e-5)
         fl = np.abs(x - ep.frames.mean(0)).sum(axis=(1, 2, 3))
-        np.testing.assert_allclose(r["errors"]["persistence"]["fluct"][k], want * np.abs(x).sum(axis=(1, 2, 3)) / fl,
+        np.testing.assert_allclose(r["errors"]["first_frame"]["fluct"][k], want * np.abs(x).sum(axis=(1, 2, 3)) / fl,
                                    rtol=1e-5)
-    mean = r["errors"]["persistence"]["rel"].mean(0)
-    s4 = r["summary"]["persistence"]["4"]
+    mean = r["errors"]["first_frame"]["rel"].mean(0)
+    s4 = r["summary"]["first_frame"]["4"]
     assert s4["rel_err_mean"] == pytest.approx(mean[1:5].mean()) and s4["rel_err_max"] == pytest.approx(mean[1:5].max())
     path = write_csv(r, tmp_path / "errors.csv")
     rows = list(csv.reader(path.open()))
-    assert rows[0][:3] == ["t", "error_persistence_mean", "error_persistence_std"] and len(rows) == 10
+    assert rows[0][:3] == ["t", "error_first_frame_mean", "error_first_frame_std"] and len(rows) == 10
+    assert "error_mean_field_mean" in rows[0] and "error_persistence_mean" in rows[0]  # the reference rows
     assert all(p.stat().st_size > 5000 for p in error_figures(r, tmp_path))
 
 

@@ -314,7 +314,7 @@ def report(s: dict, evaluated: dict) -> str:
               "uncontrolled run from the same start over the same intervals; <= 0.2 counts as suppressed. "
               "Prediction: fluctuation-normalised error L1(x^ - x) / L1(x - x_mean), mean over steps 1..h; the "
               "paper's relative error in brackets (the mean_field row shows what a constant scores on it). "
-              f"Test sequences (independent, i.e. sharing no frame, per horizon): "
+              "Test sequences (independent, i.e. sharing no frame, per horizon): "
               + "; ".join(f"{k} {r['sequences']} ({r['independent_sequences']})" for k, r in s["evaluation"].items()),
               "", "## Figures", "", "![DFG 2D-1](dfg1.png)", "", "![unforced vorticity](unforced_vorticity.gif)", ""]
     for name in ("unforced", "forced"):
@@ -370,7 +370,7 @@ def report_html(markdown: str, folder: Path) -> str:
     style = ("body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:2px 6px;font-size:90%}")
     return f"<!doctype html><html><head><meta charset='utf-8'><title>koop demo report</title><style>{style}</style>" \
-           f"</head><body>\n" + "\n".join(body) + "\n</body></html>\n"
+           "</head><body>\n" + "\n".join(body) + "\n</body></html>\n"
 
 
 def _esc(s: str) -> str:

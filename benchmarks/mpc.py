@@ -41,7 +41,7 @@ def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -
     """(H, g) of the QPs a koop mpc run solved, rebuilt from its episode file and the model."""
     import json
 
-    from learn.dynamics import load_model
+    from learn.registry import load_model
     from mpc.controller import MPCPolicy
     from taichi_cfd.datafile import open_episode
     from taichi_cfd.policy import Observation

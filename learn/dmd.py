@@ -21,7 +21,8 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dynamics import LinearDynamics, ModelError, save_folder
+from learn.dynamics import LinearDynamics, ModelError
+from learn.files import save_folder
 from learn.linear import clip_spectral_radius
 
 

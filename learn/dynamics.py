@@ -12,16 +12,15 @@ history of latents and inputs, rolls them out under given inputs and decodes the
 ``history`` says how many transitions a model fits on at test time (None: ``eval.history``).
 The models: ``learn.koopman`` (Deep Koopman, Morton et al. 2018, and the Takeishi et al.
 2017 baseline), ``learn.vbf`` (Deep Variational Bayes Filter, Karl et al. 2017) and
-``learn.dmd`` (DMDc on POD coefficients); ``model_classes`` is the registry by
-``model.kind``. Models are saved as a folder: ``model.pt`` (weights, normaliser and metadata
+``learn.dmd`` (DMDc on POD coefficients); ``learn.registry`` maps ``model.kind`` to them
+and loads model folders (so that the arrows run one way: the models import this module,
+the registry imports the models). Models are saved as a folder: ``model.pt`` (weights, normaliser and metadata
 as tensors and strings, loaded with ``weights_only=True``) and ``model.json`` (the same
 metadata, readable).
 """
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -30,24 +29,9 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import Normaliser
+from learn.files import save_folder
 from learn.linear import rollout
-from taichi_cfd.datafile import write_json_atomic
-
-
-def save_atomic(obj: dict, path: Path) -> None:
-    """torch.save to a temp file beside ``path``, then rename over it."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def save_folder(folder: Path, blob: dict, meta: dict) -> Path:
-    """A model folder: ``model.pt`` (the blob plus the metadata as JSON text) and ``model.json``."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    save_atomic({**blob, "meta": json.dumps(meta, sort_keys=True)}, folder / "model.pt")
-    write_json_atomic(folder / "model.json", meta)
-    return folder / "model.pt"
+from learn.train import train
 
 
 class ModelError(ValueError):
@@ -121,8 +105,6 @@ class NetworkModel:
                   resume: bool = False, device: str = "cpu", progress: bool = False,
                   init: "NetworkModel | None" = None) -> tuple["NetworkModel", dict]:
         """Build (optionally from ``init``'s weights; an input matrix B it lacks starts at zero) and train."""
-        from learn.train import train  # the trainer knows this class, not the other way round
-
         grid = (meta["observation"]["ny"], meta["observation"]["nx"])
         model = cls.build(config, list(meta["observation"]["channels"]), grid, meta, norm)
         if init is not None:
@@ -174,31 +156,6 @@ class NetworkModel:
         model = cls.build(cfg, meta["channels"], tuple(meta["grid"]), meta, norm)
         model.net.load_state_dict(blob["state"])
         return model
-
-
-def model_classes() -> dict[str, type]:
-    """The registry: model.kind -> class (each has train_new, from_blob and the interface)."""
-    from learn.dmd import DMDModel  # imported here: the models build on this module
-    from learn.koopman import KoopmanModel, TakeishiModel
-    from learn.vbf import VBFModel
-
-    return {"koopman": KoopmanModel, "takeishi": TakeishiModel, "vbf": VBFModel, "dmd": DMDModel}
-
-
-def load_model(folder: str | Path, device: str = "cpu") -> DynamicsModel:
-    """A saved model folder -> its ``DynamicsModel``; clear errors for what is missing."""
-    path = Path(folder) / "model.pt"
-    if not path.is_file():
-        raise ModelError(f"{path} not found: train a model first (koop train --out {folder})")
-    try:
-        blob = torch.load(path, weights_only=True, map_location=device)
-        meta = json.loads(blob["meta"])
-    except Exception as e:  # a foreign or damaged file
-        raise ModelError(f"{path}: not a koop model file ({e})") from None
-    kind, classes = meta.get("kind"), model_classes()
-    if kind not in classes:
-        raise ModelError(f"{path}: model kind {kind!r} is not one of {', '.join(classes)}")
-    return classes[kind].from_blob(blob, meta).to(device)
 
 
 def check_data(model: DynamicsModel, channels: list[str], grid: tuple[int, int], source: str) -> None:

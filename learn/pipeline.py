@@ -10,7 +10,8 @@ import torch
 
 from learn.config import EvalConfig, LearnConfig
 from learn.data import Normaliser, load_episodes, split_windows
-from learn.dynamics import ModelError, check_data, load_model, model_classes
+from learn.dynamics import ModelError, check_data
+from learn.registry import load_model, model_classes
 from learn.evaluate import error_figures, evaluate, prediction_gif, table_markdown, write_csv
 from learn.train import loss_figure
 from taichi_cfd.config import Config

@@ -17,6 +17,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -25,7 +26,10 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dynamics import NetworkModel, save_atomic
+from learn.files import save_atomic
+
+if TYPE_CHECKING:  # the trainer knows the model's interface, not its module (imports run one way)
+    from learn.dynamics import NetworkModel
 
 
 def batch_frames(episodes: list[EpisodeArrays], wins: list[tuple[int, int]], window: int, norm: Normaliser,

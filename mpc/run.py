@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from learn.dynamics import check_data, load_model
+from learn.dynamics import check_data
+from learn.registry import load_model
 from mpc.config import MPCConfig
 from mpc.controller import MPCPolicy
 from mpc.figures import loop_figures

@@ -10,7 +10,6 @@ is <= 0.2 (the issue's criterion).
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np

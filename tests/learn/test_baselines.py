@@ -8,7 +8,8 @@ import torch
 
 from learn.config import EvalConfig, LearnConfig, ModelConfig, TrainConfig
 from learn.data import Normaliser, split_windows
-from learn.dynamics import DynamicsModel, model_classes
+from learn.dynamics import DynamicsModel
+from learn.registry import model_classes
 from learn.evaluate import evaluate, write_csv
 from learn.koopman import TakeishiModel, koopman_loss
 from learn.train import batch_frames, batches, train

@@ -4,7 +4,8 @@ import torch
 from learn.config import LearnConfig, ModelConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.dmd import DMDModel
-from learn.dynamics import DynamicsModel, load_model
+from learn.dynamics import DynamicsModel
+from learn.registry import load_model
 from learn.evaluate import predict
 
 

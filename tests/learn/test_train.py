@@ -4,7 +4,7 @@ import torch
 
 from learn.config import LearnConfig, ModelConfig, TrainConfig
 from learn.data import EpisodeArrays, Normaliser, gather, split_windows
-from learn.dynamics import load_model
+from learn.registry import load_model
 from learn.koopman import KoopmanModel
 from learn.train import batch_frames, batches, train
 

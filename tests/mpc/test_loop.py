@@ -8,7 +8,7 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from learn.dynamics import load_model
+from learn.registry import load_model
 from mpc.config import NAMED_PROBES, MPCConfig
 from mpc.controller import ControlError, MPCPolicy
 from taichi_cfd.datafile import open_episode

@@ -2,7 +2,9 @@
 
 Over every observation-grid point (x, y) behind the cylinder and every lag l = 0..L intervals,
 the correlation of u_k with v_{k-l}(x, y) over the controlled intervals; at the best point and
-lag (the smallest lag among near-ties), K of u = K v / U by least squares (through the origin). v = my / rho (or the uy channel).
+lag (the smallest lag among near-ties), K of u = K v / U by least squares on the fluctuations
+(K = cov(u, v) / var(v), the regression slope that goes with the correlation; on the centreline,
+where v averages to ~0, it is the fit of the P-law itself). v = my / rho (or the uy channel).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ def v_field(snapshots: np.ndarray, channels: list[str]) -> np.ndarray:
 
 
 def correlate(u: np.ndarray, v: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.ndarray]:
-    """corr (L + 1, H, W) of u_k with v_{k-l}, and the LS gains (L + 1, H, W); u (N,), v (N, H, W)."""
+    """corr (L + 1, H, W) of u_k with v_{k-l}, and the slopes cov / var (L + 1, H, W); u (N,), v (N, H, W)."""
     n = len(u)
     corr = np.zeros((max_lag + 1, *v.shape[1:]))
     gain = np.zeros_like(corr)
@@ -36,7 +38,7 @@ def correlate(u: np.ndarray, v: np.ndarray, max_lag: int) -> tuple[np.ndarray, n
         du, dv = uu - uu.mean(), vv - vv.mean(0)
         den = np.sqrt((du**2).sum() * (dv**2).sum(0))
         corr[lag] = np.where(den > 0, (du[:, None, None] * dv).sum(0) / np.where(den > 0, den, 1), 0.0)
-        gain[lag] = (uu[:, None, None] * vv).sum(0) / np.maximum((vv**2).sum(0), 1e-30)
+        gain[lag] = (du[:, None, None] * dv).sum(0) / np.maximum((dv**2).sum(0), 1e-30)
     return corr, gain
 
 

@@ -310,6 +310,7 @@ def show(
     out_dir: Annotated[Optional[Path], typer.Option("--out", help="Folder for the figures (default: beside the file).")] = None,
     index: Annotated[int, typer.Option(help="Snapshot to draw.")] = 0,
     gif: Annotated[bool, typer.Option(help="Also write the vorticity animation.")] = True,
+    xdmf: Annotated[bool, typer.Option("--xdmf", help="Write F.xdmf beside the file for ParaView (no copy of the data).")] = False,
 ) -> None:
     """Print a data file's summary; draw one snapshot's channels and a vorticity GIF."""
     from taichi_cfd.datafile import DataFileError, open_episode
@@ -340,6 +341,10 @@ def show(
             out.print(f"residual history: {res}")
         if gif and n > 1:
             out.print(f"animation: {vorticity_gif(ep, folder / f'{path.stem}_vorticity.gif')}")
+    if xdmf:
+        from taichi_cfd.xdmf import write_xdmf
+
+        out.print(f"ParaView index: {write_xdmf(path)}")
 
 
 class ModelKind(str, Enum):

@@ -273,6 +273,9 @@ class SimConfig:
     """Episode file whose final state starts this episode (skips the warm-up)."""
     checkpoint_every: int = 50
     """Snapshots between checkpoints of the solver state."""
+    full_fields: bool = False
+    """Also store u, v, p and vorticity on the whole lattice at every snapshot (``fields/``, for
+    ParaView via ``koop show F.h5 --xdmf``); large: 4 x nx x ny floats per snapshot."""
     steady_tol: float = 1e-3
     """--steady / --base-flow stop when both momentum residuals fall below this."""
     steady_max: float = 2000.0

@@ -12,6 +12,7 @@ Layout (N snapshots, C channels, H x W observation grid, P probes)::
     row_hash   (N,)   bytes           SHA-256 of each snapshot row; content_hash hashes them
     final_state (Q, nx, ny)           solver populations after the last snapshot (to continue)
     control/<name> (N,) float64       closed-loop episodes: the controller's columns (qp_ms, ...)
+    fields/<name> (N, ny, nx) float32 sim.full_fields: u, v, p, vorticity on the whole lattice
 
     attrs: format, format_version, kind (episode | steady | base_flow), config (JSON),
            channels (JSON), grid_extent [x_min, x_max, y_min, y_max], grid_shape [H, W],
@@ -33,6 +34,7 @@ import h5py
 import numpy as np
 
 FORMAT = "koop-episode"
+FULL_FIELDS = ("u", "v", "p", "vorticity")  # sim.full_fields: fields/<name> (N, ny, nx) on the lattice
 FORMAT_VERSION = 1
 SERIES = ("u", "t", "cd", "cl")
 
@@ -73,9 +75,10 @@ class EpisodeWriter:
 
     def __init__(self, path: str | Path, channels: tuple[str, ...], grid_shape: tuple[int, int],
                  probe_xy: np.ndarray, attrs: dict, resume_rows: int | None = None,
-                 columns: tuple[str, ...] = ()):
+                 columns: tuple[str, ...] = (), full_shape: tuple[int, int] | None = None):
         self.path = Path(path)
         self.columns = tuple(columns)  # controller columns, control/<name> (N,)
+        self.full = ["fields/" + n for n in FULL_FIELDS] if full_shape else []  # (N, ny, nx) each
         self.tmp = partial_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         c, (h, w), p = len(channels), grid_shape, len(probe_xy)
@@ -86,7 +89,7 @@ class EpisodeWriter:
                 raise DataFileError(f"{self.tmp}: nothing to resume (no partial file)")
             self.f = h5py.File(self.tmp, "r+")
             self.n = resume_rows
-            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control):
+            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control, *self.full):
                 if self.f[name].shape[0] < resume_rows:
                     raise DataFileError(f"{self.tmp}: field {name!r} has fewer rows than the checkpoint")
                 self.f[name].resize(resume_rows, axis=0)
@@ -102,6 +105,10 @@ class EpisodeWriter:
         self.f.create_dataset("row_hash", (0,), maxshape=(None,), dtype="S64", chunks=(1024,))
         for name in self._control:
             self.f.create_dataset(name, (0,), maxshape=(None,), dtype="f8", chunks=(1024,))
+        for name in self.full:
+            fh, fw = full_shape
+            self.f.create_dataset(name, (0, fh, fw), maxshape=(None, fh, fw), dtype="f4", chunks=(1, fh, fw),
+                                  compression="gzip", compression_opts=1, shuffle=True)
         self.f.create_dataset("probe_xy", data=np.asarray(probe_xy, float))
         a = self.f.attrs
         a["format"], a["format_version"], a["version"] = FORMAT, FORMAT_VERSION, package_version()
@@ -116,10 +123,13 @@ class EpisodeWriter:
         return [f"control/{c}" for c in self.columns]
 
     def append(self, snapshot: np.ndarray, u: float, t: float, cd: float, cl: float,
-               probes: np.ndarray, residual: np.ndarray, control: dict[str, float] | None = None) -> None:
+               probes: np.ndarray, residual: np.ndarray, control: dict[str, float] | None = None,
+               full: np.ndarray | None = None) -> None:
         k = self.n
-        for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control):
+        for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control, *self.full):
             self.f[name].resize(k + 1, axis=0)
+        for name, field in zip(self.full, full if full is not None else []):
+            self.f[name][k] = field
         for c in self.columns:
             self.f[f"control/{c}"][k] = float((control or {}).get(c, np.nan))
         snap = np.ascontiguousarray(snapshot, dtype=np.float32)

@@ -171,9 +171,14 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
              "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
              "policy": json.dumps(policy.describe(), sort_keys=True, default=float)}
 
+    full = (s.ny, s.nx) if sim.full_fields else None
+    if full:
+        g = s.geometry
+        attrs["lattice_origin"], attrs["lattice_spacing"] = [g.x0, g.y0 + 0.5 * g.h], g.h  # node (0, 0), in D
+
     def writer_for(rows: int | None) -> EpisodeWriter:
         return EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, resume_rows=rows,
-                             columns=policy.columns)
+                             columns=policy.columns, full_shape=full)
 
     if resume:
         if not ckpt.is_file():
@@ -224,7 +229,8 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 ob = run.observe(k)
                 u, info = policy.act(ob)
                 with deferred_interrupt():  # a row is written whole or not at all
-                    writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info)
+                    writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info,
+                                  full=obs.full_fields(*s.fields()) if full else None)
                 run.step(u, policy, k)
                 if (k + 1) % sim.checkpoint_every == 0 and k + 1 < sim.snapshots:
                     with deferred_interrupt():

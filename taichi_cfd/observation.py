@@ -78,6 +78,14 @@ class Observer:
             out[c] = v
         return out
 
+    def full_fields(self, rho: np.ndarray, ux_lu: np.ndarray, uy_lu: np.ndarray) -> np.ndarray:
+        """(4, ny, nx) float32 u / U, v / U, p / (rho_0 U^2), vorticity D / U on the whole lattice."""
+        u = self.units.u_lu
+        ux, uy = ux_lu / u, uy_lu / u
+        h = self.geometry.h
+        vort = np.gradient(uy, h, axis=0) - np.gradient(ux, h, axis=1)
+        return np.stack([ux, uy, rho * CS2 / u**2, vort]).transpose(0, 2, 1).astype(np.float32)
+
     def probes(self, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
         """(P, 2) velocities (u, v) / U at the probe points."""
         u = self.units.u_lu

@@ -147,3 +147,17 @@ def test_pcontrol_sweep_2x2_on_a_local_cluster_resumes_after_a_file_is_deleted(t
     m = json.loads((tiny / "sweep" / "cases" / "manifest.json").read_text())
     assert m["episodes"]["x3_K+0.4"]["status"] == "done" and (tiny / "sweep" / "cases" / "x3_K+0.4.h5").exists()
     assert d2["lift_ratio"] == d["lift_ratio"]  # the re-run case gives the same bits
+
+
+def test_goal_or_start_of_another_grid_is_refused_naming_the_field(tiny):
+    other = tiny / "goal_nx32.h5"
+    _ok(["sim", *TINY, "--steady", "--re", "45", "--out", str(other), "--set", "sim.steady_max=5",
+         "--set", "observation.nx=32", "--quiet"])
+    base = ["mpc", "--model", str(tiny / "model"), *TINY, "--steps", "8", "--out", str(tiny / "refused")]
+    r = runner.invoke(app, [*base, "--goal", str(other), "--start", str(tiny / "start.h5")])
+    assert r.exit_code == 1 and "grid_shape" in r.output and "goal" in r.output, r.output
+    r = runner.invoke(app, [*base, "--goal", str(tiny / "goal.h5"), "--start", str(other)])
+    assert r.exit_code == 1 and "grid_shape" in r.output and "start" in r.output, r.output
+    r = runner.invoke(app, ["mpc", "--model", str(tiny / "model"), *TINY, "--goal", str(tiny / "goal.h5"),
+                            "--start", str(tiny / "start.h5"), "--set", "mpc.plugin=hpipm"])
+    assert r.exit_code == 2 and "stage-wise" in r.output

@@ -81,3 +81,37 @@ def test_p_law_through_the_env_gives_the_pcontrol_lift_history(start, tmp_path):
         cl.append(info["cl"])
     assert np.array_equal(np.array(us), u_ref[:7])
     assert np.array_equal(np.array(cl), cl_ref[:8])
+
+
+def test_xdmf_index_points_into_the_episode_file(tmp_path):
+    """koop sim with full fields, then koop show --xdmf: the XML has one grid per snapshot with the
+    right time, the channel names and shapes, and its HDF references exist with those shapes."""
+    import xml.etree.ElementTree as ET
+
+    import h5py
+
+    out = tmp_path / "e.h5"
+    r = CliRunner().invoke(app, ["sim", "--config", "configs/tiny.toml", "--out", str(out), "--snapshots", "3",
+                                 "--set", "sim.warmup_min=5", "--set", "sim.warmup_max=5",
+                                 "--set", "sim.full_fields=true", "--quiet"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["show", str(out), "--out", str(tmp_path), "--no-gif", "--xdmf"])
+    assert r.exit_code == 0, r.output
+    root = ET.parse(tmp_path / "e.xdmf").getroot()
+    obs, lattice = root.find("Domain").findall("Grid")
+    with open_episode(out) as ep:
+        times, channels, shape = ep.t.copy(), ep.channels, ep.snapshots.shape
+    frames = obs.findall("Grid")
+    assert [float(g.find("Time").get("Value")) for g in frames] == pytest.approx(list(times))
+    assert [a.get("Name") for a in frames[1].findall("Attribute")] == channels
+    assert frames[0].find("Topology").get("Dimensions") == f"{shape[2]} {shape[3]}"
+    assert [a.get("Name") for a in lattice.findall("Grid")[0].findall("Attribute")] == ["u", "v", "p", "vorticity"]
+    with h5py.File(out) as f:
+        for grid in (frames[2], lattice.findall("Grid")[2]):
+            slab = grid.find("Attribute").find("DataItem")
+            start = [int(v) for v in slab.findall("DataItem")[0].text.split()[:4 if grid in frames else 3]]
+            ref = slab.findall("DataItem")[1]
+            name = ref.text.split(":")[1]
+            assert ref.text.split(":")[0] == "e.h5" and tuple(f[name].shape) == tuple(int(v) for v in ref.get("Dimensions").split())
+            assert start[0] == 2  # the third snapshot
+        assert f["fields/u"].shape[1:] == (80, 131)  # the whole tiny lattice, (ny, nx)

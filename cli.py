@@ -598,6 +598,33 @@ def bench_mpc_cmd(
         _emit_json(r)
 
 
+@bench_app.command("env")
+def bench_env_cmd(
+    config: Annotated[Path, typer.Option("--config", "-c", help="TOML config.")] = Path("configs/quick.toml"),
+    steps: Annotated[int, typer.Option(help="Environment steps timed (after reset).")] = 100,
+    obs: Annotated[str, typer.Option(help="Observation: probes, forces or snapshot.")] = "probes",
+    json_: JsonOpt = False,
+) -> None:
+    """Gymnasium environment steps per second, and the fraction of the time spent in the solver."""
+    if steps < 1:
+        err.print("[red]--steps must be >= 1[/red]")
+        raise typer.Exit(2)
+    try:
+        from benchmarks.env import bench_env
+    except ImportError:
+        err.print('[red]the environment needs gymnasium: pip install -e ".[rl]"[/red]')
+        raise typer.Exit(2)
+    with _Refused():
+        r = bench_env(str(config), steps=steps, obs=obs)
+    t = Table(title=f"koop bench env ({config}, obs = {obs})")
+    for c in ("steps", "env steps/s", "ms per step", "solver share"):
+        t.add_column(c)
+    t.add_row(str(r["steps"]), f"{r['steps_per_s']:.2f}", f"{r['ms_per_step']:.1f}", f"{100 * r['solver_fraction']:.1f} %")
+    err.print(t)
+    if json_:
+        _emit_json(r)
+
+
 @pcontrol_app.callback()
 def pcontrol(
     ctx: typer.Context,

@@ -21,6 +21,7 @@ P-law run through it gives the same lift history as ``koop pcontrol`` (a test ch
 from __future__ import annotations
 
 import hashlib
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -76,6 +77,7 @@ class CylinderEnv(gym.Env):
         shape = {"probes": (2 * len(o.probes),), "forces": (2,), "snapshot": (len(o.channels), o.ny, o.nx)}[obs]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
         self.k, self._last = 0, None
+        self.solver_s = 0.0  # wall time inside the solver's steps (koop bench env)
 
     def _observe(self):
         ob = self.runner.observe(self.k)  # the residual too, for info
@@ -108,7 +110,9 @@ class CylinderEnv(gym.Env):
             left = self.steps_per_action
             while left > 0:  # the forces are averaged over the step, sampled every 10 solver steps
                 n = min(10, left)
+                t0 = time.perf_counter()
                 s.step(n)
+                self.solver_s += time.perf_counter() - t0
                 left -= n
                 f = s.forces()
                 cd.append(f[0])

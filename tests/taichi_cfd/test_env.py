@@ -115,3 +115,12 @@ def test_xdmf_index_points_into_the_episode_file(tmp_path):
             assert ref.text.split(":")[0] == "e.h5" and tuple(f[name].shape) == tuple(int(v) for v in ref.get("Dimensions").split())
             assert start[0] == 2  # the third snapshot
         assert f["fields/u"].shape[1:] == (80, 131)  # the whole tiny lattice, (ny, nx)
+
+
+def test_bench_env_reports_rate_and_solver_share(start):
+    r = CliRunner().invoke(app, ["bench", "env", "--config", "configs/tiny.toml", "--steps", "3", "--json"])
+    assert r.exit_code == 0, r.output
+    import json
+
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    assert d["steps"] == 3 and d["steps_per_s"] > 0 and 0 < d["solver_fraction"] < 1

@@ -658,9 +658,12 @@ def pcontrol(
         if from_mpc is not None:
             a = load_analysis(from_mpc)
             xy, gain = (a["x_over_d"], a["y_over_d"]), gain if gain is not None else a["gain"]
+        from mpc.config import parse_probe
+        from mpc.pcontrol import check_probe
+
         if probe is not None:
-            from mpc.config import parse_probe
             xy = parse_probe(probe)
+        check_probe(cfg, xy or parse_probe(cc.pcontrol.probe))  # before any simulation
         start = ensure_start(cfg, start, progress=not quiet)
         r = run_pcontrol(cfg, cc.pcontrol, start, out_dir, gain=gain, probe=xy, resume=resume, progress=not quiet)
     rows = [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),

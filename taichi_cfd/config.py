@@ -182,7 +182,11 @@ class ObservationConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(self.channels))
-        object.__setattr__(self, "probes", tuple(tuple(float(c) for c in p) for p in self.probes))
+        try:
+            object.__setattr__(self, "probes", tuple(tuple(float(c) for c in p) for p in self.probes))
+        except (TypeError, ValueError):
+            raise ConfigError(f"observation.probes = {self.probes!r}: give a list of [x, y] points in D, "
+                              "e.g. [[2.14, 0.02]]") from None
         for c in self.channels:
             _choice("observation.channels entry", c, CHANNELS)
         if not self.channels:
@@ -191,9 +195,11 @@ class ObservationConfig:
             raise ConfigError(f"observation grid {self.ny} x {self.nx} needs at least 2 points each way")
         if not (self.x_min < self.x_max and self.y_min < self.y_max):
             raise ConfigError("observation: need x_min < x_max and y_min < y_max")
+        if not self.probes:
+            raise ConfigError("observation.probes is empty: give at least one [x, y] point in D")
         for p in self.probes:
-            if len(p) != 2:
-                raise ConfigError(f"observation.probes entry {p} must be [x, y]")
+            if len(p) != 2 or not all(math.isfinite(c) for c in p):
+                raise ConfigError(f"observation.probes entry {p} must be [x, y], finite numbers in D")
             if math.hypot(*p) <= 0.5:
                 raise ConfigError(f"probe {p} lies inside the cylinder (radius 0.5 D at the origin)")
 
@@ -367,10 +373,33 @@ def build_section(cls: type, data: dict[str, Any], name: str):
     unknown = set(data) - names
     if unknown:
         raise ConfigError(f"unknown field(s) {sorted(unknown)} in [{name}]; known: {sorted(names)}")
+    for f in fields(cls):
+        if f.name in data:
+            check_type(f"{name}.{f.name}", str(f.type), data[f.name])
     try:
         return cls(**data)
-    except TypeError as e:  # wrong value types reaching comparisons
+    except (TypeError, ValueError) as e:  # values of the wrong shape reaching the checks
+        if isinstance(e, ConfigError):
+            raise
         raise ConfigError(f"[{name}]: {e}") from None
+
+
+def check_type(key: str, annotation: str, value: Any) -> None:
+    """Refuse a value of the wrong scalar type (int, float, bool, str), or a non-finite number,
+    naming the field: '--set sim.snapshots=5.5' must not reach the simulation."""
+    if annotation == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r} must be true or false")
+    elif annotation == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} = {value!r} must be a whole number")
+    elif annotation == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} = {value!r} must be a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} = {value!r} must be a finite number")
+    elif annotation == "str" and not isinstance(value, str):
+        raise ConfigError(f"{key} = {value!r} must be a string")
 
 
 def parse_override(text: str) -> tuple[str, str, Any]:
@@ -407,9 +436,11 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | tuple[str, .
         if not p.is_file():
             raise ConfigError(f"config file {p} not found")
         try:
-            data = tomllib.loads(p.read_text())
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{p}: not valid TOML: {e}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{p}: not a UTF-8 text file; save the config as UTF-8 TOML") from None
     return apply_overrides(data, overrides)
 
 

@@ -9,7 +9,6 @@ where v averages to ~0, it is the fit of the P-law itself). v = my / rho (or the
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +82,6 @@ def analyze_run(run: Path, max_lag: int = 8) -> dict:
 
 
 def load_analysis(run: Path) -> dict:
-    path = Path(run) / "analysis.json"
-    if not path.is_file():
-        raise DataFileError(f"{path} not found: run `koop mpc analyze {run}` first")
-    return json.loads(path.read_text())
+    from mpc.loop import load_run_json
+
+    return load_run_json(run, "analysis.json", "run `koop mpc analyze {run}` first")

@@ -165,8 +165,14 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
     return summary
 
 
-def load_summary(run: Path) -> dict:
-    path = Path(run) / "summary.json"
+def load_run_json(run: Path, name: str = "summary.json",
+                  hint: str = "is it a koop mpc / koop pcontrol run folder?") -> dict:
+    """A JSON file of a run folder, or a clear error naming it and what to do."""
+    path = Path(run) / name
     if not path.is_file():
-        raise DataFileError(f"{path} not found: is {run} a koop mpc / koop pcontrol run folder?")
+        raise DataFileError(f"{path} not found: {hint.format(run=run)}")
     return json.loads(path.read_text())
+
+
+def load_summary(run: Path) -> dict:
+    return load_run_json(run)

@@ -97,11 +97,14 @@ class BoxQP:
         if plugin not in PLUGINS:
             raise ValueError(f"unknown QP plugin {plugin!r}; choose from {', '.join(PLUGINS)}")
         self.horizon, self.u_max, self.plugin = horizon, u_max, plugin
-        # the bounds as one constraint row per input (every plugin takes general constraints;
-        # OSQP and HPIPM handle simple bounds only that way)
+        # qpOASES takes the box as simple bounds only: with no general constraints it starts every
+        # solve afresh (no hidden hot-start state), so a resumed closed loop repeats the bits of an
+        # uninterrupted one. The other plugins get the box also as one constraint row per input.
+        self.rows = 0 if plugin == "qpoases" else horizon
+        a = ca.Sparsity(0, horizon) if self.rows == 0 else ca.Sparsity.diag(horizon)
         with quiet_stdout():
-            self.solver = ca.conic("mpc", plugin, {"h": ca.Sparsity.dense(horizon, horizon),
-                                                    "a": ca.Sparsity.diag(horizon)}, plugin_options(plugin, tol))
+            self.solver = ca.conic("mpc", plugin, {"h": ca.Sparsity.dense(horizon, horizon), "a": a},
+                                   plugin_options(plugin, tol))
         self.bound = np.full(horizon, u_max)
         self._quiet_next = True
 
@@ -111,8 +114,9 @@ class BoxQP:
         t0 = time.perf_counter()
         if not (np.isfinite(h).all() and np.isfinite(g).all()):
             return Solution(np.zeros(self.horizon), False, "non-finite QP data (H or g)", 0.0, 0)
-        args = dict(h=h, g=g, a=ca.DM.eye(self.horizon), lba=-self.bound, uba=self.bound,
-                    lbx=-self.bound, ubx=self.bound)
+        args = dict(h=h, g=g, lbx=-self.bound, ubx=self.bound)
+        if self.rows:
+            args.update(a=ca.DM.eye(self.horizon), lba=-self.bound, uba=self.bound)
         if u0 is not None:
             args["x0"] = np.clip(u0, -self.u_max, self.u_max)
         try:

@@ -76,3 +76,16 @@ def test_hpipm_is_refused_with_the_reason():
 
     with pytest.raises(ConfigError, match="stage-wise"):
         MPCConfig(plugin="hpipm")
+
+
+def test_qpoases_keeps_no_state_between_solves():
+    """A resumed closed loop must repeat an uninterrupted one bit for bit: the same QP solved after
+    another one equals it solved first, on a fresh solver."""
+    a, b, c0, cg = system(4)
+    h1, g1 = condense(a, b, 6 * c0, cg, T, 1e-3)
+    h2, g2 = condense(a, b, -3 * c0, cg, T, 1e-3)
+    used = BoxQP(T, 0.2, "qpoases")
+    used.solve(h1, g1)
+    after = used.solve(h2, g2, u0=np.full(T, 0.1)).u
+    fresh = BoxQP(T, 0.2, "qpoases").solve(h2, g2, u0=np.full(T, 0.1)).u
+    assert np.array_equal(after, fresh)

@@ -14,6 +14,7 @@ import math
 import os
 import signal
 import threading
+from collections import deque
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -221,7 +222,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 "u_max": float(np.max(u)) if rows else math.nan, **warm}
 
     k, it0, t_rec_wall = k0, s.it, time.perf_counter()
-    recent_cl: list[float] = []  # for the progress line: the lift amplitude over the last period
+    recent_cl: deque[float] = deque(maxlen=16)  # for the progress line: the lift amplitude over one period
     try:
         with RunProgress(label, float(times[-1] + sim.snapshot_interval), s.geometry.cells,
                          s.units.steps_per_tc, progress) as p:
@@ -239,7 +240,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                         _save_npz_atomic(ckpt, **run.state(), rows=k + 1, warm=json.dumps(warm),
                                          config=cfg.to_json(), policy=attrs["policy"], **extra)
                 recent_cl.append(ob.cl)
-                note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(None, recent_cl[-16:]):.3g}"
+                note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(None, list(recent_cl)):.3g}"
                 if "qp_ms" in info:
                     note += f"  QP {info['qp_ms']:.2f} ms"
                 p.update(ob.t + sim.snapshot_interval, s.it, note=f"{k + 1}/{sim.snapshots}  {note}")

@@ -9,11 +9,43 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+import typer.core
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
+class _KoopGroup(typer.core.TyperGroup):
+    """The one place errors reach the user: a ``KoopError`` (config, data file, model, control,
+    divergence) prints its message as one line and exits with its code (2: config, 1: others);
+    Ctrl-C says what was kept. Anything else is a bug and keeps its traceback."""
+
+    def invoke(self, ctx):
+        from taichi_cfd.errors import KoopError
+
+        try:
+            return super().invoke(ctx)
+        except KoopError as e:
+            from taichi_cfd.config import ConfigError
+
+            prefix = "config error: " if isinstance(e, ConfigError) else ""
+            err.print(f"[red]{prefix}{escape(str(e))}[/red]", soft_wrap=True)
+            raise typer.Exit(e.exit_code)
+        except KeyboardInterrupt:
+            err.print("[yellow]interrupted:[/yellow] what was done is kept (episode files marked truncated, "
+                      "the last checkpoint); continue with --resume", soft_wrap=True)
+            raise typer.Exit(130)
+
+
+def _refuse(message: str, code: int = 2):
+    """Refuse a command-line argument (exit 2) before any work starts."""
+    from taichi_cfd.config import ConfigError
+
+    e = ConfigError(message)
+    e.exit_code = code
+    raise e
+
+
+app = typer.Typer(cls=_KoopGroup, add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Simulate, learn and control unsteady cylinder flow (Morton et al. 2018).")
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput measurements.")
 app.add_typer(bench_app, name="bench")
@@ -47,56 +79,24 @@ def _configs(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, 
     from learn.config import LearnConfig
     from taichi_cfd.config import OTHER_SECTIONS, SECTIONS, Config, ConfigError, load_raw
 
-    try:
-        raw = load_raw(path, [*extra, *(sets or [])])
-        unknown = set(raw) - set(SECTIONS) - set(OTHER_SECTIONS)
-        if unknown:
-            raise ConfigError(f"unknown config section(s) {sorted(unknown)}; known: "
-                              f"{sorted(set(SECTIONS) | set(LEARN_SECTIONS))}")
-        sim_cfg = Config.from_dict({k: v for k, v in raw.items() if k in SECTIONS})
-        learn_cfg = LearnConfig.from_dict({k: v for k, v in raw.items() if k in LEARN_SECTIONS})
-        return sim_cfg, learn_cfg
-    except ConfigError as e:
-        err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
-        raise typer.Exit(2)
+    raw = load_raw(path, [*extra, *(sets or [])])
+    unknown = set(raw) - set(SECTIONS) - set(OTHER_SECTIONS)
+    if unknown:
+        raise ConfigError(f"unknown config section(s) {sorted(unknown)}; known: "
+                          f"{sorted(set(SECTIONS) | set(LEARN_SECTIONS))}")
+    sim_cfg = Config.from_dict({k: v for k, v in raw.items() if k in SECTIONS})
+    learn_cfg = LearnConfig.from_dict({k: v for k, v in raw.items() if k in LEARN_SECTIONS})
+    return sim_cfg, learn_cfg
 
 
 def _control_config(path: Optional[Path], sets: Optional[list[str]], extra: tuple[str, ...] = ()):
     """The [mpc] and [pcontrol] sections of the same TOML file."""
     from mpc.config import SECTIONS as CONTROL_SECTIONS
     from mpc.config import ControlConfig
-    from taichi_cfd.config import ConfigError, load_raw
+    from taichi_cfd.config import load_raw
 
-    try:
-        raw = load_raw(path, [*extra, *(sets or [])])
-        return ControlConfig.from_dict({k: v for k, v in raw.items() if k in CONTROL_SECTIONS})
-    except ConfigError as e:
-        err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
-        raise typer.Exit(2)
-
-
-class _Refused:
-    """One place for the errors a user can act on: print the message, exit 1 (no traceback)."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, exc, tb):
-        from learn.dynamics import ModelError
-        from mpc.controller import ControlError
-        from taichi_cfd.config import ConfigError
-        from taichi_cfd.datafile import DataFileError
-        from taichi_cfd.solver import SimulationDiverged
-
-        if kind is not None and issubclass(kind, (ModelError, ControlError, ConfigError, DataFileError,
-                                                  SimulationDiverged)):
-            err.print(f"[red]{escape(str(exc))}[/red]", soft_wrap=True)
-            raise typer.Exit(2 if issubclass(kind, ConfigError) else 1)
-        if kind is not None and issubclass(kind, KeyboardInterrupt):
-            err.print("[yellow]interrupted:[/yellow] the intervals so far are in the run folder (marked truncated); "
-                      "continue with --resume", soft_wrap=True)
-            raise typer.Exit(130)
-        return False
+    raw = load_raw(path, [*extra, *(sets or [])])
+    return ControlConfig.from_dict({k: v for k, v in raw.items() if k in CONTROL_SECTIONS})
 
 
 def _init(cfg) -> None:
@@ -150,37 +150,39 @@ def validate(
 ) -> None:
     """Run a validation case against published numbers; print a table, write a figure."""
     from taichi_cfd import validate as v
-    from taichi_cfd.solver import SimulationDiverged
+    from taichi_cfd.resources import check_output_folder
 
     cfg = _config(config, set_)
+    if not (math.isfinite(u_lattice) and 0 < u_lattice <= 0.2):
+        _refuse(f"--u-lattice {u_lattice}: the lattice inflow speed must lie in (0, 0.2]; 0.05 is usual for DFG")
+    if cells_per_d is not None and cells_per_d < 8:
+        _refuse(f"--cells-per-d {cells_per_d} is too coarse to resolve the cylinder: use at least 8 "
+                "(a multiple of 10 for the DFG channel, 20 or more for quantitative results)")
+    check_output_folder(out_dir)
     _init(cfg)
-    try:
-        if case == Case.dfg1:
-            r = v.dfg1(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
-            rows = [("C_D", r["cd"], v.DFG1_REF["cd"], "Schafer & Turek 1996"),
-                    ("C_L", r["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
-                    ("dp [Pa]", r["dp"], v.DFG1_REF["dp"], "Schafer & Turek 1996"),
-                    ("steady by t [D/U]", r["t_end"], None, "converged" if r["converged"] else "NOT converged")]
-        elif case == Case.dfg2:
-            r = v.dfg2(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
-            rows = [("St", r["st"], v.DFG2_REF["st"], "Schafer & Turek 1996"),
-                    ("C_D,max", r["cd_max"], v.DFG2_REF["cd_max"], "Schafer & Turek 1996"),
-                    ("C_L,max", r["cl_max"], v.DFG2_REF["cl_max"], "Schafer & Turek 1996"),
-                    ("C_D,max raw", r["cd_max_raw"], None, "with acoustic noise"),
-                    ("C_L,max raw", r["cl_max_raw"], None, "with acoustic noise")]
-        else:
-            r = v.shedding(cells_per_d=cells_per_d, config=cfg, progress=not quiet)
-            rows = [("St (Re 50)", r["st"], None, "measured"),
-                    ("St blockage-corrected", r["st_corrected"], v.SHEDDING_REF["st"], "Williamson 1996 +-5 %"),
-                    ("St Williamson at Re_eff", r["st_williamson"], None, f"Re_eff = {r['re_effective']:.2f}"),
-                    ("C_D mean", r["cd"], None, f"corrected {r['cd_corrected']:.3f}"),
-                    ("C_L amplitude", r["cl_amplitude"], None, ""),
-                    ("Re_c", r["re_c"], None, f"effective {r['re_c_effective']:.2f}"),
-                    ("Re_c effective", r["re_c_effective"], v.SHEDDING_REF["re_c"], "Jackson 1987; Provansal 1987")]
-            rows += [(f"sigma (Re {re})", run["sigma"], None, "growth rate U/D") for re, run in r["runs"].items()]
-    except SimulationDiverged as e:
-        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
-        raise typer.Exit(1)
+    if case == Case.dfg1:
+        r = v.dfg1(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
+        rows = [("C_D", r["cd"], v.DFG1_REF["cd"], "Schafer & Turek 1996"),
+                ("C_L", r["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
+                ("dp [Pa]", r["dp"], v.DFG1_REF["dp"], "Schafer & Turek 1996"),
+                ("steady by t [D/U]", r["t_end"], None, "converged" if r["converged"] else "NOT converged")]
+    elif case == Case.dfg2:
+        r = v.dfg2(cells_per_d or 40, u_lattice, progress=not quiet, extra=tuple(set_ or ()))
+        rows = [("St", r["st"], v.DFG2_REF["st"], "Schafer & Turek 1996"),
+                ("C_D,max", r["cd_max"], v.DFG2_REF["cd_max"], "Schafer & Turek 1996"),
+                ("C_L,max", r["cl_max"], v.DFG2_REF["cl_max"], "Schafer & Turek 1996"),
+                ("C_D,max raw", r["cd_max_raw"], None, "with acoustic noise"),
+                ("C_L,max raw", r["cl_max_raw"], None, "with acoustic noise")]
+    else:
+        r = v.shedding(cells_per_d=cells_per_d, config=cfg, progress=not quiet)
+        rows = [("St (Re 50)", r["st"], None, "measured"),
+                ("St blockage-corrected", r["st_corrected"], v.SHEDDING_REF["st"], "Williamson 1996 +-5 %"),
+                ("St Williamson at Re_eff", r["st_williamson"], None, f"Re_eff = {r['re_effective']:.2f}"),
+                ("C_D mean", r["cd"], None, f"corrected {r['cd_corrected']:.3f}"),
+                ("C_L amplitude", r["cl_amplitude"], None, ""),
+                ("Re_c", r["re_c"], None, f"effective {r['re_c_effective']:.2f}"),
+                ("Re_c effective", r["re_c_effective"], v.SHEDDING_REF["re_c"], "Jackson 1987; Provansal 1987")]
+        rows += [(f"sigma (Re {re})", run["sigma"], None, "growth rate U/D") for re, run in r["runs"].items()]
     fig = v.plot(r, out_dir / f"{case.value}.png")
     rows.append(("wall time [s]", r["wall_s"], None, ""))
     err.print(_table(f"koop validate {case.value} ({r['cells_per_d']} cells per D)", rows))
@@ -201,6 +203,8 @@ def bench_solver(
     """Time the full cylinder step against the same update in plain numpy."""
     from benchmarks.solver import bench_solver as run
 
+    if steps < 1 or numpy_steps < 1:
+        _refuse(f"--steps {steps} and --numpy-steps {numpy_steps} must both be >= 1")
     cfg = _config(config, set_)
     _init(cfg)
     r = run(cfg, steps=steps, numpy_steps=numpy_steps)
@@ -229,37 +233,27 @@ def sim(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Simulate one episode (or a goal state) and write it as an HDF5 data file."""
-    from taichi_cfd.datafile import DataFileError
     from taichi_cfd.episode import run_episode, run_steady
-    from taichi_cfd.solver import SimulationDiverged
 
     extra = tuple(x for x in (f"flow.re={re}" if re is not None else "",
                               f"sim.snapshots={snapshots}" if snapshots is not None else "") if x)
     cfg = _config(config, set_, extra)
     _init(cfg)
-    try:
-        if steady or base_flow:
-            r = run_steady(cfg, out_path, sfd=base_flow, progress=not quiet)
-            rows = [("file", r["path"], None, f"{r['file_mb']:.2f} MB"), ("kind", r["kind"], None, ""),
-                    ("converged", str(r["converged"]), None, f"tol {cfg.sim.steady_tol:g} at t = {r['t']:.0f} D/U"),
-                    ("residual x", r["residual_last"][0], None, ""), ("residual y", r["residual_last"][1], None, ""),
-                    ("C_D", r["cd"], None, ""), ("C_L", r["cl"], None, ""),
-                    ("asymmetry", r["asymmetry"], None, "max |u(y) - u(-y)|, |v(y) + v(-y)| / U")]
-        else:
-            r = run_episode(cfg, out_path, resume=resume, progress=not quiet)
-            rows = [("file", r["path"], None, f"{r['file_mb']:.1f} MB"), ("snapshots", r["snapshots"], None, ""),
-                    ("warm-up", r["warmup_t"], None, "developed" if r["developed"] else "NOT developed (warmup_max)"),
-                    ("St (recorded)", r["st"], None, f"forcing {cfg.forcing.kind}"),
-                    ("C_D mean", r["cd_mean"], None, ""), ("C_L amplitude", r["cl_amplitude"], None, ""),
-                    ("input range", f"{r['u_min']:+.2f} .. {r['u_max']:+.2f}", None, f"|u| <= {cfg.forcing.u_max}"),
-                    ("residual (last)", max(r["residual_last"]), None, "")]
-    except KeyboardInterrupt:
-        err.print(f"[yellow]interrupted:[/yellow] the snapshots so far are in {out_path} (marked truncated); "
-                  "continue with --resume", soft_wrap=True)
-        raise typer.Exit(130)
-    except (SimulationDiverged, DataFileError) as e:
-        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
-        raise typer.Exit(1)
+    if steady or base_flow:
+        r = run_steady(cfg, out_path, sfd=base_flow, progress=not quiet)
+        rows = [("file", r["path"], None, f"{r['file_mb']:.2f} MB"), ("kind", r["kind"], None, ""),
+                ("converged", str(r["converged"]), None, f"tol {cfg.sim.steady_tol:g} at t = {r['t']:.0f} D/U"),
+                ("residual x", r["residual_last"][0], None, ""), ("residual y", r["residual_last"][1], None, ""),
+                ("C_D", r["cd"], None, ""), ("C_L", r["cl"], None, ""),
+                ("asymmetry", r["asymmetry"], None, "max |u(y) - u(-y)|, |v(y) + v(-y)| / U")]
+    else:
+        r = run_episode(cfg, out_path, resume=resume, progress=not quiet)
+        rows = [("file", r["path"], None, f"{r['file_mb']:.1f} MB"), ("snapshots", r["snapshots"], None, ""),
+                ("warm-up", r["warmup_t"], None, "developed" if r["developed"] else "NOT developed (warmup_max)"),
+                ("St (recorded)", r["st"], None, f"forcing {cfg.forcing.kind}"),
+                ("C_D mean", r["cd_mean"], None, ""), ("C_L amplitude", r["cl_amplitude"], None, ""),
+                ("input range", f"{r['u_min']:+.2f} .. {r['u_max']:+.2f}", None, f"|u| <= {cfg.forcing.u_max}"),
+                ("residual (last)", max(r["residual_last"]), None, "")]
     rows.append(("wall time [s]", r["wall_s"], None, ""))
     err.print(_table(f"koop sim (Re {cfg.flow.re:g})", rows))
     if json_:
@@ -278,17 +272,15 @@ def campaign(
 ) -> None:
     """Run a campaign of episodes as Dask tasks; one episode file each plus manifest.json (resumable)."""
     from taichi_cfd.campaign import expand, run_campaign
-    from taichi_cfd.config import ConfigError, load_raw
+    from taichi_cfd.config import load_raw
 
-    try:
-        raw = load_raw(config, set_ or [])
-        specs = expand(raw.get("campaign", {}))
-    except ConfigError as e:
-        err.print(f"[red]config error:[/red] {escape(str(e))}", soft_wrap=True)
-        raise typer.Exit(2)
-    with _Refused():
-        m = run_campaign(raw, specs, out_dir, scheduler=scheduler, workers=workers, progress=not quiet,
-                         log=lambda msg: err.print(escape(msg), soft_wrap=True))
+    if workers is not None and workers < 1:
+        _refuse(f"--workers {workers} must be >= 1")
+
+    raw = load_raw(config, set_ or [])
+    specs = expand(raw.get("campaign", {}))
+    m = run_campaign(raw, specs, out_dir, scheduler=scheduler, workers=workers, progress=not quiet,
+                     log=lambda msg: err.print(escape(msg), soft_wrap=True))
     t = Table(title=f"koop campaign -> {out_dir}")
     for c in ("episode", "status", "snapshots", "wall s", "resumed"):
         t.add_column(c)
@@ -313,14 +305,11 @@ def show(
     xdmf: Annotated[bool, typer.Option("--xdmf", help="Write F.xdmf beside the file for ParaView (no copy of the data).")] = False,
 ) -> None:
     """Print a data file's summary; draw one snapshot's channels and a vorticity GIF."""
-    from taichi_cfd.datafile import DataFileError, open_episode
+    from taichi_cfd.datafile import open_episode
+    from taichi_cfd.resources import check_output_folder
     from taichi_cfd.show import channels_figure, residual_figure, summary_rows, vorticity_gif
 
-    try:
-        ep = open_episode(path)
-    except DataFileError as e:
-        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
-        raise typer.Exit(1)
+    ep = open_episode(path)
     with ep:
         t = Table(title=f"koop show {path}")
         t.add_column("field")
@@ -328,12 +317,11 @@ def show(
         for k, v in summary_rows(ep):
             t.add_row(k, escape(v))
         out.print(t)
-        folder = out_dir or path.parent
-        folder.mkdir(parents=True, exist_ok=True)
+        folder = check_output_folder(out_dir or path.parent)
         n = ep.snapshots.shape[0]
         if not 0 <= index < n:
-            err.print(f"[red]--index {index} is outside 0..{n - 1}[/red]", soft_wrap=True)
-            raise typer.Exit(2)
+            _refuse(f"--index {index} is outside 0..{n - 1} (the file has {n} snapshots)")
+        folder.mkdir(parents=True, exist_ok=True)
         fig = channels_figure(ep, index, folder / f"{path.stem}_channels.png")
         out.print(f"figure: {fig}")
         res = residual_figure(ep, folder / f"{path.stem}_residual.png")
@@ -363,9 +351,14 @@ DeviceOpt = Annotated[str, typer.Option("--device", help="torch device: cpu, cud
 def _torch_setup(device: str, threads: int) -> None:
     import torch
 
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        err.print(f"[red]--device {device}: no CUDA device here; use --device cpu[/red]", soft_wrap=True)
-        raise typer.Exit(2)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        _refuse(f"--device {device!r} is not a torch device: use cpu, cuda or cuda:N")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        _refuse(f"--device {device}: no CUDA device here; use --device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        _refuse(f"--device {device}: koop runs its models on cpu or cuda")
     torch.set_num_threads(threads)
 
 
@@ -383,23 +376,13 @@ def train(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
     """Train a dynamics model on episode files; writes the model folder and a loss curve."""
-    from learn.dynamics import ModelError
     from learn.pipeline import train_files
-    from taichi_cfd.datafile import DataFileError
 
     sim_cfg, learn_cfg = _configs(config, set_, (f"model.kind='{model.value}'",))
     out_dir = out_dir or MODELS_DIR / model.value
     _torch_setup(device, sim_cfg.solver.threads)
-    try:
-        r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet,
-                        init=init)
-    except (DataFileError, ModelError, ValueError) as e:
-        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
-        raise typer.Exit(1)
-    except KeyboardInterrupt:
-        err.print(f"[yellow]interrupted:[/yellow] the last epoch's checkpoint is in {out_dir}; continue with --resume",
-                  soft_wrap=True)
-        raise typer.Exit(130)
+    r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet,
+                    init=init)
     w = r["windows"]
     rows = [("model", r["model"], None, r["out"]), ("epochs", r["epochs"], None, f"best {r['best_epoch']}"),
             ("windows train / val / test", f"{w['train']} / {w['val']} / {w['test']}", None, ""),
@@ -429,24 +412,20 @@ def evaluate(
     json_: JsonOpt = False,
 ) -> None:
     """The paper's protocol: predict test sequences, errors per step over 32, 64, 128 steps."""
-    from learn.dynamics import ModelError
     from learn.pipeline import evaluate_files
 
+    if max_radius is not None and not (math.isfinite(max_radius) and max_radius >= 0):
+        _refuse(f"--max-radius {max_radius}: give a finite eigenvalue modulus >= 0 (0: A as fitted, 1: clip to the "
+                "unit circle)")
     eval_cfg = _configs(config, set_)[1].eval if (config or set_) else None
     folders = list(model_dirs or [])
     for entry in filter(None, (m.strip() for m in (models or "").split(","))):
         folders.append(Path(entry) if Path(entry).is_dir() or "/" in entry else MODELS_DIR / entry)
     if not folders:
-        err.print("[red]no model: give --models koopman,dmd (folders in runs/models or paths) or --model DIR[/red]",
-                  soft_wrap=True)
-        raise typer.Exit(2)
+        _refuse("no model: give --models koopman,dmd (folders in runs/models or paths) or --model DIR")
     _torch_setup(device, 2)
-    try:
-        r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
-                           max_radius=max_radius)
-    except ModelError as e:
-        err.print(f"[red]{escape(str(e))}[/red]", soft_wrap=True)
-        raise typer.Exit(1)
+    r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
+                       max_radius=max_radius)
     fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
     t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}")
     for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
@@ -465,6 +444,8 @@ def evaluate(
         tab.add_row(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
     err.print(tab)
     err.print(f"results: {out_dir} (errors.csv, table.md, {', '.join(Path(f).name for f in r['files']['figures'])})", soft_wrap=True)
+    for w in r["warnings"]:
+        err.print(f"[yellow]warning:[/yellow] {escape(w)}", soft_wrap=True)
     if json_:
         _emit_json(r)
 
@@ -479,6 +460,8 @@ def bench_train_cmd(
     """Training throughput (frames/s, windows/s) for the quick and paper configs, fp32 vs bf16."""
     from benchmarks.train import bench_train
 
+    if batches < 1:
+        _refuse(f"--batches {batches} must be >= 1 (timed batches per setting)")
     _torch_setup(device, 2)
     results = {}
     for path in configs or [Path("configs/quick.toml"), Path("configs/paper.toml")]:
@@ -533,17 +516,15 @@ def mpc(
     if ctx.invoked_subcommand is not None:
         return
     if model is None or goal is None:
-        err.print("[red]koop mpc needs --model DIR and --goal FILE (e.g. koop sim --steady --re 45 --out "
-                  "runs/goal/steady_re45.h5)[/red]", soft_wrap=True)
-        raise typer.Exit(2)
+        _refuse("koop mpc needs --model DIR and --goal FILE (e.g. koop sim --steady --re 45 --out "
+                "runs/goal/steady_re45.h5)")
     from mpc.run import run_mpc
 
     cfg = _config(config, set_)
     cc = _control_config(config, set_, (f"mpc.steps={steps}",) if steps is not None else ())
     _init(cfg)
     _torch_setup("cpu", 1)
-    with _Refused():
-        r = run_mpc(cfg, cc.mpc, model, goal, start, out_dir, resume=resume, progress=not quiet)
+    r = run_mpc(cfg, cc.mpc, model, goal, start, out_dir, resume=resume, progress=not quiet)
     err.print(_table(f"koop mpc ({r['policy']['model']}, R = {r['policy']['r']:g} ||B||^2, "
                      f"u_max {r['policy']['u_max']:g})", _loop_rows(r)))
     if json_:
@@ -559,8 +540,7 @@ def mpc_analyze(
     """The wake point whose v the MPC inputs follow (best lag) and the gain K of u = K v / U."""
     from mpc.analyze import analyze_run
 
-    with _Refused():
-        r = analyze_run(run, max_lag=max_lag)
+    r = analyze_run(run, max_lag=max_lag)
     rows = [("d* behind the rear surface [D]", r["d_star_behind_rear"], None, "paper ~1.64"),
             ("x / D, y / D", f"{r['x_over_d']:.2f}, {r['y_over_d']:.2f}", None, "paper 2.14, 0.02"),
             ("gain K", r["gain"], None, "paper 0.4"), ("correlation", r["correlation"], None, ""),
@@ -583,10 +563,11 @@ def bench_mpc_cmd(
     """Every QP plugin on the same recorded sequence of QPs: ms per solve, iterations, deviation."""
     from benchmarks.mpc import bench_mpc
 
+    if solves < 1:
+        _refuse(f"--solves {solves} must be >= 1")
     cc = _control_config(config, set_)
     _torch_setup("cpu", 1)
-    with _Refused():
-        r = bench_mpc(cc.mpc, model=model, run=run, solves=solves)
+    r = bench_mpc(cc.mpc, model=model, run=run, solves=solves)
     t = Table(title=f"koop bench mpc: {r['solves']} QPs of {r['horizon']} inputs ({r['source']})")
     for c in ("plugin", "ms median", "ms p95", "iterations (median)", "max |u - u_ref|", "failures"):
         t.add_column(c)
@@ -607,15 +588,12 @@ def bench_env_cmd(
 ) -> None:
     """Gymnasium environment steps per second, and the fraction of the time spent in the solver."""
     if steps < 1:
-        err.print("[red]--steps must be >= 1[/red]")
-        raise typer.Exit(2)
+        _refuse(f"--steps {steps} must be >= 1")
     try:
         from benchmarks.env import bench_env
     except ImportError:
-        err.print('[red]the environment needs gymnasium: pip install -e ".[rl]"[/red]')
-        raise typer.Exit(2)
-    with _Refused():
-        r = bench_env(str(config), steps=steps, obs=obs)
+        _refuse('the environment needs gymnasium: pip install -e ".[rl]"')
+    r = bench_env(str(config), steps=steps, obs=obs)
     t = Table(title=f"koop bench env ({config}, obs = {obs})")
     for c in ("steps", "env steps/s", "ms per step", "solver share"):
         t.add_column(c)
@@ -648,24 +626,27 @@ def pcontrol(
     from mpc.loop import ensure_start
     from mpc.pcontrol import run_pcontrol
 
+    if gain is not None and not math.isfinite(gain):
+        _refuse(f"--gain {gain} must be a finite number (the paper's K = 0.4)")
     extra = tuple(x for x in (f"pcontrol.steps={steps}" if steps is not None else "",
                               "pcontrol.every_step=true" if every_step else "") if x)
     cfg = _config(config, set_)
     cc = _control_config(config, set_, extra)
     _init(cfg)
-    with _Refused():
-        xy = None
-        if from_mpc is not None:
-            a = load_analysis(from_mpc)
-            xy, gain = (a["x_over_d"], a["y_over_d"]), gain if gain is not None else a["gain"]
-        from mpc.config import parse_probe
-        from mpc.pcontrol import check_probe
+    xy = None
+    if from_mpc is not None:
+        a = load_analysis(from_mpc)
+        xy, gain = (a["x_over_d"], a["y_over_d"]), gain if gain is not None else a["gain"]
+    from mpc.config import parse_probe
+    from mpc.pcontrol import check_probe
+    from taichi_cfd.resources import check_output_folder
 
-        if probe is not None:
-            xy = parse_probe(probe)
-        check_probe(cfg, xy or parse_probe(cc.pcontrol.probe))  # before any simulation
-        start = ensure_start(cfg, start, progress=not quiet)
-        r = run_pcontrol(cfg, cc.pcontrol, start, out_dir, gain=gain, probe=xy, resume=resume, progress=not quiet)
+    if probe is not None:
+        xy = parse_probe(probe)
+    check_probe(cfg, xy or parse_probe(cc.pcontrol.probe))  # before any simulation
+    check_output_folder(out_dir)
+    start = ensure_start(cfg, start, progress=not quiet)
+    r = run_pcontrol(cfg, cc.pcontrol, start, out_dir, gain=gain, probe=xy, resume=resume, progress=not quiet)
     rows = [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),
             ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval")]
     err.print(_table("koop pcontrol", rows + _loop_rows(r)))
@@ -681,12 +662,11 @@ def pcontrol_compare(
     """Residuals against t of several runs on one plot (the paper's figure 6)."""
     from mpc.figures import compare_figure
 
-    with _Refused():
-        for r in runs:
-            from mpc.loop import load_summary
-            load_summary(r)
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        fig = compare_figure(runs, out_path)
+    for r in runs:
+        from mpc.loop import load_summary
+        load_summary(r)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig = compare_figure(runs, out_path)
     err.print(f"figure: {fig}", soft_wrap=True)
 
 
@@ -710,17 +690,19 @@ def pcontrol_sweep(
     from mpc.sweep import parse_range, run_sweep
     from taichi_cfd.config import load_raw
 
+    if workers is not None and workers < 1:
+        _refuse(f"--workers {workers} must be >= 1")
+
     extra = tuple(v for v in (f"flow.re={re}" if re is not None else "",
                               f"pcontrol.steps={steps}" if steps is not None else "") if v)
     cfg = _config(config, set_, extra)
     cc = _control_config(config, set_, extra)
     raw = load_raw(config, [*extra, *(set_ or [])])
     _init(cfg)
-    with _Refused():
-        xs, ks = parse_range(x, "x"), parse_range(gain, "gain")
-        start = ensure_start(cfg, start, progress=not quiet)
-        r = run_sweep(cfg, raw, cc.pcontrol, start, xs, ks, out_dir, scheduler=scheduler, workers=workers,
-                      progress=not quiet, log=lambda m: err.print(escape(m), soft_wrap=True))
+    xs, ks = parse_range(x, "x"), parse_range(gain, "gain")
+    start = ensure_start(cfg, start, progress=not quiet)
+    r = run_sweep(cfg, raw, cc.pcontrol, start, xs, ks, out_dir, scheduler=scheduler, workers=workers,
+                  progress=not quiet, log=lambda m: err.print(escape(m), soft_wrap=True))
     b = r["best_case"]
     rows = [("cases", r["cases"], None, f"Re {r['re']:g}, {r['steps']} intervals each"),
             ("suppressing cases", r["suppressing_cases"], None, "lift ratio <= 0.2"),
@@ -754,20 +736,19 @@ def demo(
     from taichi_cfd import validate as v
     from taichi_cfd.config import load_raw
 
-    if test_snapshots < 2 or control_steps < 1 or not 0 < campaign_scale <= 10 or baseline_minutes < 0:
-        err.print("[red]demo: need --test-snapshots >= 2, --control-steps >= 1, 0 < --campaign-scale <= 10 and "
-                  "--baseline-minutes >= 0[/red]", soft_wrap=True)
-        raise typer.Exit(2)
+    if test_snapshots < 2 or control_steps < 1 or not 0 < campaign_scale <= 10 or not 0 <= baseline_minutes < 1e4 \
+            or validate_cells < 10 or validate_cells % 10:
+        _refuse("demo: need --test-snapshots >= 2, --control-steps >= 1, 0 < --campaign-scale <= 10, "
+                "--baseline-minutes >= 0 and --validate-cells a multiple of 10")
     cfg, learn_cfg = _configs(config, set_)
     cc = _control_config(config, set_)
     raw = load_raw(config, set_ or [])
     _init(cfg)
     _torch_setup(device, cfg.solver.threads)
-    with _Refused():
-        summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
-                           baseline_minutes=baseline_minutes, control=cc, raw=raw, campaign_scale=campaign_scale,
-                           control_steps=control_steps, device=device, progress=not quiet,
-                           log=lambda m: err.print(escape(m), soft_wrap=True))
+    summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
+                       baseline_minutes=baseline_minutes, control=cc, raw=raw, campaign_scale=campaign_scale,
+                       control_steps=control_steps, device=device, progress=not quiet,
+                       log=lambda m: err.print(escape(m), soft_wrap=True))
     s, val = summary["solver"], summary["validation"]
     rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
             ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),

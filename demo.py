@@ -12,12 +12,14 @@ training continues from its checkpoint):
 3. ``campaign``          the control data (``[campaign]`` of the config, trimmed to the demo's
    budget: chirps, steps, a multisine, switched P-feedback), run as Dask tasks;
    ``campaign_test``    held-out episodes: random steps and feedback with other seeds and gains;
+   ``pcontrol_d*``      the paper's P-law at d* in closed loop: a result, and a training episode of the
+   suppressed wake (the states MPC drives the flow into);
 4. ``figures``           channels and vorticity of the unforced and the first forced episode;
 5. ``train_*``           Deep Koopman without B (unforced) and with B (the campaign), DMD on the
    same data; Takeishi and the VBF only with ``baseline_minutes`` > 0;
 6. ``eval_*``            the paper's protocol beside the mean-field and persistence predictors;
 7. ``mpc``, ``mpc_dmd``  MPC from the developed state with each model; ``analysis`` d* and K;
-   ``pcontrol_*``        the P-law at d*, d*/2, 2 d*; their residuals on one figure;
+   ``pcontrol_*``        the P-law at d*/2 and 2 d*; the three residuals on one figure;
 8. ``report.md``, ``report.html`` (images embedded) and ``summary.json``.
 """
 
@@ -39,6 +41,7 @@ from taichi_cfd import validate as v
 from taichi_cfd.config import SECTIONS, Config
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
 from taichi_cfd.episode import checkpoint_path, run_episode, run_steady
+from taichi_cfd.resources import check_output_folder
 from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
 
@@ -154,7 +157,7 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
     from mpc.run import run_mpc
     from taichi_cfd.campaign import manifest_files, run_campaign
 
-    out = Path(out_dir)
+    out = check_output_folder(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     control = control or ControlConfig()
     raw = raw or {k: v for k, v in cfg.to_dict().items() if k in SECTIONS}
@@ -193,22 +196,36 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
     forced_files = manifest_files(out / "campaign" / "manifest.json")
     test_files = manifest_files(out / "campaign_test" / "manifest.json")
 
+    # The paper's P-law at d* in closed loop from the developed state: a result of its own (stage
+    # pcontrol_d*), and the campaign's suppressed-wake episode - the states MPC must predict in.
+    pc = replace(control.pcontrol, steps=control_steps)
+    loops = {}
+
+    def pcontrol_stage(probe: str) -> Path:
+        folder = out / f"pcontrol_{probe.replace('*', 'star').replace('/', '_')}"
+        loops[f"pcontrol {probe}"] = st.run(
+            f"pcontrol_{probe}", {"pcontrol": pc.__dict__, "probe": probe}, [start], [folder / "summary.json"],
+            lambda: run_pcontrol(cfg, pc, start, folder, probe=probe, progress=progress, cache=out / "reference"),
+            code="control")
+        return folder
+    plaw = pcontrol_stage("d*") / "episode.h5"
+
     def figures():
         for path in (start, forced_files[0]):
             with open_episode(path) as ep:
                 channels_figure(ep, ep.snapshots.shape[0] - 1, out / f"{path.stem}_channels.png")
-                vorticity_gif(ep, out / f"{path.stem}_vorticity.gif")
+                vorticity_gif(ep, out / f"{path.stem}_vorticity.gif", max_frames=64)  # 4 shedding periods
         return {}
     st.run("figures", {}, [start, forced_files[0]], [out / "unforced_vorticity.gif"], figures)
 
     kinds = ("koopman", "dmd") + (BASELINES if baseline_minutes > 0 else ())
     trained, evaluated, folders_by = {}, {}, {}
     for name, forced_model, data, test in (("unforced", False, [start], [out / "unforced_test.h5"]),
-                                           ("forced", True, [out / "campaign" / "manifest.json"], test_files)):
+                                           ("forced", True, [out / "campaign" / "manifest.json", plaw], test_files)):
         folders = folders_by[name] = {}
         for kind in kinds:
             lc = replace(learn_cfg, model=replace(learn_cfg.model, kind=kind, forced=forced_model))
-            minutes = lc.train.max_minutes / (1 if forced_model else 2)  # the limit cycle is easier: half
+            minutes = lc.train.max_minutes / (1 if forced_model else 4)  # the limit cycle is easier: a quarter
             lc = replace(lc, train=replace(lc.train, max_minutes=minutes if kind == "koopman" else baseline_minutes))
             folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
             stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
@@ -223,7 +240,6 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
             code="learn")
 
     mc = replace(control.mpc, steps=control_steps)
-    loops = {}
     for name, kind in (("mpc", "koopman"), ("mpc_dmd", "dmd")):
         folder = folders_by["forced"][kind]
         loops[name] = st.run(name, {"mpc": mc.__dict__}, [folder, goal, start], [out / name / "summary.json"],
@@ -232,13 +248,8 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
     analysis = st.run("analysis", {}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
                       lambda: analyze_run(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3)),
                       code="control")
-    pc = replace(control.pcontrol, steps=control_steps)
-    for probe in PROBES:
-        folder = out / f"pcontrol_{probe.replace('*', 'star').replace('/', '_')}"
-        loops[f"pcontrol {probe}"] = st.run(
-            f"pcontrol_{probe}", {"pcontrol": pc.__dict__, "probe": probe}, [start], [folder / "summary.json"],
-            lambda: run_pcontrol(cfg, pc, start, folder, probe=probe, progress=progress, cache=out / "reference"),
-            code="control")
+    for probe in PROBES[1:]:
+        pcontrol_stage(probe)
     pfolders = [Path(loops[f"pcontrol {p}"]["out"]) for p in PROBES]
     compare_figure(pfolders, out / "pcontrol_residuals.png", labels=[f"P-law at {p}" for p in PROBES])
 
@@ -326,9 +337,12 @@ def report(s: dict, evaluated: dict) -> str:
               "![P-law residuals](pcontrol_residuals.png)", ""]
     lines += ["## What the quick demo gives up", "",
               f"Against the full runs (docs/control.md): control episodes of {s['control_steps']} intervals instead of "
-              f"750, a control campaign of {s['campaign_scale']:g} x the config's snapshots, Deep Koopman trained "
-              f"{s['learn_config']['train']['max_minutes']:g} min, and no Takeishi / VBF baselines unless "
-              "`--baseline-minutes` > 0 (docs/learning.md has their comparison).", ""]
+              f"750, a control campaign of {s['campaign_scale']:g} x the config's snapshots, the forced Deep Koopman "
+              f"model trained {s['learn_config']['train']['max_minutes']:g} min and the unforced one a quarter of "
+              "that, and no Takeishi / VBF baselines unless `--baseline-minutes` > 0 (docs/learning.md has their "
+              "comparison). The forced models also train on the P-law episode at d* (stage pcontrol_d*): the "
+              "suppressed wake MPC drives the flow into is then in the data (without it the quick demo's Deep "
+              "Koopman MPC did not suppress shedding; docs/control.md).", ""]
     lines += ["## Wall time", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {w:.0f} |" for k, w in s["wall_s"].items()]
     return "\n".join(lines) + "\n"

@@ -31,6 +31,14 @@ class EpisodeArrays:
     """Observation grid x_min, x_max, y_min, y_max in D."""
     probe_xy: np.ndarray | None = None
     """Probe points (P, 2) in D."""
+    truncated: bool = False
+    """The run that wrote it was interrupted (Ctrl-C): fewer snapshots than it was set up for."""
+
+
+def truncation_warnings(episodes: list[EpisodeArrays]) -> list[str]:
+    """One line per interrupted episode: it is used as it is, and how to finish it."""
+    return [f"{ep.path}: interrupted (marked truncated, {len(ep.frames)} snapshots); used as it is - finish it "
+            "with koop sim --resume" for ep in episodes if ep.truncated]
 
 
 def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
@@ -48,9 +56,15 @@ def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
             if tuple(shape) != tuple(want_shape):
                 raise DataFileError(f"{p}: grid {shape[0]} x {shape[1]} differs from the expected "
                                     f"{want_shape[0]} x {want_shape[1]}")
-            out.append(EpisodeArrays(Path(p), ep.snapshots[...].astype(np.float32), ep.u.astype(np.float32),
+            frames = ep.snapshots[...].astype(np.float32)
+            bad = ~np.isfinite(frames).reshape(len(frames), -1).all(axis=1) | ~np.isfinite(ep.u)
+            if bad.any():
+                raise DataFileError(f"{p}: snapshot row {int(np.argmax(bad))} holds NaN or inf ({int(bad.sum())} rows "
+                                    "in all); the run that wrote it blew up: simulate it again")
+            out.append(EpisodeArrays(Path(p), frames, ep.u.astype(np.float32),
                                      list(ch), str(ep.attrs.get("content_hash", "")),
-                                     tuple(float(v) for v in ep.attrs["grid_extent"]), ep.probe_xy.copy()))
+                                     tuple(float(v) for v in ep.attrs["grid_extent"]), ep.probe_xy.copy(),
+                                     ep.truncated))
     return out
 
 

@@ -32,9 +32,10 @@ from learn.data import Normaliser
 from learn.files import save_folder
 from learn.linear import rollout
 from learn.train import train
+from taichi_cfd.errors import KoopError
 
 
-class ModelError(ValueError):
+class ModelError(KoopError, ValueError):
     """A model folder that is missing, malformed or does not fit the data; says what to do."""
 
 

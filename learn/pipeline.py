@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 
@@ -9,13 +10,14 @@ import numpy as np
 import torch
 
 from learn.config import EvalConfig, LearnConfig
-from learn.data import Normaliser, load_episodes, split_windows
+from learn.data import Normaliser, load_episodes, split_windows, truncation_warnings
 from learn.dynamics import ModelError, check_data
 from learn.registry import load_model, model_classes
 from learn.evaluate import error_figures, evaluate, prediction_gif, table_markdown, write_csv
 from learn.train import loss_figure
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
+from taichi_cfd.resources import check_output_folder
 
 
 def expand_manifests(data: list[Path]) -> list[Path]:
@@ -36,6 +38,7 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     normaliser; an input matrix B it lacks starts at zero), e.g. a forced model from an
     unforced one.
     """
+    check_output_folder(out_dir)
     obs = sim_cfg.observation
     data = expand_manifests(data)
     if resume and not (Path(out_dir) / "checkpoint.pt").exists():
@@ -50,7 +53,7 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if not split["train"]:
         raise DataFileError(f"{', '.join(map(str, data))}: {sum(lengths)} snapshots give no training window of "
                             f"{tc.window} frames; record more snapshots or lower train.window")
-    warnings = []
+    warnings = truncation_warnings(episodes)
     if not split["val"]:
         warnings.append(f"no validation window of {tc.window} frames fits the validation block(s); the plateau "
                         "and early stop use the training loss (raise train.fractions[1] or record more)")
@@ -69,8 +72,15 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if start is not None:
         meta["init"] = {"from": str(init), "data": start.meta.get("data", {}).get("hashes", [])}
     t0 = time.perf_counter()
-    model, hist = model_classes()[cfg.model.kind].train_new(
-        cfg, episodes, split, norm, meta, Path(out_dir), resume=resume, device=device, progress=progress, init=start)
+    made = not Path(out_dir).exists()
+    try:
+        model, hist = model_classes()[cfg.model.kind].train_new(
+            cfg, episodes, split, norm, meta, Path(out_dir), resume=resume, device=device, progress=progress,
+            init=start)
+    except ModelError:  # e.g. a non-finite loss in the first epoch: no empty model folder left behind
+        if made and not (Path(out_dir) / "model.pt").exists():
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
     wall = time.perf_counter() - t0
     fig = loss_figure(hist, Path(out_dir) / "loss.png")
     best = int(np.argmin(hist["val"])) if hist["val"] else -1
@@ -88,6 +98,7 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
 
     ``max_radius`` overrides the models' eigenvalue clip (0: the fitted A as it is).
     """
+    check_output_folder(out_dir)
     models = {}
     for d in model_dirs:
         m = load_model(d, device)
@@ -113,7 +124,7 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     summary = {"models": r["summary"], "table": r["table"], "sequences": r["sequences"], "history": r["history"],
                "independent_sequences": r["independent_sequences"], "mean_field_from": r["mean_field_from"],
                "horizons": r["horizons"], "max_radius": {k: getattr(m, "max_radius", None) for k, m in models.items()},
-               "data": [str(p) for p in data], "files": files,
+               "data": [str(p) for p in data], "files": files, "warnings": truncation_warnings(episodes),
                "wall_s": time.perf_counter() - t0}
     write_json_atomic(out_dir / "summary.json", summary)
     return summary

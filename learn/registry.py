@@ -9,10 +9,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import torch
-
 from learn.dmd import DMDModel
 from learn.dynamics import DynamicsModel, ModelError
+from learn.files import load_torch, require_finite
 from learn.koopman import KoopmanModel, TakeishiModel
 from learn.vbf import VBFModel
 
@@ -27,12 +26,21 @@ def load_model(folder: str | Path, device: str = "cpu") -> DynamicsModel:
     path = Path(folder) / "model.pt"
     if not path.is_file():
         raise ModelError(f"{path} not found: train a model first (koop train --out {folder})")
+    hint = f"train it again (koop train --out {folder})"
+    blob = load_torch(path, hint, device)
     try:
-        blob = torch.load(path, weights_only=True, map_location=device)
         meta = json.loads(blob["meta"])
-    except Exception as e:  # a foreign or damaged file
-        raise ModelError(f"{path}: not a koop model file ({e})") from None
+    except (KeyError, TypeError, ValueError):
+        raise ModelError(f"{path}: its metadata ('meta') is missing or not JSON; {hint}") from None
     kind, classes = meta.get("kind"), model_classes()
     if kind not in classes:
         raise ModelError(f"{path}: model kind {kind!r} is not one of {', '.join(classes)}")
-    return classes[kind].from_blob(blob, meta).to(device)
+    require_finite({**blob, **(blob["state"] if isinstance(blob.get("state"), dict) else {})}, path, hint)
+    try:
+        model = classes[kind].from_blob(blob, meta)
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        if isinstance(e, ModelError):
+            raise
+        first = str(e).strip().splitlines()[0][:160]
+        raise ModelError(f"{path}: its weights do not fit the architecture in its metadata ({first}); {hint}") from None
+    return model.to(device)

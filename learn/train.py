@@ -26,7 +26,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.files import save_atomic
+from learn.files import load_torch, save_atomic
 
 if TYPE_CHECKING:  # the trainer knows the model's interface, not its module (imports run one way)
     from learn.dynamics import NetworkModel
@@ -83,6 +83,8 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
           cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
           progress: bool = False, on_epoch=None) -> dict:
     """Train ``model`` in place (ending with its best validation weights); returns the history."""
+    from learn.dynamics import ModelError  # learn.dynamics imports this module
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / "checkpoint.pt"
@@ -96,16 +98,20 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
     hist = {"epoch": [], "train": [], "val": [], "lr": [], "wall_s": []}
     start, best, decays, best_state, wall0 = 0, float("inf"), 0, None, 0.0
     if resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=True, map_location=device)
-        if ck["meta"] != meta:
-            raise ValueError(f"{ckpt_path}: written for another config or data set; train afresh "
+        ck = load_torch(ckpt_path, "delete it and train afresh (without --resume)", device)
+        if ck.get("meta") != meta:
+            raise ModelError(f"{ckpt_path}: written for another config or data set; train afresh "
                              "(a new --out) or use the same config and data")
-        net.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
-        sched.load_state_dict(ck["sched"])
-        gen.set_state(ck["gen"])
-        torch.set_rng_state(ck["rng"])
-        hist, start, best, decays, best_state = ck["hist"], ck["epoch"], ck["best"], ck["decays"], ck["best_model"]
+        try:
+            net.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["opt"])
+            sched.load_state_dict(ck["sched"])
+            gen.set_state(ck["gen"])
+            torch.set_rng_state(ck["rng"])
+            hist, start, best, decays, best_state = ck["hist"], ck["epoch"], ck["best"], ck["decays"], ck["best_model"]
+        except (KeyError, RuntimeError, ValueError, TypeError) as e:
+            raise ModelError(f"{ckpt_path}: damaged or of another koop version ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0][:120] if str(e) else ''}); delete it and train afresh") from None
         wall0 = hist["wall_s"][-1] if hist["wall_s"] else 0.0
     val_windows = split["val"] or split["train"]
     n_batches = len(list(batches(split["train"], cfg, None)))
@@ -122,6 +128,11 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
             for k, wins in enumerate(batches(split["train"], cfg, gen)):
                 loss = model.loss(*batch_frames(episodes, wins, cfg.window, norm, device), cfg,
                                   progress=epoch + k / n_batches)
+                if not torch.isfinite(loss):
+                    raise ModelError(
+                        f"training stopped at epoch {epoch + 1}, batch {k + 1}: the loss is {loss.item()} "
+                        f"(lr {opt.param_groups[0]['lr']:.3g}); lower train.lr, or check the data files "
+                        "(koop show) for blown-up snapshots; the best finite model so far is kept")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)

@@ -20,10 +20,11 @@ import torch
 
 from mpc.config import MPCConfig
 from mpc.qp import BoxQP, condense
+from taichi_cfd.errors import KoopError
 from taichi_cfd.policy import Observation, Policy
 
 
-class ControlError(ValueError):
+class ControlError(KoopError, ValueError):
     """A model, goal or probe a controller cannot use; says what to do instead."""
 
 

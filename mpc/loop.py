@@ -25,6 +25,7 @@ from taichi_cfd.config import Config, ObservationConfig
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
 from taichi_cfd.episode import checkpoint_path, run_episode
 from taichi_cfd.policy import Policy
+from taichi_cfd.resources import check_output_folder
 from taichi_cfd.signals import amplitude
 
 WINDOW = 100  # intervals the ratios are taken over (the issue: the last 100)
@@ -143,7 +144,7 @@ def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None)
 def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,
              progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
     """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary."""
-    out_dir = Path(out_dir)
+    out_dir = check_output_folder(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = reference_run(cfg, cache or out_dir.parent / "reference", progress)
     episode = out_dir / "episode.h5"

@@ -10,6 +10,7 @@ from mpc.controller import ControlError
 from mpc.loop import check_start, loop_config, run_loop
 from taichi_cfd.config import Config
 from taichi_cfd.policy import PPolicy
+from taichi_cfd.resources import check_output_folder
 
 
 def check_probe(cfg: Config, xy: tuple[float, float]) -> None:
@@ -40,6 +41,7 @@ def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
 def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, gain: float | None = None,
                  probe: str | tuple[float, float] | None = None, resume: bool = False, progress: bool = True,
                  cache: Path | None = None) -> dict:
+    check_output_folder(out_dir)
     policy, probes = pcontrol_policy(cfg, pc, gain, probe)
     check_start(cfg, start)
     lc = loop_config(cfg, start, pc.steps, probes)

@@ -12,11 +12,13 @@ from mpc.figures import loop_figures
 from mpc.loop import check_start, ensure_start, goal_snapshot, loop_config, run_loop
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import write_json_atomic
+from taichi_cfd.resources import check_output_folder
 
 
 def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path, out_dir: Path,
             resume: bool = False, progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
     """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, figures, summary.json."""
+    check_output_folder(out_dir)
     model = load_model(model_dir)
     o = cfg.observation
     check_data(model, list(o.channels), (o.ny, o.nx), str(model_dir))

@@ -173,9 +173,11 @@ def run_campaign(base: dict, specs: list[EpisodeSpec], out_dir: Path, scheduler:
 
     from taichi_cfd.datafile import write_json_atomic
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from taichi_cfd.resources import check_output_folder
+
+    out_dir = check_output_folder(out_dir)
     cfgs = [episode_config(base, s) for s in specs]  # every episode validated before any runs
+    out_dir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(out_dir)
     manifest["config"] = {k: v for k, v in base.items() if k in SECTIONS}
     entries = manifest.setdefault("episodes", {})
@@ -228,4 +230,12 @@ def run_campaign(base: dict, specs: list[EpisodeSpec], out_dir: Path, scheduler:
 def manifest_files(path: Path, status: str = "done") -> list[Path]:
     """The episode files of a manifest (for ``koop train --data DIR/manifest.json``)."""
     m = read_manifest(Path(path).parent) if Path(path).name == MANIFEST else read_manifest(Path(path))
-    return [Path(e["path"]) for e in m["episodes"].values() if e.get("status") == status]
+    folder = Path(path).parent if Path(path).name == MANIFEST else Path(path)
+    return [_episode_path(folder, e["path"]) for e in m["episodes"].values() if e.get("status") == status]
+
+
+def _episode_path(folder: Path, recorded: str) -> Path:
+    """The recorded path (relative to the working folder the campaign ran in), or, where that
+    does not exist - the campaign was run elsewhere or moved - the file of that name beside the manifest."""
+    p = Path(recorded)
+    return p if p.exists() or not (folder / p.name).exists() else folder / p.name

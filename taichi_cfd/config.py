@@ -16,11 +16,14 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from taichi_cfd.errors import KoopError
 from taichi_cfd.units import Units
 
 
-class ConfigError(ValueError):
+class ConfigError(KoopError, ValueError):
     """A configuration that is invalid; the message says what to change."""
+
+    exit_code = 2
 
 
 CASES = ("unconfined", "dfg")
@@ -72,6 +75,10 @@ class FlowConfig:
         _choice("flow.outlet", self.outlet, OUTLETS)
         if not self.re > 0:
             raise ConfigError(f"flow.re = {self.re} must be positive")
+        if not 0 < self.u_lattice <= 0.2:
+            raise ConfigError(
+                f"flow.u_lattice = {self.u_lattice}: the lattice inflow speed must lie in (0, 0.2] "
+                f"(Ma = U sqrt(3) <= 0.35 keeps compressibility errors small); 0.05-0.1 is usual")
         if self.cells_per_d < 8:
             raise ConfigError(
                 f"flow.cells_per_d = {self.cells_per_d} is too coarse to resolve the "
@@ -441,6 +448,10 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | tuple[str, .
             raise ConfigError(f"{p}: not valid TOML: {e}") from None
         except UnicodeDecodeError:
             raise ConfigError(f"{p}: not a UTF-8 text file; save the config as UTF-8 TOML") from None
+        for name, value in data.items():
+            if not isinstance(value, dict):
+                raise ConfigError(f"{p}: [{name}] must be a table (a [{name}] header with fields under it), "
+                                  f"got {name} = {value!r}")
     return apply_overrides(data, overrides)
 
 

@@ -33,13 +33,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from taichi_cfd.errors import KoopError
+
 FORMAT = "koop-episode"
 FULL_FIELDS = ("u", "v", "p", "vorticity")  # sim.full_fields: fields/<name> (N, ny, nx) on the lattice
 FORMAT_VERSION = 1
 SERIES = ("u", "t", "cd", "cl")
 
 
-class DataFileError(ValueError):
+class DataFileError(KoopError, ValueError):
     """An episode file that is missing, malformed or of another format; names file and field."""
 
 
@@ -52,12 +54,25 @@ def package_version() -> str:
         return "0+unknown"
 
 
+def fsync_path(path: Path) -> None:
+    """Flush a written file to disk before it is renamed into place (a power cut then leaves the
+    old file or the new one, never an empty one)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def write_text_atomic(path: Path, text: str) -> Path:
-    """Write text to a temp file in the same folder, then rename it over ``path``."""
+    """Write text to a temp file in the same folder, flush it to disk, then rename it over ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
     return path
 
@@ -146,6 +161,11 @@ class EpisodeWriter:
     def flush(self) -> None:
         self.f.flush()
 
+    def discard(self) -> None:
+        """Close and delete the partial file (a run that cannot be finished or resumed)."""
+        self.f.close()
+        self.tmp.unlink(missing_ok=True)
+
     def close(self, truncated: bool, attrs: dict | None = None, final_state: np.ndarray | None = None) -> Path:
         """Finish the file: summary attributes, content hash, then rename to the final path."""
         a = self.f.attrs
@@ -158,6 +178,7 @@ class EpisodeWriter:
         a["content_hash"] = hashlib.sha256(b"".join(self.f["row_hash"][: self.n])).hexdigest()
         a["truncated"] = bool(truncated)
         self.f.close()
+        fsync_path(self.tmp)
         os.replace(self.tmp, self.path)
         return self.path
 
@@ -245,6 +266,10 @@ def open_episode(path: str | Path) -> Episode:
     except DataFileError:
         f.close()
         raise
+    except (ValueError, TypeError, KeyError) as e:  # attributes that are not JSON, not numbers
+        f.close()
+        raise DataFileError(f"{path}: malformed attributes ({type(e).__name__}: {str(e)[:100]}); the file is "
+                            "damaged or not written by koop: simulate it again") from None
     control = {k: f["control"][k][...] for k in f["control"]} if "control" in f else {}
     return Episode(path=path, snapshots=snaps, probes=probes, probe_xy=pxy, residual=res,
                    attrs=dict(f.attrs), file=f, control=control, **series)

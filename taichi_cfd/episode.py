@@ -23,12 +23,26 @@ from typing import Callable
 import numpy as np
 
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, EpisodeWriter, open_episode, partial_path
+from taichi_cfd.datafile import DataFileError, EpisodeWriter, fsync_path, open_episode, partial_path
 from taichi_cfd.policy import Observation, Policy, policy_for
 from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
+from taichi_cfd.resources import check_disk, check_memory, check_output_file
 from taichi_cfd.signals import amplitude, peaks, strouhal
-from taichi_cfd.solver import Solver
+from taichi_cfd.solver import SimulationDiverged, Solver
+
+
+def load_checkpoint(path: Path):
+    """A run checkpoint (.ckpt.npz); a damaged, empty or foreign file says so and what to do."""
+    try:
+        c = np.load(path, allow_pickle=False)
+        _ = c.files
+        for key in ("config", "policy", "rows", "warm", "f", "it", "u"):
+            c[key]
+        return c
+    except Exception as e:  # zero bytes, garbage, a truncated zip, missing keys
+        raise DataFileError(f"{path}: damaged or not a koop checkpoint ({type(e).__name__}); delete it and "
+                            "run again without --resume (the episode starts afresh)") from None
 
 
 def checkpoint_path(path: Path) -> Path:
@@ -38,6 +52,7 @@ def checkpoint_path(path: Path) -> Path:
 def _save_npz_atomic(path: Path, **arrays) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, **arrays)
+    fsync_path(tmp)
     os.replace(tmp, path)
 
 
@@ -119,6 +134,9 @@ class FlowRunner:
         """Observation at the current time; ``full`` False: probes and forces only (no residual)."""
         rho, ux, uy = self.solver.fields()
         cd, cl, _ = self.solver.forces()
+        if not (np.isfinite(ux).all() and np.isfinite(uy).all() and math.isfinite(cd) and math.isfinite(cl)):
+            self.solver.check()  # names the step and the cause; never a NaN row in a file
+            raise SimulationDiverged(f"simulation diverged at step {self.solver.it}: non-finite forces")
         probes = self.observer.probes(ux, uy)
         if not full:
             return Observation(k, self.t, None, probes, cd, cl, None)
@@ -160,14 +178,22 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
     open loop); its ``columns`` are stored per row under ``control/``. ``on_snapshot(k)`` is
     called after row k is written (tests interrupt through it).
     """
-    out = Path(out)
+    out = check_output_file(out)
     sim, o = cfg.sim, cfg.observation
+    check_memory(cfg)
+    check_disk(cfg, sim.snapshots, out)
+    times = np.arange(sim.snapshots) * sim.snapshot_interval
+    policy = policy or policy_for(cfg.forcing, times, len(o.probes))  # a bad forcing file is refused here
     ckpt = checkpoint_path(out)
+    if resume and not ckpt.is_file():
+        raise DataFileError(f"{ckpt}: no checkpoint to resume from; start the run without --resume")
+    c = load_checkpoint(ckpt) if resume else None
+    if sim.initial:
+        with open_episode(sim.initial):  # refused now, not after the solver is built
+            pass
     t_start = time.perf_counter()
     run = FlowRunner(cfg)
     s, obs = run.solver, run.observer
-    times = np.arange(sim.snapshots) * sim.snapshot_interval
-    policy = policy or policy_for(cfg.forcing, times, len(o.probes))
     attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
              "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
              "policy": json.dumps(policy.describe(), sort_keys=True, default=float)}
@@ -182,9 +208,6 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                              columns=policy.columns, full_shape=full)
 
     if resume:
-        if not ckpt.is_file():
-            raise DataFileError(f"{ckpt}: no checkpoint to resume from; start the run without --resume")
-        c = np.load(ckpt, allow_pickle=False)
         if str(c["config"]) != cfg.to_json() or str(c["policy"]) != attrs["policy"]:
             raise DataFileError(f"{ckpt}: the checkpoint was written with another config or controller; "
                                 "resume with the same one")
@@ -246,10 +269,15 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 p.update(ob.t + sim.snapshot_interval, s.it, note=f"{k + 1}/{sim.snapshots}  {note}")
                 if on_snapshot is not None:
                     on_snapshot(k)
+            s.check()  # the final state too: the periodic check may not have seen the last steps
     except KeyboardInterrupt:
         rows = writer.n
         info = summary(rows)
         writer.close(truncated=True, attrs={"summary": json.dumps(info, default=float)})
+        raise
+    except SimulationDiverged:  # nothing to resume from: no partial file, no checkpoint left behind
+        writer.discard()
+        ckpt.unlink(missing_ok=True)
         raise
     info = summary(writer.n)
     info["wall_s"] = time.perf_counter() - t_start
@@ -271,8 +299,10 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
     plus the residual history. ``kick`` (default: only with SFD) applies the warm-up kick,
     so that a steady result cannot be an artefact of the mirror symmetry.
     """
-    out = Path(out)
+    out = check_output_file(out)
     sim, o = cfg.sim, cfg.observation
+    check_memory(cfg)
+    check_disk(cfg, 1, out)
     t_start = time.perf_counter()
     s = Solver(cfg)
     obs = Observer(s.geometry, o, s.units)
@@ -295,6 +325,7 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
                 converged = True
                 break
     s.set_input(0.0)
+    s.check()  # the state written must be finite
     hist = np.array(hist)
     rho, ux, uy = s.fields()
     cd, cl, _ = s.forces()

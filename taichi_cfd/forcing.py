@@ -62,17 +62,32 @@ def multisine(t: np.ndarray, c: ForcingConfig) -> np.ndarray:
 
 
 def from_file(t: np.ndarray, c: ForcingConfig) -> np.ndarray:
-    with open(c.path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    if rows and rows[0] and not _is_number(rows[0][0]):
+    """Inputs from a CSV file: one per snapshot interval, in column 'u' (with a header) or the
+    first column; every value finite, at least as many rows as the episode has intervals."""
+    fix = "one finite number per snapshot interval, in a column named u or the first column"
+    try:
+        with open(c.path, newline="", encoding="utf-8") as fh:
+            rows = [r for r in csv.reader(fh) if r and any(x.strip() for x in r)]
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"forcing.path = {c.path!r}: cannot read it ({type(e).__name__}); give a CSV file "
+                          f"with {fix}") from None
+    if rows and not _is_number(rows[0][0]):
         header = [h.strip() for h in rows[0]]
         col = header.index("u") if "u" in header else 0
         rows = rows[1:]
     else:
         col = 0
-    values = np.array([float(r[col]) for r in rows if r])
+    if not rows:
+        raise ConfigError(f"forcing file {c.path} holds no inputs: give {fix}")
+    values = np.empty(len(rows))
+    for i, r in enumerate(rows):
+        cell = r[col].strip() if col < len(r) else ""
+        if not _is_number(cell) or not math.isfinite(float(cell)):
+            raise ConfigError(f"forcing file {c.path}, data row {i + 1}: {cell!r} is not a finite number; give {fix}")
+        values[i] = float(cell)
     if len(values) < len(t):
-        raise ConfigError(f"forcing file {c.path} has {len(values)} inputs, the episode needs {len(t)}")
+        raise ConfigError(f"forcing file {c.path} has {len(values)} inputs, the episode needs {len(t)}: add rows "
+                          "or record fewer snapshots (sim.snapshots)")
     return values[: len(t)]
 
 

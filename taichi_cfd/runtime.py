@@ -17,7 +17,21 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     if arch not in ARCHS:
         raise ValueError(f"unknown Taichi arch {arch!r}; choose from {', '.join(ARCHS)}")
     ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
-            default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.WARN)
+            default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
+    got = running_arch()
+    if arch != "cpu" and got != arch:  # Taichi falls back to the CPU; say so once, in one line
+        import sys
+
+        print(f"warning: solver.arch = {arch!r} is not available on this machine; Taichi runs on the {got} "
+              f"backend instead (set solver.arch = 'cpu' to silence this)", file=sys.stderr)
+
+
+def running_arch() -> str:
+    """The backend Taichi actually runs on: 'cpu' for x64 / arm64, else its name."""
+    from taichi.lang import impl
+
+    name = impl.current_cfg().arch.name
+    return "cpu" if name in ("x64", "arm64") else name
 
 
 def default_precision() -> str:

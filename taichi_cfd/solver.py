@@ -21,13 +21,14 @@ import taichi as ti
 
 from taichi_cfd.collision import bgk, equilibrium, moments, trt, trt_omegas
 from taichi_cfd.config import Config
+from taichi_cfd.errors import KoopError
 from taichi_cfd.geometry import CellKind, Geometry, build_geometry
 from taichi_cfd import lattice
 from taichi_cfd.runtime import default_precision
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
 
 
-class SimulationDiverged(RuntimeError):
+class SimulationDiverged(KoopError, RuntimeError):
     """The run blew up; the message gives the step, the cause and what to change."""
 
 
@@ -36,6 +37,9 @@ class Solver:
     """Advance the flow; ``set_input(u)`` and ``step(n)`` are all a controller needs."""
 
     def __init__(self, config: Config):
+        from taichi_cfd.resources import check_memory
+
+        check_memory(config)  # before the geometry or any field is allocated
         self.config = config
         flow, sol = config.flow, config.solver
         self.units = flow.units

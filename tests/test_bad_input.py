@@ -1,48 +1,370 @@
-"""Bad input gets one clear line: table-driven (command, expected exit code, phrase), no traceback."""
+"""Bad input gets one clear line, before any work starts, and leaves nothing behind.
 
+Table-driven: (command line, expected exit code, a phrase the message must contain). Every case
+runs in an empty working folder holding only the files it names, and asserts: the exit code, the
+phrase on one line, no traceback, never torch's advice to load with ``weights_only=False``, and
+no file or folder created. ``{tmp}`` is that folder, ``{ep}`` a real tiny episode, ``{model}`` /
+``{dmd}`` real tiny models; ``{f:NAME}`` is a damaged or foreign file made by ``MAKERS[NAME]``
+(a folder for the model and checkpoint names). ``--f {f:NAME}`` makes a file no option names.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import re
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from cli import app
 
 runner = CliRunner()
-Q = ["--config", "configs/tiny.toml"]
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "configs" / "tiny.toml")
+Q = ["--config", TINY]
+TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set", "train.window=9",
+              "--set", "train.epochs=1", "--set", "train.batch=4", "--set", "train.group=2"]
 
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    """Two tiny episodes, a tiny forced Deep Koopman model and a DMD model, made through the CLI."""
+    d = tmp_path_factory.mktemp("assets")
+    ep = d / "ep.h5"
+    for path, kind in ((ep, "chirp"), (d / "test.h5", "steps")):
+        r = runner.invoke(app, ["sim", *Q, "--out", str(path), "--snapshots", "14", "--set", "sim.warmup_min=5",
+                                "--set", "sim.warmup_max=5", "--set", f"forcing.kind='{kind}'", "--quiet"])
+        assert r.exit_code == 0, r.output
+    for name, kind in (("model", "koopman"), ("dmd", "dmd")):
+        r = runner.invoke(app, ["train", *Q, "--data", str(ep), "--out", str(d / name), "--model", kind,
+                                *TINY_LEARN, "--quiet"])
+        assert r.exit_code == 0, r.output
+    return {"ep": ep, "test": d / "test.h5", "model": d / "model", "dmd": d / "dmd"}
+
+
+def _copy_ep(assets, p: Path, edit) -> None:
+    shutil.copy(assets["ep"], p)
+    with h5py.File(p, "r+") as f:
+        edit(f)
+
+
+def _model(assets, p: Path, edit=None, raw: bytes | None = None) -> None:
+    p.mkdir()
+    shutil.copy(assets["model"] / "model.json", p / "model.json")
+    if raw is not None:
+        (p / "model.pt").write_bytes(raw)
+        return
+    blob = torch.load(assets["model"] / "model.pt", weights_only=True)
+    edit(blob)
+    torch.save(blob, p / "model.pt")
+
+
+def _nan_weight(blob):
+    k = next(k for k, t in blob["state"].items() if t.is_floating_point())
+    blob["state"][k][...] = float("nan")
+
+
+def _wrong_shape(blob):
+    k = next(k for k, t in blob["state"].items() if t.is_floating_point() and t.ndim >= 2)
+    blob["state"][k] = torch.zeros(3, 3)
+
+
+class _Evil:  # unpickling this would run a shell command
+    def __reduce__(self):
+        return (os.system, ("echo owned",))
+
+
+def _torch_bytes(obj) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def _ckpt_folder(p: Path, data: bytes) -> None:
+    p.mkdir()
+    (p / "checkpoint.pt").write_bytes(data)
+
+
+MAKERS = {
+    "notable.toml": lambda a, p: p.write_text("flow = 5\n"),
+    "latin1.toml": lambda a, p: p.write_bytes("[flow]\nre = 50.0  # caf\xe9\n".encode("latin-1")),
+    "empty.csv": lambda a, p: p.write_text(""),
+    "short.csv": lambda a, p: p.write_text("u\n0.1\n0.2\n"),
+    "text.csv": lambda a, p: p.write_text("u\n0.1\nabc\n"),
+    "nan.csv": lambda a, p: p.write_text("u\n0.1\nnan\n" + "0.0\n" * 400),
+    "file": lambda a, p: p.write_text("a regular file\n"),
+    "garbage.h5": lambda a, p: p.write_bytes(b"this is not HDF5" * 64),
+    "zero.h5": lambda a, p: p.write_bytes(b""),
+    "badattrs.h5": lambda a, p: _copy_ep(a, p, lambda f: f.attrs.__setitem__("channels", "{not json")),
+    "badgrid.h5": lambda a, p: _copy_ep(a, p, lambda f: f.attrs.__setitem__("grid_shape", [3, 3])),
+    "nan.h5": lambda a, p: _copy_ep(a, p, lambda f: f["snapshots"].__setitem__(2, np.nan)),
+    "r.h5.ckpt.npz": lambda a, p: p.write_bytes(b"PK\x03\x04 garbage, not a zip archive"),
+    "z.h5.ckpt.npz": lambda a, p: p.write_bytes(b""),
+    "m_garbage": lambda a, p: _model(a, p, raw=b"\x00garbage" * 100),
+    "m_empty": lambda a, p: _model(a, p, raw=b""),
+    "m_trunc": lambda a, p: _model(a, p, raw=(a["model"] / "model.pt").read_bytes()[:2000]),
+    "m_nan": lambda a, p: _model(a, p, _nan_weight),
+    "m_shape": lambda a, p: _model(a, p, _wrong_shape),
+    "m_evil": lambda a, p: _model(a, p, raw=_torch_bytes({"meta": _Evil()})),
+    "m_pickle": lambda a, p: _model(a, p, raw=pickle.dumps({"meta": _Evil()}, protocol=4)),
+    "m_foreign": lambda a, p: _model(a, p, raw=_torch_bytes({"weights": torch.zeros(2)})),
+    "t_garbage": lambda a, p: _ckpt_folder(p, b"garbage" * 50),
+    "t_trunc": lambda a, p: _ckpt_folder(p, _torch_bytes({"model": torch.zeros(1000)})[:300]),
+}
+
+E, M, G = "{ep}", "{model}", "{f:garbage.h5}"
+W = ["--set", "train.window=9"]  # windows that fit the tiny episode, so that a case reaches its check
+T = ["train", *Q, *W]
+MPC = ["--goal", E, *Q]
+FILE_FORCING = ["sim", *Q, "--set", "forcing.kind='file'", "--set"]
 CASES = [
+    # -- configs: types, finiteness, shapes, encodings (sim) --------------------------------
     (["sim", *Q, "--set", "observation.nx=3.5"], 2, "observation.nx = 3.5 must be a whole number"),
     (["sim", *Q, "--set", "sim.snapshots=5.5"], 2, "sim.snapshots = 5.5 must be a whole number"),
     (["sim", *Q, "--set", "sim.snapshots=nan"], 2, "sim.snapshots = nan"),
     (["sim", *Q, "--set", "sim.snapshot_interval=inf"], 2, "must be a finite number"),
     (["sim", *Q, "--set", "observation.probes=abc"], 2, "give a list of [x, y] points"),
     (["sim", *Q, "--set", "observation.probes=[]"], 2, "observation.probes is empty"),
+    (["sim", *Q, "--set", "observation.probes=[[0.1, 0.0]]"], 2, "inside the cylinder"),
     (["sim", *Q, "--set", "flow.re='fast'"], 2, "flow.re = 'fast' must be a number"),
     (["sim", *Q, "--set", "flow.re=5000"], 2, "unstable"),
+    (["sim", *Q, "--set", "flow.u_lattice=0.5"], 2, "flow.u_lattice = 0.5"),
+    (["sim", *Q, "--set", "flow.u_lattice=-0.1"], 2, "must lie in (0, 0.2]"),
+    (["sim", *Q, "--set", "flow.cells_per_d=3"], 2, "too coarse"),
+    (["sim", *Q, "--set", "solver.threads=0"], 2, "solver.threads = 0"),
     (["sim", *Q, "--set", "forcing.kind='wobble'"], 2, "forcing.kind"),
     (["sim", *Q, "--set", "forcing.tones=0"], 2, "forcing.tones"),
     (["sim", *Q, "--set", "nosuch.field=1"], 2, "unknown config section"),
     (["sim", *Q, "--set", "flow.nosuch=1"], 2, "unknown field"),
-    (["mpc", "--model", "runs/nowhere", "--goal", "g.h5", *Q, "--set", "mpc.plugin='hpipm'"], 2, "stage-wise"),
-    (["mpc", "--model", "runs/nowhere", "--goal", "g.h5", *Q, "--set", "mpc.horizon=0"], 2, "mpc.horizon"),
-    (["mpc", "--model", "runs/nowhere", "--goal", "g.h5", *Q, "--set", "mpc.u_max=-1"], 2, "mpc.u_max"),
-    (["mpc", "--model", "runs/nowhere", "--goal", "g.h5", *Q, "--set", "mpc.r=nan"], 2, "finite"),
+    (["sim", *Q, "--set", "flow.re"], 2, "expected section.field=value"),
+    (["sim", "--config", "{f:notable.toml}"], 2, "[flow] must be a table"),
+    (["sim", "--config", "{f:latin1.toml}"], 2, "UTF-8"),
+    (["sim", "--config", "{tmp}/missing.toml"], 2, "missing.toml not found"),
+    # -- resources: estimated before anything is allocated ---------------------------------
+    (["sim", *Q, "--snapshots", "1000000000000", "--out", "{tmp}/e.h5"], 2, "record fewer"),
+    (["sim", *Q, "--set", "flow.cells_per_d=2000", "--out", "{tmp}/e.h5"], 2, "GiB of memory"),
+    (["sim", *Q, "--set", "observation.nx=10000000", "--out", "{tmp}/e.h5"], 2, "GiB of memory"),
+    (["sim", *Q, "--steady", "--set", "flow.cells_per_d=2000", "--out", "{tmp}/e.h5"], 2, "GiB of memory"),
+    # -- forcing files ---------------------------------------------------------------------
+    ([*FILE_FORCING, "forcing.path='{f:empty.csv}'"], 2, "holds no inputs"),
+    ([*FILE_FORCING, "forcing.path='{f:short.csv}'"], 2, "the episode needs"),
+    ([*FILE_FORCING, "forcing.path='{f:text.csv}'"], 2, "'abc' is not a finite number"),
+    ([*FILE_FORCING, "forcing.path='{f:nan.csv}'"], 2, "'nan' is not a finite number"),
+    ([*FILE_FORCING, "forcing.path='{tmp}/no.csv'"], 2, "CSV file not found"),
+    # -- output paths: checked before the run ------------------------------------------------
+    (["sim", *Q, "--out", "{tmp}"], 2, "is an existing folder"),
+    (["sim", *Q, "--out", "{f:file}/e.h5"], 2, "is a file, not a folder"),
+    (["sim", *Q, "--out", ""], 2, "--out is empty"),
+    (["sim", *Q, "--steady", "--out", "{tmp}"], 2, "is an existing folder"),
+    # -- damaged inputs of a simulation -------------------------------------------------------
+    (["sim", *Q, "--resume", "--out", "{tmp}/r.h5", "--f", "{f:r.h5.ckpt.npz}"], 1, "damaged or not a koop checkpoint"),
+    (["sim", *Q, "--resume", "--out", "{tmp}/z.h5", "--f", "{f:z.h5.ckpt.npz}"], 1, "damaged or not a koop checkpoint"),
+    (["sim", *Q, "--resume", "--out", "{tmp}/none.h5"], 1, "no checkpoint to resume from"),
+    (["sim", *Q, "--set", "sim.initial='{f:garbage.h5}'"], 1, "not an HDF5 file"),
+    (["sim", *Q, "--set", "sim.initial='{f:zero.h5}'"], 1, "not an HDF5 file"),
+    (["sim", *Q, "--set", "sim.initial='{f:badattrs.h5}'"], 1, "malformed attributes"),
+    (["sim", *Q, "--set", "sim.initial='{tmp}/nothing.h5'"], 2, "episode file not found"),
+    # -- validate ----------------------------------------------------------------------------
+    (["validate", "dfg1", "--cells-per-d", "3"], 2, "--cells-per-d 3 is too coarse"),
+    (["validate", "dfg1", "--u-lattice", "0.5"], 2, "--u-lattice 0.5"),
+    (["validate", "dfg1", "--u-lattice", "-0.05"], 2, "must lie in (0, 0.2]"),
+    (["validate", "dfg1", "--out", "{f:file}"], 2, "is an existing file"),
+    # -- bench -------------------------------------------------------------------------------
+    (["bench", "solver", *Q, "--numpy-steps", "0"], 2, "--numpy-steps 0"),
+    (["bench", "solver", *Q, "--steps", "-5"], 2, "--steps -5"),
+    (["bench", "train", "--batches", "0"], 2, "--batches 0 must be >= 1"),
+    (["bench", "env", "--steps", "0"], 2, "--steps 0 must be >= 1"),
+    (["bench", "mpc", "--solves", "0"], 2, "--solves 0 must be >= 1"),
+    (["bench", "train", "--device", "foo"], 2, "is not a torch device"),
+    # -- train -------------------------------------------------------------------------------
+    ([*T, "--data", "{tmp}/missing.h5", "--out", "{tmp}/m"], 1, "no such episode file"),
+    ([*T, "--data", E, "--set", "train.lr=inf", "--out", "{tmp}/m"], 2, "train.lr = inf"),
+    ([*T, "--data", E, "--set", "train.lr=-1", "--out", "{tmp}/m"], 2, "train.lr and train.clip must be > 0"),
+    ([*T, "--data", E, "--set", "train.window=2", "--out", "{tmp}/m"], 2, "train.window = 2"),
+    ([*T, "--data", E, "--set", "train.fractions=[0.5, 0.6, 0.1]", "--out", "{tmp}/m"], 2, "summing to 1"),
+    ([*T, "--data", E, "--set", "train.window=99", "--out", "{tmp}/m"], 1, "no training window of 99 frames"),
+    ([*T, "--data", "{f:nan.h5}", "--out", "{tmp}/m"], 1, "snapshot row 2 holds NaN or inf"),
+    ([*T, "--data", "{f:badgrid.h5}", "--out", "{tmp}/m"], 1, "field 'snapshots' has shape"),
+    ([*T, "--data", "{f:badattrs.h5}", "--out", "{tmp}/m"], 1, "malformed attributes"),
+    ([*T, "--data", G, "--out", "{tmp}/m"], 1, "not an HDF5 file"),
+    ([*T, "--data", E, "--device", "foo", "--out", "{tmp}/m"], 2, "--device 'foo' is not a torch device"),
+    ([*T, "--data", E, "--device", "mps" if torch.cuda.is_available() else "cuda:0", "--out", "{tmp}/m"], 2, "--device"),
+    ([*T, "--data", E, "--resume", "--out", "{f:t_garbage}"], 1, "damaged or not written by koop"),
+    ([*T, "--data", E, "--resume", "--out", "{f:t_trunc}"], 1, "damaged or not written by koop"),
+    ([*T, "--data", E, "--resume", "--out", "{tmp}/m"], 1, "nothing to resume"),
+    ([*T, "--data", E, "--out", "{f:file}"], 2, "is an existing file"),
+    ([*T, "--data", E, "--out", "{tmp}/m", "--init", "{f:m_evil}"], 1, "refuses to load it"),
+    ([*T, "--data", E, "--out", "{tmp}/m", "--init", "{tmp}/nomodel"], 1, "train a model first"),
+    # -- evaluate ----------------------------------------------------------------------------
+    (["evaluate", "--model", M, "--data", E, "--max-radius", "-1"], 2, "--max-radius -1"),
+    (["evaluate", "--model", M, "--data", E, "--max-radius", "nan"], 2, "--max-radius nan"),
+    (["evaluate", "--data", E], 2, "no model"),
+    (["evaluate", "--model", "{f:m_garbage}", "--data", E], 1, "damaged or not written by koop"),
+    (["evaluate", "--model", "{f:m_empty}", "--data", E], 1, "the file is empty (0 bytes)"),
+    (["evaluate", "--model", "{f:m_trunc}", "--data", E], 1, "damaged or not written by koop"),
+    (["evaluate", "--model", "{f:m_nan}", "--data", E], 1, "holds NaN or inf"),
+    (["evaluate", "--model", "{f:m_shape}", "--data", E], 1, "do not fit the architecture"),
+    (["evaluate", "--model", "{f:m_evil}", "--data", E], 1, "loading it could run code"),
+    (["evaluate", "--model", "{f:m_pickle}", "--data", E], 1, "damaged or not written by koop"),
+    (["evaluate", "--model", "{f:m_foreign}", "--data", E], 1, "metadata ('meta') is missing"),
+    (["evaluate", "--model", M, "--data", "{f:nan.h5}"], 1, "holds NaN or inf"),
+    (["evaluate", "--model", M, "--data", E, "--device", "foo"], 2, "is not a torch device"),
+    (["evaluate", "--model", M, "--data", E, "--out", "{f:file}"], 2, "is an existing file"),
+    (["evaluate", "--model", M, "--data", E, "--set", "eval.horizons=[1]"], 2, "must all exceed eval.history"),
+    # -- show --------------------------------------------------------------------------------
+    (["show", E, "--index", "99", "--out", "{tmp}/figs"], 2, "--index 99 is outside 0..13"),
+    (["show", G], 1, "not an HDF5 file"),
+    (["show", "{f:badattrs.h5}"], 1, "malformed attributes"),
+    (["show", "{tmp}/nowhere.h5"], 1, "no such episode file"),
+    (["show", E, "--out", "{f:file}"], 2, "is an existing file"),
+    # -- campaign ----------------------------------------------------------------------------
+    (["campaign", "--config", str(ROOT / "configs" / "paper.toml"), "--out", "{tmp}/c"], 2, "no episodes"),
+    (["campaign", *Q, "--out", "{f:file}"], 2, "is an existing file"),
+    (["campaign", *Q, "--workers", "0", "--out", "{tmp}/c"], 2, "--workers 0 must be >= 1"),
+    (["campaign", *Q, "--set", "campaign.snapshots=0", "--out", "{tmp}/c"], 2, "sim.snapshots"),
+    # -- mpc ---------------------------------------------------------------------------------
+    (["mpc", "--model", M, *MPC, "--set", "mpc.plugin='hpipm'"], 2, "stage-wise"),
+    (["mpc", "--model", M, *MPC, "--set", "mpc.horizon=0"], 2, "mpc.horizon"),
+    (["mpc", "--model", M, *MPC, "--set", "mpc.u_max=-1"], 2, "mpc.u_max"),
+    (["mpc", "--model", M, *MPC, "--set", "mpc.r=nan"], 2, "finite"),
     (["mpc", *Q], 2, "needs --model DIR and --goal FILE"),
-    (["mpc", "analyze", "runs/nowhere"], 1, "summary.json not found"),
+    (["mpc", "--model", "{f:m_garbage}", *MPC, "--out", "{tmp}/r"], 1, "damaged or not written by koop"),
+    (["mpc", "--model", "{dmd}", "--goal", G, *Q, "--out", "{tmp}/r"], 1, "not an HDF5 file"),
+    (["mpc", "--model", M, *MPC, "--out", "{f:file}"], 2, "is an existing file"),
+    (["mpc", "analyze", "{tmp}/nowhere"], 1, "summary.json not found"),
+    # -- pcontrol ----------------------------------------------------------------------------
     (["pcontrol", *Q, "--probe", "0.1,0.1"], 1, "inside the cylinder"),
     (["pcontrol", *Q, "--probe", "50,0"], 1, "off the observation grid"),
     (["pcontrol", *Q, "--probe", "d**"], 2, "give d*, d*/2, 2d* or X,Y"),
+    (["pcontrol", *Q, "--gain", "nan"], 2, "--gain nan must be a finite number"),
     (["pcontrol", *Q, "--set", "pcontrol.steps=2.5"], 2, "pcontrol.steps = 2.5 must be a whole number"),
-    (["pcontrol", "compare", "runs/nowhere"], 1, "summary.json not found"),
+    (["pcontrol", *Q, "--out", "{f:file}"], 2, "is an existing file"),
+    (["pcontrol", *Q, "--start", G, "--out", "{tmp}/p"], 1, "not an HDF5 file"),
+    (["pcontrol", "compare", "{tmp}/nowhere"], 1, "summary.json not found"),
     (["pcontrol", "sweep", *Q, "--x", "5:1:0.5"], 2, "start:stop:step"),
-    (["campaign", "--config", "configs/paper.toml"], 2, "no episodes"),
+    (["pcontrol", "sweep", *Q, "--workers", "0"], 2, "--workers 0 must be >= 1"),
+    # -- demo: every option refused before the first stage -----------------------------------
     (["demo", *Q, "--control-steps", "0"], 2, "--control-steps >= 1"),
-    (["bench", "env", "--steps", "0"], 2, "--steps must be >= 1"),
-    (["show", "runs/nowhere.h5"], 1, "no such episode file"),
+    (["demo", *Q, "--test-snapshots", "0"], 2, "--test-snapshots >= 2"),
+    (["demo", *Q, "--campaign-scale", "0"], 2, "0 < --campaign-scale <= 10"),
+    (["demo", *Q, "--validate-cells", "15"], 2, "--validate-cells a multiple of 10"),
+    (["demo", *Q, "--out", "{f:file}"], 2, "is an existing file"),
+    (["demo", *Q, "--device", "foo"], 2, "is not a torch device"),
+    (["demo", *Q, "--set", "train.lr=0"], 2, "train.lr and train.clip must be > 0"),
 ]
 
 
-@pytest.mark.parametrize("args,code,phrase", CASES, ids=[" ".join(c[0])[:60] for c in CASES])
-def test_bad_input_is_refused_with_one_clear_line(args, code, phrase):
-    r = runner.invoke(app, args)
-    assert r.exit_code == code, r.output
-    assert phrase in r.output, r.output
-    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+def _materialise(arg: str, tmp: Path, assets: dict) -> str:
+    def make(m):
+        target = tmp / m.group(1)
+        if not target.exists():
+            MAKERS[m.group(1)](assets, target)
+        return str(target)
+
+    arg = re.sub(r"\{f:([^}]+)\}", make, arg)
+    for key in ("ep", "model", "dmd"):
+        arg = arg.replace("{" + key + "}", str(assets[key]))
+    return arg.replace("{tmp}", str(tmp))
+
+
+def _listing(folder: Path) -> set[str]:
+    return {str(p.relative_to(folder)) for p in folder.rglob("*")}
+
+
+@pytest.mark.parametrize("args,code,phrase", CASES, ids=[" ".join(c[0]).replace(TINY, "tiny")[:70] for c in CASES])
+def test_bad_input_is_refused_with_one_clear_line(args, code, phrase, assets, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # anything a command writes by default lands here and is seen
+    argv = [_materialise(a, tmp_path, assets) for a in args]
+    if "--f" in argv:
+        i = argv.index("--f")
+        del argv[i:i + 2]
+    before = _listing(tmp_path)
+    r = runner.invoke(app, argv)
+    out = r.output
+    assert r.exit_code == code, out
+    assert any(phrase in line for line in out.splitlines()), out  # on one line
+    assert "Traceback" not in out and (r.exception is None or isinstance(r.exception, SystemExit)), out
+    assert "weights_only" not in out, out  # never torch's advice to load an untrusted file
+    assert _listing(tmp_path) == before, "left behind: " + ", ".join(sorted(_listing(tmp_path) - before))
+
+
+def test_the_table_covers_every_command():
+    def command(args):
+        sub = len(args) > 1 and args[0] in ("bench", "mpc", "pcontrol") and not args[1].startswith("-")
+        return f"{args[0]} {args[1]}" if sub else args[0]
+
+    assert len(CASES) >= 60
+    assert {"sim", "validate", "bench solver", "bench train", "bench env", "bench mpc", "train", "evaluate", "show",
+            "campaign", "mpc", "mpc analyze", "pcontrol", "pcontrol compare", "pcontrol sweep",
+            "demo"} <= {command(c[0]) for c in CASES}
+
+
+def test_a_non_finite_loss_stops_training_and_saves_nothing_non_finite(assets, tmp_path):
+    """Training into NaN stops at the first non-finite loss with the epoch and what to change; a
+    model file left is the best finite one of an earlier epoch; no empty folder."""
+    from learn.config import LearnConfig
+    from learn.dynamics import ModelError
+    from learn.pipeline import train_files
+    from learn.registry import load_model
+    from taichi_cfd.config import load_config
+
+    cfg = load_config(Path(TINY), [])
+    lc = LearnConfig.from_dict({"model": {"widths": [4, 8], "latent": 6},
+                                "train": {"window": 9, "epochs": 4, "batch": 4, "group": 2, "lr": 1e30,
+                                          "clip": 1e30, "max_decays": 10}})
+    with pytest.raises(ModelError, match=r"training stopped at epoch \d, batch \d+: the loss is (nan|inf)"):
+        train_files(cfg, lc, [assets["ep"]], tmp_path / "m", progress=False)
+    if (tmp_path / "m" / "model.pt").exists():
+        load_model(tmp_path / "m")  # loads: every weight finite (it refuses non-finite ones)
+    else:
+        assert not (tmp_path / "m").exists()
+
+
+def test_truncated_episodes_are_used_with_a_warning(assets, tmp_path):
+    p = tmp_path / "cut.h5"
+    shutil.copy(assets["test"], p)
+    with h5py.File(p, "r+") as f:
+        f.attrs["truncated"] = True
+    r = runner.invoke(app, ["evaluate", "--model", str(assets["dmd"]), "--data", str(p), "--out", str(tmp_path / "ev"),
+                            "--set", "eval.horizons=[4]", "--set", "eval.history=2", "--no-animation", "--json"])
+    assert r.exit_code == 0, r.output
+    assert "interrupted (marked truncated" in r.output and "koop sim --resume" in r.output
+    assert json.loads(r.stdout.strip().splitlines()[-1])["warnings"]
+
+
+def test_arch_cuda_without_cuda_says_it_runs_on_the_cpu():
+    import contextlib
+    import io
+
+    import taichi as ti
+
+    from taichi_cfd.runtime import init_taichi, running_arch
+
+    if ti.lang.misc.is_arch_supported(ti.cuda):
+        pytest.skip("this machine has CUDA")
+    buf = io.StringIO()
+    with contextlib.redirect_stderr(buf):
+        init_taichi("cuda", 1)
+    assert running_arch() == "cpu" and "solver.arch = 'cuda' is not available" in buf.getvalue()
+    init_taichi("cpu", 2)
+
+
+def test_the_library_api_refuses_what_the_cli_refuses(tmp_path):
+    """Validation lives in the dataclasses and loaders, not in the CLI."""
+    from taichi_cfd.config import ConfigError, load_config
+    from taichi_cfd.episode import run_episode
+
+    with pytest.raises(ConfigError, match="must be a whole number"):
+        load_config(Path(TINY), ["sim.snapshots=5.5"])
+    with pytest.raises(ConfigError, match="is an existing folder"):
+        run_episode(load_config(Path(TINY), []), tmp_path, progress=False)
+    assert list(tmp_path.iterdir()) == []

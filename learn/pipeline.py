@@ -65,7 +65,10 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
         norm = Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
     meta = {"data": {"files": [str(p) for p in data], "hashes": [ep.content_hash for ep in episodes],
                      "snapshots": lengths, "split": tc.split, "fractions": list(tc.fractions),
-                     "windows": {k: len(v) for k, v in split.items()}},
+                     "windows": {k: len(v) for k, v in split.items()},
+                     # the episodes each split draws windows from (split 'episode': disjoint, so a test
+                     # episode is never seen in training; split 'time': blocks of every episode)
+                     "episodes": {k: sorted({str(data[e]) for e, _ in v}) for k, v in split.items()}},
             "observation": obs.__dict__ | {"channels": list(obs.channels)}, "re": sim_cfg.flow.re,
             "version": package_version(), "torch": torch.__version__}
     torch.manual_seed(tc.seed)

@@ -44,7 +44,8 @@ class MPCConfig:
     """Input weight, relative: R = r ||B||^2, so r = 1 prices one unit of input like the latent
     displacement it causes in one step (the paper's R = 2e5 was in its own latent and input units).
     Measured on the quick config (docs/control.md): r = 1 and 30 saturate the inputs and raise
-    the lift; 300 and 3000 suppress the shedding."""
+    the lift; 300 and 3000 suppress the shedding with the 12-min model, only 3000 with the quick
+    demo's 6-min one (configs/quick.toml sets 3000)."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0

@@ -131,3 +131,35 @@ def test_ctrl_c_inside_a_row_write_is_held_until_the_row_is_complete():
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+class _BlowUp:
+    """A policy that applies a non-finite input once: the flow turns NaN between two periodic checks."""
+
+    columns, substeps = (), 1
+
+    def __init__(self, at: int):
+        self.at = at
+
+    def act(self, obs):
+        return (float("nan") if obs.k == self.at else 0.0), {}
+
+    def state(self):
+        return {}
+
+    def set_state(self, state):
+        pass
+
+    def describe(self):
+        return {"kind": "blow-up", "at": self.at}
+
+
+@pytest.mark.parametrize("at", [3, 29])  # mid-episode, and after the last row (only the final state sees it)
+def test_divergence_between_periodic_checks_leaves_no_nan_file(taichi, tmp_path, at):
+    from taichi_cfd.solver import SimulationDiverged
+
+    cfg = _cfg("solver.check_every=1000")  # the periodic check would never run
+    out = tmp_path / "d.h5"
+    with pytest.raises(SimulationDiverged, match=r"diverged at step \d+"):
+        run_episode(cfg, out, progress=False, policy=_BlowUp(at))
+    assert list(tmp_path.iterdir()) == []  # no file, no partial file, no checkpoint

@@ -722,6 +722,7 @@ def demo(
     test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode.")] = 200,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
+    dmd_r: Annotated[float, typer.Option(help="MPC input weight r for the DMD model (Deep Koopman: the config's mpc.r).")] = 300.0,
     baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each (0: skip them).")] = 0.0,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
@@ -737,9 +738,9 @@ def demo(
     from taichi_cfd.config import load_raw
 
     if test_snapshots < 2 or control_steps < 1 or not 0 < campaign_scale <= 10 or not 0 <= baseline_minutes < 1e4 \
-            or validate_cells < 10 or validate_cells % 10:
+            or validate_cells < 10 or validate_cells % 10 or not (math.isfinite(dmd_r) and dmd_r > 0):
         _refuse("demo: need --test-snapshots >= 2, --control-steps >= 1, 0 < --campaign-scale <= 10, "
-                "--baseline-minutes >= 0 and --validate-cells a multiple of 10")
+                "--baseline-minutes >= 0, --validate-cells a multiple of 10 and --dmd-r > 0")
     cfg, learn_cfg = _configs(config, set_)
     cc = _control_config(config, set_)
     raw = load_raw(config, set_ or [])
@@ -747,7 +748,7 @@ def demo(
     _torch_setup(device, cfg.solver.threads)
     summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
                        baseline_minutes=baseline_minutes, control=cc, raw=raw, campaign_scale=campaign_scale,
-                       control_steps=control_steps, device=device, progress=not quiet,
+                       control_steps=control_steps, dmd_r=dmd_r, device=device, progress=not quiet,
                        log=lambda m: err.print(escape(m), soft_wrap=True))
     s, val = summary["solver"], summary["validation"]
     rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),

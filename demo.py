@@ -149,7 +149,7 @@ def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapsho
 
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells: int = 20,
              test_snapshots: int = 200, baseline_minutes: float = 0.0, control: ControlConfig | None = None,
-             raw: dict | None = None, campaign_scale: float = 0.5, control_steps: int = 400,
+             raw: dict | None = None, campaign_scale: float = 0.5, control_steps: int = 400, dmd_r: float = 300.0,
              device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
     from mpc.analyze import analyze_run
     from mpc.figures import compare_figure
@@ -240,10 +240,12 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
             code="learn")
 
     mc = replace(control.mpc, steps=control_steps)
-    for name, kind in (("mpc", "koopman"), ("mpc_dmd", "dmd")):
+    # R = r |B|^2 does not carry over between latent spaces (Deep Koopman's vs DMD's POD
+    # coefficients): each model gets its own r (measured, docs/control.md)
+    for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
         folder = folders_by["forced"][kind]
-        loops[name] = st.run(name, {"mpc": mc.__dict__}, [folder, goal, start], [out / name / "summary.json"],
-                             lambda: run_mpc(cfg, mc, folder, goal, start, out / name, progress=progress,
+        loops[name] = st.run(name, {"mpc": m.__dict__}, [folder, goal, start], [out / name / "summary.json"],
+                             lambda: run_mpc(cfg, m, folder, goal, start, out / name, progress=progress,
                                              cache=out / "reference"), code="control")
     analysis = st.run("analysis", {}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
                       lambda: analyze_run(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3)),
@@ -258,7 +260,9 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
               "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
     prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
     keys = ("lift_ratio", "residual_ratio", "max_abs_u", "controller_ms_per_step", "solver_ms_per_interval",
-            "qp_failures")
+            "qp_failures", "r")
+    for name in ("mpc", "mpc_dmd"):
+        loops[name]["r"] = loops[name]["policy"]["r"]
     summary = {"solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
                "mpc": {k: loops["mpc"].get(k) for k in keys}, "mpc_dmd": {k: loops["mpc_dmd"].get(k) for k in keys},
                "analysis": {k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "gain", "correlation", "lag")},
@@ -312,7 +316,7 @@ def report(s: dict, evaluated: dict) -> str:
             lines.append(f"| prediction, {label}, {model}: fluct. error (paper's rel. error) by horizon | {paper} | {cells} |")
     for name, label in (("mpc", "MPC, Deep Koopman"), ("mpc_dmd", "MPC, DMD")):
         m = s[name]
-        lines.append(f"| {label}: lift / residual ratio, max abs u, controller / solver ms per interval | "
+        lines.append(f"| {label} (r = {m['r']:g}): lift / residual ratio, max abs u, controller / solver ms per interval | "
                      f"{PAPER['mpc'] if name == 'mpc' else ''} | {_f(m['lift_ratio'])} / {_f(m['residual_ratio'])}, "
                      f"{_f(m['max_abs_u'])}, {_f(m['controller_ms_per_step'], '.2f')} / "
                      f"{_f(m['solver_ms_per_interval'], '.1f')} |")

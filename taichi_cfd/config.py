@@ -75,10 +75,9 @@ class FlowConfig:
         _choice("flow.outlet", self.outlet, OUTLETS)
         if not self.re > 0:
             raise ConfigError(f"flow.re = {self.re} must be positive")
-        if not 0 < self.u_lattice <= 0.2:
-            raise ConfigError(
-                f"flow.u_lattice = {self.u_lattice}: the lattice inflow speed must lie in (0, 0.2] "
-                f"(Ma = U sqrt(3) <= 0.35 keeps compressibility errors small); 0.05-0.1 is usual")
+        if not self.u_lattice > 0:  # the upper bound is the Mach check of Config (it knows the peak speed)
+            raise ConfigError(f"flow.u_lattice = {self.u_lattice}: the lattice inflow speed must be > 0; "
+                              "0.05-0.1 is usual")
         if self.cells_per_d < 8:
             raise ConfigError(
                 f"flow.cells_per_d = {self.cells_per_d} is too coarse to resolve the "

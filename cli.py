@@ -719,7 +719,7 @@ def demo(
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder.")] = Path("runs/demo"),
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
-    test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode.")] = 200,
+    test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode (>= history + the longest horizon).")] = 160,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
     dmd_r: Annotated[float, typer.Option(help="MPC input weight r for the DMD model (Deep Koopman: the config's mpc.r).")] = 300.0,

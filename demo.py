@@ -123,7 +123,7 @@ def _episode(cfg: Config, path: Path, progress: bool) -> dict:
     return run_episode(cfg, path, progress=progress)
 
 
-def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapshots: int = 200) -> list:
+def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapshots: int = 160) -> list:
     """The demo's control campaign: the config's episodes with snapshots scaled by ``scale``
     (training), or the held-out set (``test``, ``test_snapshots`` each): steps and feedback with
     other seeds and gains than any training episode."""
@@ -148,7 +148,7 @@ def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapsho
 
 
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells: int = 20,
-             test_snapshots: int = 200, baseline_minutes: float = 0.0, control: ControlConfig | None = None,
+             test_snapshots: int = 160, baseline_minutes: float = 0.0, control: ControlConfig | None = None,
              raw: dict | None = None, campaign_scale: float = 0.5, control_steps: int = 400, dmd_r: float = 300.0,
              device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
     from mpc.analyze import analyze_run
@@ -225,7 +225,7 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
         folders = folders_by[name] = {}
         for kind in kinds:
             lc = replace(learn_cfg, model=replace(learn_cfg.model, kind=kind, forced=forced_model))
-            minutes = lc.train.max_minutes / (1 if forced_model else 4)  # the limit cycle is easier: a quarter
+            minutes = lc.train.max_minutes / (1 if forced_model else 6)  # the limit cycle is easier: a sixth
             lc = replace(lc, train=replace(lc.train, max_minutes=minutes if kind == "koopman" else baseline_minutes))
             folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
             stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
@@ -342,7 +342,7 @@ def report(s: dict, evaluated: dict) -> str:
     lines += ["## What the quick demo gives up", "",
               f"Against the full runs (docs/control.md): control episodes of {s['control_steps']} intervals instead of "
               f"750, a control campaign of {s['campaign_scale']:g} x the config's snapshots, the forced Deep Koopman "
-              f"model trained {s['learn_config']['train']['max_minutes']:g} min and the unforced one a quarter of "
+              f"model trained {s['learn_config']['train']['max_minutes']:g} min and the unforced one a sixth of "
               "that, and no Takeishi / VBF baselines unless `--baseline-minutes` > 0 (docs/learning.md has their "
               "comparison). The forced models also train on the P-law episode at d* (stage pcontrol_d*): the "
               "suppressed wake MPC drives the flow into is then in the data (without it the quick demo's Deep "

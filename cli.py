@@ -409,6 +409,11 @@ def evaluate(
     animation: Annotated[bool, typer.Option(help="Write the predicted vs true vorticity GIF.")] = True,
     max_radius: Annotated[Optional[float], typer.Option(
         help="Clip eigenvalues of the fitted A to this modulus (default: the model's; 0: as fitted).")] = None,
+    limits: Annotated[bool, typer.Option(
+        "--limits", help="Also score what limits each linear model: one A fitted on its training data, the best A "
+                         "in hindsight, the reconstruction alone (learn.limits).")] = False,
+    train_data: Annotated[Optional[list[Path]], typer.Option(
+        "--train-data", help="Training files for --limits' global A (default: the files in model.json).")] = None,
     json_: JsonOpt = False,
 ) -> None:
     """The paper's protocol: predict test sequences, errors per step over 32, 64, 128 steps."""
@@ -425,7 +430,7 @@ def evaluate(
         _refuse("no model: give --models koopman,dmd (folders in runs/models or paths) or --model DIR")
     _torch_setup(device, 2)
     r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
-                       max_radius=max_radius)
+                       max_radius=max_radius, limits=limits, train_data=train_data)
     fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
     t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}")
     for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
@@ -443,6 +448,16 @@ def evaluate(
     for name, row in r["table"].items():
         tab.add_row(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
     err.print(tab)
+    if r["control"]:
+        proto = r["control_protocol"]
+        ct = Table(title=f"the MPC's view: {proto['horizon']} steps from the newest frame after {proto['history']} "
+                         "fitted (error / rms of the truth)")
+        for c in ("model", "probe v error", "lift proxy error"):
+            ct.add_column(c)
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"
+        for name, c in r["control"].items():
+            ct.add_row(name, fmt(c["probe_err_mean"]), fmt(c["lift_err_mean"]))
+        err.print(ct)
     err.print(f"results: {out_dir} (errors.csv, table.md, {', '.join(Path(f).name for f in r['files']['figures'])})", soft_wrap=True)
     for w in r["warnings"]:
         err.print(f"[yellow]warning:[/yellow] {escape(w)}", soft_wrap=True)

@@ -135,14 +135,16 @@ class EvalConfig:
     """Prediction lengths in steps."""
     table_steps: tuple[int, ...] = (16, 32, 64, 128)
     """Steps at which the comparison table reports the mean errors."""
+    control_horizon: int = 16
+    """The MPC's view: steps predicted from the newest frame after the history (the MPC horizon)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "horizons", tuple(sorted(int(h) for h in self.horizons)))
         object.__setattr__(self, "table_steps", tuple(sorted(int(t) for t in self.table_steps)))
         if not self.table_steps or self.table_steps[0] < 1:
             raise ConfigError(f"eval.table_steps = {self.table_steps}: give steps >= 1")
-        if self.sequences < 1 or self.history < 1:
-            raise ConfigError("eval.sequences and eval.history must be >= 1")
+        if self.sequences < 1 or self.history < 1 or self.control_horizon < 1:
+            raise ConfigError("eval.sequences, eval.history and eval.control_horizon must be >= 1")
         if not self.horizons or self.horizons[0] <= self.history:
             raise ConfigError(f"eval.horizons {self.horizons} must all exceed eval.history = {self.history}")
 

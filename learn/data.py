@@ -9,6 +9,7 @@ standard deviation come from the training frames only.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,21 @@ class EpisodeArrays:
     """Probe points (P, 2) in D."""
     truncated: bool = False
     """The run that wrote it was interrupted (Ctrl-C): fewer snapshots than it was set up for."""
+    signal: str = ""
+    """What drove the input: the open-loop signal (chirp, steps, ...) or the policy (feedback, mpc, ...)."""
+    cl: np.ndarray | None = None
+    """Lift coefficient (N,) at the snapshots."""
+
+
+def signal_kind(attrs: dict, config: dict) -> str:
+    """The signal kind of an episode file: its policy's kind, or the open-loop signal's."""
+    try:
+        pol = json.loads(attrs.get("policy", "{}"))
+    except (TypeError, ValueError):
+        pol = {}
+    if pol.get("kind") and pol["kind"] != "signal":
+        return str(pol["kind"])
+    return str(pol.get("signal") or config.get("forcing", {}).get("kind", "unknown"))
 
 
 def truncation_warnings(episodes: list[EpisodeArrays]) -> list[str]:
@@ -64,7 +80,7 @@ def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
             out.append(EpisodeArrays(Path(p), frames, ep.u.astype(np.float32),
                                      list(ch), str(ep.attrs.get("content_hash", "")),
                                      tuple(float(v) for v in ep.attrs["grid_extent"]), ep.probe_xy.copy(),
-                                     ep.truncated))
+                                     ep.truncated, signal_kind(ep.attrs, ep.config), ep.cl.astype(np.float64)))
     return out
 
 

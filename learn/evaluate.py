@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ import torch
 
 from learn.config import EvalConfig
 from learn.data import EpisodeArrays
-from learn.dynamics import DynamicsModel, ModelError, check_data
+from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, check_data
 from taichi_cfd.show import vorticity_of
 
 
@@ -99,6 +100,66 @@ def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history
     return model.decode(model.rollout(dyn, u, steps))
 
 
+def control_predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int,
+                    horizon: int) -> torch.Tensor | None:
+    """The MPC's prediction: A from the history's n transitions, then from the newest encoded frame
+    c_n under the recorded inputs u_n..u_{n+T-1}. frames (S, >= n + 1, C, H, W), u (S, >= n + T)
+    -> (S, T + 1, C, H, W) physical, steps n..n+T; None for a model without linear latent dynamics."""
+    c = model.encode(frames[:, : history + 1])
+    dyn = model.fit_dynamics(c, u[:, :history])
+    if not isinstance(dyn, LinearDynamics):
+        return None
+    dyn = LinearDynamics(dyn.a, dyn.b, c[:, history])
+    return model.decode(dyn.rollout(u[:, history:], horizon + 1))
+
+
+@dataclass(frozen=True)
+class LiftReadout:
+    """A linear read-out of the lift coefficient from an observed snapshot (the lift proxy):
+
+        C_L(t) ~ w . P z_t + beta_0 u_t + beta_1 u_{t-1} + b,   z_t = (x_t - x_bar) / s   (D,)
+
+    P (k, D): the first k POD modes of the evaluated true frames z (s: per-channel std of the
+    fluctuations), w, beta, b by least squares on the recorded C_L. The input terms cancel in a
+    prediction error, so the proxy error of a predicted frame is |w . P (x^ - x) / s| / std(C_L).
+    """
+
+    mean: np.ndarray   # (C, H, W) x_bar
+    scale: np.ndarray  # (C, 1, 1) s
+    weights: np.ndarray  # (D,) w . P / s, flattened
+    cl_std: float
+    r2: float          # fraction of the C_L variance the read-out explains on the frames it was fitted on
+
+    def error(self, pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+        """(..., C, H, W) pairs -> (...) |proxy(x^) - proxy(x)| / std(C_L)."""
+        d = (pred - truth).reshape(*pred.shape[:-3], -1)
+        return np.abs(d @ self.weights) / self.cl_std
+
+
+def lift_readout(episodes: list[EpisodeArrays], ranges: list[tuple[int, int]], modes: int = 16,
+                 frames: int = 1200) -> LiftReadout | None:
+    """The lift read-out fitted on up to ``frames`` evenly spaced unseen frames; None without C_L."""
+    idx = [(e, i) for e, (lo, hi) in enumerate(ranges) for i in range(max(lo, 1), hi)
+           if episodes[e].cl is not None]
+    if len(idx) < 2 * modes:
+        return None
+    idx = [idx[k] for k in np.unique(np.linspace(0, len(idx) - 1, min(frames, len(idx))).astype(int))]
+    x = np.stack([episodes[e].frames[i] for e, i in idx]).astype(np.float64)  # (N, C, H, W)
+    mean = x.mean(0)
+    scale = np.sqrt(((x - mean) ** 2).mean(axis=(0, 2, 3)))[:, None, None] + 1e-12
+    z = ((x - mean) / scale).reshape(len(x), -1)  # (N, D)
+    _, _, vt = np.linalg.svd(z, full_matrices=False)
+    p = vt[:modes]  # (k, D)
+    cl = np.array([episodes[e].cl[i] for e, i in idx])
+    feats = np.column_stack([z @ p.T, [episodes[e].u[i] for e, i in idx], [episodes[e].u[i - 1] for e, i in idx],
+                             np.ones(len(idx))])
+    coef = np.linalg.lstsq(feats, cl, rcond=None)[0]
+    resid = cl - feats @ coef
+    std = float(cl.std()) + 1e-12
+    weights = ((coef[:modes] @ p).reshape(mean.shape) / scale).reshape(-1)
+    return LiftReadout(mean.astype(np.float32), scale, weights, std, float(1 - resid.var() / std**2))
+
+
 def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarray, n: int) -> dict:
     """name -> f(truth (S, L, C, H, W)) -> prediction of the same shape."""
     train_mean = next((m.norm.mean for m in models.values()
@@ -110,8 +171,12 @@ def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarra
 
 
 def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig,
-             chunk: int = 4, references: bool = True) -> dict:
-    """Errors of every model on the same test sequences; returns per-step arrays and the summary."""
+             chunk: int = 4, references: bool = True, oracles: dict | None = None) -> dict:
+    """Errors of every model on the same test sequences; returns per-step arrays and the summaries.
+
+    ``oracles``: name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction, scored beside the
+    models; they may read the whole sequence (bounds of what a model could reach, ``learn.limits``).
+    """
     if not models:
         raise ValueError("no models to evaluate")
     ms = list(models.values())
@@ -129,6 +194,8 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     if max(hist.values()) >= length:
         raise ModelError(f"a model fits its dynamics on {max(hist.values())} steps; the longest horizon "
                          f"{horizons[-1]} must exceed it (eval.horizons)")
+    n_c, t_c = cfg.history, cfg.control_horizon  # the MPC's view: n fitted steps, then T predicted
+    control = n_c + t_c + 1 <= length
     starts = sequence_starts(ranges, length, cfg.sequences)
     ch = episodes[0].channels
     # the time-mean field and the probe statistics of the test data, for the normalised errors
@@ -140,16 +207,29 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         if samplers[e] is not None and v is not None:
             pv = samplers[e](v)  # (N, P)
             probe_scale[e] = np.sqrt(((pv - pv.mean(0)) ** 2).mean(0)) + 1e-12
+    readout = lift_readout(episodes, ranges) if control else None
     refs, mean_source = reference_predictors(models, mean_field[0], cfg.history) if references else ({}, None)
-    if set(refs) & set(models):
-        raise ModelError(f"model names {sorted(set(refs) & set(models))} are taken by the reference predictors")
+    taken = (set(refs) | set(oracles or {})) & set(models)
+    if taken or set(refs) & set(oracles or {}):
+        raise ModelError(f"model names {sorted(taken)} are taken by the reference predictors or oracles")
     predictors = {name: (lambda x, uu, m=m, n=hist[name]: predict(m, torch.from_numpy(x), uu, n, length).cpu().numpy())
                   for name, m in models.items()}
     predictors.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})
+    predictors.update({name: (lambda x, uu, f=f: f(x, uu.numpy())) for name, f in (oracles or {}).items()})
+    # the MPC's view (steps n..n+T from the newest frame): linear latent models and the references
+    ctrl_pred = {}
+    if control:
+        for name, m in models.items():
+            ctrl_pred[name] = (lambda x, uu, m=m: _numpy(control_predict(m, torch.from_numpy(x), uu, n_c, t_c)))
+        if refs:  # the mean field, and the newest frame held
+            ctrl_pred["mean_field"] = lambda x, uu: refs["mean_field"](x[:, n_c: n_c + t_c + 1])
+            ctrl_pred["persistence"] = lambda x, uu: np.repeat(x[:, n_c: n_c + 1], t_c + 1, axis=1)
     errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in predictors}
+    cerrs = {name: {k: np.full((len(starts), t_c), np.nan) for k in ("probe", "lift")} for name in ctrl_pred}
     sample = None
     for s0 in range(0, len(starts), chunk):
         part = starts[s0: s0 + chunk]
+        rows = slice(s0, s0 + len(part))
         truth = np.stack([episodes[e].frames[s: s + length] for e, s in part])  # (S, L, C, H, W)
         u = torch.from_numpy(np.stack([episodes[e].u[s: s + length] for e, s in part]))
         # the truth side of every error, once per chunk: L1(x), L1(x - x_mean), probe v
@@ -159,22 +239,65 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         for name, f in predictors.items():
             pred = f(truth, u)
             d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
-            errs[name]["rel"][s0: s0 + len(part)] = d / l1
-            errs[name]["fluct"][s0: s0 + len(part)] = d / fl
-            for j, (e, _) in enumerate(part):
-                if vt[j] is None:
-                    errs[name]["probe"][s0 + j] = np.nan
-                else:
-                    vp = samplers[e](y_velocity(pred[j], ch))
-                    errs[name]["probe"][s0 + j] = (np.abs(vp - vt[j]) / probe_scale[e]).mean(-1)
+            errs[name]["rel"][rows] = d / l1
+            errs[name]["fluct"][rows] = d / fl
+            errs[name]["probe"][rows] = _probe_errors(pred, vt, part, samplers, probe_scale, ch)
             if s0 == 0 and name in models:  # the first sequence, for the animation
                 sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
                                     "extent": episodes[part[0][0]].extent, "start": part[0]}
                 sample["pred"][name] = pred[0]
+        tc = truth[:, n_c + 1: n_c + t_c + 1]  # (S, T, C, H, W): the steps the MPC predicts
+        for name, f in ctrl_pred.items():
+            pred = f(truth, u)
+            if pred is None:
+                continue
+            pred = pred[:, 1:]
+            cerrs[name]["probe"][rows] = _probe_errors(pred, [None if v is None else v[n_c + 1: n_c + t_c + 1] for v in vt],
+                                                       part, samplers, probe_scale, ch)
+            if readout is not None:
+                cerrs[name]["lift"][rows] = readout.error(pred, tc)
+    kinds = [episodes[e].signal or "unknown" for e, _ in starts]
+    summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length)
+    by_kind = {}
+    for k in sorted(set(kinds)):
+        mask = np.array([kk == k for kk in kinds])
+        s_k, t_k = _summarise(errs, mask, horizons, cfg.table_steps, length)
+        by_kind[k] = {"summary": s_k, "table": t_k, "sequences": int(mask.sum()),
+                      "independent_sequences": {str(h): _disjoint([st for st, kk in zip(starts, kinds) if kk == k], h + 1)
+                                                for h in horizons},
+                      "control": _control_summary(cerrs, mask)}
+    # sequences whose frames do not overlap: an honest count of independent samples per horizon
+    independent = {str(h): _disjoint(starts, h + 1) for h in horizons}
+    return {"errors": errs, "summary": summary, "table": table, "horizons": horizons, "sequences": len(starts),
+            "length": length, "history": {**hist, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
+                                          **{n: length - 1 for n in (oracles or {})}},
+            "sample": sample, "starts": starts, "kinds": kinds, "by_kind": by_kind,
+            "control": _control_summary(cerrs, np.ones(len(starts), bool)), "control_errors": cerrs,
+            "control_protocol": {"history": n_c, "horizon": t_c, "probe": "decoded, then sampled bilinearly",
+                                 "lift": "linear read-out of C_L from the decoded frame (learn.evaluate.LiftReadout)",
+                                 "lift_readout_r2": None if readout is None else readout.r2} if control else None,
+            "independent_sequences": independent, "mean_field_from": mean_source}
+
+
+def _numpy(x: torch.Tensor | None) -> np.ndarray | None:
+    return None if x is None else x.cpu().numpy()
+
+
+def _probe_errors(pred, vt, part, samplers, probe_scale, ch) -> np.ndarray:
+    """(S, T) mean over probes |v^ - v| / rms(v'), NaN where the data have no probes."""
+    out = np.full(pred.shape[:2], np.nan)
+    for j, (e, _) in enumerate(part):
+        if vt[j] is not None:
+            out[j] = (np.abs(samplers[e](y_velocity(pred[j], ch)) - vt[j]) / probe_scale[e]).mean(-1)
+    return out
+
+
+def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, length: int) -> tuple[dict, dict]:
+    """Per model: horizon summaries over steps 1..h and the single-step table, over the sequences ``mask``."""
     summary, table = {}, {}
     for name, e in errs.items():
-        mean = {k: v.mean(0) for k, v in e.items()}  # (L,) across-sequence means
-        steps = [t for t in cfg.table_steps if t < length] or [length - 1]  # the last step if none fits
+        mean = {k: v[mask].mean(0) for k, v in e.items()}  # (L,) across-sequence means
+        steps = [t for t in table_steps if t < length] or [length - 1]  # the last step if none fits
         table[name] = {str(t): {"rel_err": float(mean["rel"][t]), "fluct_err": float(mean["fluct"][t])}
                        for t in steps}
         summary[name] = {}
@@ -183,12 +306,18 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
             summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
                                      "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
                                      "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr))}
-    # sequences whose frames do not overlap: an honest count of independent samples per horizon
-    independent = {str(h): _disjoint(starts, h + 1) for h in horizons}
-    return {"errors": errs, "summary": summary, "table": table, "horizons": horizons, "sequences": len(starts),
-            "length": length, "history": {**hist, **{n: (0 if n == "mean_field" else cfg.history) for n in refs}},
-            "sample": sample, "starts": starts,
-            "independent_sequences": independent, "mean_field_from": mean_source}
+    return summary, table
+
+
+def _control_summary(cerrs: dict, mask: np.ndarray) -> dict:
+    """Per predictor: mean over the MPC horizon's steps and the sequences of the probe and lift errors."""
+    out = {}
+    for name, e in cerrs.items():
+        if np.isnan(e["probe"][mask]).all() and np.isnan(e["lift"][mask]).all():
+            continue
+        out[name] = {f"{k}_err_mean": float(np.nanmean(v[mask])) if not np.isnan(v[mask]).all() else None
+                     for k, v in e.items()}
+    return out
 
 
 def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
@@ -200,15 +329,56 @@ def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
     return count
 
 
-def table_markdown(result: dict) -> str:
-    """The comparison table: mean relative and fluctuation errors [%] at single steps, one row per model."""
-    steps = list(next(iter(result["table"].values())))
-    head = ["model", "history"] + [f"rel {t}" for t in steps] + [f"fluct {t}" for t in steps]
-    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, tab in result["table"].items():
-        cells = [name, str(result["history"][name])] + [f"{100 * tab[t]['rel_err']:.3g}" for t in steps]
-        rows.append("| " + " | ".join(cells + [f"{100 * tab[t]['fluct_err']:.3g}" for t in steps]) + " |")
-    return "\n".join(rows) + "\n"
+def table_markdown(result: dict, clip: dict | None = None) -> str:
+    """The results as markdown: the headline (fluctuation error, mean over steps 1..h) beside the
+    paper's relative error, for all sequences and per signal kind, then the MPC's view."""
+    def block(summary: dict, table: dict) -> list[str]:
+        hs = result["horizons"]
+        steps = list(next(iter(table.values())))
+        head = (["model", "history"] + [f"fluct 1..{h}" for h in hs] + [f"probe v 1..{h}" for h in hs]
+                + [f"paper rel. {t}" for t in steps])
+        rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for name in summary:
+            cells = [name, str(result["history"][name])]
+            cells += [f"{100 * summary[name][str(h)]['fluct_err_mean']:.1f}" for h in hs]
+            cells += [f"{summary[name][str(h)]['probe_err_mean']:.3f}" for h in hs]
+            cells += [f"{100 * table[name][t]['rel_err']:.3g}" for t in steps]
+            rows.append("| " + " | ".join(cells) + " |")
+        return rows
+
+    ind = lambda d: ", ".join(f"{h}: {n}" for h, n in d.items())
+    out = ["Errors in % (fluct: L1(x^ - x) / L1(x - x_mean), mean over steps 1..h - the headline; probe v: "
+           "mean |v^ - v| / rms(v') at the probes, same steps; paper rel.: L1(x^ - x) / L1(x) at single steps, "
+           "the paper's metric, which the constant mean field already scores ~0.2 % on)."]
+    if clip is not None:
+        out.append("Eigenvalue clip at prediction: " + ", ".join(
+            f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in clip.items() if v is not None) + ".")
+    out += ["", f"## All test sequences: {result['sequences']} (frame-disjoint per horizon: "
+            f"{ind(result['independent_sequences'])})", ""]
+    out += block(result["summary"], result["table"])
+    for kind, r in result.get("by_kind", {}).items():
+        if len(result["by_kind"]) < 2:
+            break
+        out += ["", f"## {kind}: {r['sequences']} sequences (frame-disjoint: {ind(r['independent_sequences'])})", ""]
+        out += block(r["summary"], r["table"])
+    proto = result.get("control_protocol")
+    if proto:
+        kinds = [k for k in result.get("by_kind", {}) if len(result["by_kind"]) > 1]
+        head = ["model"] + [f"{q} ({k})" for k in ["all", *kinds] for q in ("probe v", "lift")]
+        out += ["", f"## The MPC's view: A from {proto['history']} steps, then {proto['horizon']} steps from the "
+                "newest frame under the recorded inputs", "",
+                f"Probe v: {proto['probe']}; lift: {proto['lift']}, error |C_L^ - C_L| / std(C_L) "
+                + (f"(the read-out explains {100 * proto['lift_readout_r2']:.1f} % of the C_L variance of the true "
+                   "frames)." if proto["lift_readout_r2"] is not None else "(no C_L in the data)."), "",
+                "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"
+        for name in result["control"]:
+            cells = [name]
+            for k in ["all", *kinds]:
+                c = (result["control"] if k == "all" else result["by_kind"][k]["control"]).get(name, {})
+                cells += [fmt(c.get("probe_err_mean")), fmt(c.get("lift_err_mean"))]
+            out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
 
 
 def write_csv(result: dict, path: Path) -> Path:

@@ -96,10 +96,13 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
 
 
 def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg: EvalConfig | None = None,
-                   device: str = "cpu", animation: bool = True, max_radius: float | None = None) -> dict:
+                   device: str = "cpu", animation: bool = True, max_radius: float | None = None,
+                   limits: bool = False, train_data: list[Path] | None = None) -> dict:
     """Evaluate saved models on the episode files; writes errors.csv, figures, summary.json.
 
-    ``max_radius`` overrides the models' eigenvalue clip (0: the fitted A as it is).
+    ``max_radius`` overrides the models' eigenvalue clip (0: the fitted A as it is). ``limits``
+    adds what limits each linear model (``learn.limits``: a global A fitted on its training
+    data - ``train_data``, default the files in its model.json - and two oracles).
     """
     check_output_folder(out_dir)
     models = {}
@@ -116,17 +119,27 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     except DataFileError as e:
         raise ModelError(str(e)) from None
     t0 = time.perf_counter()
-    r = evaluate(models, episodes, cfg)
+    orc = None
+    if limits:
+        from learn.limits import limit_models
+
+        extra, orc = limit_models(models, train_data)
+        models = {**models, **extra}
+    r = evaluate(models, episodes, cfg, oracles=orc)
+    clip = {k: getattr(m, "max_radius", None) for k, m in models.items()}
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"csv": str(write_csv(r, out_dir / "errors.csv")),
-             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(r))),
+             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(r, clip))),
              "figures": [str(p) for p in error_figures(r, out_dir)]}
     if animation:
         files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
     summary = {"models": r["summary"], "table": r["table"], "sequences": r["sequences"], "history": r["history"],
                "independent_sequences": r["independent_sequences"], "mean_field_from": r["mean_field_from"],
-               "horizons": r["horizons"], "max_radius": {k: getattr(m, "max_radius", None) for k, m in models.items()},
+               "horizons": r["horizons"], "max_radius": clip,
+               "by_kind": {k: {kk: v[kk] for kk in ("summary", "sequences", "independent_sequences", "control")}
+                           for k, v in r["by_kind"].items()},
+               "control": r["control"], "control_protocol": r["control_protocol"],
                "data": [str(p) for p in data], "files": files, "warnings": truncation_warnings(episodes),
                "wall_s": time.perf_counter() - t0}
     write_json_atomic(out_dir / "summary.json", summary)

@@ -121,6 +121,11 @@ def test_train_and_evaluate_on_tiny_data(tmp_path):
                             "--no-animation", "--json"])
     assert r.exit_code == 0, r.output
     assert set(_last_json(r.stdout)["models"]) == {"koopman", "dmd", "mean_field", "persistence"}  # + references
+    r = runner.invoke(app, ["evaluate", "--models", f"{model},{tmp_path / 'dmd'}", "--data", str(ep), "--limits",
+                            "--out", str(tmp_path / "ev_lim"), "--set", "eval.horizons=[2]", "--set", "eval.history=1",
+                            "--no-animation", "--json"])
+    assert r.exit_code == 0, r.output
+    assert {"koopman+globalA", "koopman:recon", "koopman:hindsight", "dmd:recon"} <= set(_last_json(r.stdout)["models"])
     header = (tmp_path / "ev2" / "errors.csv").read_text().splitlines()[0]
     assert "error_koopman_mean" in header and "error_dmd_mean" in header
     # the paper's baselines train through the same command; they fit on a whole window (8 steps here),

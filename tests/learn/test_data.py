@@ -57,3 +57,33 @@ def test_files_of_another_grid_or_channel_set_are_refused(tmp_path):
         load_episodes([a, c])
     with pytest.raises(DataFileError, match="no such episode file"):
         load_episodes([tmp_path / "nope.h5"])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_episode_split_never_leaks_an_episode(seed):
+    # random campaigns (episode lengths, fractions, strides): each episode lands in exactly one split, with
+    # every window it can give; a test episode is refused by the evaluation of a model trained that way
+    from learn.evaluate import unseen_range
+
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(20, 200, size=rng.integers(3, 12)).tolist()
+    fr = rng.dirichlet([3, 1, 1])
+    stride = int(rng.integers(1, 4))
+    s = split_windows(lengths, window=17, stride=stride, fractions=tuple(fr), by="episode")
+    eps = {k: {e for e, _ in v} for k, v in s.items()}
+    assert not eps["train"] & eps["val"] and not eps["train"] & eps["test"] and not eps["val"] & eps["test"]
+    for k, v in s.items():  # every window of a split's episodes, none of the others'
+        assert sorted(v) == [(e, i) for e in sorted(eps[k]) for i in range(0, lengths[e] - 16, stride)]
+    from learn.data import EpisodeArrays
+
+    class Seen:  # a model that trained on the split's training episodes (its model.json's data block)
+        meta = {"data": {"hashes": [f"h{e}" for e in eps["train"]], "split": "episode", "fractions": list(fr)}}
+
+    for e in range(len(lengths)):
+        ep = EpisodeArrays(f"e{e}.h5", np.zeros((lengths[e], 1, 2, 2), np.float32), np.zeros(lengths[e], np.float32),
+                           ["rho"], f"h{e}")
+        if e in eps["train"]:
+            with pytest.raises(Exception, match="part of the model's training set"):
+                unseen_range(ep, [Seen()])
+        else:
+            assert unseen_range(ep, [Seen()]) == (0, lengths[e])

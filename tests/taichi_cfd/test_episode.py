@@ -92,11 +92,15 @@ def test_initial_state_from_another_episode(taichi, tmp_path):
                     progress=False)
 
 
-def test_steady_state_at_re45_has_no_lift(taichi, tmp_path):
-    cfg = load_config("configs/tiny.toml", ["flow.re=45", "sim.steady_tol=2e-3", "sim.steady_max=400"])
-    info = run_steady(cfg, tmp_path / "steady.h5", progress=False)
+def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, tmp_path):
+    # a symmetric, unkicked start has no lift at any Re (mirror symmetry), so the start is kicked: below
+    # the onset the kick's lift (Magnus, C_L ~ 1 while it spins) must decay away; the same kick at Re 50
+    # grows into shedding (the SFD test below). Re 35: on the tiny grid (10 cells per D, blockage 1/8) the
+    # kicked wake already sheds at Re 45 (lift amplitude 0.06 at t = 600 - measured), the onset is lower.
+    cfg = load_config("configs/tiny.toml", ["flow.re=35", "sim.steady_tol=2e-3", "sim.steady_max=400"])
+    info = run_steady(cfg, tmp_path / "steady.h5", kick=True, progress=False)
     assert info["converged"]
-    assert abs(info["cl"]) < 1e-3 and info["lift_amplitude_last"] < 1e-4
+    assert abs(info["cl"]) < 1e-3 and info["lift_amplitude_last"] < 1e-4 and info["asymmetry"] < 1e-3
     with open_episode(tmp_path / "steady.h5") as ep:
         assert ep.attrs["kind"] == "steady" and ep.snapshots.shape[0] == 1
 

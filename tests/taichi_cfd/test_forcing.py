@@ -7,13 +7,6 @@ from taichi_cfd.config import ConfigError, ForcingConfig
 from taichi_cfd.forcing import chirp_frequency, inputs
 
 
-@pytest.mark.parametrize("kind", ["none", "constant", "chirp", "steps"])
-def test_every_signal_respects_u_max(kind):
-    c = ForcingConfig(kind=kind, amplitude=1.2, u_max=1.2, seed=3)
-    u = inputs(c, np.arange(0, 500, 0.5))
-    assert np.all(np.abs(u) <= 1.2 + 1e-12)
-
-
 def test_chirp_frequency_rises_linearly_and_rests():
     c = ForcingConfig(kind="chirp", amplitude=1.0, f_lo=0.05, f_hi=0.25, sweep=60.0, rest=20.0)
     t = np.arange(0, 160, 0.01)

@@ -37,6 +37,23 @@ def test_bilinear_sampling_is_exact_for_linear_fields(setup):
     np.testing.assert_allclose(obs.grid(field), 2.0 * ox - 3.0 * oy + 1.0, atol=1e-10)
 
 
+def test_points_inside_the_cylinder_get_free_stream_values_and_the_rest_the_flow(setup):
+    # a non-uniform flow (a uniform stream would look right whatever the fill did)
+    cfg, g, obs = setup
+    u = cfg.flow.units.u_lu
+    xx, yy = np.meshgrid(np.arange(g.nx), np.arange(g.ny), indexing="ij")
+    rho = 1.0 + 1e-3 * np.sin(0.05 * xx) * np.cos(0.07 * yy)
+    ux, uy = u * (0.5 + 0.1 * np.sin(0.05 * yy)), u * 0.2 * np.cos(0.03 * xx)  # lattice velocities
+    snap = obs.snapshot(rho, ux, uy)
+    inside = obs.inside
+    assert 0 < inside.sum() < 0.05 * inside.size
+    np.testing.assert_allclose(snap[0][inside], 1.0)
+    np.testing.assert_allclose(snap[1][inside], 1.0, rtol=1e-6)
+    np.testing.assert_allclose(snap[2][inside], 0.0)
+    # outside: the sampled flow, far from free stream (x-momentum 0.4 - 0.6, not 1)
+    assert np.abs(snap[1][~inside] - 1.0).min() > 0.1 and np.abs(snap[2][~inside]).max() > 0.1
+
+
 def test_snapshot_channels_and_free_stream_inside_cylinder(setup):
     cfg, g, obs = setup
     u = cfg.flow.units.u_lu

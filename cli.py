@@ -432,7 +432,8 @@ def evaluate(
     r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
                        max_radius=max_radius, limits=limits, train_data=train_data)
     fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
-    t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}")
+    clip = ", ".join(f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in r["max_radius"].items() if v is not None)
+    t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}; eigenvalue clip: {clip}")
     for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
               "fluct. error max [%]", "probe v error mean"):
         t.add_column(c)
@@ -589,6 +590,38 @@ def bench_mpc_cmd(
     for name, p in r["plugins"].items():
         t.add_row(name, f"{p['ms_median']:.3f}", f"{p['ms_p95']:.3f}", f"{p['iterations_median']:g}",
                   f"{p['max_deviation']:.2e}", str(p["failures"]))
+    err.print(t)
+    if json_:
+        _emit_json(r)
+
+
+@bench_app.command("campaign")
+def bench_campaign_cmd(
+    config: Annotated[Path, typer.Option("--config", "-c", help="TOML config.")] = Path("configs/quick.toml"),
+    episodes: Annotated[int, typer.Option(help="N, the episodes of the timed campaigns.")] = 4,
+    snapshots: Annotated[int, typer.Option(help="Snapshots per episode.")] = 40,
+    workers: Annotated[int, typer.Option(help="Dask workers of the parallel run (1 solver thread each).")] = 2,
+    initial: Annotated[Optional[Path], typer.Option(help="Start every episode from this file's final state "
+                                                    "(default: the config's warm-up).")] = None,
+    set_: SetOpt = None,
+    json_: JsonOpt = False,
+) -> None:
+    """Wall time of N episodes as one Dask campaign (serial and parallel) against N x one episode."""
+    from benchmarks.campaign import bench_campaign
+
+    if episodes < 1 or snapshots < 1 or workers < 1:
+        _refuse("--episodes, --snapshots and --workers must be >= 1")
+    if initial is not None and not initial.is_file():
+        _refuse(f"--initial {initial}: no such file (koop sim writes one)")
+    cfg = _configs(config, set_)[0]
+    r = bench_campaign(str(config), episodes, snapshots, cfg.solver.threads, workers,
+                       None if initial is None else str(initial), tuple(set_ or ()))
+    t = Table(title=f"koop bench campaign: {episodes} episodes of {snapshots} snapshots ({config})")
+    for c in ("run", "workers x threads", "wall [s]", f"{episodes} x one episode / wall"):
+        t.add_column(c)
+    t.add_row("one episode", f"1 x {r['threads']}", f"{r['one_episode_s']:.1f}", "-")
+    t.add_row(f"{episodes} episodes, serial", f"1 x {r['threads']}", f"{r['serial_s']:.1f}", f"{r['speedup_serial']:.2f}")
+    t.add_row(f"{episodes} episodes, parallel", f"{workers} x 1", f"{r['parallel_s']:.1f}", f"{r['speedup_parallel']:.2f}")
     err.print(t)
     if json_:
         _emit_json(r)

@@ -314,6 +314,16 @@ def report(s: dict, evaluated: dict) -> str:
             paper = PAPER["unforced_128"] if (name, model) == ("unforced", "koopman") else \
                 PAPER["forced_64"] if (name, model) == ("forced", "koopman") else ""
             lines.append(f"| prediction, {label}, {model}: fluct. error (paper's rel. error) by horizon | {paper} | {cells} |")
+        kinds = evaluated[name].get("by_kind", {})
+        for kind, r in (kinds.items() if len(kinds) > 1 else ()):
+            for model, hs in r["summary"].items():
+                cells = ", ".join(f"{h}: {100 * e['fluct_err_mean']:.1f} %" for h, e in hs.items())
+                lines.append(f"| prediction, {label}, {kind} episodes only ({r['sequences']} sequences), {model}: "
+                             f"fluct. error by horizon | | {cells} |")
+        proto = evaluated[name].get("control_protocol")
+        for model, e in (evaluated[name].get("control", {}).items() if proto else ()):
+            lines.append(f"| MPC's view, {label}, {model}: probe v / lift proxy error over {proto['horizon']} steps from "
+                         f"the newest frame (/ rms) | | {_f(e['probe_err_mean'])} / {_f(e['lift_err_mean'])} |")
     for name, label in (("mpc", "MPC, Deep Koopman"), ("mpc_dmd", "MPC, DMD")):
         m = s[name]
         lines.append(f"| {label} (r = {m['r']:g}): lift / residual ratio, max abs u, controller / solver ms per interval | "
@@ -328,7 +338,13 @@ def report(s: dict, evaluated: dict) -> str:
     lines += ["", "Ratios: amplitude of C_L (mean |momentum residual|) over the last 100 intervals against the "
               "uncontrolled run from the same start over the same intervals; <= 0.2 counts as suppressed. "
               "Prediction: fluctuation-normalised error L1(x^ - x) / L1(x - x_mean), mean over steps 1..h; the "
-              "paper's relative error in brackets (the mean_field row shows what a constant scores on it). "
+              "paper's relative error in brackets (the mean_field row shows what a constant scores on it); "
+              "eigenvalue clip at prediction: " + "; ".join(
+                  f"{k}: " + ", ".join(f"{m} {'|lambda| <= %g' % v if v else 'off'}" for m, v in r.get("max_radius", {}).items()
+                                       if v is not None) for k, r in evaluated.items()) + ". "
+              "MPC's view: A from the 16-step history, then 16 steps from the newest frame under the recorded inputs "
+              "(what MPC predicts); probe v decoded then sampled, the lift proxy a linear read-out of C_L from the "
+              "decoded frame, both as error / rms of the truth. "
               "Test sequences (independent, i.e. sharing no frame, per horizon): "
               + "; ".join(f"{k} {r['sequences']} ({r['independent_sequences']})" for k, r in s["evaluation"].items()),
               "", "## Figures", "", "![DFG 2D-1](dfg1.png)", "", "![unforced vorticity](unforced_vorticity.gif)", ""]

@@ -31,6 +31,9 @@ class ModelConfig:
     """Size of the latent state c (for 'dmd': the number of POD modes r; for 'vbf': z and the features)."""
     forced: bool = True
     """Learn a global input matrix B (c_{t+1} = A c_t + B u_t); False: unforced, no B."""
+    pod: bool = False
+    """Koopman and Takeishi: a linear POD path beside the encoder and decoder, c = Phi x + E(x),
+    x^ = Phi^T c + G(c), starting from the POD projection (``learn.model``)."""
     max_radius: float = 1.0
     """At prediction (not in training), eigenvalues of the fitted A beyond this modulus are
     scaled back onto it, so no latent mode grows; 0 uses A as fitted (the paper)."""

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 
 from learn.config import LearnConfig
@@ -119,6 +120,12 @@ class NetworkModel:
             if unexpected or set(missing) - {"b"}:
                 raise ModelError("the --init model has another architecture (model.widths / model.latent) "
                                  "than the config's")
+        if getattr(config.model, "pod", False) and init is None and hasattr(model.net, "set_pod"):
+            # Phi from (up to 2000 evenly spaced) normalised training frames: training starts at the POD
+            frames = sorted({(e, i + j) for e, i in split["train"] for j in range(config.train.window)})
+            frames = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(2000, len(frames))).astype(int))]
+            z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames])))
+            model.meta["pod_energy"] = model.net.set_pod(z)
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 

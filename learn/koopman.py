@@ -66,7 +66,7 @@ class KoopmanModel(NetworkModel):
     @classmethod
     def make_net(cls, config: LearnConfig, channels: int, grid: tuple[int, int]) -> KoopmanAutoencoder:
         m = config.model
-        return KoopmanAutoencoder(channels, grid[0], grid[1], m.widths, m.latent, 1 if m.forced else 0)
+        return KoopmanAutoencoder(channels, grid[0], grid[1], m.widths, m.latent, 1 if m.forced else 0, m.pod)
 
     def fit_steps(self, cfg: TrainConfig) -> int:
         """Transitions of a training window A is fitted on."""

@@ -7,6 +7,14 @@ stride-2 transposed convolutions and a linear output.
 
 Shapes: x (batch, C, H, W) -> c (batch, latent) -> x^ (batch, C, H, W); H and W must be
 divisible by 2^levels.
+
+With ``pod`` (``model.pod``), a linear path runs beside each network: with Phi (latent, D) the
+leading POD modes of the normalised training frames (D = C H W, orthonormal rows),
+
+    c = Phi x + E(x),        x^ = Phi^T c + G(c),
+
+and the last layers of E and G start at zero, so training starts from the POD projection
+(the best linear rank-k reconstruction) and the networks learn what it misses.
 """
 
 from __future__ import annotations
@@ -31,7 +39,8 @@ class Bottleneck(nn.Module):
 
 
 class Encoder(nn.Module):
-    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int):
+    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int,
+                 pod: bool = False):
         super().__init__()
         scale = 2 ** len(widths)
         if height % scale or width % scale:
@@ -43,13 +52,18 @@ class Encoder(nn.Module):
         self.features = nn.Sequential(*layers)
         self.grid = (widths[-1], height // scale, width // scale)
         self.dense = nn.Linear(widths[-1] * (height // scale) * (width // scale), latent)
+        self.pod = nn.Buffer(torch.zeros(latent, channels * height * width)) if pod else None  # Phi (k, D)
+        if pod:
+            nn.init.zeros_(self.dense.weight), nn.init.zeros_(self.dense.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W) -> (B, latent)
-        return self.dense(torch.relu(self.features(x)).flatten(1))
+        c = self.dense(torch.relu(self.features(x)).flatten(1))
+        return c if self.pod is None else c + x.flatten(1).to(self.pod.dtype) @ self.pod.T
 
 
 class Decoder(nn.Module):
-    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int):
+    def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int,
+                 pod: bool = False):
         super().__init__()
         scale = 2 ** len(widths)
         rev = tuple(reversed(widths))
@@ -60,21 +74,36 @@ class Decoder(nn.Module):
             layers += [Bottleneck(n), nn.ConvTranspose2d(n, n_next, 3, stride=2, padding=1, output_padding=1)]
         self.features = nn.Sequential(*layers)
         self.out = nn.Conv2d(rev[-1], channels, 3, padding=1)  # linear output
+        self.shape = (channels, height, width)
+        self.pod = nn.Buffer(torch.zeros(latent, channels * height * width)) if pod else None  # Phi (k, D)
+        if pod:
+            nn.init.zeros_(self.out.weight), nn.init.zeros_(self.out.bias)
 
     def forward(self, c: torch.Tensor) -> torch.Tensor:  # (B, latent) -> (B, C, H, W)
-        x = self.dense(c).view(-1, *self.grid)
-        return self.out(torch.relu(self.features(x)))
+        x = self.out(torch.relu(self.features(self.dense(c).view(-1, *self.grid))))
+        return x if self.pod is None else x + (c.to(self.pod.dtype) @ self.pod).view(-1, *self.shape)
 
 
 class KoopmanAutoencoder(nn.Module):
     """Encoder g, decoder g^-1 and the global input matrix B (k x m; absent when unforced)."""
 
     def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...] = (32, 32, 64, 64),
-                 latent: int = 32, inputs: int = 1):
+                 latent: int = 32, inputs: int = 1, pod: bool = False):
         super().__init__()
-        self.encoder = Encoder(channels, height, width, widths, latent)
-        self.decoder = Decoder(channels, height, width, widths, latent)
+        self.encoder = Encoder(channels, height, width, widths, latent, pod)
+        self.decoder = Decoder(channels, height, width, widths, latent, pod)
         self.b = nn.Parameter(torch.zeros(latent, inputs)) if inputs > 0 else None
+
+    @torch.no_grad()
+    def set_pod(self, frames: torch.Tensor) -> float:
+        """Phi from normalised training frames (N, C, H, W): the first ``latent`` right singular
+        vectors; returns the fraction of their energy the modes hold."""
+        z = frames.flatten(1).double()
+        _, sv, vt = torch.linalg.svd(z, full_matrices=False)
+        k = self.encoder.pod.shape[0]
+        self.encoder.pod.copy_(vt[:k].float())
+        self.decoder.pod.copy_(vt[:k].float())
+        return float((sv[:k] ** 2).sum() / (sv**2).sum())
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """(..., C, H, W) -> (..., latent), frames encoded as one batch."""

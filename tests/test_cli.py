@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from typer.testing import CliRunner
 
 from cli import app
@@ -33,6 +35,17 @@ def test_bench_solver_json():
     d = _last_json(r.stdout)
     assert {"mlups", "numpy_mlups", "speedup", "cells", "steps", "threads"} <= set(d)
     assert d["cells"] == 131 * 80 and d["mlups"] > 0
+
+
+def test_bench_campaign_times_real_campaigns():
+    r = runner.invoke(app, ["bench", "campaign", "--config", "configs/tiny.toml", "--episodes", "2", "--snapshots", "2",
+                            "--set", "sim.warmup_min=2", "--set", "sim.warmup_max=2", "--json"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert d["episodes"] == 2 and min(d["one_episode_s"], d["serial_s"], d["parallel_s"]) > 0
+    assert d["speedup_parallel"] == pytest.approx(2 * d["one_episode_s"] / d["parallel_s"])
+    r = runner.invoke(app, ["bench", "campaign", "--config", "configs/tiny.toml", "--episodes", "0"])
+    assert r.exit_code == 2 and "must be >= 1" in r.output
 
 
 def test_validate_dfg1_json_and_figure(tmp_path):

@@ -39,3 +39,22 @@ def test_a_few_steps_of_recursive_training_lower_the_loss():
         loss.backward()
         opt.step()
     assert loss_fn().item() < 0.5 * first
+
+
+def test_pod_path_starts_training_at_the_pod_projection():
+    # rank-5 frames and 5 latents: the untrained POD autoencoder reconstructs them exactly, and
+    # the latent is the POD coefficient vector (the networks' last layers start at zero)
+    from learn.model import KoopmanAutoencoder
+
+    torch.manual_seed(0)
+    basis = torch.randn(5, 2 * 16 * 16)
+    frames = (torch.randn(40, 5) @ basis).reshape(40, 2, 16, 16)
+    net = KoopmanAutoencoder(2, 16, 16, (4, 8), latent=5, inputs=1, pod=True).eval()
+    assert net.set_pod(frames) == pytest.approx(1.0, abs=1e-6)
+    c = net.encode(frames)
+    torch.testing.assert_close(c, frames.flatten(1) @ net.encoder.pod.T)
+    torch.testing.assert_close(net.decode(c), frames, atol=1e-4, rtol=1e-4)
+    # the modes are saved with the weights
+    again = KoopmanAutoencoder(2, 16, 16, (4, 8), latent=5, inputs=1, pod=True)
+    again.load_state_dict(net.state_dict())
+    torch.testing.assert_close(again.eval().decode(again.encode(frames)), frames, atol=1e-4, rtol=1e-4)

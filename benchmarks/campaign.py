@@ -1,0 +1,44 @@
+"""``koop bench campaign``: wall time of N campaign episodes on Dask against N x one episode.
+
+Every run is a real ``run_campaign`` (LocalCluster start, Taichi runtime per worker, files and
+manifest) in a scratch folder, on random-step episodes of the config:
+
+    one      1 episode, 1 worker x ``threads`` solver threads        -> t_1
+    serial   N episodes, 1 worker x ``threads`` threads (one at a time) -> t_serial
+    parallel N episodes, ``workers`` workers x 1 thread each            -> t_parallel
+
+speed-up = N t_1 / t (> 1: the campaign beats N separate single-episode runs).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+
+def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads: int = 2, workers: int = 2,
+                   initial: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
+    from taichi_cfd.campaign import EpisodeSpec, run_campaign
+    from taichi_cfd.config import load_raw
+
+    def run(n: int, threads_: int, workers_: int) -> float:
+        sets = [f"solver.threads={threads_}", *overrides] + ([f"sim.initial='{initial}'"] if initial else [])
+        base = load_raw(config, sets)
+        specs = [EpisodeSpec(f"b{i}", (f"sim.snapshots={snapshots}", "forcing.kind='steps'", "forcing.amplitude=0.5",
+                                       f"forcing.seed={i}")) for i in range(n)]
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            m = run_campaign(base, specs, Path(tmp) / "c", workers=workers_, progress=False, log=lambda *_: None)
+            wall = time.perf_counter() - t0
+        bad = [k for k, e in m["episodes"].items() if e.get("status") != "done"]
+        if bad:
+            raise RuntimeError(f"campaign episodes {bad} did not finish")
+        return wall
+
+    t1 = run(1, threads, 1)
+    ts = run(episodes, threads, 1)
+    tp = run(episodes, 1, workers)
+    return {"config": config, "episodes": episodes, "snapshots": snapshots, "threads": threads, "workers": workers,
+            "one_episode_s": t1, "serial_s": ts, "parallel_s": tp, "n_times_one_s": episodes * t1,
+            "speedup_serial": episodes * t1 / ts, "speedup_parallel": episodes * t1 / tp}

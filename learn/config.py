@@ -73,7 +73,10 @@ class TrainConfig:
     epochs: int = 50
     lr: float = 7.5e-4
     weight_decay: float = 1e-4
-    """L2 weight regularisation (Adam weight decay)."""
+    """L2 weight regularisation (Adam weight decay). Our loss is a mean over pixels (the paper's
+    code sums), so this weighs ~1e4 times more against the data; a sweep of 0 / 1e-6 / 1e-4 on the
+    quick demo's campaign moved the held-out errors by 2 - 4 points in no order and shrank B by
+    10 % (docs/learning.md), so the paper's value stays."""
     clip: float = 5.0
     """Global gradient-norm clip."""
     patience: int = 2

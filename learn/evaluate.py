@@ -15,6 +15,13 @@ something only next to what a trivial answer scores on it): ``mean_field``, the 
 of the training data (the first model's field normaliser; else the test data's, and it says so),
 and ``persistence``, the last history frame held (x^_t = x_min(t, n), n = ``eval.history``).
 
+The MPC's view (``eval.control_horizon`` T = 16, models with linear latent dynamics): A from the
+same n-step history, then T steps from the newest encoded frame c_n under the recorded inputs -
+what ``koop mpc`` predicts at every interval - scored on probe v and on a lift proxy (a linear
+read-out of C_L from the frame, ``LiftReadout``), each as mean |error| / rms of the truth over
+the T steps; the references: the mean field and the newest frame held. Every summary is given
+for all sequences and per signal kind (``EpisodeArrays.signal``: steps, feedback, mpc, ...).
+
 Mean and std over the sequences. A horizon h summarises steps 1..h: ``_mean`` averages the
 across-sequence mean over them, ``_max`` is its largest value; the table gives the
 across-sequence mean at single steps (``eval.table_steps``). Data a model was trained on

@@ -119,8 +119,11 @@ def test_pcontrol_cli_runs_and_refuses_bad_probes(tiny):
              "--out", str(tiny / "p"), "--json", "--quiet"])
     assert {"lift_ratio", "residual_ratio", "max_abs_u", "steps", "out", "probe_xy", "gain"} <= set(d)
     assert d["probe_xy"] == [2.14, 0.02] and d["max_abs_u"] <= 0.42
-    with open_episode(tiny / "p" / "episode.h5") as ep:  # u_k = clip(0.4 v_k)
-        assert np.allclose(ep.u, np.clip(0.4 * ep.control["v_probe"], -0.42, 0.42))
+    with open_episode(tiny / "p" / "episode.h5") as ep:  # u_k = clip(0.4 v_k), v_k from the solver's own probe record
+        k = [tuple(p) for p in ep.probe_xy.tolist()].index((2.14, 0.02))
+        np.testing.assert_allclose(ep.control["v_probe"], ep.probes[:, k, 1], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(ep.u, np.clip(0.4 * ep.probes[:, k, 1], -0.42, 0.42), rtol=1e-6, atol=1e-9)
+        assert np.abs(ep.probes[:, k, 1]).max() > 0.01  # a shedding wake: the law had something to act on
     # known answer for the analysis: the inputs are 0.4 v(d*), so at lag 0 it finds d* (to a grid spacing) and K
     a = _ok(["mpc", "analyze", str(tiny / "p"), "--max-lag", "0", "--json"])
     assert a["correlation"] > 0.99 and a["lag"] == 0

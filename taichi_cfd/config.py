@@ -282,7 +282,12 @@ class SimConfig:
     kick: float = 1.0
     """Rotation u applied for 2 D/U at t = 5 D/U to break the symmetry (0: none)."""
     initial: str = ""
-    """Episode file whose final state starts this episode (skips the warm-up)."""
+    """Episode file whose final state starts this episode (skips the warm-up): a developed
+    shedding state, the Re 45 steady state (``koop sim --steady``) or the SFD base flow
+    (``--base-flow``) - the last two give the near-steady wakes a controller produces."""
+    lead: float = 0.0
+    """D/U of unforced flow from ``initial`` before recording starts: another phase of the limit
+    cycle from the same start file (a shedding period is ~7.5 D/U at Re 50)."""
     checkpoint_every: int = 50
     """Snapshots between checkpoints of the solver state."""
     full_fields: bool = False
@@ -311,6 +316,11 @@ class SimConfig:
             raise ConfigError("sim: steady_tol, sfd_chi and sfd_delta must be > 0")
         if self.initial and not Path(self.initial).is_file():
             raise ConfigError(f"sim.initial = {self.initial!r}: episode file not found")
+        if not (math.isfinite(self.lead) and self.lead >= 0):
+            raise ConfigError(f"sim.lead = {self.lead} must be a finite time >= 0 (D/U)")
+        if self.lead > 0 and not self.initial:
+            raise ConfigError("sim.lead applies to a start from sim.initial; without one the warm-up "
+                              "(sim.warmup_min / warmup_max) sets where recording starts")
 
 
 SECTIONS: dict[str, type] = {"flow": FlowConfig, "solver": SolverConfig, "observation": ObservationConfig,

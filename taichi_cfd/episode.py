@@ -226,7 +226,11 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                 run.start(state)
             except DataFileError as e:
                 raise DataFileError(f"{sim.initial}: field 'final_state': {e}") from None
-            warm = {"warmup_t": 0.0, "developed": True, "warmup_cl_amplitude": math.nan, "initial": sim.initial}
+            if sim.lead > 0:  # unforced flow for `lead` D/U: another phase from the same start file
+                s.step(s.units.steps(sim.lead))
+                run.start(None)  # re-primes the residual at the current flow
+            warm = {"warmup_t": 0.0, "developed": True, "warmup_cl_amplitude": math.nan, "initial": sim.initial,
+                    "lead": sim.lead}
         else:
             warm = warm_up(s, cfg, progress)
             run.start(None)  # one more interval primes the residual, so that row 0 has a finite one

@@ -4,7 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
-from taichi_cfd.config import load_config
+from taichi_cfd.config import ConfigError, load_config
 from taichi_cfd.datafile import DataFileError, open_episode
 from taichi_cfd.episode import checkpoint_path, run_episode, run_steady
 
@@ -92,6 +92,21 @@ def test_initial_state_from_another_episode(taichi, tmp_path):
                     progress=False)
 
 
+def test_lead_starts_recording_at_a_later_phase_of_the_same_start(taichi, tmp_path):
+    # lead = 4 intervals: B's rows are A's from row 5 on (A primes one interval; B primes, leads 4, primes again)
+    run_episode(_cfg("sim.snapshots=4"), tmp_path / "a.h5", progress=False)
+    start = [f"sim.initial='{tmp_path / 'a.h5'}'", "forcing.kind='none'"]
+    run_episode(_cfg("sim.snapshots=12", *start), tmp_path / "full.h5", progress=False)
+    info = run_episode(_cfg("sim.snapshots=6", "sim.lead=2.0", *start), tmp_path / "lead.h5", progress=False)
+    assert info["lead"] == 2.0
+    with open_episode(tmp_path / "full.h5") as a, open_episode(tmp_path / "lead.h5") as b:
+        np.testing.assert_allclose(b.snapshots[...], a.snapshots[5:11], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(b.cl, a.cl[5:11], rtol=1e-4, atol=1e-7)
+        assert not np.allclose(a.snapshots[0], a.snapshots[5], atol=1e-4)  # the phase did move
+    with pytest.raises(ConfigError, match="sim.lead applies"):
+        _cfg("sim.lead=2.0")
+
+
 def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, tmp_path):
     # a symmetric, unkicked start has no lift at any Re (mirror symmetry), so the start is kicked: below
     # the onset the kick's lift (Magnus, C_L ~ 1 while it spins) must decay away; the same kick at Re 50
@@ -103,6 +118,11 @@ def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, 
     assert abs(info["cl"]) < 1e-3 and info["lift_amplitude_last"] < 1e-4 and info["asymmetry"] < 1e-3
     with open_episode(tmp_path / "steady.h5") as ep:
         assert ep.attrs["kind"] == "steady" and ep.snapshots.shape[0] == 1
+    # a steady state starts an episode (a campaign's near-steady start): no lift at first
+    run_episode(_cfg("sim.snapshots=4", "forcing.kind='none'", f"sim.initial='{tmp_path / 'steady.h5'}'"),
+                tmp_path / "from_steady.h5", progress=False)
+    with open_episode(tmp_path / "from_steady.h5") as ep:
+        assert np.abs(ep.cl).max() < 1e-3 and ep.snapshots.shape[0] == 4
 
 
 def test_sfd_base_flow_at_re50_is_steady_while_plain_run_sheds(taichi, tmp_path):

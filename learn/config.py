@@ -34,6 +34,10 @@ class ModelConfig:
     pod: bool = False
     """Koopman and Takeishi: a linear POD path beside the encoder and decoder, c = Phi x + E(x),
     x^ = Phi^T c + G(c), starting from the POD projection (``learn.model``)."""
+    global_a: bool = False
+    """Koopman: one learned A for all windows (a parameter like B; with ``pod`` it starts at the DMD
+    fit of the POD coefficients) instead of the paper's A refitted on each window's first steps;
+    the history then gives only the initial state."""
     max_radius: float = 1.0
     """At prediction (not in training), eigenvalues of the fitted A beyond this modulus are
     scaled back onto it, so no latent mode grows; 0 uses A as fitted (the paper)."""

@@ -126,6 +126,19 @@ class NetworkModel:
             frames = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(2000, len(frames))).astype(int))]
             z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames])))
             model.meta["pod_energy"] = model.net.set_pod(z)
+            if getattr(model.net, "a", None) is not None:  # A, B from DMD on the POD coefficients
+                model.net.eval()  # the networks' parts are still zero: c = Phi z exactly
+                pairs = []
+                with torch.no_grad():
+                    for e in sorted({e for e, _ in frames}):
+                        have = {i for ee, i in frames if ee == e}
+                        idx = sorted(i for i in have if i + 1 in have)
+                        if idx:
+                            enc = lambda ii: torch.cat([model.net.encoder(norm.apply(torch.from_numpy(
+                                episodes[e].frames[ii[j: j + 256]]))) for j in range(0, len(ii), 256)])
+                            pairs.append((enc(idx), enc([i + 1 for i in idx]),
+                                          torch.from_numpy(episodes[e].u[idx])[:, None]))
+                model.net.set_dmd(pairs)
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 

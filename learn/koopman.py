@@ -40,7 +40,10 @@ def koopman_loss(net: KoopmanAutoencoder, frames: torch.Tensor, idx: torch.Tenso
     c = c_all[idx]  # (B, T+1, k)
     t = idx.shape[1] - 1
     uu = u[..., None] if (u is not None and net.b is not None) else None  # (B, T+1, 1)
-    a = fit_a(c, uu, net.b, n=min(n, t), ridge=cfg.ridge)  # (B, k, k)
+    if getattr(net, "a", None) is not None:  # one learned A for every window
+        a = net.a.expand(c.shape[0], -1, -1)
+    else:
+        a = fit_a(c, uu, net.b, n=min(n, t), ridge=cfg.ridge)  # (B, k, k)
     if recursive:
         y_pred = rollout(a, c[:, 0], t + 1, uu, net.b)[:, 1:]  # (B, T, k): c^_2..c^_{T+1}
     else:
@@ -66,7 +69,8 @@ class KoopmanModel(NetworkModel):
     @classmethod
     def make_net(cls, config: LearnConfig, channels: int, grid: tuple[int, int]) -> KoopmanAutoencoder:
         m = config.model
-        return KoopmanAutoencoder(channels, grid[0], grid[1], m.widths, m.latent, 1 if m.forced else 0, m.pod)
+        return KoopmanAutoencoder(channels, grid[0], grid[1], m.widths, m.latent, 1 if m.forced else 0, m.pod,
+                                  m.global_a)
 
     def fit_steps(self, cfg: TrainConfig) -> int:
         """Transitions of a training window A is fitted on."""
@@ -83,7 +87,10 @@ class KoopmanModel(NetworkModel):
         b = self.net.b
         uu = u[:, :n, None].to(c) if (b is not None and u is not None) else None
         lam = self.config.train.ridge if ridge is None else ridge
-        a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=lam)
+        if getattr(self.net, "a", None) is not None:  # the learned global A: the history gives c_1 only
+            a = self.net.a.detach().to(c).expand(c.shape[0], -1, -1).contiguous()
+        else:
+            a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=lam)
         if self.max_radius > 0:
             a = clip_spectral_radius(a, self.max_radius)
         return LinearDynamics(a, b if uu is not None else None, c[:, 0])

@@ -88,11 +88,25 @@ class KoopmanAutoencoder(nn.Module):
     """Encoder g, decoder g^-1 and the global input matrix B (k x m; absent when unforced)."""
 
     def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...] = (32, 32, 64, 64),
-                 latent: int = 32, inputs: int = 1, pod: bool = False):
+                 latent: int = 32, inputs: int = 1, pod: bool = False, global_a: bool = False):
         super().__init__()
         self.encoder = Encoder(channels, height, width, widths, latent, pod)
         self.decoder = Decoder(channels, height, width, widths, latent, pod)
         self.b = nn.Parameter(torch.zeros(latent, inputs)) if inputs > 0 else None
+        self.a = nn.Parameter(0.99 * torch.eye(latent)) if global_a else None  # the global A (k, k)
+
+    @torch.no_grad()
+    def set_dmd(self, pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]) -> None:
+        """A (and B) by least squares on consecutive latents: pairs of (c_t (N, k), c_{t+1} (N, k),
+        u_t (N, m) or None), [A B] = C1 [C0; U0]^+ (with the POD path: DMD on its coefficients)."""
+        x = torch.cat([torch.cat([c0, u], 1) if (u is not None and self.b is not None) else c0
+                       for c0, _, u in pairs]).double()
+        y = torch.cat([c1 for _, c1, _ in pairs]).double()
+        ab = torch.linalg.lstsq(x, y).solution.T  # (k, k [+ m])
+        k = y.shape[1]
+        self.a.copy_(ab[:, :k].float())
+        if self.b is not None and ab.shape[1] > k:
+            self.b.copy_(ab[:, k:].float())
 
     @torch.no_grad()
     def set_pod(self, frames: torch.Tensor) -> float:

@@ -45,7 +45,9 @@ class MPCConfig:
     displacement it causes in one step (the paper's R = 2e5 was in its own latent and input units).
     Measured on the quick config (docs/control.md): r = 1 and 30 saturate the inputs and raise
     the lift; 300 and 3000 suppress the shedding with the 12-min model, only 3000 with the quick
-    demo's 6-min one (configs/quick.toml sets 3000)."""
+    demo's 6-min one; with the POD path and a learned global A (``model.pod``, ``model.global_a``,
+    the quick config's model) 300 does (lift ratio 0.0046) and 3000 is too gentle (0.80):
+    configs/quick.toml sets 300."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0

@@ -58,3 +58,26 @@ def test_pod_path_starts_training_at_the_pod_projection():
     again = KoopmanAutoencoder(2, 16, 16, (4, 8), latent=5, inputs=1, pod=True)
     again.load_state_dict(net.state_dict())
     torch.testing.assert_close(again.eval().decode(again.encode(frames)), frames, atol=1e-4, rtol=1e-4)
+
+
+def test_global_a_starts_at_the_dmd_fit_of_the_pod_coefficients():
+    # an exactly linear rank-4 system: with pod + global_a the untrained model is DMD, and predicts exactly
+    from learn.model import KoopmanAutoencoder
+
+    torch.manual_seed(1)
+    q, _ = torch.linalg.qr(torch.randn(4, 4, dtype=torch.float64))
+    a_true, b_true = 0.97 * q, torch.randn(4, 1, dtype=torch.float64)
+    u = torch.rand(60, 1, dtype=torch.float64) * 2 - 1
+    coef = [torch.randn(4, dtype=torch.float64)]
+    for t in range(59):
+        coef.append(a_true @ coef[-1] + b_true[:, 0] * u[t, 0])
+    basis = torch.linalg.qr(torch.randn(2 * 8 * 8, 4, dtype=torch.float64))[0].T  # orthonormal rows
+    frames = (torch.stack(coef) @ basis).reshape(60, 2, 8, 8).float()
+    net = KoopmanAutoencoder(2, 8, 8, (4,), latent=4, inputs=1, pod=True, global_a=True).eval()
+    net.set_pod(frames)
+    c = net.encode(frames)
+    net.set_dmd([(c[:-1], c[1:], u[:-1].float())])
+    eig = lambda m: sorted(abs(complex(x)) for x in torch.linalg.eigvals(m.double()))
+    assert eig(net.a) == pytest.approx(eig(a_true), abs=1e-4)
+    pred = rollout(net.a[None], c[:1], 60, u[None, :-1].float(), net.b)
+    torch.testing.assert_close(net.decode(pred[0]), frames, atol=2e-3, rtol=1e-3)

@@ -138,7 +138,7 @@ class NetworkModel:
                                 episodes[e].frames[ii[j: j + 256]]))) for j in range(0, len(ii), 256)])
                             pairs.append((enc(idx), enc([i + 1 for i in idx]),
                                           torch.from_numpy(episodes[e].u[idx])[:, None]))
-                model.net.set_dmd(pairs)
+                model.net.set_dmd(pairs, config.train.ridge)
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 

@@ -96,13 +96,16 @@ class KoopmanAutoencoder(nn.Module):
         self.a = nn.Parameter(0.99 * torch.eye(latent)) if global_a else None  # the global A (k, k)
 
     @torch.no_grad()
-    def set_dmd(self, pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]]) -> None:
-        """A (and B) by least squares on consecutive latents: pairs of (c_t (N, k), c_{t+1} (N, k),
-        u_t (N, m) or None), [A B] = C1 [C0; U0]^+ (with the POD path: DMD on its coefficients)."""
+    def set_dmd(self, pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]], ridge: float = 1.0) -> None:
+        """A (and B) by ridge least squares on consecutive latents: pairs of (c_t (N, k), c_{t+1} (N, k),
+        u_t (N, m) or None), [A B] = C1 Z^T (Z Z^T + lambda I)^-1 with Z = [C0; U0] (with the POD
+        path: DMD on its coefficients). The ridge keeps A small along modes the data hardly excite,
+        where plain least squares leaves a large, non-normal A that the first training step blows up."""
         x = torch.cat([torch.cat([c0, u], 1) if (u is not None and self.b is not None) else c0
-                       for c0, _, u in pairs]).double()
+                       for c0, _, u in pairs]).double()  # (N, k [+ m])
         y = torch.cat([c1 for _, c1, _ in pairs]).double()
-        ab = torch.linalg.lstsq(x, y).solution.T  # (k, k [+ m])
+        gram = x.T @ x + ridge * torch.eye(x.shape[1], dtype=x.dtype)
+        ab = torch.linalg.solve(gram, x.T @ y).T  # (k, k [+ m])
         k = y.shape[1]
         self.a.copy_(ab[:, :k].float())
         if self.b is not None and ab.shape[1] > k:

@@ -76,7 +76,7 @@ def test_global_a_starts_at_the_dmd_fit_of_the_pod_coefficients():
     net = KoopmanAutoencoder(2, 8, 8, (4,), latent=4, inputs=1, pod=True, global_a=True).eval()
     net.set_pod(frames)
     c = net.encode(frames)
-    net.set_dmd([(c[:-1], c[1:], u[:-1].float())])
+    net.set_dmd([(c[:-1], c[1:], u[:-1].float())], ridge=0.0)  # plain least squares: the exact system
     eig = lambda m: sorted(abs(complex(x)) for x in torch.linalg.eigvals(m.double()))
     assert eig(net.a) == pytest.approx(eig(a_true), abs=1e-4)
     pred = rollout(net.a[None], c[:1], 60, u[None, :-1].float(), net.b)

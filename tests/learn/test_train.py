@@ -97,3 +97,26 @@ def test_resume_key_ignores_the_budget_and_the_spelling_of_paths():
     assert resume_key(a) == resume_key(b)
     b["data"]["hashes"] = ["other"]
     assert resume_key(a) != resume_key(b)
+
+
+def test_pod_and_global_a_train_stably_and_ignore_the_history(tmp_path):
+    # 8 POD modes of a travelling wave that excites ~4: plain least squares would leave a large,
+    # non-normal A along the idle modes that the first Adam step blows up (measured: spectral radius
+    # 0.99 -> 93 in one step, loss inf); the ridge of set_dmd keeps the start tame
+    eps = [_episode()]
+    tc = TrainConfig(window=9, stride=2, batch=4, group=2, epochs=3, lr=2e-3, seed=1, bf16=False,
+                     fractions=(0.7, 0.3, 0.0))
+    cfg = LearnConfig(model=ModelConfig(widths=(8, 8), latent=8, pod=True, global_a=True), train=tc)
+    split = split_windows([60], window=9, stride=2, fractions=tc.fractions)
+    norm = Normaliser.fit(eps, split["train"], 9, "field")
+    meta = {"data": {"hashes": ["x"]}, "observation": {"ny": 16, "nx": 32, "channels": ["a", "b"]}}
+    torch.manual_seed(0)
+    trained, hist = KoopmanModel.train_new(cfg, eps, split, norm, meta, tmp_path / "m")
+    assert all(np.isfinite(hist["train"])) and hist["train"][-1] < 0.5 and trained.meta["pod_energy"] > 0.99
+    assert torch.linalg.eigvals(trained.net.a.detach().double()).abs().max() < 1.2
+    # the history gives only the initial state: two histories with the same first latent, same A
+    c = torch.randn(2, 17, 8)
+    d1 = trained.fit_dynamics(c, torch.randn(2, 16))
+    d2 = trained.fit_dynamics(torch.cat([c[:, :1], torch.randn(2, 16, 8)], 1), torch.randn(2, 16))
+    torch.testing.assert_close(d1.a, d2.a)
+    torch.testing.assert_close(d1.c1, d2.c1)

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-import numpy as np
 import torch
 
 from learn.config import LearnConfig
@@ -94,6 +93,9 @@ class NetworkModel:
         """Training objective for windows ``frames[idx]``; ``progress`` = epochs done (None: validation)."""
         raise NotImplementedError
 
+    def prepare(self, episodes, split) -> None:
+        """Set up from the training data before the first epoch (a fresh model only; default: nothing)."""
+
     @classmethod
     def build(cls, config: LearnConfig, channels: list[str], grid: tuple[int, int], meta: dict,
               norm: Normaliser) -> "NetworkModel":
@@ -120,25 +122,8 @@ class NetworkModel:
             if unexpected or set(missing) - {"b"}:
                 raise ModelError("the --init model has another architecture (model.widths / model.latent) "
                                  "than the config's")
-        if getattr(config.model, "pod", False) and init is None and hasattr(model.net, "set_pod"):
-            # Phi from (up to 2000 evenly spaced) normalised training frames: training starts at the POD
-            frames = sorted({(e, i + j) for e, i in split["train"] for j in range(config.train.window)})
-            frames = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(2000, len(frames))).astype(int))]
-            z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames])))
-            model.meta["pod_energy"] = model.net.set_pod(z)
-            if getattr(model.net, "a", None) is not None:  # A, B from DMD on the POD coefficients
-                model.net.eval()  # the networks' parts are still zero: c = Phi z exactly
-                pairs = []
-                with torch.no_grad():
-                    for e in sorted({e for e, _ in frames}):
-                        have = {i for ee, i in frames if ee == e}
-                        idx = sorted(i for i in have if i + 1 in have)
-                        if idx:
-                            enc = lambda ii: torch.cat([model.net.encoder(norm.apply(torch.from_numpy(
-                                episodes[e].frames[ii[j: j + 256]]))) for j in range(0, len(ii), 256)])
-                            pairs.append((enc(idx), enc([i + 1 for i in idx]),
-                                          torch.from_numpy(episodes[e].u[idx])[:, None]))
-                model.net.set_dmd(pairs, config.train.ridge)
+        if init is None:
+            model.prepare(episodes, split)
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 

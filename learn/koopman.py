@@ -18,6 +18,7 @@ Eigenvalues of the fitted A beyond ``model.max_radius`` are scaled back onto it 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from learn.config import LearnConfig, TrainConfig
@@ -71,6 +72,31 @@ class KoopmanModel(NetworkModel):
         m = config.model
         return KoopmanAutoencoder(channels, grid[0], grid[1], m.widths, m.latent, 1 if m.forced else 0, m.pod,
                                   m.global_a)
+
+    @torch.no_grad()
+    def prepare(self, episodes, split) -> None:
+        """``model.pod``: Phi from (up to 2000 evenly spaced) normalised training frames, so that
+        training starts at the POD; with ``model.global_a`` also A, B by DMD on its coefficients
+        (consecutive training frames of each episode, ridge ``train.ridge``)."""
+        if not self.config.model.pod:
+            return
+        net, norm, window = self.net, self.norm, self.config.train.window
+        frames = sorted({(e, i + j) for e, i in split["train"] for j in range(window)})
+        frames = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(2000, len(frames))).astype(int))]
+        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames])))
+        self.meta["pod_energy"] = net.set_pod(z)
+        if net.a is None:
+            return
+        net.eval()  # the networks' parts are still zero: c = Phi z exactly
+        pairs = []
+        for e in sorted({e for e, _ in frames}):
+            have = {i for ee, i in frames if ee == e}
+            idx = sorted(i for i in have if i + 1 in have)
+            if idx:
+                enc = lambda ii: torch.cat([net.encoder(norm.apply(torch.from_numpy(episodes[e].frames[ii[j: j + 256]])))
+                                            for j in range(0, len(ii), 256)])
+                pairs.append((enc(idx), enc([i + 1 for i in idx]), torch.from_numpy(episodes[e].u[idx])[:, None]))
+        net.set_dmd(pairs, self.config.train.ridge)
 
     def fit_steps(self, cfg: TrainConfig) -> int:
         """Transitions of a training window A is fitted on."""

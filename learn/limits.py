@@ -121,7 +121,7 @@ def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None
         if not getattr(m, "linear_dynamics", False):
             continue
         ridge = float(getattr(getattr(m, "config", None), "train", None).ridge) if hasattr(m, "config") else 1.0
-        if m.name != "dmd":  # DMD's A and B are global already
+        if m.name != "dmd" and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
             extra[f"{name}+globalA"] = GlobalA(m, global_a(m, training_frames(m, train_data), ridge))
         orc.update(oracles(name, m, ridge))
     return extra, orc

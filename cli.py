@@ -432,7 +432,9 @@ def evaluate(
     r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
                        max_radius=max_radius, limits=limits, train_data=train_data)
     fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
-    clip = ", ".join(f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in r["max_radius"].items() if v is not None)
+    from learn.evaluate import clip_text
+
+    clip = clip_text(r["max_radius"])
     t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}; eigenvalue clip: {clip}")
     for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
               "fluct. error max [%]", "probe v error mean"):

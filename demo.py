@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Callable
 
 from learn.config import LearnConfig
+from learn.evaluate import clip_text
 from learn.pipeline import evaluate_files, train_files
 from mpc.config import ControlConfig
 from taichi_cfd import validate as v
@@ -340,8 +341,7 @@ def report(s: dict, evaluated: dict) -> str:
               "Prediction: fluctuation-normalised error L1(x^ - x) / L1(x - x_mean), mean over steps 1..h; the "
               "paper's relative error in brackets (the mean_field row shows what a constant scores on it); "
               "eigenvalue clip at prediction: " + "; ".join(
-                  f"{k}: " + ", ".join(f"{m} {'|lambda| <= %g' % v if v else 'off'}" for m, v in r.get("max_radius", {}).items()
-                                       if v is not None) for k, r in evaluated.items()) + ". "
+                  f"{k}: {clip_text(r.get('max_radius', {}))}" for k, r in evaluated.items()) + ". "
               "MPC's view: A from the 16-step history, then 16 steps from the newest frame under the recorded inputs "
               "(what MPC predicts); probe v decoded then sampled, the lift proxy a linear read-out of C_L from the "
               "decoded frame, both as error / rms of the truth. "

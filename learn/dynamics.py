@@ -164,6 +164,12 @@ class NetworkModel:
         return model
 
 
+def input_matrix(model) -> torch.Tensor | None:
+    """B (k, m) of a linear latent model: its own (DMD) or its network's; None when unforced."""
+    b = getattr(model, "b", None)
+    return b if b is not None else getattr(getattr(model, "net", None), "b", None)
+
+
 def check_data(model: DynamicsModel, channels: list[str], grid: tuple[int, int], source: str) -> None:
     """Refuse data whose channels or grid differ from what the model was trained on."""
     if list(channels) != list(model.meta["channels"]):

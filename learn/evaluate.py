@@ -336,6 +336,11 @@ def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
     return count
 
 
+def clip_text(clip: dict) -> str:
+    """'koopman |lambda| <= 1, dmd off' from model name -> max_radius (None: not a linear model)."""
+    return ", ".join(f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in clip.items() if v is not None)
+
+
 def table_markdown(result: dict, clip: dict | None = None) -> str:
     """The results as markdown: the headline (fluctuation error, mean over steps 1..h) beside the
     paper's relative error, for all sequences and per signal kind, then the MPC's view."""
@@ -358,8 +363,7 @@ def table_markdown(result: dict, clip: dict | None = None) -> str:
            "mean |v^ - v| / rms(v') at the probes, same steps; paper rel.: L1(x^ - x) / L1(x) at single steps, "
            "the paper's metric, which the constant mean field already scores ~0.2 % on)."]
     if clip is not None:
-        out.append("Eigenvalue clip at prediction: " + ", ".join(
-            f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in clip.items() if v is not None) + ".")
+        out.append(f"Eigenvalue clip at prediction: {clip_text(clip)}.")
     out += ["", f"## All test sequences: {result['sequences']} (frame-disjoint per horizon: "
             f"{ind(result['independent_sequences'])})", ""]
     out += block(result["summary"], result["table"])

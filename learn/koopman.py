@@ -90,12 +90,14 @@ class KoopmanModel(NetworkModel):
         net.eval()  # the networks' parts are still zero: c = Phi z exactly
         pairs = []
         for e in sorted({e for e, _ in frames}):
-            have = {i for ee, i in frames if ee == e}
-            idx = sorted(i for i in have if i + 1 in have)
+            have = sorted(i for ee, i in frames if ee == e)  # each frame encoded once, pairs indexed into it
+            c = torch.cat([net.encoder(norm.apply(torch.from_numpy(episodes[e].frames[have[j: j + 256]])))
+                           for j in range(0, len(have), 256)])
+            row = {i: r for r, i in enumerate(have)}
+            idx = [i for i in have if i + 1 in row]
             if idx:
-                enc = lambda ii: torch.cat([net.encoder(norm.apply(torch.from_numpy(episodes[e].frames[ii[j: j + 256]])))
-                                            for j in range(0, len(ii), 256)])
-                pairs.append((enc(idx), enc([i + 1 for i in idx]), torch.from_numpy(episodes[e].u[idx])[:, None]))
+                pairs.append((c[[row[i] for i in idx]], c[[row[i + 1] for i in idx]],
+                              torch.from_numpy(episodes[e].u[idx])[:, None]))
         net.set_dmd(pairs, self.config.train.ridge)
 
     def fit_steps(self, cfg: TrainConfig) -> int:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from learn.data import EpisodeArrays, load_episodes
-from learn.dynamics import DynamicsModel, LinearDynamics, ModelError
+from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, input_matrix
 from learn.linear import clip_spectral_radius, fit_a, rollout
 
 
@@ -53,11 +53,6 @@ class GlobalA:
 
     def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
         return dyn.rollout(u, steps)
-
-
-def input_matrix(model) -> torch.Tensor | None:
-    b = getattr(model, "b", None)
-    return b if b is not None else getattr(getattr(model, "net", None), "b", None)
 
 
 def training_frames(model: DynamicsModel, data: list[Path] | None = None) -> list[EpisodeArrays]:

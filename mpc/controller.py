@@ -18,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from learn.dynamics import input_matrix
 from mpc.config import MPCConfig
 from mpc.qp import BoxQP, condense
 from taichi_cfd.errors import KoopError
@@ -33,7 +34,7 @@ def require_linear(model) -> None:
         raise ControlError(f"model kind {getattr(model, 'name', '?')!r} has no linear latent dynamics "
                            "c_{t+1} = A c_t + B u_t (the VBF's transitions are state-dependent mixtures): "
                            "use a koopman, takeishi or dmd model for MPC")
-    if getattr(model, "b", None) is None and getattr(getattr(model, "net", None), "b", None) is None:
+    if input_matrix(model) is None:
         raise ControlError(f"the {model.name} model was trained without inputs (model.forced = false): "
                            "train it on forced data with model.forced = true")
 
@@ -47,7 +48,7 @@ class MPCPolicy(Policy):
         require_linear(model)
         self.model, self.cfg, self.warm_start = model, cfg, warm_start
         model.max_radius = cfg.max_radius  # explicit: the [mpc] option, never the model's default
-        self.b = (model.b if getattr(model, "b", None) is not None else model.net.b).detach().double().numpy()
+        self.b = input_matrix(model).detach().double().numpy()
         self.b = self.b.reshape(-1)  # (k,)
         self.r = cfg.r * float(self.b @ self.b)  # R = r ||B||^2
         self.c_goal = self._encode(goal)

@@ -196,24 +196,30 @@ def validate(
 def bench_solver(
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    steps: Annotated[int, typer.Option(help="Taichi steps per repeat.")] = 2000,
-    numpy_steps: Annotated[int, typer.Option(help="Steps of the numpy reference.")] = 40,
+    steps: Annotated[int, typer.Option(help="Steps per repeat of the Taichi kernels and numba on the config's grid "
+                                       "(a grid with s^2 times the cells runs s^2 times fewer).")] = 400,
+    numpy_steps: Annotated[int, typer.Option(help="Steps per repeat of the numpy oracle, likewise.")] = 10,
+    threads: Annotated[Optional[list[int]], typer.Option("--threads", min=1, help="CPU thread counts (repeatable; default 1 and 2).")] = None,
+    scale: Annotated[Optional[list[int]], typer.Option("--scale", min=1, help="Grids: cells per D times this (repeatable; default 1 and 4: the config's grid and one 16x larger).")] = None,
+    repeats: Annotated[int, typer.Option(min=1, help="Repeats per implementation (best is reported).")] = 5,
+    reference: Annotated[bool, typer.Option("--reference/--no-reference", help="Also time the earlier scalar-layout kernel.")] = True,
     json_: JsonOpt = False,
 ) -> None:
-    """Time the full cylinder step against the same update in plain numpy."""
+    """Time the full cylinder step beside the earlier kernel, a numba loop nest, numpy and a memory copy."""
     from benchmarks.solver import bench_solver as run
+    from benchmarks.solver import rows
 
-    if steps < 1 or numpy_steps < 1:
-        _refuse(f"--steps {steps} and --numpy-steps {numpy_steps} must both be >= 1")
+    if steps < 2 or numpy_steps < 1:
+        _refuse(f"--steps {steps} and --numpy-steps {numpy_steps}: need --steps >= 2 and --numpy-steps >= 1")
     cfg = _config(config, set_)
-    _init(cfg)
-    r = run(cfg, steps=steps, numpy_steps=numpy_steps)
-    t = Table(title=f"koop bench solver: {r['grid'][0]} x {r['grid'][1]} cells, {r['threads']} threads, {r['precision']}")
-    for c in ("implementation", "MLUPS", "steps"):
+    r = run(cfg, threads=tuple(threads or (1, 2)), scales=tuple(scale or (1, 4)), steps=steps,
+            numpy_steps=numpy_steps, repeats=repeats, reference=reference)
+    t = Table(title=f"koop bench solver: {r['precision']}, {r['collision']}, {r['arch']}, lanes {r['lanes']}, "
+                    f"best of {r['repeats']}")
+    for c in ("grid", "threads", "implementation", "throughput", "Taichi against it"):
         t.add_column(c)
-    t.add_row(f"Taichi ({r['arch']}, {r['collision']})", f"{r['mlups']:.1f}", str(r["steps"]))
-    t.add_row("plain numpy (same update)", f"{r['numpy_mlups']:.2f}", str(r["numpy_steps"]))
-    t.add_row("speed-up", f"{r['speedup']:.1f} x", "")
+    for row in rows(r):
+        t.add_row(*row)
     err.print(t)
     if json_:
         _emit_json(r)

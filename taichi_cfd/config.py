@@ -33,6 +33,7 @@ COLLISIONS = ("bgk", "trt")
 EQUILIBRIA = ("incompressible", "compressible")
 PRECISIONS = ("fp32", "fp64")
 ARCHS = ("cpu", "cuda", "vulkan", "metal")
+KERNELS = ("blocked", "reference")
 SIGNAL_KINDS = ("none", "constant", "chirp", "steps", "multisine", "file", "feedback")
 CHANNELS = ("rho", "mx", "my", "energy", "ux", "uy", "p", "vorticity")
 # DFG 2D benchmark (Schafer & Turek 1996), lengths in cylinder diameters D = 0.1 m.
@@ -143,7 +144,10 @@ class SolverConfig:
     """CPU threads for the Taichi CPU backend."""
     lanes: int = 16
     """CPU: nodes per SIMD block of the bulk kernel (16 fp32 = one AVX-512 register, 8 for
-    AVX2); 1 = scalar code, which compiles ~7x faster (smoke tests). Other archs use 1."""
+    AVX2); 1 = scalar code, which compiles faster (smoke tests). Other archs use 1."""
+    kernel: str = "blocked"
+    """Population layout and bulk kernel: 'blocked' (blocks of ``lanes`` nodes along y, one
+    vector each: SIMD code) or 'reference' (the earlier scalar layout, for koop bench solver)."""
     check_every: float = 1.0
     """Divergence check interval in convective times D/U."""
     max_density_deviation: float = 0.2
@@ -156,6 +160,7 @@ class SolverConfig:
         _choice("solver.arch", self.arch, ARCHS)
         if self.threads < 1:
             raise ConfigError(f"solver.threads = {self.threads} must be >= 1")
+        _choice("solver.kernel", self.kernel, KERNELS)
         if not 1 <= self.lanes <= 64:
             raise ConfigError(f"solver.lanes = {self.lanes} must lie in 1..64 (16 for AVX-512, 8 for AVX2, 1 scalar)")
         if not 0 < self.trt_magic < 1:

@@ -8,6 +8,15 @@ One time step (populations stored post-collision, two buffers ping-pong):
 
 The bulk kernel has no branches; the few thousand listed nodes (sides, inlet, outlet,
 cylinder) are handled by a small second kernel that overwrites what the bulk wrote there.
+
+Memory layout (``solver.kernel = "blocked"``, the default): population k of the nodes
+(i, b L .. b L + L-1) is one Taichi vector of L = ``solver.lanes`` lanes, ``f[k, i, b]``, the
+same bytes as a (Q, nx, nb L) array. The bulk kernel loads, collides and stores whole
+blocks, so its arithmetic is L-wide vector code (AVX-512 / AVX2 on the CPU). A pull along y
+needs the block shifted by one node: two neighbouring blocks and one lane shuffle. The
+last block's lanes past ny are padding, held at the rest state. ``"reference"`` is the
+earlier scalar (Q, nx, ny) layout, kept for ``koop bench solver``; both give the same
+populations to round-off (tests/taichi_cfd/test_solver.py).
 The input u = Omega D / U (counter-clockwise positive) is a scalar field: setting it
 between any two steps costs one scalar write.
 """
@@ -19,7 +28,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from taichi_cfd.collision import bgk, equilibrium, moments, trt, trt_omegas
+from taichi_cfd.collision import _equilibria, bgk, equilibrium, moments, trt, trt_omegas
 from taichi_cfd.config import Config
 from taichi_cfd.errors import KoopError
 from taichi_cfd.geometry import CellKind, Geometry, build_geometry
@@ -61,10 +70,26 @@ class Solver:
         self.convective = flow.outlet == "convective"
         self.u_lu = self.units.u_lu
         self.lanes = sol.lanes if sol.arch == "cpu" else 1  # SIMD blocks are a CPU matter
-
-        self.f = [ti.field(self.dtype, shape=(Q, self.nx, self.ny)) for _ in range(2)]
-        nb = len(g.nodes)
-        self.nb = nb
+        self.blocked = sol.kernel == "blocked"
+        self.nblk = -(-self.ny // self.lanes)  # blocks per column, the last one padded
+        if self.blocked:
+            self.f = [ti.Vector.field(self.lanes, self.dtype, shape=(Q, self.nx, self.nblk)) for _ in range(2)]
+        else:
+            self.f = [ti.field(self.dtype, shape=(Q, self.nx, self.ny)) for _ in range(2)]
+        listed = np.ones(len(g.nodes), dtype=bool)
+        if self.blocked:
+            # the blocked kernels do the inlet and outlet columns and the side rows themselves
+            # (as blocks); the list keeps the cylinder: its wall links and the nodes inside
+            i, j = g.nodes[:, 0], g.nodes[:, 1]
+            kind = g.node_kind
+            listed = (kind != CellKind.INLET) & (kind != CellKind.OUTLET) & \
+                ~((kind == CellKind.EDGE) & ((j == 0) | (j == self.ny - 1)) & (g.q.max(axis=1) <= 0))
+        nodes, node_kind, q, q_far, r_wall = (a[listed] for a in (g.nodes, g.node_kind, g.q, g.q_far, g.r_wall))
+        self.nb = len(nodes)  # the boundary kernel's loop count
+        if self.nb == 0:  # no cylinder (a channel test): one unused row, Taichi fields are not empty
+            nodes, node_kind, q, q_far, r_wall = (np.zeros((1, *a.shape[1:]), a.dtype)
+                                                  for a in (nodes, node_kind, q, q_far, r_wall))
+        nb = len(nodes)
         self.b_ij = ti.Vector.field(2, ti.i32, shape=nb)
         self.b_kind = ti.field(ti.i32, shape=nb)
         self.b_q = ti.field(self.dtype, shape=(nb, Q))
@@ -76,12 +101,20 @@ class Solver:
         self.rho = ti.field(self.dtype, shape=(self.nx, self.ny))
         self.ux = ti.field(self.dtype, shape=(self.nx, self.ny))
         self.uy = ti.field(self.dtype, shape=(self.nx, self.ny))
-        self.b_ij.from_numpy(g.nodes)
-        self.b_kind.from_numpy(g.node_kind)
-        self.b_q.from_numpy(g.q.astype(self.np_dtype))
-        self.b_far.from_numpy(g.q_far.astype(np.int32))
-        self.b_rw.from_numpy(g.r_wall.astype(self.np_dtype))
-        self.inlet.from_numpy((g.inlet_profile * self.u_lu).astype(self.np_dtype))
+        self.b_ij.from_numpy(nodes)
+        self.b_kind.from_numpy(node_kind)
+        self.b_q.from_numpy(q.astype(self.np_dtype))
+        self.b_far.from_numpy(q_far.astype(np.int32))
+        self.b_rw.from_numpy(r_wall.astype(self.np_dtype))
+        inlet = (g.inlet_profile * self.u_lu).astype(self.np_dtype)
+        self.inlet.from_numpy(inlet)
+        # block forms of the inflow profile and of (rho, ux, uy), and the divergence check's sums
+        L, nbk = self.lanes, self.nblk
+        self.inlet_blk = ti.Vector.field(L, self.dtype, shape=nbk)
+        self.inlet_blk.from_numpy(np.pad(inlet, (0, nbk * L - self.ny)).reshape(nbk, L))  # padding: no inflow
+        self.moments_blk = ti.Vector.field(L, self.dtype, shape=(3, self.nx, nbk)) if self.blocked else None
+        self.max_dev = ti.field(self.dtype, shape=())  # max |rho - 1| over the grid
+        self.n_bad = ti.field(ti.i32, shape=())  # nodes whose density is NaN or Inf
         self.cur = 0
         self.it = 0
         self.u = 0.0
@@ -109,28 +142,47 @@ class Solver:
         self.set_state({"f": f, "it": 0, "u": 0.0})
 
     def get_state(self) -> dict:
-        """Everything needed to continue bit for bit: populations, step count, input, and the
-        last step's wall momentum exchange (what ``forces()`` reports)."""
-        return {"f": self.f[self.cur].to_numpy(), "it": self.it, "u": self.u, "force": self.b_force.to_numpy()}
+        """Everything needed to continue bit for bit: populations (Q, nx, ny), step count, input,
+        and the last step's wall momentum exchange, summed (what ``forces()`` reports)."""
+        return {"f": self._to_host(self.f[self.cur]), "it": self.it, "u": self.u, "force": self.b_force.to_numpy().sum(axis=0)}
+
+    def _to_host(self, field) -> np.ndarray:
+        """The populations as a (Q, nx, ny) array, whatever the layout."""
+        a = field.to_numpy()
+        if self.blocked:  # (Q, nx, nb, L) -> (Q, nx, nb L), padding dropped
+            a = a.reshape(Q, self.nx, self.nblk * self.lanes)[:, :, : self.ny]
+        return np.ascontiguousarray(a)
+
+    def _from_host(self, field, f: np.ndarray) -> None:
+        f = f.astype(self.np_dtype)
+        if self.blocked:  # padding lanes at rest: f = w
+            pad = np.empty((Q, self.nx, self.nblk * self.lanes), dtype=self.np_dtype)
+            pad[:] = np.asarray(W, dtype=self.np_dtype)[:, None, None]
+            pad[:, :, : self.ny] = f
+            f = pad.reshape(Q, self.nx, self.nblk, self.lanes)
+        field.from_numpy(f)
 
     def set_state(self, state: dict) -> None:
         f = np.asarray(state["f"])
         if f.shape != (Q, self.nx, self.ny):
             raise ValueError(f"state has populations of shape {f.shape}, this grid needs {(Q, self.nx, self.ny)}")
         self.cur = 0
-        self.f[0].from_numpy(f.astype(self.np_dtype))
+        self._from_host(self.f[0], f)
         self.it = int(state["it"])
         self.set_input(float(state["u"]))
+        # the momentum exchange as its total (Fx, Fy, torque) on the first listed node: what
+        # forces() sums, whatever list the state was written with (older files hold every node's)
+        force = np.zeros((self.b_force.shape[0], 3))
         if "force" in state:
-            self.b_force.from_numpy(np.asarray(state["force"], dtype=np.float64))
-        else:
-            self.b_force.fill(0.0)
+            force[0] = np.asarray(state["force"], dtype=np.float64).reshape(-1, 3).sum(axis=0)
+        self.b_force.from_numpy(force)
         self._next_check = self.it + self._check_steps
 
     def enable_sfd(self, chi: float, delta: float) -> None:
         """Damp unsteadiness towards the base flow: gain ``chi`` (U/D), filter width ``delta`` (D/U)."""
         if self.fbar is None:
-            self.fbar = ti.field(self.dtype, shape=(Q, self.nx, self.ny))
+            self.fbar = ti.Vector.field(self.lanes, self.dtype, shape=(Q, self.nx, self.nblk)) if self.blocked \
+                else ti.field(self.dtype, shape=(Q, self.nx, self.ny))
         self.fbar.copy_from(self.f[self.cur])
         self._sfd = (chi / self.units.steps_per_tc, 1.0 / (delta * self.units.steps_per_tc))
 
@@ -142,19 +194,113 @@ class Solver:
     # ---------------------------------------------------------------- kernels
     @ti.func
     def _collide(self, f):
-        out = f
         if ti.static(self.use_trt):
-            out = trt(f, self.omega_p, self.omega_m, self.inc)
+            return trt(f, self.omega_p, self.omega_m, self.inc)
         else:
-            out = bgk(f, self.omega, self.inc)
-        return out
+            return bgk(f, self.omega, self.inc)
+
+    @ti.func
+    def _get(self, f: ti.template(), k: ti.template(), i, j):
+        """Population k at node (i, j), in either layout."""
+        v = ti.cast(0.0, self.dtype)
+        if ti.static(self.blocked):
+            v = f[k, i, j // self.lanes][j % self.lanes]
+        else:
+            v = f[k, i, j]
+        return v
+
+    @ti.func
+    def _set(self, f: ti.template(), k: ti.template(), i, j, v):
+        if ti.static(self.blocked):
+            f[k, i, j // self.lanes][j % self.lanes] = v
+        else:
+            f[k, i, j] = v
 
     @ti.func
     def _bulk(self, src: ti.template(), dst: ti.template()):
-        # Blocks of ``lanes`` consecutive nodes along j (the contiguous axis), written out lane
-        # by lane: identical straight-line code on consecutive addresses, which LLVM's SLP
-        # vectoriser turns into SIMD (scalar Taichi code is not vectorised on the CPU); the
-        # last ragged nodes of each column go one at a time.
+        if ti.static(self.blocked):
+            self._bulk_blocked(src, dst)
+            self._columns_blocked(src, dst)
+        else:
+            self._bulk_reference(src, dst)
+
+    @ti.func
+    def _side(self, src: ti.template(), k: ti.template(), i, ii, j):
+        # f_k at a side-row node (i, j) whose pull source lies outside: the specular reflection
+        # f*_{mirror k}(i - cx_k, j) (free slip) or the half-way bounce-back f*_{opp k}(i, j)
+        v = ti.cast(0.0, self.dtype)
+        if ti.static(self.freeslip):
+            v = self._get(src, MIRROR_Y[k], ii, j)
+        else:
+            v = self._get(src, OPP[k], i, j)
+        return v
+
+    @ti.func
+    def _pull_block(self, src: ti.template(), k: ti.template(), i, b):
+        # f_k at nodes (i, jb .. jb + L-1), jb = b L, after streaming: f*_k(i - cx_k, j - cy_k).
+        # Along y that is the block shifted by one node: lanes of two neighbouring blocks. The
+        # side rows j = 0 and ny - 1 take their outside sources from the wall rule (_side).
+        L = ti.static(self.lanes)
+        top = ti.static(self.ny - 1 - (self.nblk - 1) * self.lanes)  # lane of j = ny - 1 in the last block
+        ii = i - CX[k]
+        c = src[k, ii, b]
+        out = c
+        if ti.static(CY[k] == 1):  # (j - 1): the previous block's last lane, then c[0 .. L-2]
+            p = src[k, ii, ti.max(b - 1, 0)]
+            first = p[L - 1]
+            if b == 0:
+                first = self._side(src, k, i, ii, 0)
+            out = ti.Vector([first] + [c[m] for m in ti.static(range(L - 1))])
+        elif ti.static(CY[k] == -1):  # (j + 1): c[1 .. L-1], then the next block's first lane
+            n = src[k, ii, ti.min(b + 1, self.nblk - 1)]
+            out = ti.Vector([c[m + 1] for m in ti.static(range(L - 1))] + [n[0]])
+            if b == self.nblk - 1:
+                out[top] = self._side(src, k, i, ii, self.ny - 1)
+        return out
+
+    @ti.func
+    def _bulk_blocked(self, src: ti.template(), dst: ti.template()):
+        # Every block of every interior column, side rows included.
+        L = ti.static(self.lanes)
+        pad = ti.static(self.nblk * self.lanes - self.ny)
+        for i, b in ti.ndrange((1, self.nx - 1), self.nblk):
+            f = [self._pull_block(src, k, i, b) for k in ti.static(range(Q))]  # 9 x (L,)
+            fc = self._collide(f)
+            for k in ti.static(range(Q)):
+                dst[k, i, b] = fc[k]
+            if ti.static(pad > 0):
+                if b == self.nblk - 1:  # padding lanes stay at rest
+                    for k in ti.static(range(Q)):
+                        for m in ti.static(range(L - pad, L)):
+                            dst[k, i, b][m] = W[k]
+
+    @ti.func
+    def _columns_blocked(self, src: ti.template(), dst: ti.template()):
+        # The inlet (i = 0) and outlet (i = nx - 1) columns, a block at a time; see _boundary
+        # for the rules. Padding lanes see rest-state neighbours and no inflow: they stay at rest.
+        for b in range(self.nblk):
+            fn = [src[k, 1, b] for k in ti.static(range(Q))]
+            rho, ux, uy = moments(fn, self.inc)
+            e_in = _equilibria(rho, self.inlet_blk[b], 0.0 * rho, self.inc)
+            e_nb = _equilibria(rho, ux, uy, self.inc)
+            for k in ti.static(range(Q)):
+                dst[k, 0, b] = e_in[k] + fn[k] - e_nb[k]
+        for b in range(self.nblk):
+            fn = [src[k, self.nx - 2, b] for k in ti.static(range(Q))]
+            if ti.static(self.convective):
+                for k in ti.static(range(Q)):
+                    dst[k, self.nx - 1, b] = (1.0 - self.u_lu) * src[k, self.nx - 1, b] + self.u_lu * fn[k]
+            else:
+                rho, ux, uy = moments(fn, self.inc)
+                e_out = _equilibria(1.0 + 0.0 * rho, ux, uy, self.inc)
+                e_nb = _equilibria(rho, ux, uy, self.inc)
+                for k in ti.static(range(Q)):
+                    dst[k, self.nx - 1, b] = e_out[k] + fn[k] - e_nb[k]
+
+    @ti.func
+    def _bulk_reference(self, src: ti.template(), dst: ti.template()):
+        # The earlier kernel: blocks of ``lanes`` consecutive nodes along j written out lane by
+        # lane (load, collide, store per node); the last ragged nodes of each column one by one.
         nb = (self.ny - 2) // self.lanes
         for i, b in ti.ndrange((1, self.nx - 1), nb):
             for lane in ti.static(range(self.lanes)):
@@ -171,7 +317,7 @@ class Solver:
 
     @ti.func
     def _node(self, src: ti.template(), i, j):
-        return ti.Vector([src[k, i, j] for k in ti.static(range(Q))])
+        return ti.Vector([self._get(src, k, i, j) for k in ti.static(range(Q))])
 
     @ti.func
     def _boundary(self, src: ti.template(), dst: ti.template()):
@@ -206,13 +352,13 @@ class Solver:
                         rw = self.b_rw[n, o]
                         uwx, uwy = -wz * rw[1], wz * rw[0]
                         wall = 6.0 * W[o] * (CX[o] * uwx + CY[o] * uwy)
-                        fi = src[ib, i, j]
+                        fi = self._get(src, ib, i, j)
                         fo = fi + wall
                         if qv < 0.5:
                             if self.b_far[n, o] != 0:
-                                fo = 2.0 * qv * fi + (1.0 - 2.0 * qv) * src[ib, i + CX[o], j + CY[o]] + wall
+                                fo = 2.0 * qv * fi + (1.0 - 2.0 * qv) * self._get(src, ib, i + CX[o], j + CY[o]) + wall
                         else:
-                            fo = (fi + (2.0 * qv - 1.0) * src[o, i, j] + wall) / (2.0 * qv)
+                            fo = (fi + (2.0 * qv - 1.0) * self._get(src, o, i, j) + wall) / (2.0 * qv)
                         f[o] = fo
                         # Momentum given to the wall, Galilean invariant (Wen et al. 2014):
                         # F = f*_i (c_i - u_w) - f_o (c_o - u_w),  c_i = -c_o
@@ -221,14 +367,14 @@ class Solver:
                         force += ti.Vector([fx, fy, rw[0] * fy - rw[1] * fx], dt=ti.f64)
                     elif sj < 0 or sj >= self.ny:
                         if ti.static(self.freeslip):
-                            f[o] = src[MIRROR_Y[o], si, j]  # specular reflection
+                            f[o] = self._get(src, MIRROR_Y[o], si, j)  # specular reflection
                         else:
-                            f[o] = src[OPP[o], i, j]  # half-way bounce-back
+                            f[o] = self._get(src, OPP[o], i, j)  # half-way bounce-back
                     else:
-                        f[o] = src[o, si, sj]
+                        f[o] = self._get(src, o, si, sj)
                 out = self._collide(f)
             for k in ti.static(range(Q)):
-                dst[k, i, j] = out[k]
+                self._set(dst, k, i, j, out[k])
             self.b_force[n] = force
 
     @ti.kernel
@@ -248,18 +394,58 @@ class Solver:
     def _sfd_kernel(self, f: ti.template(), chi: float, rate: float):
         # Selective frequency damping (Akervik et al. 2006) on the populations, explicit Euler:
         #   f <- f - chi (f - fbar),  fbar <- fbar + (f - fbar) / Delta   (per step, lattice units)
-        for k, i, j in f:
-            d = f[k, i, j] - self.fbar[k, i, j]
-            f[k, i, j] -= chi * d
-            self.fbar[k, i, j] += rate * d
+        for I in ti.grouped(f):  # a node or a block of nodes (padding included: it is at rest)
+            d = f[I] - self.fbar[I]
+            f[I] -= chi * d
+            self.fbar[I] += rate * d
 
     @ti.kernel
     def _macroscopic(self, src: ti.template()):
-        for i, j in self.rho:
-            rho, ux, uy = moments(self._node(src, i, j), self.inc)
-            self.rho[i, j] = rho
-            self.ux[i, j] = ux
-            self.uy[i, j] = uy
+        if ti.static(self.blocked):
+            for i, b in ti.ndrange(self.nx, self.nblk):
+                rho, ux, uy = moments([src[k, i, b] for k in ti.static(range(Q))], self.inc)
+                self.moments_blk[0, i, b] = rho
+                self.moments_blk[1, i, b] = ux
+                self.moments_blk[2, i, b] = uy
+        else:
+            for i, j in self.rho:
+                rho, ux, uy = moments(self._node(src, i, j), self.inc)
+                self.rho[i, j] = rho
+                self.ux[i, j] = ux
+                self.uy[i, j] = uy
+
+    @ti.func
+    def _tally(self, dev):
+        # finite <=> the exponent bits are not all set; read from the bits, since fast math
+        # may fold a NaN test such as dev != dev away
+        finite = False
+        if ti.static(self.dtype == ti.f32):
+            finite = (ti.bit_cast(dev, ti.i32) & 0x7FFFFFFF) < 0x7F800000
+        else:
+            finite = (ti.bit_cast(dev, ti.i64) & ti.i64(0x7FFFFFFFFFFFFFFF)) < ti.i64(0x7FF0000000000000)
+        if finite:
+            ti.atomic_max(self.max_dev[None], dev)
+        else:
+            self.n_bad[None] += 1
+
+    @ti.kernel
+    def _deviation(self, src: ti.template()):
+        # max over the grid of |rho - 1| and the count of non-finite densities (solid and padding
+        # nodes sit at rest, rho = 1); a NaN or Inf anywhere in a node's populations makes
+        # its rho NaN or infinite
+        self.max_dev[None] = 0.0
+        self.n_bad[None] = 0
+        if ti.static(self.blocked):
+            for i, b in ti.ndrange(self.nx, self.nblk):
+                rho = src[0, i, b]
+                for k in ti.static(range(1, Q)):
+                    rho += src[k, i, b]
+                dev = ti.abs(rho - 1.0)
+                for m in ti.static(range(self.lanes)):
+                    self._tally(dev[m])
+        else:
+            for i, j in ti.ndrange(self.nx, self.ny):
+                self._tally(ti.abs(self._node(src, i, j).sum() - 1.0))
 
     # ------------------------------------------------------------------ steps
     def step(self, n: int = 1) -> None:
@@ -291,9 +477,13 @@ class Solver:
     def fields(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rho, ux, uy), each (nx, ny) float64, lattice units; solid nodes hold rho=1, u=0."""
         self._macroscopic(self.f[self.cur])
-        rho = self.rho.to_numpy().astype(np.float64)
-        ux = self.ux.to_numpy().astype(np.float64)
-        uy = self.uy.to_numpy().astype(np.float64)
+        if self.blocked:
+            m = self.moments_blk.to_numpy().reshape(3, self.nx, self.nblk * self.lanes)[:, :, : self.ny]
+            rho, ux, uy = (a.astype(np.float64) for a in m)
+        else:
+            rho = self.rho.to_numpy().astype(np.float64)
+            ux = self.ux.to_numpy().astype(np.float64)
+            uy = self.uy.to_numpy().astype(np.float64)
         solid = ~self.geometry.fluid
         rho[solid], ux[solid], uy[solid] = 1.0, 0.0, 0.0
         return rho, ux, uy
@@ -301,10 +491,10 @@ class Solver:
     def check(self) -> None:
         """Raise SimulationDiverged on NaN/Inf or density out of range."""
         self._next_check = self.it + self._check_steps
-        rho, ux, uy = self.fields()
-        dev = float(np.max(np.abs(rho - 1.0))) if np.isfinite(rho).all() else math.inf
+        self._deviation(self.f[self.cur])
+        dev = float(self.max_dev[None]) if self.n_bad[None] == 0 else math.nan
         limit = self.config.solver.max_density_deviation
-        if not (np.isfinite(ux).all() and np.isfinite(uy).all()) or dev > limit:
+        if not math.isfinite(dev) or dev > limit:
             cause = "NaN/Inf in the populations" if not math.isfinite(dev) else \
                 f"density deviation |rho - 1| = {dev:.3g} > {limit}"
             raise SimulationDiverged(

@@ -28,13 +28,36 @@ def test_bad_config_is_refused_with_exit_code_2():
     assert "unstable" in r.output
 
 
+BENCH = ["bench", "solver", "--config", "configs/tiny.toml", "--steps", "4", "--numpy-steps", "1", "--repeats", "1",
+         "--threads", "1", "--threads", "2", "--scale", "1", "--json"]
+
+
 def test_bench_solver_json():
-    r = runner.invoke(app, ["bench", "solver", "--config", "configs/tiny.toml", "--steps", "20",
-                            "--numpy-steps", "2", "--json"])
+    r = runner.invoke(app, BENCH)
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
-    assert {"mlups", "numpy_mlups", "speedup", "cells", "steps", "threads"} <= set(d)
-    assert d["cells"] == 131 * 80 and d["mlups"] > 0
+    assert {"grids", "threads", "scales", "bytes_per_update", "numba", "precision", "lanes"} <= set(d)
+    g = d["grids"][0]
+    assert g["cells"] == 131 * 80 and g["grid"] == [131, 80]
+    for t in ("1", "2"):
+        row = g["threads"][t]
+        assert min(row["taichi"], row["taichi_reference"], row["numpy"], row["copy_gbs"]) > 0
+        assert (row["numba"] > 0) == (d["numba"] == "ok")
+        assert {f"taichi_vs_reference_{t}t", f"bandwidth_fraction_{t}t"} <= set(g["ratios"])
+    assert g["ratios"]["scaling_taichi"] > 0
+    assert d["bytes_per_update"] == 72  # fp32: read and write 9 populations
+
+
+def test_bench_solver_without_numba_says_so(monkeypatch):
+    import benchmarks.solver as bench
+
+    monkeypatch.setattr(bench, "numba_available", lambda: "numba is not installed (test)")
+    r = runner.invoke(app, [*BENCH[:-7], "--threads", "1", "--scale", "1", "--no-reference", "--json"])
+    assert r.exit_code == 0, r.output
+    d = _last_json(r.stdout)
+    assert d["numba"] == "numba is not installed (test)"
+    assert d["grids"][0]["threads"]["1"]["numba"] is None and "taichi_reference" not in d["grids"][0]["threads"]["1"]
+    assert "skipped" in r.output
 
 
 def test_bench_campaign_times_real_campaigns():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from benchmarks.numpy_lbm import NumpyLBM
+from taichi_cfd.lattice import W
 from taichi_cfd.solver import SimulationDiverged, Solver
 from tests.helpers import small_dfg, small_unconfined
 
@@ -13,6 +14,9 @@ CASES = {
                                                                      "solver.equilibrium='compressible'")),
     "dfg-trt-noslip": ("small_dfg", ()),
     "unconfined-trt-scalar": ("small_unconfined", ("solver.lanes=1",)),  # the default blocks of 16 vs none
+    # 80 rows in blocks of 12: the last block holds 8 nodes and 4 padding lanes
+    "unconfined-trt-padded": ("small_unconfined", ("solver.lanes=12",)),
+    "unconfined-trt-reference-kernel": ("small_unconfined", ("solver.kernel='reference'", "solver.lanes=4")),
 }
 
 
@@ -116,3 +120,56 @@ def test_uniform_stream_without_cylinder_stays_uniform(taichi):
     np.testing.assert_allclose(ux, s.units.u_lu, atol=1e-5)
     np.testing.assert_allclose(uy, 0, atol=1e-5)
     np.testing.assert_allclose(rho, 1, atol=1e-5)
+
+
+def test_blocked_kernel_equals_reference_kernel_to_roundoff(taichi):
+    """The blocked SIMD kernel against the earlier scalar-layout kernel: populations and forces
+    after 50 steps with the cylinder rotating (and the rotation changing)."""
+    new = Solver(small_unconfined("solver.lanes=12"))
+    old = Solver(small_unconfined("solver.kernel='reference'", "solver.lanes=4"))
+    old.set_state(new.get_state())
+    for k in range(50):
+        u = 0.6 + 0.3 * np.sin(0.1 * k)
+        new.set_input(u)
+        old.set_input(u)
+        new.step(1)
+        old.step(1)
+    # 50 steps of fp32 round-off (eps = 6e-8) on populations of order 0.1-0.4
+    np.testing.assert_allclose(new.get_state()["f"], old.get_state()["f"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(new.forces(), old.forces(), rtol=1e-4, atol=1e-6)
+
+
+def test_state_moves_between_kernels_and_padding_stays_at_rest(taichi):
+    """get_state / set_state speak (Q, nx, ny) whatever the layout; the padding lanes of the
+    blocked layout hold the rest state however long the run."""
+    s = Solver(small_unconfined("solver.lanes=12"))
+    s.set_input(0.8)
+    s.step(40)
+    st = s.get_state()
+    assert st["f"].shape == (9, s.nx, s.ny)
+    pad = s.f[s.cur].to_numpy()[:, :, -1, 80 - 72:]  # the last block holds rows 72..79, then 4 padding lanes
+    np.testing.assert_allclose(pad, np.broadcast_to(np.array(W, np.float32)[:, None, None], pad.shape), atol=1e-7)
+    r = Solver(small_unconfined("solver.kernel='reference'", "solver.lanes=4"))
+    r.set_state(st)
+    assert np.array_equal(r.get_state()["f"], st["f"])
+    np.testing.assert_allclose(r.forces(), s.forces(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("sets", [(), ("solver.collision='bgk'", "solver.equilibrium='compressible'")])
+def test_numba_reference_is_the_same_bulk_update(sets):
+    """koop bench solver's compiled reference does the numpy oracle's update on every fluid node."""
+    pytest.importorskip("numba")
+    from benchmarks.numba_lbm import NumbaBulk
+    from taichi_cfd.geometry import CellKind
+
+    cfg = small_unconfined(*sets)
+    rng = np.random.default_rng(0)
+    ref = NumpyLBM(cfg)
+    f = (np.array(W)[:, None, None] * (1 + 0.05 * rng.standard_normal(ref.f.shape))).astype(np.float32)
+    ref = NumpyLBM(cfg, f.copy())
+    ref.step()
+    nb = NumbaBulk(cfg, f.copy())  # its constructor runs one step to compile: start again
+    nb.a[:], nb.b[:] = f, f
+    nb.step()
+    fluid = ref.geometry.kind == CellKind.FLUID
+    np.testing.assert_allclose(nb.f[:, fluid], ref.f[:, fluid], rtol=0, atol=1e-6)

@@ -99,7 +99,7 @@ def _time_grid(config: Config, threads: int, steps: int, numpy_steps: int, repea
     for _ in range(repeats):
         for name, (fn, n, _) in runs.items():
             _timed(fn, n, times[name])
-    out: dict = {"threads": threads}
+    out: dict = {"threads": threads, "grid": [s0.nx, s0.ny], "cells": cells}
     for name, (fn, n, c) in runs.items():
         t = min(times[name])
         if name == "copy":
@@ -137,10 +137,10 @@ def bench_solver(config: Config, threads: tuple[int, ...] = (1, 2), scales: tupl
         nst = max(1, math.ceil(numpy_steps / div))
         per = {str(t): _time_grid(cfg, t, st, nst, repeats, reference, numba_note) for t in threads}
         first, last = per[str(threads[0])], per[str(threads[-1])]
-        from taichi_cfd.geometry import build_geometry
-        g = build_geometry(cfg.flow)
-        r = {"scale": scale, "grid": [g.nx, g.ny], "cells": g.cells, "cells_per_d": cfg.flow.cells_per_d,
+        r = {"scale": scale, "grid": first.pop("grid"), "cells": first.pop("cells"), "cells_per_d": cfg.flow.cells_per_d,
              "threads": per, "ratios": {}}
+        for d in per.values():
+            d.pop("grid", None), d.pop("cells", None)
         rat = r["ratios"]
         for t, d in per.items():
             if "taichi_reference" in d:

@@ -20,7 +20,7 @@ SPLITS = ("time", "episode")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The autoencoder (REFERENCE.md 1)."""
+    """The autoencoder (Morton et al. 2018)."""
 
     kind: str = "koopman"
     """Which dynamics model: 'koopman' (Morton et al. 2018), 'takeishi' (Takeishi et al. 2017),
@@ -64,7 +64,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation (Adam, clipping, halving on plateau; REFERENCE.md 1)."""
+    """Optimisation (Adam, clipping, halving on plateau; Morton et al. 2018)."""
 
     window: int = 33
     """Frames per window, T + 1 (the paper: 33)."""

@@ -1,4 +1,4 @@
-"""The Deep Koopman autoencoder (Morton et al. 2018, REFERENCE.md 1).
+"""The Deep Koopman autoencoder (Morton et al. 2018, Morton et al. 2018).
 
 Encoder, per level: a 3x3 convolution with stride 2, then a pre-activation ResNet
 bottleneck (BN-ReLU-1x1 n/2, BN-ReLU-3x3 n/2, BN-ReLU-1x1 n) added as a residual; then

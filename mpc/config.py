@@ -1,6 +1,6 @@
 """Frozen, validated configuration of the controllers: ``[mpc]`` and ``[pcontrol]``.
 
-Inputs are u = Omega D / U (REFERENCE.md 3); the original code's bound 0.1 in its units is
+Inputs are u = Omega D / U (Morton et al. 2018; u = Omega D / U); the original code's bound 0.1 in its units is
 u_max ~ 0.42 here, and its P-law omega = 0.4 v keeps its gain as u = 0.4 v / U.
 """
 
@@ -17,7 +17,7 @@ from taichi_cfd.config import ConfigError, build_section
 PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
 
 # The paper's probe (x, y) = (2.14, 0.02) D, 1.64 D behind the rear surface at x = 0.5 D;
-# d*/2 and 2 d* are measured from the rear surface too (REFERENCE.md 4).
+# d*/2 and 2 d* are measured from the rear surface too (Morton et al. 2018).
 REAR = 0.5
 D_STAR = (2.14, 0.02)
 NAMED_PROBES = {"d*": D_STAR, "d*/2": (REAR + (D_STAR[0] - REAR) / 2, D_STAR[1]),
@@ -33,7 +33,7 @@ def _finite(section: str, obj) -> None:
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """Model predictive control over the learned latent dynamics (REFERENCE.md 1 and 7)."""
+    """Model predictive control over the learned latent dynamics (Morton et al. 2018 and their published code, sisl/deep_flow_control; docs/control.md)."""
 
     horizon: int = 16
     """T: predicted states c_1..c_T under inputs u_0..u_{T-1} (the paper: 16)."""
@@ -84,7 +84,7 @@ class PControlConfig:
     gain: float = 0.4
     """K (the paper: 0.4)."""
     probe: str = "d*"
-    """d*, d*/2, 2d* (REFERENCE.md 4) or 'X,Y' in D."""
+    """d*, d*/2, 2d* (Morton et al. 2018) or 'X,Y' in D."""
     u_max: float = 0.42
     """|u| <= u_max, the MPC's bound."""
     steps: int = 600

@@ -3,7 +3,7 @@
 Both see only what ``taichi_cfd.episode.Observation`` carries (a snapshot on the
 observation grid, probe velocities, forces) and return u = Omega D / U for the next interval.
 
-MPC, every interval k (REFERENCE.md 1 and 7):
+MPC, every interval k (Morton et al. 2018 and their published code, sisl/deep_flow_control; docs/control.md):
 
     c_k = g(x_k)                                 encode the newest snapshot      (k,)
     A   = ridge LS on (c_{j+1} - B u_j) vs c_j   over the last ``history`` transitions

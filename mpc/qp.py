@@ -51,7 +51,7 @@ def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, h
 
 
 def plugin_options(plugin: str, tol: float) -> dict:
-    """Quiet, tight options per plugin (REFERENCE.md 7)."""
+    """Quiet, tight options per plugin (the paper's published code, sisl/deep_flow_control)."""
     if plugin == "qpoases":
         return {"printLevel": "none", "error_on_fail": False}
     if plugin == "osqp":

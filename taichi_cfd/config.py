@@ -222,7 +222,7 @@ class ForcingConfig:
     kind: str = "none"
     """One of none, constant, chirp, steps, multisine, file, feedback (closed loop, see taichi_cfd.policy)."""
     amplitude: float = 1.0
-    """Peak |u| of constant, chirp and steps (REFERENCE.md 3: the paper's 0.3 is u ~ 1.27)."""
+    """Peak |u| of constant, chirp and steps (Morton et al. 2018; u = Omega D / U: the paper's 0.3 is u ~ 1.27)."""
     u_max: float = 1.5
     """Hard bound |u| <= u_max on every signal."""
     f_lo: float = 0.05

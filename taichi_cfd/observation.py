@@ -2,7 +2,7 @@
 
 Physical units: rho in rho_0, momentum in rho_0 U, energy and pressure in rho_0 U^2,
 velocities in U, vorticity in U / D. The isothermal state's energy is taken as
-E = p / (gamma - 1) + rho |u|^2 / 2 with p = rho c_s^2 and gamma = 1.4 (REFERENCE.md 4).
+E = p / (gamma - 1) + rho |u|^2 / 2 with p = rho c_s^2 and gamma = 1.4 (Morton et al. 2018).
 Points inside the cylinder get free-stream values, as the paper's code did.
 """
 

@@ -79,7 +79,7 @@ def test_poiseuille_profile_and_pressure_gradient(taichi):
 
 @pytest.mark.parametrize("u", [1.0, -1.0])
 def test_steady_rotation_gives_magnus_lift(taichi, u):
-    """Counter-clockwise rotation (u > 0) in a flow along +x: lift is negative (REFERENCE.md 3)."""
+    """Counter-clockwise rotation (u > 0) in a flow along +x: lift is negative (Morton et al. 2018; u = Omega D / U)."""
     s = Solver(small_unconfined("flow.re=20"))
     s.set_input(u)
     cl = []

@@ -355,17 +355,9 @@ DeviceOpt = Annotated[str, typer.Option("--device", help="torch device: cpu, cud
 
 
 def _torch_setup(device: str, threads: int) -> None:
-    import torch
+    from learn.runtime import configure_torch
 
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError):
-        _refuse(f"--device {device!r} is not a torch device: use cpu, cuda or cuda:N")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        _refuse(f"--device {device}: no CUDA device here; use --device cpu")
-    if dev.type not in ("cpu", "cuda"):
-        _refuse(f"--device {device}: koop runs its models on cpu or cuda")
-    torch.set_num_threads(threads)
+    configure_torch(device, threads)
 
 
 @app.command()
@@ -386,7 +378,7 @@ def train(
 
     sim_cfg, learn_cfg = _configs(config, set_, (f"model.kind='{model.value}'",))
     out_dir = out_dir or MODELS_DIR / model.value
-    _torch_setup(device, sim_cfg.solver.threads)
+    _torch_setup(device, learn_cfg.train.threads)
     r = train_files(sim_cfg, learn_cfg, list(data), out_dir, resume=resume, device=device, progress=not quiet,
                     init=init)
     w = r["windows"]
@@ -423,18 +415,20 @@ def evaluate(
     json_: JsonOpt = False,
 ) -> None:
     """The paper's protocol: predict test sequences, errors per step over 32, 64, 128 steps."""
+    from learn.evaluate import ci_text
     from learn.pipeline import evaluate_files
 
     if max_radius is not None and not (math.isfinite(max_radius) and max_radius >= 0):
         _refuse(f"--max-radius {max_radius}: give a finite eigenvalue modulus >= 0 (0: A as fitted, 1: clip to the "
                 "unit circle)")
-    eval_cfg = _configs(config, set_)[1].eval if (config or set_) else None
+    learn_cfg = _configs(config, set_)[1]
+    eval_cfg = learn_cfg.eval if (config or set_) else None
     folders = list(model_dirs or [])
     for entry in filter(None, (m.strip() for m in (models or "").split(","))):
         folders.append(Path(entry) if Path(entry).is_dir() or "/" in entry else MODELS_DIR / entry)
     if not folders:
         _refuse("no model: give --models koopman,dmd (folders in runs/models or paths) or --model DIR")
-    _torch_setup(device, 2)
+    _torch_setup(device, learn_cfg.train.threads)
     r = evaluate_files(folders, list(data), out_dir, eval_cfg, device=device, animation=animation,
                        max_radius=max_radius, limits=limits, train_data=train_data)
     fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
@@ -442,13 +436,13 @@ def evaluate(
 
     clip = clip_text(r["max_radius"])
     t = Table(title=f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}; eigenvalue clip: {clip}")
-    for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]", "fluct. error mean [%]",
-              "fluct. error max [%]", "probe v error mean"):
+    for c in ("model", "horizon", "rel. error mean [%]", "rel. error max [%]",
+              "fluct. error mean [90 % CI] (independent) [%]", "fluct. error max [%]", "probe v error mean"):
         t.add_column(c)
     for name, hs in r["models"].items():
         for h, e in hs.items():
             t.add_row(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}",
-                      f"{100 * e['fluct_err_mean']:.1f}", f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
+                      ci_text(e), f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
     err.print(t)
     tab = Table(title="mean error at single steps [%]: relative / fluctuation")
     steps = list(next(iter(r["table"].values())))
@@ -775,11 +769,16 @@ def demo(
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder.")] = Path("runs/demo"),
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
-    test_snapshots: Annotated[int, typer.Option(help="Snapshots of each test episode (>= history + the longest horizon).")] = 160,
+    windows: Annotated[int, typer.Option(help="Independent (frame-disjoint) test windows per horizon and signal "
+                                                "kind; sizes the test episodes.")] = 10,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
     dmd_r: Annotated[float, typer.Option(help="MPC input weight r for the DMD model (Deep Koopman: the config's mpc.r).")] = 300.0,
-    baseline_minutes: Annotated[float, typer.Option(help="Training budget of Takeishi and the VBF, each (0: skip them).")] = 0.0,
+    unforced_epochs: Annotated[Optional[int], typer.Option(help="Epochs of the unforced Deep Koopman model (the "
+                                                                 "forced one: train.epochs) [default: 10].")] = None,
+    baseline_updates: Annotated[Optional[int], typer.Option(help="Optimizer updates of Takeishi and the Deep VBF, "
+                                                                  "each [default: 40].")] = None,
+    baselines: Annotated[bool, typer.Option(help="Train and evaluate the paper's baselines (Takeishi, Deep VBF).")] = True,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
@@ -787,46 +786,28 @@ def demo(
     """The whole loop: validation, data and a control campaign, training, prediction, MPC and P-control.
 
     Each stage is skipped when its inputs and code are unchanged; an interrupted demo resumes.
-    report.md, report.html and summary.json in the run folder.
+    report.md, report.html and summary.json in the run folder; the report opens with the answer.
     """
-    from demo import PAPER, run_demo
-    from taichi_cfd import validate as v
+    from demo import run_demo, summary_rows
     from taichi_cfd.config import load_raw
 
-    if test_snapshots < 2 or control_steps < 1 or not 0 < campaign_scale <= 10 or not 0 <= baseline_minutes < 1e4 \
+    epochs = {k: n for k, n in (("unforced_epochs", unforced_epochs), ("baseline_updates", baseline_updates)) if n is not None}
+    if windows < 1 or control_steps < 1 or min(epochs.values(), default=1) < 1 or not 0 < campaign_scale <= 10 \
             or validate_cells < 10 or validate_cells % 10 or not (math.isfinite(dmd_r) and dmd_r > 0):
-        _refuse("demo: need --test-snapshots >= 2, --control-steps >= 1, 0 < --campaign-scale <= 10, "
-                "--baseline-minutes >= 0, --validate-cells a multiple of 10 and --dmd-r > 0")
+        _refuse("demo: need --windows >= 1, --control-steps >= 1, --unforced-epochs >= 1, --baseline-updates >= 1, "
+                "0 < --campaign-scale <= 10, --validate-cells a multiple of 10 and --dmd-r > 0")
     cfg, learn_cfg = _configs(config, set_)
     cc = _control_config(config, set_)
     raw = load_raw(config, set_ or [])
     _init(cfg)
-    _torch_setup(device, cfg.solver.threads)
-    summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, test_snapshots=test_snapshots,
-                       baseline_minutes=baseline_minutes, control=cc, raw=raw, campaign_scale=campaign_scale,
-                       control_steps=control_steps, dmd_r=dmd_r, device=device, progress=not quiet,
-                       log=lambda m: err.print(escape(m), soft_wrap=True))
-    s, val = summary["solver"], summary["validation"]
-    rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
-            ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
-            (f"Re {s['re']:g} St", s["st"], None, f"blockage-corrected {s['st_corrected']:.4f}"),
-            (f"Re {s['re']:g} C_D mean", s["cd_mean"], None, ""),
-            ("solver MLUPS", s["mlups"], None, "while recording")]
-    for name, hs in summary["prediction"].items():  # the longest horizon unforced, 64 steps forced
-        h = max(hs, key=int) if "unforced" in name else ("64" if "64" in hs else min(hs, key=int))
-        rows.append((f"{name} {h} steps: fluct. / rel. error [%]",
-                     f"{100 * hs[h]['fluct_err_mean']:.1f} / {100 * hs[h]['rel_err_mean']:.3f}", None, ""))
-    for name in ("mpc", "mpc_dmd"):
-        m = summary[name]
-        rows.append((f"{name}: lift / residual ratio", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}", None,
-                     PAPER["mpc"] if name == "mpc" else ""))
-    a = summary["analysis"]
-    rows.append(("d* behind rear, K", f"{a['d_star_behind_rear']:.2f} D, {a['gain']:.3f}", None, PAPER["analysis"]))
-    for p, m in summary["pcontrol"].items():
-        rows.append((f"P-law at {p}: lift / residual ratio", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}",
-                     None, PAPER["pcontrol"] if p == "d*" else ""))
-    rows += [(f"wall time {k} [s]", w, None, "") for k, w in summary["wall_s"].items()]
-    err.print(_table(f"koop demo -> {out_dir}", rows))
+    _torch_setup(device, learn_cfg.train.threads)
+    summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, windows=windows, baselines=baselines,
+                       **epochs, control=cc, raw=raw,
+                       campaign_scale=campaign_scale, control_steps=control_steps, dmd_r=dmd_r, device=device,
+                       progress=not quiet, log=lambda m: err.print(escape(m), soft_wrap=True))
+    for line in summary["answer"]:
+        err.print(escape(line.replace("**", "")), soft_wrap=True)
+    err.print(_table(f"koop demo -> {out_dir}", summary_rows(summary)))
     err.print(f"report: {out_dir / 'report.md'} and report.html", soft_wrap=True)
     if json_:
         _emit_json(summary)

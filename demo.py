@@ -7,20 +7,25 @@ training continues from its checkpoint):
 
 1. ``validation``        DFG 2D-1 at a coarse resolution against Schafer & Turek (1996);
 2. ``sim_unforced``      warm-up into developed shedding, then ``sim.snapshots`` unforced snapshots
-   (its final state starts every later episode and closed loop); ``sim_unforced_test`` continues
-   it for ``test_snapshots`` more (the unforced test set); ``goal`` the Re 45 steady state;
+   (its final state starts every later episode and closed loop); ``goal`` the Re 45 steady state;
 3. ``campaign``          the control data (``[campaign]`` of the config, trimmed to the demo's
    budget: chirps, steps, a multisine, switched P-feedback), run as Dask tasks;
-   ``campaign_test``    held-out episodes: random steps and feedback with other seeds and gains;
+   ``campaign_test``    held-out episodes, also on Dask: the unforced continuation, ``windows`` x
+   (longest horizon + 1) snapshots, and random steps and feedback, two of each with other seeds
+   and gains, long enough for ``windows`` frame-disjoint 64-step sequences per kind;
    ``pcontrol_d*``      the paper's P-law at d* in closed loop: a result, and a training episode of the
    suppressed wake (the states MPC drives the flow into);
 4. ``figures``           channels and vorticity of the unforced and the first forced episode;
-5. ``train_*``           Deep Koopman without B (unforced) and with B (the campaign), DMD on the
-   same data; Takeishi and the VBF only with ``baseline_minutes`` > 0;
-6. ``eval_*``            the paper's protocol beside the mean-field and persistence predictors;
-7. ``mpc``, ``mpc_dmd``  MPC from the developed state with each model; ``analysis`` d* and K;
-   ``pcontrol_*``        the P-law at d*/2 and 2 d*; the three residuals on one figure;
-8. ``report.md``, ``report.html`` (images embedded) and ``summary.json``.
+5. ``train_*``           Deep Koopman without B (unforced) and with B (the campaign), DMD, Takeishi
+   and the Deep VBF on the same data; every budget a count of epochs (``train.max_minutes`` only a
+   safety cap, reported as ``budget_cut`` when it stops a model);
+6. ``eval_*``            the paper's protocol beside the mean-field and persistence predictors, with
+   a block-bootstrap 90 % interval over the independent windows;
+7. ``mpc``, ``mpc_dmd``  MPC from the developed state with each model; ``analysis`` the point and K
+   the inputs follow; ``pcontrol_*`` the P-law at d*/2 and 2 d*, and the law read off the MPC run
+   (``pcontrol_mpc_law``) in closed loop; the residuals on one figure;
+8. ``report.md``, ``report.html`` (figures embedded, animations beside it) and ``summary.json``;
+   the report opens with the answer (``answer``: five lines).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import json
 import re
 import time
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -39,7 +45,7 @@ from learn.evaluate import clip_text
 from learn.pipeline import evaluate_files, train_files
 from mpc.config import ControlConfig
 from taichi_cfd import validate as v
-from taichi_cfd.config import SECTIONS, Config
+from taichi_cfd.config import SECTIONS, Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
 from taichi_cfd.episode import checkpoint_path, run_episode, run_steady
 from taichi_cfd.resources import check_output_folder
@@ -54,6 +60,9 @@ PAPER = {"st": "0.123 (Williamson 1996 fit)", "cd_mean": "1.40-1.45 (unconfined,
          "analysis": "d* ~ 1.64 D behind the rear surface, K = 0.4",
          "pcontrol": "0.4 v(d*) suppresses; d*/2 and 2 d* do not"}
 BASELINES = ("takeishi", "vbf")
+FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
+UNFORCED_EPOCHS = 10  # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
+BASELINE_UPDATES = 40  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
 PROBES = ("d*", "d*/2", "2d*")
 ROOT = Path(__file__).resolve().parent
 # the source files each kind of stage runs; a change to one re-runs the stages that depend on it
@@ -103,6 +112,103 @@ class Stages:
         return result
 
 
+    def run_group(self, group: str, jobs: list[tuple], pool: "Pool",
+                  while_running: Callable[[], None] | None = None) -> dict[str, dict]:
+        """Stages that do not depend on one another, as tasks on the demo's Dask pool: ``jobs`` of
+        (name, settings, inputs, outputs, fn, code) with ``fn`` picklable. Each stage's own wall time
+        (on its worker) goes to ``stages.json``; the group's elapsed time to ``wall[group]``.
+        ``while_running`` runs here while the tasks run (stages of its own, e.g. a campaign on the pool)."""
+        t0 = time.perf_counter()
+        results, todo = {}, []
+        for name, settings, inputs, outputs, fn, code in jobs:
+            if code not in self._code:
+                self._code[code] = code_hash(CODE[code], self.root)
+            key = hashlib.sha256(json.dumps([name, settings, [_content_hash(p) for p in inputs], self._code[code]],
+                                            sort_keys=True, default=str).encode()).hexdigest()
+            prev = self.done.get(name)
+            if prev and prev["key"] == key and all(p.exists() for p in outputs):
+                self.log(f"[demo] {name}: unchanged, skipped ({prev['wall_s']:.0f} s when run)")
+                results[name] = prev["result"]
+            else:
+                self.log(f"[demo] {name} ... (on the Dask pool)")
+                todo.append((name, key, pool.submit(partial(_timed, fn), key=f"stage-{name}-{key[:8]}")))
+        inner = 0.0
+        if while_running is not None:
+            before = dict(self.wall)
+            while_running()
+            inner = sum(w for k, w in self.wall.items() if k not in before)
+        for name, key, fut in todo:
+            result, wall = fut.result()
+            self.done[name] = {"key": key, "result": result, "wall_s": wall}
+            write_json_atomic(self.path, self.done)
+            results[name] = result
+        self.wall[group] = max(time.perf_counter() - t0 - inner, 0.0) if todo else 0.0  # beyond its inner stages
+        return results
+
+
+def _timed(fn: Callable[[], dict]) -> tuple[dict, float]:
+    t0 = time.perf_counter()
+    return fn(), time.perf_counter() - t0
+
+
+class Pool:
+    """The demo's Dask LocalCluster, started on first use: ``workers`` processes of one thread
+    each, for the campaigns and the closed loops (independent runs scale better across processes
+    than one run across threads). Every task runs with one solver and one torch thread, so the
+    numbers do not depend on the pool's size."""
+
+    def __init__(self, workers: int):
+        self.workers, self.cluster, self.client = workers, None, None
+
+    def _start(self):
+        if self.client is None:
+            from dask.distributed import Client, LocalCluster
+
+            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=":0", silence_logs=40)
+            self.client = Client(self.cluster)
+        return self.client
+
+    @property
+    def address(self) -> str:
+        return self._start().scheduler.address
+
+    def submit(self, fn, key: str):
+        return self._start().submit(fn, key=key, pure=False)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.cluster.close()
+            self.client = self.cluster = None
+
+
+def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
+    """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
+    from learn.runtime import configure_torch
+    from taichi_cfd.runtime import ensure_taichi
+
+    cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
+    ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
+    configure_torch("cpu", 1)
+    if kind == "mpc":
+        from mpc.run import run_mpc
+
+        return run_mpc(cfg, progress=False, **kwargs)
+    from mpc.pcontrol import run_pcontrol
+
+    return run_pcontrol(cfg, progress=False, **kwargs)
+
+
+def steady_task(cfg: Config, path: Path) -> dict:
+    """``run_steady`` on a worker, one solver thread."""
+    from taichi_cfd.runtime import ensure_taichi
+
+    cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
+    ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
+    return run_steady(cfg, path, progress=False)
+
+
 def _content_hash(path: Path) -> str:
     """An episode's content hash; a model folder's weights hash; a manifest's episode hashes."""
     path = Path(path)
@@ -124,22 +230,25 @@ def _episode(cfg: Config, path: Path, progress: bool) -> dict:
     return run_episode(cfg, path, progress=progress)
 
 
-def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapshots: int = 160) -> list:
+def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapshots: int = 325,
+                  unforced_snapshots: int = 1290) -> list:
     """The demo's control campaign: the config's episodes with snapshots scaled by ``scale``
-    (training), or the held-out set (``test``, ``test_snapshots`` each): steps and feedback with
-    other seeds and gains than any training episode."""
+    (training), or the held-out set (``test``): the unforced continuation (``unforced_snapshots``,
+    first: the longest task), then random steps and switched feedback, two episodes of each
+    (``test_snapshots`` each) with other seeds and gains than any training episode."""
     from taichi_cfd.campaign import EpisodeSpec, expand
 
     specs = expand(raw.get("campaign") or {"episodes": [{"name": "steps", "set": {"forcing.kind": "steps"}}]})
     init = f"sim.initial={json.dumps(str(start))}"
     n = int((raw.get("campaign") or {}).get("snapshots", 300))
     if test:
-        fb = ("forcing.kind='feedback'", "forcing.seed=21", "forcing.gain_lo=-1.3", "forcing.gain_hi=1.3",
-              "forcing.hold_min=15.0", "forcing.hold_max=50.0", "forcing.u_max=0.8")
         m = test_snapshots
-        return [EpisodeSpec("test_steps_s11", (init, f"sim.snapshots={m}", "forcing.kind='steps'",
-                                               "forcing.amplitude=0.6", "forcing.seed=11")),
-                EpisodeSpec("test_feedback_s21", (init, f"sim.snapshots={m}", *fb))]
+        fb = ("forcing.kind='feedback'", "forcing.gain_lo=-1.3", "forcing.gain_hi=1.3",
+              "forcing.hold_min=15.0", "forcing.hold_max=50.0", "forcing.u_max=0.8")
+        steps = ("forcing.kind='steps'", "forcing.amplitude=0.6")
+        return [EpisodeSpec("test_unforced", (init, f"sim.snapshots={unforced_snapshots}", "forcing.kind='none'")),
+                *(EpisodeSpec(f"test_{kind}_s{seed}", (init, f"sim.snapshots={m}", *extra, f"forcing.seed={seed}"))
+                  for kind, extra, seeds in (("steps", steps, (11, 12)), ("feedback", fb, (21, 22))) for seed in seeds)]
     out = []
     for s in specs:
         snaps = next((int(o.split("=")[1]) for o in reversed(s.overrides) if o.startswith("sim.snapshots=")), n)
@@ -148,22 +257,61 @@ def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapsho
     return out
 
 
-def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells: int = 20,
-             test_snapshots: int = 160, baseline_minutes: float = 0.0, control: ControlConfig | None = None,
-             raw: dict | None = None, campaign_scale: float = 0.5, control_steps: int = 400, dmd_r: float = 300.0,
-             device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
+def held_out_lengths(eval_cfg, windows: int, forced_max: int = FORCED_HORIZON) -> tuple[int, int, tuple[int, ...]]:
+    """Snapshots of the unforced test episode and of each of the four held-out forced ones, and the
+    forced horizons, so that every horizon has ``windows`` frame-disjoint test sequences (per
+    signal kind, two episodes each, for the forced ones)."""
+    forced = tuple(h for h in eval_cfg.horizons if h <= forced_max) or eval_cfg.horizons[:1]
+    return windows * (max(eval_cfg.horizons) + 1), -(-windows // 2) * (max(forced) + 1), forced
+
+
+def machine() -> str:
+    """'2 cores, Intel(R) Xeon(R) ... ' from /proc/cpuinfo where there is one."""
+    import os
+    import platform
+
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{os.cpu_count()} cores, {name}"
+
+
+def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> dict:
+    """Every stage in order (module docstring) on one config; returns the summary (also
+    ``summary.json``). ``options``: those of ``_run_demo`` (windows, baselines, epochs, control
+    steps, ...). The campaigns and closed loops run on a Dask pool of ``solver.threads`` workers."""
+    pool = Pool(cfg.solver.threads)
+    try:
+        return _run_demo(cfg, learn_cfg, out_dir, pool, **options)
+    finally:
+        pool.close()
+
+
+def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, validate_cells: int = 20, windows: int = 10,
+             baselines: bool = True, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
+             control: ControlConfig | None = None, raw: dict | None = None, campaign_scale: float = 0.5,
+             control_steps: int = 400, dmd_r: float = 300.0, device: str = "cpu", progress: bool = True,
+             log: Callable[[str], None] = print) -> dict:
     from mpc.analyze import analyze_run
     from mpc.figures import compare_figure
-    from mpc.pcontrol import run_pcontrol
-    from mpc.run import run_mpc
     from taichi_cfd.campaign import manifest_files, run_campaign
 
+    if min(windows, unforced_epochs, baseline_updates, control_steps) < 1 or not 0 < campaign_scale <= 10:
+        raise ConfigError(f"demo: windows = {windows}, unforced_epochs = {unforced_epochs}, baseline_updates = "
+                          f"{baseline_updates} and control_steps = {control_steps} must all be >= 1 and "
+                          f"0 < campaign_scale = {campaign_scale} <= 10")
     out = check_output_folder(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     control = control or ControlConfig()
     raw = raw or {k: v for k, v in cfg.to_dict().items() if k in SECTIONS}
     st = Stages(out, log)
     t_all = time.perf_counter()
+    unforced_len, forced_len, forced_h = held_out_lengths(learn_cfg.eval, windows)
 
     def val():
         r = v.dfg1(validate_cells, 0.05, t_max=150.0, tol=5e-4, progress=progress)
@@ -178,38 +326,47 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
     none = replace(cfg.forcing, kind="none")
     start = out / "unforced.h5"
     unforced = sim("unforced", replace(cfg, forcing=none), [])
-    sim("unforced_test", replace(cfg, forcing=none, sim=replace(cfg.sim, snapshots=test_snapshots, initial=str(start))),
-        [start])
     goal_cfg = replace(cfg, flow=replace(cfg.flow, re=45.0), sim=replace(cfg.sim, steady_max=300.0), forcing=none)
-    goal = out / "goal_re45.h5"
-    goal_info = st.run("goal", goal_cfg.to_dict(), [], [goal], lambda: run_steady(goal_cfg, goal, progress=progress))
+    goal = out / "goal_re45.h5"  # MPC's target: the Re 45 steady state, on the pool beside the campaigns
+    goal_job = ("goal", goal_cfg.to_dict(), [], [goal], partial(steady_task, goal_cfg, goal), "sim")
 
-    base = {**raw, "solver": {**raw.get("solver", {}), "threads": cfg.solver.threads}}
-    camp = {}
-    for name, test in (("campaign", False), ("campaign_test", True)):
-        specs = demo_campaign(raw, start, test, campaign_scale, test_snapshots)
-        folder = out / name
-        camp[name] = st.run(name, {"specs": [s.overrides for s in specs], "base": base}, [start],
-                            [folder / "manifest.json"],
-                            lambda: {"files": [e["path"] for e in run_campaign(
-                                base, specs, folder, progress=progress, log=log)["episodes"].values()
-                                if e["status"] == "done"]})
-    forced_files = manifest_files(out / "campaign" / "manifest.json")
-    test_files = manifest_files(out / "campaign_test" / "manifest.json")
-
-    # The paper's P-law at d* in closed loop from the developed state: a result of its own (stage
-    # pcontrol_d*), and the campaign's suppressed-wake episode - the states MPC must predict in.
+    # The goal, and the paper's P-law at d* in closed loop from the developed state - a result of its
+    # own, and the campaign's suppressed-wake episode (the states MPC must predict in) - run on the
+    # Dask pool beside the campaigns: the control data, and the held-out episodes with the unforced
+    # test continuation. Every episode one solver thread, as many workers as the config has threads.
     pc = replace(control.pcontrol, steps=control_steps)
     loops = {}
 
-    def pcontrol_stage(probe: str) -> Path:
-        folder = out / f"pcontrol_{probe.replace('*', 'star').replace('/', '_')}"
-        loops[f"pcontrol {probe}"] = st.run(
-            f"pcontrol_{probe}", {"pcontrol": pc.__dict__, "probe": probe}, [start], [folder / "summary.json"],
-            lambda: run_pcontrol(cfg, pc, start, folder, probe=probe, progress=progress, cache=out / "reference"),
-            code="control")
-        return folder
-    plaw = pcontrol_stage("d*") / "episode.h5"
+    def pcontrol_job(name: str, probe, gain: float | None = None) -> tuple:
+        folder = out / f"pcontrol_{name.replace('*', 'star').replace('/', '_')}"
+        fn = partial(loop_task, "pcontrol", cfg, pc=pc, start=start, out_dir=folder, gain=gain,
+                     probe=probe if isinstance(probe, str) else tuple(probe), cache=out / "reference")
+        return (f"pcontrol_{name}", {"pcontrol": pc.__dict__, "probe": probe, "gain": gain}, [start],
+                [folder / "summary.json"], fn, "control")
+
+    base = {**raw, "solver": {**raw.get("solver", {}), "threads": 1}}
+    camp = {}
+
+    def campaigns():
+        for name, test in (("campaign", False), ("campaign_test", True)):
+            specs = demo_campaign(raw, start, test, campaign_scale, forced_len, unforced_len)
+            folder = out / name
+            camp[name] = st.run(name, {"specs": [s.overrides for s in specs], "base": base}, [start],
+                                [folder / "manifest.json"],
+                                lambda: {"files": [e["path"] for e in run_campaign(
+                                    base, specs, folder, scheduler=pool.address, progress=progress,
+                                    log=log)["episodes"].values() if e["status"] == "done"]})
+    got = st.run_group("data_goal_pcontrol_d*", [goal_job, pcontrol_job("d*", "d*")], pool, while_running=campaigns)
+    goal_info = got["goal"]
+    loops["pcontrol d*"] = got["pcontrol_d*"]
+    plaw = Path(got["pcontrol_d*"]["out"]) / "episode.h5"
+    forced_files = manifest_files(out / "campaign" / "manifest.json")
+    held_out = manifest_files(out / "campaign_test" / "manifest.json")
+    unforced_test = [p for p in held_out if p.stem == "test_unforced"]
+    test_files = [p for p in held_out if p.stem != "test_unforced"]
+    if not unforced_test or not test_files:
+        raise DataFileError(f"{out / 'campaign_test'}: a held-out episode failed (manifest.json says which); "
+                            "run the demo again to retry it")
 
     def figures():
         for path in (start, forced_files[0]):
@@ -219,65 +376,91 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, validate_cells:
         return {}
     st.run("figures", {}, [start, forced_files[0]], [out / "unforced_vorticity.gif"], figures)
 
-    kinds = ("koopman", "dmd") + (BASELINES if baseline_minutes > 0 else ())
+    # Training: every budget is a count of epochs, the same on any machine; train.max_minutes only caps
+    kinds = ("koopman", "dmd") + (BASELINES if baselines else ())
     trained, evaluated, folders_by = {}, {}, {}
-    for name, forced_model, data, test in (("unforced", False, [start], [out / "unforced_test.h5"]),
-                                           ("forced", True, [out / "campaign" / "manifest.json", plaw], test_files)):
+    for name, forced_model, data, test, horizons in (
+            ("unforced", False, [start], unforced_test, learn_cfg.eval.horizons),
+            ("forced", True, [out / "campaign" / "manifest.json", plaw], test_files, forced_h)):
         folders = folders_by[name] = {}
         for kind in kinds:
-            lc = replace(learn_cfg, model=replace(learn_cfg.model, kind=kind, forced=forced_model))
-            minutes = lc.train.max_minutes / (1 if forced_model else 6)  # the limit cycle is easier: a sixth
-            lc = replace(lc, train=replace(lc.train, max_minutes=minutes if kind == "koopman" else baseline_minutes))
+            tc = learn_cfg.train  # the forced Deep Koopman model: the config's budget
+            if kind == "koopman" and not forced_model:
+                tc = replace(tc, epochs=unforced_epochs)
+            elif kind in BASELINES:  # a fixed number of updates, however large the data set
+                tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=baseline_updates)
+            lc = replace(learn_cfg, model=replace(learn_cfg.model, kind=kind, forced=forced_model), train=tc)
             folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
             stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
             trained[stage.removeprefix("train_")] = st.run(
                 stage, {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
                 lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
                                     device=device, progress=progress), code="learn")
+        ec = replace(learn_cfg.eval, horizons=horizons)
         evaluated[name] = st.run(
-            f"eval_{name}", {"eval": learn_cfg.eval.__dict__, "models": kinds}, [*folders.values(), *test],
+            f"eval_{name}", {"eval": ec.__dict__, "models": kinds}, [*folders.values(), *test],
             [out / f"eval_{name}" / "errors.csv"],
-            lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", learn_cfg.eval, device=device),
+            lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", ec, device=device),
             code="learn")
 
+    # MPC with each model and the P-law at d*/2 and 2 d*: four loops on the pool at once. R = r |B|^2
+    # does not carry over between latent spaces (Deep Koopman's vs DMD's POD coefficients): each
+    # model gets its own r (measured, docs/control.md)
     mc = replace(control.mpc, steps=control_steps)
-    # R = r |B|^2 does not carry over between latent spaces (Deep Koopman's vs DMD's POD
-    # coefficients): each model gets its own r (measured, docs/control.md)
+    jobs = []
     for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
         folder = folders_by["forced"][kind]
-        loops[name] = st.run(name, {"mpc": m.__dict__}, [folder, goal, start], [out / name / "summary.json"],
-                             lambda: run_mpc(cfg, m, folder, goal, start, out / name, progress=progress,
-                                             cache=out / "reference"), code="control")
+        jobs.append((name, {"mpc": m.__dict__}, [folder, goal, start], [out / name / "summary.json"],
+                     partial(loop_task, "mpc", cfg, mc=m, model_dir=folder, goal=goal, start=start, out_dir=out / name,
+                             cache=out / "reference"), "control"))
+    jobs += [pcontrol_job(p, p) for p in PROBES[1:]]
+    got = st.run_group("closed_loops", jobs, pool)
+    loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"], **{f"pcontrol {p}": got[f"pcontrol_{p}"]
+                                                                   for p in PROBES[1:]}})
     analysis = st.run("analysis", {}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
                       lambda: analyze_run(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3)),
                       code="control")
-    for probe in PROBES[1:]:
-        pcontrol_stage(probe)
-    pfolders = [Path(loops[f"pcontrol {p}"]["out"]) for p in PROBES]
-    compare_figure(pfolders, out / "pcontrol_residuals.png", labels=[f"P-law at {p}" for p in PROBES])
+    # the law read off the MPC run, in closed loop: does it suppress by itself? (its lag is not applied)
+    got = st.run_group("closed_loop_mpc_law", [pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]],
+                                                            analysis["gain"])], pool)
+    loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
+    pool.close()
+    pfolders = [Path(loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
+    compare_figure(pfolders, out / "pcontrol_residuals.png",
+                   labels=[*(f"P-law at {p}" for p in PROBES), "the law read off MPC"])
 
     eps = blockage_epsilon(cfg.flow.blockage, unforced["cd_mean"])
     solver = {"re": cfg.flow.re, "st": unforced["st"], "st_corrected": unforced["st"] / (1 + eps),
               "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
     prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
-    keys = ("lift_ratio", "residual_ratio", "max_abs_u", "controller_ms_per_step", "solver_ms_per_interval",
-            "qp_failures", "r")
+    steady = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
+    keys = (*steady, "controller_ms_per_step", "solver_ms_per_interval", "qp_failures", "r")
     for name in ("mpc", "mpc_dmd"):
         loops[name]["r"] = loops[name]["policy"]["r"]
-    summary = {"solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
+    law = loops["pcontrol mpc_law"]
+    budget = {k: {x: r[x] for x in ("epochs", "stopped_by", "budget_cut")} for k, r in trained.items()}
+    summary = {"machine": machine(), "windows": windows,
+               "budget_cut": any(b["budget_cut"] for b in budget.values()), "budget": budget,
+               "solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
                "mpc": {k: loops["mpc"].get(k) for k in keys}, "mpc_dmd": {k: loops["mpc_dmd"].get(k) for k in keys},
-               "analysis": {k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "gain", "correlation", "lag")},
-               "pcontrol": {p: {k: loops[f"pcontrol {p}"][k] for k in ("lift_ratio", "residual_ratio", "max_abs_u")}
-                            for p in PROBES},
+               "analysis": {k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "y_over_d", "gain",
+                                                     "correlation", "lag")},
+               "pcontrol": {p: {k: loops[f"pcontrol {p}"][k] for k in steady} for p in PROBES},
+               "pcontrol_mpc_law": {"probe_xy": law["probe_xy"], "gain": law["gain"], "lag_not_applied": analysis["lag"],
+                                    **{k: law[k] for k in steady}},
                "data": {"unforced": unforced, "campaign": camp["campaign"]["files"],
                         "campaign_test": camp["campaign_test"]["files"]},
-               "training": {k: {x: r[x] for x in ("model", "epochs", "best_epoch", "val_loss", "wall_s")}
-                            for k, r in trained.items()},
+               "training": {k: {x: r[x] for x in ("model", "epochs", "best_epoch", "val_loss", "stopped_by",
+                                                  "budget_cut", "wall_s")} for k, r in trained.items()},
                "evaluation": {k: {"sequences": r["sequences"], "independent_sequences": r.get("independent_sequences"),
-                                  "mean_field_from": r.get("mean_field_from")} for k, r in evaluated.items()},
-               "baseline_minutes": baseline_minutes, "control_steps": control_steps, "campaign_scale": campaign_scale,
+                                  "horizons": r["horizons"], "mean_field_from": r.get("mean_field_from")}
+                              for k, r in evaluated.items()},
+               "epochs": {"forced_koopman": learn_cfg.train.epochs, "unforced_koopman": unforced_epochs},
+               "baseline_updates": baseline_updates if baselines else 0,
+               "control_steps": control_steps, "campaign_scale": campaign_scale,
                "config": cfg.to_dict(), "learn_config": learn_cfg.to_dict(), "control_config": control.to_dict()}
     summary["wall_s"] = {**st.wall, "total": time.perf_counter() - t_all}
+    summary["answer"] = answer(summary)
     text = report(summary, evaluated)
     write_json_atomic(out / "summary.json", summary)
     write_text_atomic(out / "report.md", text)
@@ -293,8 +476,59 @@ def _f(x, fmt=".3f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
+LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "takeishi": "Takeishi", "vbf": "Deep VBF",
+          "mean_field": "mean field", "persistence": "persistence"}
+SUPPRESSED = 0.2  # lift ratio at or below which shedding counts as suppressed
+
+
+def _ci(e: dict) -> str:
+    """'36.6 % [33.0, 40.1]': the fluctuation error, mean over steps 1..h, and its 90 % interval."""
+    lo, hi = e.get("fluct_err_ci90", (None, None))
+    return f"{100 * e['fluct_err_mean']:.1f} %" + (f" [{100 * lo:.1f}, {100 * hi:.1f}]" if lo is not None else "")
+
+
+def _verdict(ratio: float) -> str:
+    return "suppresses" if ratio <= SUPPRESSED else "does not suppress"
+
+
+def _prediction_line(s: dict, name: str, label: str) -> str:
+    """One answer line: every model and the trivial predictors at the longest horizon of ``name``."""
+    h = str(max(s["evaluation"][name]["horizons"]))
+    rows = {k.removesuffix(f"_{name}"): v[h] for k, v in s["prediction"].items() if k.endswith(f"_{name}")}
+    n = min(e.get("independent", 0) for e in rows.values())
+    models = ", ".join(f"{LABELS.get(k, k)} {_ci(e)}" for k, e in rows.items() if k not in ("mean_field", "persistence"))
+    trivial = ", ".join(f"{LABELS[k]} {_ci(rows[k])}" for k in ("mean_field", "persistence") if k in rows)
+    return (f"**Prediction, {label}, {h} steps** (fluctuation error, mean over steps 1..{h}, 90 % interval over "
+            f"{n} independent windows): {models}; against {trivial}.")
+
+
+def answer(s: dict) -> list[str]:
+    """The five lines a researcher reads first: control, the P-laws, prediction twice, the cost."""
+    m, d, a, law = s["mpc"], s["mpc_dmd"], s["analysis"], s["pcontrol_mpc_law"]
+    p = s["pcontrol"]
+    lag = f", lag {a['lag']} not applied" if a.get("lag") else ""
+    cut = [k for k, b in s["budget"].items() if b["budget_cut"]]
+    return [
+        f"**Does MPC suppress shedding?** With Deep Koopman it {_verdict(m['lift_ratio'])} (lift ratio "
+        f"{m['lift_ratio']:.3f}, residual ratio {m['residual_ratio']:.3f}, mean u {m['u_mean']:+.4f}); with DMD it "
+        f"{_verdict(d['lift_ratio'])} ({d['lift_ratio']:.3f} / {d['residual_ratio']:.3f}) - last 100 of "
+        f"{s['control_steps']} intervals against the uncontrolled run from the same start (one start phase); "
+        f"<= {SUPPRESSED:g} counts as suppressed.",
+        f"**The P-law:** 0.4 v(d*)/U {_verdict(p['d*']['lift_ratio'])} (lift ratio {p['d*']['lift_ratio']:.3f}; at "
+        f"d*/2 {p['d*/2']['lift_ratio']:.2f}, at 2 d* {p['2d*']['lift_ratio']:.2f}); the law read off the MPC run, "
+        f"u = {law['gain']:.3f} v at ({law['probe_xy'][0]:.2f}, {law['probe_xy'][1]:.2f}) D{lag}, "
+        f"{_verdict(law['lift_ratio'])} in closed loop (lift ratio {law['lift_ratio']:.3f}, mean u "
+        f"{law['u_mean']:+.4f}, mean C_L {law['cl_mean']:+.4f}).",
+        _prediction_line(s, "unforced", "unforced continuation"),
+        _prediction_line(s, "forced", "held-out steps and feedback episodes"),
+        f"**Cost:** {s['wall_s']['total'] / 60:.1f} min on {s['machine']}; "
+        + (f"**budget cut** by train.max_minutes in {', '.join(cut)}: those numbers depend on the machine's speed."
+           if cut else "no budget was cut (every model trained its full count of epochs or stopped on its plateau)."),
+    ]
+
+
 def report(s: dict, evaluated: dict) -> str:
-    """A Markdown report: the setup, one results table (paper vs koop), every figure, wall times."""
+    """A Markdown report: the answer first, then the MPC figure, then the details by part."""
     sol, val, a = s["solver"], s["validation"], s["analysis"]
     c = s["config"]
     lines = ["# koop demo report", "",
@@ -302,74 +536,91 @@ def report(s: dict, evaluated: dict) -> str:
              f"{c['flow']['x_max']:g}] D, |y| <= {c['flow']['y_half']:g} D; observation {c['observation']['ny']} x "
              f"{c['observation']['nx']} ({', '.join(c['observation']['channels'])}); control runs of "
              f"{s['control_steps']} intervals of {c['sim']['snapshot_interval']:g} D/U from the developed shedding "
-             f"state; wall time {s['wall_s']['total'] / 60:.1f} min.", "",
-             "## Results: paper vs koop", "", "| quantity | paper / reference | koop |", "|---|---|---|",
-             f"| DFG 2D-1 C_D, C_L ({val['cells_per_d']} cells per D) | 5.57-5.59, 0.0104-0.0110 | "
-             f"{val['cd']:.4f}, {val['cl']:.5f} |",
-             f"| Re {sol['re']:g} St (raw / blockage-corrected) | {PAPER['st']} | {sol['st']:.4f} / {sol['st_corrected']:.4f} |",
-             f"| Re {sol['re']:g} mean C_D | {PAPER['cd_mean']} | {sol['cd_mean']:.3f} |"]
-    for name, label in (("unforced", "unforced continuation"), ("forced", "held-out campaign (steps, feedback)")):
+             "state.", ""]
+    if s["budget_cut"]:
+        lines += ["**A time cap cut a training budget: these numbers depend on the machine (see Training).**", ""]
+    lines += ["## The answer", ""] + [f"{k + 1}. {t}" for k, t in enumerate(s["answer"])]
+    lines += ["", "![MPC with Deep Koopman: lift](mpc/mpc_lift.png)", ""]
+    lines += ["## Solver", "", "| quantity | reference | koop |", "|---|---|---|",
+              f"| DFG 2D-1 C_D, C_L ({val['cells_per_d']} cells per D) | 5.57-5.59, 0.0104-0.0110 (Schafer & Turek) | "
+              f"{val['cd']:.4f}, {val['cl']:.5f} |",
+              f"| Re {sol['re']:g} St (raw / blockage-corrected) | {PAPER['st']} | {sol['st']:.4f} / "
+              f"{sol['st_corrected']:.4f} |",
+              f"| Re {sol['re']:g} mean C_D | {PAPER['cd_mean']} | {sol['cd_mean']:.3f} |",
+              f"| solver MLUPS while recording | | {sol['mlups']:.1f} |", ""]
+    lines += ["## Prediction", "",
+              "Fluctuation-normalised error L1(x^ - x) / L1(x - x_mean), mean over steps 1..h, with its 90 % "
+              "block-bootstrap interval and the number n of independent (frame-disjoint) windows; the paper's "
+              "relative error L1(x^ - x) / L1(x) in brackets (the mean field scores ~0.2 % on it). Eigenvalue clip "
+              "at prediction: " + "; ".join(f"{k}: {clip_text(r.get('max_radius', {}))}" for k, r in evaluated.items())
+              + ".", "", "| test data | model | paper | " + " | ".join(f"h = {h}" for h in s["evaluation"]["unforced"]["horizons"])
+              + " |", "|---|---|---|" + "---|" * len(s["evaluation"]["unforced"]["horizons"])]
+    width = len(s["evaluation"]["unforced"]["horizons"])
+    for name, label in (("unforced", "unforced continuation"), ("forced", "held-out steps + feedback")):
         for model, hs in evaluated[name]["models"].items():
-            cells = ", ".join(f"{h}: {100 * e['fluct_err_mean']:.1f} % ({100 * e['rel_err_mean']:.3f} %)"
-                              for h, e in hs.items())
+            cells = [f"{_ci(e)} (n {e.get('independent', '-')}) ({100 * e['rel_err_mean']:.3f} %)" for e in hs.values()]
             paper = PAPER["unforced_128"] if (name, model) == ("unforced", "koopman") else \
                 PAPER["forced_64"] if (name, model) == ("forced", "koopman") else ""
-            lines.append(f"| prediction, {label}, {model}: fluct. error (paper's rel. error) by horizon | {paper} | {cells} |")
-        kinds = evaluated[name].get("by_kind", {})
-        for kind, r in (kinds.items() if len(kinds) > 1 else ()):
+            cells += [""] * (width - len(cells))
+            lines.append(f"| {label} | {LABELS.get(model, model)} | {paper} | " + " | ".join(cells) + " |")
+        for kind, r in (evaluated[name].get("by_kind", {}).items() if len(evaluated[name].get("by_kind", {})) > 1 else ()):
             for model, hs in r["summary"].items():
-                cells = ", ".join(f"{h}: {100 * e['fluct_err_mean']:.1f} %" for h, e in hs.items())
-                lines.append(f"| prediction, {label}, {kind} episodes only ({r['sequences']} sequences), {model}: "
-                             f"fluct. error by horizon | | {cells} |")
-        proto = evaluated[name].get("control_protocol")
-        for model, e in (evaluated[name].get("control", {}).items() if proto else ()):
-            lines.append(f"| MPC's view, {label}, {model}: probe v / lift proxy error over {proto['horizon']} steps from "
-                         f"the newest frame (/ rms) | | {_f(e['probe_err_mean'])} / {_f(e['lift_err_mean'])} |")
-    for name, label in (("mpc", "MPC, Deep Koopman"), ("mpc_dmd", "MPC, DMD")):
-        m = s[name]
-        lines.append(f"| {label} (r = {m['r']:g}): lift / residual ratio, max abs u, controller / solver ms per interval | "
-                     f"{PAPER['mpc'] if name == 'mpc' else ''} | {_f(m['lift_ratio'])} / {_f(m['residual_ratio'])}, "
-                     f"{_f(m['max_abs_u'])}, {_f(m['controller_ms_per_step'], '.2f')} / "
-                     f"{_f(m['solver_ms_per_interval'], '.1f')} |")
-    lines.append(f"| d* behind the rear surface, K, correlation (koop mpc analyze) | {PAPER['analysis']} | "
-                 f"{a['d_star_behind_rear']:.2f} D (x = {a['x_over_d']:.2f} D), {a['gain']:.3f}, {a['correlation']:.3f} |")
-    for p, m in s["pcontrol"].items():
-        lines.append(f"| P-law 0.4 v/U at {p}: lift / residual ratio | {PAPER['pcontrol'] if p == 'd*' else ''} | "
-                     f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f} |")
-    lines += ["", "Ratios: amplitude of C_L (mean |momentum residual|) over the last 100 intervals against the "
-              "uncontrolled run from the same start over the same intervals; <= 0.2 counts as suppressed. "
-              "Prediction: fluctuation-normalised error L1(x^ - x) / L1(x - x_mean), mean over steps 1..h; the "
-              "paper's relative error in brackets (the mean_field row shows what a constant scores on it); "
-              "eigenvalue clip at prediction: " + "; ".join(
-                  f"{k}: {clip_text(r.get('max_radius', {}))}" for k, r in evaluated.items()) + ". "
-              "MPC's view: A from the 16-step history, then 16 steps from the newest frame under the recorded inputs "
-              "(what MPC predicts); probe v decoded then sampled, the lift proxy a linear read-out of C_L from the "
-              "decoded frame, both as error / rms of the truth. "
-              "Test sequences (independent, i.e. sharing no frame, per horizon): "
-              + "; ".join(f"{k} {r['sequences']} ({r['independent_sequences']})" for k, r in s["evaluation"].items()),
-              "", "## Figures", "", "![DFG 2D-1](dfg1.png)", "", "![unforced vorticity](unforced_vorticity.gif)", ""]
+                cells = [f"{_ci(e)} (n {e.get('independent', '-')})" for e in hs.values()] + [""] * (width - len(hs))
+                lines.append(f"| {kind} episodes only | {LABELS.get(model, model)} | | " + " | ".join(cells) + " |")
+    proto = evaluated["forced"].get("control_protocol")
+    if proto:
+        lines += ["", f"The MPC's view (A from {proto['history']} steps, then {proto['horizon']} steps from the newest "
+                  "frame under the recorded inputs, held-out data): probe v / lift proxy error over the rms of the truth: "
+                  + "; ".join(f"{LABELS.get(k, k)} {_f(e['probe_err_mean'])} / {_f(e['lift_err_mean'])}"
+                              for k, e in evaluated["forced"].get("control", {}).items()) + "."]
+    lines += ["", "## Control", "",
+              f"Ratios against the uncontrolled run from the same start over the last 100 of {s['control_steps']} "
+              f"intervals: amplitude of C_L (lift) and mean |momentum residual|; <= {SUPPRESSED:g} counts as "
+              "suppressed. Mean u, mean |u| and mean C_L over the same intervals: a controller that calms the wake by "
+              "holding a steady rotation shows there.", "",
+              "| controller | paper | lift ratio | residual ratio | max abs u | mean u | mean abs u | mean C_L |",
+              "|---|---|---|---|---|---|---|---|"]
+    law = s["pcontrol_mpc_law"]
+    rows = [(f"MPC, Deep Koopman (r = {s['mpc']['r']:g})", PAPER["mpc"], s["mpc"]),
+            (f"MPC, DMD (r = {s['mpc_dmd']['r']:g})", "", s["mpc_dmd"])]
+    rows += [(f"P-law 0.4 v/U at {p}", PAPER["pcontrol"] if p == "d*" else "", m) for p, m in s["pcontrol"].items()]
+    rows.append((f"the law read off MPC: {law['gain']:.3f} v at ({law['probe_xy'][0]:.2f}, {law['probe_xy'][1]:.2f}) D",
+                 PAPER["analysis"], law))
+    for label, paper, m in rows:
+        lines.append(f"| {label} | {paper} | {_f(m['lift_ratio'])} | {_f(m['residual_ratio'])} | {_f(m['max_abs_u'])} | "
+                     f"{_f(m.get('u_mean'), '+.4f')} | {_f(m.get('abs_u_mean'), '.4f')} | {_f(m.get('cl_mean'), '+.4f')} |")
+    lines += ["", f"`koop mpc analyze` on the MPC run: the point {a['d_star_behind_rear']:.2f} D behind the rear surface "
+              f"(x = {a['x_over_d']:.2f}, y = {a['y_over_d']:.2f} D), K = {a['gain']:.3f}, correlation "
+              f"{a['correlation']:.3f}, lag {a['lag']}. Controller / solver ms per interval: Deep Koopman "
+              f"{_f(s['mpc']['controller_ms_per_step'], '.2f')} / {_f(s['mpc']['solver_ms_per_interval'], '.1f')}, "
+              f"DMD {_f(s['mpc_dmd']['controller_ms_per_step'], '.2f')} / "
+              f"{_f(s['mpc_dmd']['solver_ms_per_interval'], '.1f')}.", ""]
+    lines += ["## Figures", "", "![DFG 2D-1](dfg1.png)", "", "![unforced vorticity](unforced_vorticity.gif)", ""]
     for name in ("unforced", "forced"):
         lines += [f"![error](eval_{name}/{Path(f).name})" for f in evaluated[name]["files"]["figures"]]
         lines += ["", f"![prediction](eval_{name}/prediction.gif)", "", f"![loss](model_{name}/loss.png)", ""]
     for name in ("mpc", "mpc_dmd"):
-        lines += [f"![{name}]({name}/mpc_lift.png)", "", f"![{name}]({name}/mpc_residual.png)", ""]
-    lines += ["![MPC snapshots](mpc/mpc_snapshots.png)", "", "![MPC inputs vs K v(d*)](mpc/mpc_inputs.png)", "",
-              "![P-law residuals](pcontrol_residuals.png)", ""]
+        lines += [f"![{name}]({name}/mpc_residual.png)", ""]
+    lines += ["![MPC with DMD: lift](mpc_dmd/mpc_lift.png)", "", "![MPC snapshots](mpc/mpc_snapshots.png)", "",
+              "![MPC inputs vs K v(d*)](mpc/mpc_inputs.png)", "", "![P-law residuals](pcontrol_residuals.png)", ""]
+    ep = s["epochs"]
     lines += ["## What the quick demo gives up", "",
               f"Against the full runs (docs/control.md): control episodes of {s['control_steps']} intervals instead of "
               f"750, a control campaign of {s['campaign_scale']:g} x the config's snapshots, the forced Deep Koopman "
-              f"model trained {s['learn_config']['train']['max_minutes']:g} min and the unforced one a sixth of "
-              "that, and no Takeishi / VBF baselines unless `--baseline-minutes` > 0 (docs/learning.md has their "
-              "comparison). The forced models also train on the P-law episode at d* (stage pcontrol_d*): the "
-              "suppressed wake MPC drives the flow into is then in the data (without it the quick demo's Deep "
-              "Koopman MPC did not suppress shedding; docs/control.md).", ""]
-    lines += ["## Wall time", "", "| stage | s |", "|---|---|"]
+              f"model trained {ep['forced_koopman']} epochs, the unforced one {ep['unforced_koopman']}, Takeishi and "
+              f"the VBF {s['baseline_updates']} optimizer updates each (0: not run). The forced models also train on the P-law episode at d* "
+              "(stage pcontrol_d*): the suppressed wake MPC drives the flow into is then in the data.", ""]
+    lines += ["## Training", "", "| model | epochs | stopped by | budget cut | s |", "|---|---|---|---|---|"]
+    lines += [f"| {k} | {t['epochs']} | {t['stopped_by']} | {'yes' if t['budget_cut'] else 'no'} | {t['wall_s']:.0f} |"
+              for k, t in s["training"].items()]
+    lines += ["", "## Wall time", "", "| stage | s |", "|---|---|"]
     lines += [f"| {k} | {w:.0f} |" for k, w in s["wall_s"].items()]
     return "\n".join(lines) + "\n"
 
 
 def report_html(markdown: str, folder: Path) -> str:
-    """The report as one offline HTML file: tables and paragraphs, images embedded as data URIs."""
+    """The report as one offline HTML file: tables and paragraphs, figures embedded as data URIs, the
+    animations referenced beside it (the folder keeps them); numbered answer lines as a list."""
     body, table = [], []
 
     def flush():
@@ -379,7 +630,7 @@ def report_html(markdown: str, folder: Path) -> str:
             for k, r in enumerate(rows):
                 tag = "th" if k == 0 else "td"
                 cells = [c.strip() for c in r.strip().strip("|").split("|")]
-                html.append("<tr>" + "".join(f"<{tag}>{_esc(c)}</{tag}>" for c in cells) + "</tr>")
+                html.append("<tr>" + "".join(f"<{tag}>{_inline(c)}</{tag}>" for c in cells) + "</tr>")
             body.append("\n".join(html + ["</table>"]))
             table.clear()
 
@@ -391,15 +642,16 @@ def report_html(markdown: str, folder: Path) -> str:
         m = re.fullmatch(r"!\[(.*)\]\((.*)\)", line.strip())
         if m:
             p = folder / m.group(2)
-            if p.exists():
-                mime = "image/gif" if p.suffix == ".gif" else "image/png"
+            if p.exists() and p.suffix == ".gif":  # animations stay beside the report (a few MB each)
+                body.append(f'<p><img alt="{_esc(m.group(1))}" src="{_esc(m.group(2))}" style="max-width:100%"></p>')
+            elif p.exists():
                 data = base64.b64encode(p.read_bytes()).decode()
-                body.append(f'<p><img alt="{_esc(m.group(1))}" src="data:{mime};base64,{data}" style="max-width:100%"></p>')
+                body.append(f'<p><img alt="{_esc(m.group(1))}" src="data:image/png;base64,{data}" style="max-width:100%"></p>')
         elif line.startswith("#"):
             level = len(line) - len(line.lstrip("#"))
             body.append(f"<h{level}>{_esc(line.lstrip('#').strip())}</h{level}>")
         elif line.strip():
-            body.append(f"<p>{_esc(line)}</p>")
+            body.append(f"<p>{_inline(line)}</p>")
     flush()
     style = ("body{font-family:sans-serif;max-width:60em;margin:2em auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:2px 6px;font-size:90%}")
@@ -409,3 +661,36 @@ def report_html(markdown: str, folder: Path) -> str:
 
 def _esc(s: str) -> str:
     return s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace("`", "")
+
+
+def _inline(s: str) -> str:
+    """Escaped text with Markdown's **bold** as <b>."""
+    return re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", _esc(s))
+
+
+def summary_rows(s: dict) -> list[tuple]:
+    """The demo's summary as (quantity, koop, reference band, source) rows for the CLI's table."""
+    sol, val, a = s["solver"], s["validation"], s["analysis"]
+    rows = [("DFG 2D-1 C_D", val["cd"], v.DFG1_REF["cd"], f"{val['cells_per_d']} cells per D"),
+            ("DFG 2D-1 C_L", val["cl"], v.DFG1_REF["cl"], "Schafer & Turek 1996"),
+            (f"Re {sol['re']:g} St", sol["st"], None, f"blockage-corrected {sol['st_corrected']:.4f}"),
+            (f"Re {sol['re']:g} C_D mean", sol["cd_mean"], None, ""),
+            ("solver MLUPS", sol["mlups"], None, "while recording")]
+    for name, hs in s["prediction"].items():  # the longest horizon of each test set
+        h = str(max(int(k) for k in hs))
+        rows.append((f"{name} {h} steps: fluct. error [%] (90 % CI, n)", f"{_ci(hs[h])} (n {hs[h].get('independent')})",
+                     None, ""))
+    for name in ("mpc", "mpc_dmd"):
+        m = s[name]
+        rows.append((f"{name}: lift / residual ratio, mean u", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}, "
+                     f"{m['u_mean']:+.4f}", None, PAPER["mpc"] if name == "mpc" else ""))
+    rows.append(("d* behind rear, K", f"{a['d_star_behind_rear']:.2f} D, {a['gain']:.3f}", None, PAPER["analysis"]))
+    for p, m in s["pcontrol"].items():
+        rows.append((f"P-law at {p}: lift / residual ratio", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}",
+                     None, PAPER["pcontrol"] if p == "d*" else ""))
+    law = s["pcontrol_mpc_law"]
+    rows.append(("the law read off MPC: lift / residual ratio, mean u",
+                 f"{law['lift_ratio']:.3f} / {law['residual_ratio']:.3f}, {law['u_mean']:+.4f}", None, ""))
+    rows.append(("budget cut", "yes" if s["budget_cut"] else "no", None, "train.max_minutes is a safety cap"))
+    rows += [(f"wall time {k} [s]", w, None, "") for k, w in s["wall_s"].items()]
+    return rows

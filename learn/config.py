@@ -87,8 +87,12 @@ class TrainConfig:
     """Epochs without validation improvement before the learning rate is halved."""
     max_decays: int = 3
     """Early stop after this many halvings (the paper: 3)."""
+    max_updates: int = 0
+    """A budget in optimizer updates (batches) beside ``epochs``, whichever comes first (0: epochs
+    only); e.g. a baseline given a fixed amount of work on a large data set."""
     max_minutes: float = 0.0
-    """Stop after this wall time (0: no limit); the best weights so far are kept."""
+    """A safety cap, not the budget (``epochs`` is): stop after this wall time (0: no cap), keep the
+    best weights so far and say so (``budget_cut`` in model.json and the demo's summary)."""
     fit_fraction: float = 0.5
     """A is fitted on this fraction of the T transitions (the paper: half)."""
     ridge: float = 1.0
@@ -107,9 +111,19 @@ class TrainConfig:
     bf16: bool = True
     """bfloat16 autocast for the convolutions on the CPU (AMX); the least squares stay fp32."""
     seed: int = 0
+    """Seeds the initialisation, the data order and the VBF's sampling."""
+    threads: int = 2
+    """Torch's CPU threads for training, evaluation and the models inside MPC: a number in the
+    config, not the machine's core count, so that a run's numbers do not move with the machine."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fractions", tuple(float(f) for f in self.fractions))
+        if self.max_updates < 0:
+            raise ConfigError(f"train.max_updates = {self.max_updates} must be >= 0 (0: no limit)")
+        if not self.max_minutes >= 0:
+            raise ConfigError(f"train.max_minutes = {self.max_minutes} must be >= 0 (0: no safety cap)")
+        if self.threads < 1:
+            raise ConfigError(f"train.threads = {self.threads} must be >= 1")
         if self.window < 3:
             raise ConfigError(f"train.window = {self.window} must be >= 3")
         if not 0 < self.fit_fraction <= 1:

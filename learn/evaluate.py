@@ -1,7 +1,8 @@
 """The paper's prediction protocol, for any ``DynamicsModel``.
 
-``eval.sequences`` test sequences of L = max(horizons) + 1 snapshots, evenly spaced over the
-test data. Each model encodes the first n + 1 frames, fits its dynamics on those n
+``eval.sequences`` test sequences of L = max(horizons) + 1 snapshots over the test data: the
+frame-disjoint tiles of L frames first, then sequences between them (``sequence_starts``).
+Each model encodes the first n + 1 frames, fits its dynamics on those n
 transitions (n = the model's own ``history`` where it has one - Takeishi and the VBF: 32,
 the paper's protocol - else ``eval.history``, 16), rolls out L steps from the first frame
 under the recorded inputs and decodes; every model is called through the same interface. Errors per step t (t = 0 is the first frame), in physical units:
@@ -24,7 +25,12 @@ for all sequences and per signal kind (``EpisodeArrays.signal``: steps, feedback
 
 Mean and std over the sequences. A horizon h summarises steps 1..h: ``_mean`` averages the
 across-sequence mean over them, ``_max`` is its largest value; the table gives the
-across-sequence mean at single steps (``eval.table_steps``). Data a model was trained on
+across-sequence mean at single steps (``eval.table_steps``). Sequences that share frames are
+not independent samples: for each horizon the sequences are grouped into blocks of overlapping
+ones (a new block wherever a sequence shares no frame of steps 0..h with the previous block),
+``independent`` counts the blocks, and ``_ci90`` is a 90 % bootstrap interval of ``_mean`` that
+resamples whole blocks (a cluster bootstrap, 2000 draws, seed 0), so its width reflects the
+independent samples, not the overlapping ones. Data a model was trained on
 (same content hash) is used only from its test block, so no test sequence overlaps training.
 """
 
@@ -60,12 +66,19 @@ def unseen_range(ep: EpisodeArrays, models: list[DynamicsModel]) -> tuple[int, i
 
 
 def sequence_starts(ranges: list[tuple[int, int]], length: int, count: int) -> list[tuple[int, int]]:
-    """``count`` (episode, start) pairs evenly spaced over all sequences of ``length`` that fit."""
-    cand = [(e, s) for e, (lo, hi) in enumerate(ranges) for s in range(lo, hi - length + 1)]
-    if not cand:
+    """Up to ``count`` (episode, start) pairs of sequences of ``length`` frames: first the tiles
+    (back to back in each episode's range, so frame-disjoint at the longest horizon: every one an
+    independent sample), then, while ``count`` allows, sequences offset by a fraction of ``length``
+    between them; sorted. Fewer tiles than ``count``: evenly spaced ones of the tiles."""
+    tiles = [(e, lo + k * length) for e, (lo, hi) in enumerate(ranges) for k in range(max(0, hi - lo) // length)]
+    if not tiles:
         return []
-    pick = np.unique(np.round(np.linspace(0, len(cand) - 1, min(count, len(cand)))).astype(int))
-    return [cand[i] for i in pick]
+    if count <= len(tiles):
+        return [tiles[i] for i in np.unique(np.round(np.linspace(0, len(tiles) - 1, count)).astype(int))]
+    per = min(-(-count // len(tiles)), length)  # sequences per tile, offset by length / per
+    extra = [(e, s + round(j * length / per)) for j in range(1, per) for e, s in tiles
+             if s + round(j * length / per) + length <= ranges[e][1]]
+    return sorted(set(tiles + extra[: count - len(tiles)]))
 
 
 def probe_sampler(ep: EpisodeArrays, h: int, w: int):
@@ -264,11 +277,11 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
             if readout is not None:
                 cerrs[name]["lift"][rows] = readout.error(pred, tc)
     kinds = [episodes[e].signal or "unknown" for e, _ in starts]
-    summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length)
+    summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length, starts)
     by_kind = {}
     for k in sorted(set(kinds)):
         mask = np.array([kk == k for kk in kinds])
-        s_k, t_k = _summarise(errs, mask, horizons, cfg.table_steps, length)
+        s_k, t_k = _summarise(errs, mask, horizons, cfg.table_steps, length, starts)
         by_kind[k] = {"summary": s_k, "table": t_k, "sequences": int(mask.sum()),
                       "independent_sequences": {str(h): _disjoint([st for st, kk in zip(starts, kinds) if kk == k], h + 1)
                                                 for h in horizons},
@@ -299,9 +312,42 @@ def _probe_errors(pred, vt, part, samplers, probe_scale, ch) -> np.ndarray:
     return out
 
 
-def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, length: int) -> tuple[dict, dict]:
-    """Per model: horizon summaries over steps 1..h and the single-step table, over the sequences ``mask``."""
+def blocks(starts: list[tuple[int, int]], length: int) -> np.ndarray:
+    """Block label per sequence (in the order of ``starts``): sequences of ``length`` frames taken
+    by start within each episode, a new block wherever one shares no frame with the block before;
+    the number of blocks is the greedy count of frame-disjoint sequences (``_disjoint``)."""
+    labels = np.zeros(len(starts), int)
+    block, last = -1, {}
+    for j in sorted(range(len(starts)), key=lambda j: starts[j]):
+        e, s = starts[j]
+        if s >= last.get(e, -10**9):
+            block, last[e] = block + 1, s + length
+        labels[j] = block
+    return labels
+
+
+def bootstrap_ci(values: np.ndarray, labels: np.ndarray, level: float = 0.9, draws: int = 2000,
+                 seed: int = 0) -> tuple[float, float]:
+    """``level`` interval of the mean of ``values`` (N,), resampling the blocks ``labels`` (N,) with
+    replacement (each draw: as many blocks as there are, the mean over their sequences)."""
+    ids, inv = np.unique(labels, return_inverse=True)
+    sums, counts = np.bincount(inv, weights=values), np.bincount(inv).astype(float)
+    if len(ids) < 2:
+        m = float(values.mean())
+        return m, m
+    pick = np.random.default_rng(seed).integers(0, len(ids), size=(draws, len(ids)))  # (draws, blocks)
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    a = (1 - level) / 2
+    return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
+
+
+def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, length: int,
+               starts: list[tuple[int, int]]) -> tuple[dict, dict]:
+    """Per model: horizon summaries over steps 1..h (with the block-bootstrap interval) and the
+    single-step table, over the sequences ``mask``."""
     summary, table = {}, {}
+    picked = [st for st, m in zip(starts, mask) if m]
+    labels = {h: blocks(picked, h + 1) for h in horizons}
     for name, e in errs.items():
         mean = {k: v[mask].mean(0) for k, v in e.items()}  # (L,) across-sequence means
         steps = [t for t in table_steps if t < length] or [length - 1]  # the last step if none fits
@@ -310,9 +356,13 @@ def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, l
         summary[name] = {}
         for h in horizons:
             rel, fl, pr = (mean[k][1: h + 1] for k in ("rel", "fluct", "probe"))
+            per_seq = {k: e[k][mask][:, 1: h + 1].mean(1) for k in ("rel", "fluct")}  # (S,) the sequence's mean
             summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
                                      "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
-                                     "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr))}
+                                     "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr)),
+                                     "rel_err_ci90": bootstrap_ci(per_seq["rel"], labels[h]),
+                                     "fluct_err_ci90": bootstrap_ci(per_seq["fluct"], labels[h]),
+                                     "independent": int(labels[h].max() + 1) if len(picked) else 0}
     return summary, table
 
 
@@ -336,6 +386,14 @@ def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
     return count
 
 
+def ci_text(e: dict, key: str = "fluct_err") -> str:
+    """'36.6 [33.0, 40.1] (n 12)': the mean in %, its block-bootstrap 90 % interval and the independent count."""
+    lo, hi = e.get(f"{key}_ci90", (None, None))
+    ci = f" [{100 * lo:.1f}, {100 * hi:.1f}]" if lo is not None else ""
+    n = f" (n {e['independent']})" if "independent" in e else ""
+    return f"{100 * e[f'{key}_mean']:.1f}{ci}{n}"
+
+
 def clip_text(clip: dict) -> str:
     """'koopman |lambda| <= 1, dmd off' from model name -> max_radius (None: not a linear model)."""
     return ", ".join(f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in clip.items() if v is not None)
@@ -347,12 +405,12 @@ def table_markdown(result: dict, clip: dict | None = None) -> str:
     def block(summary: dict, table: dict) -> list[str]:
         hs = result["horizons"]
         steps = list(next(iter(table.values())))
-        head = (["model", "history"] + [f"fluct 1..{h}" for h in hs] + [f"probe v 1..{h}" for h in hs]
+        head = (["model", "history"] + [f"fluct 1..{h} [90 % CI] (n)" for h in hs] + [f"probe v 1..{h}" for h in hs]
                 + [f"paper rel. {t}" for t in steps])
         rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for name in summary:
             cells = [name, str(result["history"][name])]
-            cells += [f"{100 * summary[name][str(h)]['fluct_err_mean']:.1f}" for h in hs]
+            cells += [ci_text(summary[name][str(h)]) for h in hs]
             cells += [f"{summary[name][str(h)]['probe_err_mean']:.3f}" for h in hs]
             cells += [f"{100 * table[name][t]['rel_err']:.3g}" for t in steps]
             rows.append("| " + " | ".join(cells) + " |")
@@ -449,34 +507,15 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
     return paths
 
 
-def prediction_gif(result: dict, path: Path, fps: int = 10, dpi: int = 72) -> Path:
+def prediction_gif(result: dict, path: Path, fps: int = 10) -> Path:
     """Predicted (each model) beside true vorticity for the first test sequence."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    from taichi_cfd.show import field_gif
 
     smp = result["sample"]
     ch, ext = smp["channels"], smp["extent"]
     panels = [("truth", vorticity_of(smp["truth"], ch, ext))]
     panels += [(name, vorticity_of(p, ch, ext)) for name, p in smp["pred"].items()]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(6, 2.3 * len(panels)), squeeze=False)
-    ims = []
-    for ax, (name, wz) in zip(axes[:, 0], panels):
-        ims.append(ax.imshow(wz[0], origin="lower", extent=ext, cmap="RdBu_r", vmin=-3, vmax=3))
-        ax.add_patch(plt.Circle((0, 0), 0.5, color="0.3"))
-        ax.set_ylabel(name)
-    title = axes[0, 0].set_title("")
-
-    def draw(i):
-        for im, (_, wz) in zip(ims, panels):
-            im.set_data(wz[i])
-        phase = "fit" if i <= min(result["history"].values()) else "prediction"
-        title.set_text(f"step {i} ({phase}), u = {smp['u'][i]:+.2f}")
-        return (*ims, title)
-
-    fig.tight_layout()
-    FuncAnimation(fig, draw, frames=len(panels[0][1]), blit=False).save(path, writer=PillowWriter(fps=fps), dpi=dpi)
-    plt.close(fig)
-    return path
+    fit = min(result["history"].values())
+    captions = [f"step {i} ({'fit' if i <= fit else 'prediction'}), u = {smp['u'][i]:+.2f}"
+                for i in range(len(panels[0][1]))]
+    return field_gif(panels, ext, captions, path, fps=fps, scale=2)

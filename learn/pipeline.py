@@ -85,6 +85,12 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
             shutil.rmtree(out_dir, ignore_errors=True)
         raise
     wall = time.perf_counter() - t0
+    budget = model.meta.get("budget", {"epochs_run": len(hist["epoch"]), "stopped_by": "closed form",
+                                       "budget_cut": False})
+    if budget["budget_cut"]:
+        warnings.append(f"the safety cap train.max_minutes = {budget['max_minutes']:g} stopped training after "
+                        f"{budget['epochs_run']} of {budget['epochs']} epochs: the model depends on the machine's "
+                        "speed; raise the cap or lower train.epochs")
     fig = loss_figure(hist, Path(out_dir) / "loss.png")
     best = int(np.argmin(hist["val"])) if hist["val"] else -1
     return {"model": cfg.model.kind, "out": str(out_dir), "epochs": len(hist["epoch"]),
@@ -92,6 +98,7 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
             "val_loss": hist["val"][best] if hist["val"] else float("nan"),
             "train_loss": hist["train"][-1] if hist["train"] else float("nan"),
             "windows": meta["data"]["windows"], "wall_s": hist["wall_s"][-1] if hist["wall_s"] else wall,
+            "stopped_by": budget["stopped_by"], "budget_cut": budget["budget_cut"],
             "figure": str(fig), "warnings": warnings}
 
 

@@ -6,7 +6,9 @@ and every distinct frame of a batch is normalised and passed once (consecutive w
 T of their T + 1 frames), with an index (B, T + 1) into them.
 
 Adam with L2 weight decay, global-norm clipping, halving the learning rate on a validation
-plateau, early stop after ``max_decays`` halvings or ``max_minutes``. Every epoch writes
+plateau, early stop after ``max_decays`` halvings. The budget is ``epochs`` (a count of work, so the
+same config trains the same model on any machine); ``max_minutes`` is only a safety cap, and when
+it stops a run the model says so (``meta["budget"]["budget_cut"]``, in model.json). Every epoch writes
 ``checkpoint.pt`` atomically (loaded with ``weights_only=True`` by ``resume``); the best
 validation weights are saved as the model folder (``model.pt``, ``model.json``).
 """
@@ -59,7 +61,8 @@ def resume_key(meta: dict) -> str:
     m = json.loads(json.dumps(meta))
     m.pop("history", None)
     m.get("data", {}).pop("files", None)
-    for k in ("epochs", "max_minutes"):
+    m.pop("budget", None)
+    for k in ("epochs", "max_updates", "max_minutes", "threads"):
         m.get("learn_config", {}).get("train", {}).pop(k, None)
     return json.dumps(m, sort_keys=True)
 
@@ -116,9 +119,12 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
     val_windows = split["val"] or split["train"]
     n_batches = len(list(batches(split["train"], cfg, None)))
     t0 = time.perf_counter() - wall0
-    stopped = decays >= cfg.max_decays or (cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes)
+    cut = cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes  # the safety cap, not the budget
+    total = cfg.epochs * n_batches if cfg.max_updates <= 0 else min(cfg.epochs * n_batches, cfg.max_updates)
+    capped = start * n_batches >= total  # the update budget is spent
+    stopped = decays >= cfg.max_decays or cut or capped
     with _progress(progress) as bar:
-        task = bar.add_task("training", total=cfg.epochs * n_batches, completed=start * n_batches,
+        task = bar.add_task("training", total=total, completed=min(start * n_batches, total),
                             info=f"epoch {start}/{cfg.epochs}")
         for epoch in range(start, cfg.epochs):
             if stopped:
@@ -142,7 +148,10 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
                 bar.update(task, advance=1, info=f"epoch {epoch + 1}/{cfg.epochs}  loss {np.mean(losses):.4f}  "
                                                  f"val {v_last}  lr {opt.param_groups[0]['lr']:.2g}")
                 if cfg.max_minutes > 0 and time.perf_counter() - t0 > 60 * cfg.max_minutes:
-                    stopped = True
+                    stopped = cut = True
+                    break
+                if epoch * n_batches + k + 1 >= total:  # the update budget: validate, save, stop
+                    stopped = capped = True
                     break
             v = evaluate_loss(model, episodes, val_windows, cfg, device)
             lr = opt.param_groups[0]["lr"]
@@ -167,6 +176,15 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
             stopped = stopped or decays >= cfg.max_decays
     if best_state is not None:
         net.load_state_dict(best_state)
+    done = hist["epoch"][-1] if hist["epoch"] else 0
+    reason = "time cap" if cut else "plateau" if decays >= cfg.max_decays else \
+        "updates" if capped and total < cfg.epochs * n_batches else "epochs"
+    model.meta["budget"] = {"epochs": cfg.epochs, "max_updates": cfg.max_updates, "epochs_run": done, "stopped_by": reason, "budget_cut": bool(cut),
+                      "max_minutes": cfg.max_minutes}
+    if cut:
+        Console(file=sys.stderr).print(
+            f"training stopped by the safety cap train.max_minutes = {cfg.max_minutes:g} after {done} of "
+            f"{cfg.epochs} epochs: this model depends on the machine's speed (raise the cap or lower train.epochs)")
     model.meta["history"] = hist
     model.save(out_dir)
     return hist

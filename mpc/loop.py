@@ -108,7 +108,9 @@ def residual_norm(res: np.ndarray) -> np.ndarray:
 
 
 def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
-    """lift_ratio, residual_ratio, max_abs_u over the last ``window`` intervals of both runs."""
+    """lift_ratio, residual_ratio, max_abs_u over the last ``window`` intervals of both runs, and the
+    steady cost over the same intervals (mean u, mean |u|, mean C_L): a controller that calms the
+    wake by holding a steady rotation shows there, not in the amplitude ratios."""
     with open_episode(run) as ep, open_episode(reference) as ref:
         n = min(len(ep.cl), len(ref.cl))
         w = min(window, n)
@@ -119,7 +121,9 @@ def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
                 "lift_amplitude": float(lift), "lift_amplitude_reference": float(lift_ref),
                 "residual_mean": float(res), "residual_mean_reference": float(res_ref),
                 "max_abs_u": float(np.max(np.abs(ep.u[:n]))), "steps": int(n), "window": int(w),
-                "cd_mean": float(np.mean(ep.cd[sl])), "cd_mean_reference": float(np.mean(ref.cd[sl]))}
+                "cd_mean": float(np.mean(ep.cd[sl])), "cd_mean_reference": float(np.mean(ref.cd[sl])),
+                "u_mean": float(np.mean(ep.u[sl])), "abs_u_mean": float(np.mean(np.abs(ep.u[sl]))),
+                "cl_mean": float(np.mean(ep.cl[sl])), "cl_mean_reference": float(np.mean(ref.cl[sl]))}
 
 
 def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None) -> Path:

@@ -80,40 +80,63 @@ def channels_figure(ep: Episode, index: int, path: Path) -> Path:
     return path
 
 
-def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12, dpi: int = 72) -> Path:
-    """Vorticity of the first ``max_frames`` snapshots above the input signal."""
-    import matplotlib
+def field_gif(panels: list[tuple[str, np.ndarray]], extent, captions: list[str], path: Path, fps: int = 12,
+              scale: int = 3, vmax: float = 3.0, trace: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Path:
+    """An animation written frame by frame with Pillow (no figure redrawn per frame: ~100x faster
+    than matplotlib's writer). ``panels``: (label, fields (F, H, W)) stacked top to bottom, each
+    coloured RdBu_r in [-vmax, vmax] with the cylinder (radius D/2 at the origin) grey and
+    enlarged ``scale`` times; ``captions`` (F,): the line above every frame; ``trace`` (t, u,
+    frame times): the input signal in a strip below, with a marker at the frame's time."""
+    from matplotlib import colormaps
+    from PIL import Image, ImageDraw
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    n = ep.snapshots.shape[0]
-    frames = np.arange(min(n, max_frames))  # consecutive snapshots: ~16 frames per shedding period
-    wz = vorticity(ep, frames)
-    x0, x1, y0, y1 = ep.attrs["grid_extent"]
-    fig, (a0, a1) = plt.subplots(2, 1, figsize=(7, 5), gridspec_kw={"height_ratios": [2.2, 1]})
-    im = a0.imshow(wz[0], origin="lower", extent=(x0, x1, y0, y1), cmap="RdBu_r", vmin=-3, vmax=3)
-    a0.add_patch(plt.Circle((0, 0), 0.5, color="0.3"))
-    a0.set_ylabel("$y/D$")
-    fig.colorbar(im, ax=a0, label="$\\omega_z D/U$", shrink=0.8)
-    a1.step(ep.t, ep.u, where="post", lw=0.8)
-    marker = a1.axvline(ep.t[0], color="C3")
-    a1.set_xlim(ep.t[frames[0]], ep.t[frames[-1]])
-    a1.set_xlabel("$t\\,U/D$")
-    a1.set_ylabel("input $u = \\Omega D/U$")
-    title = a0.set_title("")
-
-    def draw(i):
-        im.set_data(wz[i])
-        marker.set_xdata([ep.t[frames[i]]] * 2)
-        title.set_text(f"t = {ep.t[frames[i]]:.1f} D/U, u = {ep.u[frames[i]]:+.2f}")
-        return im, marker, title
-
-    fig.tight_layout()
-    FuncAnimation(fig, draw, frames=len(frames), blit=False).save(path, writer=PillowWriter(fps=fps), dpi=dpi)
-    plt.close(fig)
+    x0, x1, y0, y1 = extent
+    h, w = panels[0][1].shape[1:]
+    xs, ys = np.linspace(x0, x1, w), np.linspace(y0, y1, h)
+    solid = (xs[None, :] ** 2 + ys[:, None] ** 2 <= 0.25)[::-1]  # image rows run top-down
+    cmap = colormaps["RdBu_r"]
+    rgb = []
+    for _, f in panels:  # (F, H, W) -> (F, H*s, W*s, 3) uint8
+        c = (cmap(np.clip(f[:, ::-1] / (2 * vmax) + 0.5, 0, 1))[..., :3] * 255).astype(np.uint8)
+        c[:, solid] = 90
+        rgb.append(c.repeat(scale, axis=1).repeat(scale, axis=2))
+    top, strip, gap = 14, (48 if trace is not None else 0), 2
+    width, ph = w * scale, h * scale
+    height = top + len(panels) * (ph + gap) + strip
+    frames = []
+    for i, text in enumerate(captions):
+        im = Image.new("RGB", (width, height), "white")
+        d = ImageDraw.Draw(im)
+        d.text((4, 1), text, fill="black")
+        for k, ((label, _), c) in enumerate(zip(panels, rgb)):
+            y = top + k * (ph + gap)
+            im.paste(Image.fromarray(c[i]), (0, y))
+            d.text((4, y + 2), label, fill="black")
+        if trace is not None:
+            t, u, tf = trace
+            y = height - strip
+            span = max(float(np.max(np.abs(u))), 1e-9)
+            px = (t - tf[0]) / max(tf[-1] - tf[0], 1e-9) * (width - 1)
+            py = y + strip / 2 - u / span * (strip / 2 - 4)
+            keep = (px >= 0) & (px <= width - 1)
+            d.line([(y_, y + strip / 2) for y_ in (0, width - 1)], fill=(200, 200, 200))
+            d.line(list(zip(px[keep], py[keep])), fill=(31, 119, 180))
+            xm = (tf[i] - tf[0]) / max(tf[-1] - tf[0], 1e-9) * (width - 1)
+            d.line([(xm, y), (xm, height - 1)], fill=(214, 39, 40))
+            d.text((4, y + 1), f"u (max |u| {span:.2f})", fill="black")
+        frames.append(im.convert("P", palette=Image.ADAPTIVE))
+    path = Path(path)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return path
+
+
+def vorticity_gif(ep: Episode, path: Path, max_frames: int = 120, fps: int = 12) -> Path:
+    """Vorticity (colour: -3..3 U/D) of the first ``max_frames`` snapshots above the input signal."""
+    frames = np.arange(min(ep.snapshots.shape[0], max_frames))  # consecutive: ~16 frames per shedding period
+    tf = ep.t[frames]
+    captions = [f"t = {ep.t[k]:.1f} D/U, u = {ep.u[k]:+.2f}" for k in frames]
+    return field_gif([("vorticity", vorticity(ep, frames))], ep.attrs["grid_extent"], captions, path, fps=fps,
+                     trace=(np.asarray(ep.t), np.asarray(ep.u), tf))
 
 
 def residual_figure(ep: Episode, path: Path) -> Path | None:

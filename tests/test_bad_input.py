@@ -254,7 +254,10 @@ CASES = [
     (["pcontrol", "sweep", *Q, "--workers", "0"], 2, "--workers 0 must be >= 1"),
     # -- demo: every option refused before the first stage -----------------------------------
     (["demo", *Q, "--control-steps", "0"], 2, "--control-steps >= 1"),
-    (["demo", *Q, "--test-snapshots", "0"], 2, "--test-snapshots >= 2"),
+    (["demo", *Q, "--windows", "0"], 2, "--windows >= 1"),
+    (["demo", *Q, "--baseline-updates", "0"], 2, "--baseline-updates >= 1"),
+    (["demo", *Q, "--set", "train.threads=0"], 2, "train.threads = 0 must be >= 1"),
+    (["demo", *Q, "--set", "train.max_minutes=-1"], 2, "train.max_minutes = -1"),
     (["demo", *Q, "--campaign-scale", "0"], 2, "0 < --campaign-scale <= 10"),
     (["demo", *Q, "--validate-cells", "15"], 2, "--validate-cells a multiple of 10"),
     (["demo", *Q, "--dmd-r", "nan"], 2, "--dmd-r > 0"),
@@ -368,4 +371,13 @@ def test_the_library_api_refuses_what_the_cli_refuses(tmp_path):
         load_config(Path(TINY), ["sim.snapshots=5.5"])
     with pytest.raises(ConfigError, match="is an existing folder"):
         run_episode(load_config(Path(TINY), []), tmp_path, progress=False)
+    assert list(tmp_path.iterdir()) == []
+    from demo import run_demo
+    from learn.config import LearnConfig
+    from learn.runtime import configure_torch
+
+    with pytest.raises(ConfigError, match="windows = 0"):  # koop demo --windows 0
+        run_demo(load_config(Path(TINY), []), LearnConfig(), tmp_path / "d", windows=0, progress=False)
+    with pytest.raises(ConfigError, match="is not a torch device"):  # --device foo
+        configure_torch("foo", 2)
     assert list(tmp_path.iterdir()) == []

@@ -86,31 +86,65 @@ TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set"
               "--set", "eval.history=4", "--set", "eval.horizons=[8]", "--set", "eval.sequences=3"]
 
 
-def test_demo_tiny_runs_every_stage_then_skips_them(tmp_path):
-    args = ["demo", "--config", "configs/tiny.toml", "--out", str(tmp_path), "--validate-cells", "10",
-            "--test-snapshots", "14", "--campaign-scale", "1", "--control-steps", "20", "--set", "sim.snapshots=24",
+def _comparable(x, out: str):
+    """A summary without what may differ between two runs on the same inputs: wall times, rates,
+    the run folder's name, and the solver's thread count (the one setting the two runs differ in)."""
+    if isinstance(x, dict):
+        return {k: _comparable(v, out) for k, v in x.items()
+                if not any(t in k for t in ("wall", "mlups", "_ms", "ms_per")) and k not in ("threads", "answer")}
+    if isinstance(x, list):
+        return [_comparable(v, out) for v in x]
+    if isinstance(x, float) and x != x:
+        return "nan"  # NaN != NaN: compare it as a word
+    return x.replace(out, "<out>") if isinstance(x, str) else x
+
+
+def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_again(tmp_path):
+    args = ["demo", "--config", "configs/tiny.toml", "--validate-cells", "10", "--windows", "2",
+            "--campaign-scale", "1", "--control-steps", "20", "--set", "sim.snapshots=24",
             "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "mpc.horizon=6",
-            "--set", "mpc.history=6", *TINY_LEARN, "--json", "--quiet"]
-    r = runner.invoke(app, args)
+            "--set", "mpc.history=6", *TINY_LEARN, "--set", "eval.sequences=8", "--unforced-epochs", "2",
+            "--baseline-updates", "2",
+            "--json", "--quiet"]
+    r = runner.invoke(app, [*args, "--out", str(tmp_path / "a")])
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
-    assert {"solver", "validation", "prediction", "mpc", "mpc_dmd", "analysis", "pcontrol", "wall_s"} <= set(d)
-    assert set(d["prediction"]) == {f"{m}_{k}" for m in ("koopman", "dmd", "mean_field", "persistence")
-                                    for k in ("unforced", "forced")}
-    assert set(d["prediction"]["koopman_forced"]["8"]) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean",
-                                                           "fluct_err_max"}
+    assert {"solver", "validation", "prediction", "mpc", "mpc_dmd", "analysis", "pcontrol", "pcontrol_mpc_law",
+            "answer", "budget_cut", "machine", "wall_s"} <= set(d)
+    assert set(d["prediction"]) == {f"{m}_{k}" for m in ("koopman", "dmd", "takeishi", "vbf", "mean_field",
+                                                          "persistence") for k in ("unforced", "forced")}
+    e = d["prediction"]["koopman_forced"]["8"]
+    assert set(e) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean", "fluct_err_max", "fluct_err_ci90", "independent"}
+    assert e["fluct_err_ci90"][0] <= e["fluct_err_mean"] <= e["fluct_err_ci90"][1]
+    assert d["prediction"]["koopman_unforced"]["8"]["independent"] == 2  # --windows 2: two frame-disjoint windows
+    assert d["prediction"]["koopman_forced"]["8"]["independent"] == 4  # two per signal kind
+    assert d["budget_cut"] is False and all(b["stopped_by"] in ("epochs", "updates", "plateau", "closed form")
+                                            for b in d["budget"].values())
+    assert d["budget"]["forced_vbf"]["stopped_by"] in ("updates", "plateau") and d["training"]["unforced"]["epochs"] <= 2
     assert set(d["pcontrol"]) == {"d*", "d*/2", "2d*"} and d["mpc"]["max_abs_u"] <= 0.42 + 1e-9
+    assert {"u_mean", "abs_u_mean", "cl_mean"} <= set(d["mpc"]) and len(d["answer"]) == 5
     assert {"d_star_behind_rear", "x_over_d", "gain", "correlation"} <= set(d["analysis"])
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 2
+    out = tmp_path / "a"
+    summary = json.loads((out / "summary.json").read_text())
+    assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 5  # unforced + 2 steps + 2 feedback
     for name in ("dfg1.png", "unforced_channels.png", "model_forced/loss.png", "eval_forced/error_8.png",
                  "mpc/mpc_lift.png", "mpc_dmd/mpc_residual.png", "pcontrol_residuals.png", "report.md", "report.html"):
-        assert (tmp_path / name).stat().st_size > 1000, name
-    html = (tmp_path / "report.html").read_text()
+        assert (out / name).stat().st_size > 1000, name
+    report = (out / "report.md").read_text()
+    assert report.index("## The answer") < report.index("mpc/mpc_lift.png") < report.index("## Solver")
+    html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "<table>" in html  # opens offline
-    again = runner.invoke(app, args)  # unchanged inputs and code: every stage is skipped
+    assert 'src="unforced_vorticity.gif"' in html and (out / "report.html").stat().st_size < 5e6  # GIFs beside it
+    again = runner.invoke(app, [*args, "--out", str(out)])  # unchanged inputs and code: every stage is skipped
     assert again.exit_code == 0, again.output
     assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k != "total")
+    # the same inputs with one solver thread (campaign on one worker): the same numbers, to the bit
+    # (each node's update is independent of the others and the forces are summed in a fixed order)
+    one = runner.invoke(app, [*args, "--out", str(tmp_path / "b"), "--set", "solver.threads=1"])
+    assert one.exit_code == 0, one.output
+    b = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert _comparable(b, str(tmp_path / "b")) == _comparable(summary, str(out))
+    assert b["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
 
 
 def test_demo_stage_reruns_when_a_source_file_it_runs_changes(tmp_path):

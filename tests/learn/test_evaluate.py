@@ -46,7 +46,7 @@ def test_relative_error_matches_a_hand_computation(tmp_path):
     assert isinstance(m, DynamicsModel)
     r = evaluate({"first_frame": m}, [ep], EvalConfig(sequences=3, history=2, horizons=(4, 8)))
     starts = [s for _, s in r["starts"]]
-    assert starts == [0, 16, 31] and r["length"] == 9
+    assert starts == [0, 18, 27] and r["length"] == 9  # three of the four frame-disjoint tiles 0, 9, 18, 27
     for k, s in enumerate(starts):
         x = ep.frames[s: s + 9].astype(np.float64)
         want = np.abs(x - x[0]).sum(axis=(1, 2, 3)) / np.abs(x).sum(axis=(1, 2, 3))
@@ -78,3 +78,29 @@ def test_data_of_another_grid_is_refused():
     m = Persistence(["rho", "my"], (8, 6))
     with pytest.raises(ModelError, match="trained on another observation grid"):
         evaluate({"p": m}, [_episode()], EvalConfig(sequences=2, history=2, horizons=(4,)))
+
+
+def test_sequences_start_with_frame_disjoint_tiles_then_fill_between():
+    from learn.evaluate import _disjoint
+
+    starts = sequence_starts([(0, 100), (10, 60)], 20, 12)
+    tiles = [(0, 0), (0, 20), (0, 40), (0, 60), (0, 80), (1, 10), (1, 30)]
+    assert set(tiles) <= set(starts) and len(starts) == 12  # every tile is in, then 5 between them
+    assert _disjoint(starts, 20) == 7 and all(s + 20 <= (100, 60)[e] for e, s in starts)
+    assert sequence_starts([(0, 100)], 20, 3) == [(0, 0), (0, 40), (0, 80)]  # fewer than the tiles: spread
+
+
+def test_block_bootstrap_interval_counts_blocks_not_overlapping_sequences():
+    from learn.evaluate import blocks, bootstrap_ci
+
+    starts = [(0, 0), (0, 5), (0, 10), (0, 20), (0, 25), (1, 0)]
+    lab = blocks(starts, 10)
+    assert lab.tolist() == [0, 0, 1, 2, 2, 3]  # a new block where a sequence shares no frame with the last
+    rng = np.random.default_rng(1)
+    x = rng.normal(1.0, 0.2, 400)
+    lo, hi = bootstrap_ci(x, np.arange(400))  # independent samples: ~ mean +- 1.645 sigma / sqrt(n)
+    assert lo < x.mean() < hi and abs((hi - lo) / 2 - 1.645 * 0.2 / 20) < 0.004
+    same = np.repeat(x[:40], 10)  # each value 10 times, in 40 blocks: the interval of 40 samples, not 400
+    lo4, hi4 = bootstrap_ci(same, np.repeat(np.arange(40), 10))
+    assert (hi4 - lo4) > 2.5 * (hi - lo)
+    assert bootstrap_ci(np.array([1.0, 3.0]), np.array([0, 0])) == (2.0, 2.0)  # one block: no spread to show

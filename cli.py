@@ -775,9 +775,9 @@ def demo(
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
     dmd_r: Annotated[float, typer.Option(help="MPC input weight r for the DMD model (Deep Koopman: the config's mpc.r).")] = 300.0,
     unforced_epochs: Annotated[Optional[int], typer.Option(help="Epochs of the unforced Deep Koopman model (the "
-                                                                 "forced one: train.epochs) [default: 10].")] = None,
+                                                                 "forced one: train.epochs) [default: 4].")] = None,
     baseline_updates: Annotated[Optional[int], typer.Option(help="Optimizer updates of Takeishi and the Deep VBF, "
-                                                                  "each [default: 40].")] = None,
+                                                                  "each [default: 20].")] = None,
     baselines: Annotated[bool, typer.Option(help="Train and evaluate the paper's baselines (Takeishi, Deep VBF).")] = True,
     device: DeviceOpt = "cpu",
     json_: JsonOpt = False,

@@ -61,8 +61,8 @@ PAPER = {"st": "0.123 (Williamson 1996 fit)", "cd_mean": "1.40-1.45 (unconfined,
          "pcontrol": "0.4 v(d*) suppresses; d*/2 and 2 d* do not"}
 BASELINES = ("takeishi", "vbf")
 FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
-UNFORCED_EPOCHS = 10  # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
-BASELINE_UPDATES = 40  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
+UNFORCED_EPOCHS = 4   # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
+BASELINE_UPDATES = 20  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
 PROBES = ("d*", "d*/2", "2d*")
 ROOT = Path(__file__).resolve().parent
 # the source files each kind of stage runs; a change to one re-runs the stages that depend on it

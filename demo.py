@@ -139,11 +139,19 @@ class Stages:
             inner = sum(w for k, w in self.wall.items() if k not in before)
         for name, key, fut in todo:
             result, wall = fut.result()
-            self.done[name] = {"key": key, "result": result, "wall_s": wall}
+            self.done[name] = {"key": key, "result": result, "wall_s": wall, "pool": True}
             write_json_atomic(self.path, self.done)
             results[name] = result
         self.wall[group] = max(time.perf_counter() - t0 - inner, 0.0) if todo else 0.0  # beyond its inner stages
+        if todo:  # what the group added to the demo's wall time, for full_wall()
+            self.done[f"group {group}"] = {"wall_s": self.wall[group], "group": True}
+            write_json_atomic(self.path, self.done)
         return results
+
+    def full_wall(self) -> float:
+        """The demo's wall time as if every stage had run now: the stages run in this process and
+        each pool group's time beyond them, each as long as it took when it last ran."""
+        return sum(d["wall_s"] for d in self.done.values() if not d.get("pool"))
 
 
 def _timed(fn: Callable[[], dict]) -> tuple[dict, float]:
@@ -459,7 +467,7 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
                "baseline_updates": baseline_updates if baselines else 0,
                "control_steps": control_steps, "campaign_scale": campaign_scale,
                "config": cfg.to_dict(), "learn_config": learn_cfg.to_dict(), "control_config": control.to_dict()}
-    summary["wall_s"] = {**st.wall, "total": time.perf_counter() - t_all}
+    summary["wall_s"] = {**st.wall, "total": time.perf_counter() - t_all, "all_stages": st.full_wall()}
     summary["answer"] = answer(summary)
     text = report(summary, evaluated)
     write_json_atomic(out / "summary.json", summary)
@@ -502,6 +510,13 @@ def _prediction_line(s: dict, name: str, label: str) -> str:
             f"{n} independent windows): {models}; against {trivial}.")
 
 
+def _cost(wall: dict) -> str:
+    """'31.2 min', or, when stages were reused, '31.2 min of stages (4.0 in this run)'."""
+    full, now = wall.get("all_stages", wall["total"]), wall["total"]
+    return f"{now / 60:.1f} min" if full <= 1.05 * now else \
+        f"{full / 60:.1f} min of stages ({now / 60:.1f} in this run, the rest reused from an earlier run)"
+
+
 def answer(s: dict) -> list[str]:
     """The five lines a researcher reads first: control, the P-laws, prediction twice, the cost."""
     m, d, a, law = s["mpc"], s["mpc_dmd"], s["analysis"], s["pcontrol_mpc_law"]
@@ -521,7 +536,7 @@ def answer(s: dict) -> list[str]:
         f"{law['u_mean']:+.4f}, mean C_L {law['cl_mean']:+.4f}).",
         _prediction_line(s, "unforced", "unforced continuation"),
         _prediction_line(s, "forced", "held-out steps and feedback episodes"),
-        f"**Cost:** {s['wall_s']['total'] / 60:.1f} min on {s['machine']}; "
+        f"**Cost:** {_cost(s['wall_s'])} on {s['machine']}; "
         + (f"**budget cut** by train.max_minutes in {', '.join(cut)}: those numbers depend on the machine's speed."
            if cut else "no budget was cut (every model trained its full count of epochs or stopped on its plateau)."),
     ]

@@ -122,10 +122,11 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
     cut = cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes  # the safety cap, not the budget
     total = cfg.epochs * n_batches if cfg.max_updates <= 0 else min(cfg.epochs * n_batches, cfg.max_updates)
     capped = start * n_batches >= total  # the update budget is spent
+    shown = -(-total // n_batches)  # the epochs the budget allows
     stopped = decays >= cfg.max_decays or cut or capped
     with _progress(progress) as bar:
         task = bar.add_task("training", total=total, completed=min(start * n_batches, total),
-                            info=f"epoch {start}/{cfg.epochs}")
+                            info=f"epoch {start}/{shown}")
         for epoch in range(start, cfg.epochs):
             if stopped:
                 break
@@ -145,7 +146,7 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
                 opt.step()
                 losses.append(loss.item())
                 v_last = f"{hist['val'][-1]:.4f}" if hist["val"] else "-"
-                bar.update(task, advance=1, info=f"epoch {epoch + 1}/{cfg.epochs}  loss {np.mean(losses):.4f}  "
+                bar.update(task, advance=1, info=f"epoch {epoch + 1}/{shown}  loss {np.mean(losses):.4f}  "
                                                  f"val {v_last}  lr {opt.param_groups[0]['lr']:.2g}")
                 if cfg.max_minutes > 0 and time.perf_counter() - t0 > 60 * cfg.max_minutes:
                     stopped = cut = True

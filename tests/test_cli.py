@@ -87,11 +87,13 @@ TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set"
 
 
 def _comparable(x, out: str):
-    """A summary without what may differ between two runs on the same inputs: wall times, rates,
-    the run folder's name, and the solver's thread count (the one setting the two runs differ in)."""
+    """A summary without what may differ between two runs on the same inputs: times (``*_s``, ms),
+    rates, the file size on disk, the run folder's name, and the solver's thread count (the one
+    setting the two runs differ in)."""
     if isinstance(x, dict):
         return {k: _comparable(v, out) for k, v in x.items()
-                if not any(t in k for t in ("wall", "mlups", "_ms", "ms_per")) and k not in ("threads", "answer")}
+                if not (any(t in k for t in ("wall", "mlups", "_ms", "ms_per")) or k.endswith("_s"))
+                and k not in ("threads", "answer", "file_mb")}
     if isinstance(x, list):
         return [_comparable(v, out) for v in x]
     if isinstance(x, float) and x != x:
@@ -137,7 +139,7 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert 'src="unforced_vorticity.gif"' in html and (out / "report.html").stat().st_size < 5e6  # GIFs beside it
     again = runner.invoke(app, [*args, "--out", str(out)])  # unchanged inputs and code: every stage is skipped
     assert again.exit_code == 0, again.output
-    assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k != "total")
+    assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k not in ("total", "all_stages"))
     # the same inputs with one solver thread (campaign on one worker): the same numbers, to the bit
     # (each node's update is independent of the others and the forces are summed in a fixed order)
     one = runner.invoke(app, [*args, "--out", str(tmp_path / "b"), "--set", "solver.threads=1"])

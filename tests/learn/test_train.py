@@ -120,3 +120,37 @@ def test_pod_and_global_a_train_stably_and_ignore_the_history(tmp_path):
     d2 = trained.fit_dynamics(torch.cat([c[:, :1], torch.randn(2, 16, 8)], 1), torch.randn(2, 16))
     torch.testing.assert_close(d1.a, d2.a)
     torch.testing.assert_close(d1.c1, d2.c1)
+
+
+def test_budgets_are_counts_and_the_time_cap_says_when_it_bites(tmp_path, capsys):
+    import json
+    from dataclasses import replace
+
+    eps, split, tc, model = _setup(5)
+    n_batches = len(list(batches(split["train"], tc, None)))
+    train(model, eps, split, replace(tc, max_updates=n_batches + 1), tmp_path / "u")
+    b = model.meta["budget"]  # the update budget ends the second epoch after its first batch
+    assert (b["stopped_by"], b["epochs_run"], b["budget_cut"]) == ("updates", 2, False)
+    assert json.loads((tmp_path / "u" / "model.json").read_text())["budget"] == b
+    eps, split, tc, model = _setup(5)
+    train(model, eps, split, tc, tmp_path / "e")
+    assert model.meta["budget"]["stopped_by"] in ("epochs", "plateau") and not model.meta["budget"]["budget_cut"]
+    eps, split, tc, model = _setup(5)
+    train(model, eps, split, replace(tc, max_minutes=1e-9), tmp_path / "t")  # the cap bites in the first batch
+    b = model.meta["budget"]
+    assert (b["stopped_by"], b["epochs_run"], b["budget_cut"]) == ("time cap", 1, True)
+    assert "safety cap train.max_minutes" in capsys.readouterr().err
+
+
+def test_two_trainings_on_the_same_inputs_give_the_same_weights(tmp_path):
+    from learn.runtime import configure_torch
+
+    configure_torch("cpu", 2)
+    runs = []
+    for k in range(2):
+        eps, split, tc, model = _setup(2)
+        runs.append((train(model, eps, split, tc, tmp_path / str(k))["train"],
+                     {n: p.detach().clone() for n, p in model.net.state_dict().items()}))
+    assert runs[0][0] == runs[1][0]  # the loss history, to the bit
+    for n, p in runs[0][1].items():
+        assert torch.equal(p, runs[1][1][n]), n

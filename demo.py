@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Callable
 
 from learn.config import LearnConfig
-from learn.evaluate import clip_text
+from learn.evaluate import ci_text, clip_text
 from learn.pipeline import evaluate_files, train_files
 from mpc.config import ControlConfig
 from taichi_cfd import validate as v
@@ -91,18 +91,27 @@ class Stages:
         self.wall: dict[str, float] = {}
         self._code: dict[str, str] = {}
 
-    def run(self, name: str, settings: dict, inputs: list[Path], outputs: list[Path], fn: Callable[[], dict],
-            code: str = "sim") -> dict:
+    def _lookup(self, name: str, settings: dict, inputs: list[Path], outputs: list[Path],
+                code: str) -> tuple[str, dict | None]:
+        """The stage's key (settings, input content hashes, source hash) and, when ``stages.json``
+        holds that key and the outputs exist, the recorded result (the stage is then skipped)."""
         if code not in self._code:
             self._code[code] = code_hash(CODE[code], self.root)
         hashes = [_content_hash(p) for p in inputs]
         key = hashlib.sha256(json.dumps([name, settings, hashes, self._code[code]], sort_keys=True,
                                         default=str).encode()).hexdigest()
         prev = self.done.get(name)
-        if prev and prev["key"] == key and all(p.exists() for p in outputs):
+        if prev and prev.get("key") == key and all(p.exists() for p in outputs):
             self.log(f"[demo] {name}: unchanged, skipped ({prev['wall_s']:.0f} s when run)")
+            return key, prev["result"]
+        return key, None
+
+    def run(self, name: str, settings: dict, inputs: list[Path], outputs: list[Path], fn: Callable[[], dict],
+            code: str = "sim") -> dict:
+        key, result = self._lookup(name, settings, inputs, outputs, code)
+        if result is not None:
             self.wall[name] = 0.0
-            return prev["result"]
+            return result
         self.log(f"[demo] {name} ...")
         t0 = time.perf_counter()
         result = fn()
@@ -110,7 +119,6 @@ class Stages:
         self.done[name] = {"key": key, "result": result, "wall_s": self.wall[name]}
         write_json_atomic(self.path, self.done)
         return result
-
 
     def run_group(self, group: str, jobs: list[tuple], pool: "Pool",
                   while_running: Callable[[], None] | None = None) -> dict[str, dict]:
@@ -121,14 +129,9 @@ class Stages:
         t0 = time.perf_counter()
         results, todo = {}, []
         for name, settings, inputs, outputs, fn, code in jobs:
-            if code not in self._code:
-                self._code[code] = code_hash(CODE[code], self.root)
-            key = hashlib.sha256(json.dumps([name, settings, [_content_hash(p) for p in inputs], self._code[code]],
-                                            sort_keys=True, default=str).encode()).hexdigest()
-            prev = self.done.get(name)
-            if prev and prev["key"] == key and all(p.exists() for p in outputs):
-                self.log(f"[demo] {name}: unchanged, skipped ({prev['wall_s']:.0f} s when run)")
-                results[name] = prev["result"]
+            key, prev = self._lookup(name, settings, inputs, outputs, code)
+            if prev is not None:
+                results[name] = prev
             else:
                 self.log(f"[demo] {name} ... (on the Dask pool)")
                 todo.append((name, key, pool.submit(partial(_timed, fn), key=f"stage-{name}-{key[:8]}")))
@@ -491,8 +494,7 @@ SUPPRESSED = 0.2  # lift ratio at or below which shedding counts as suppressed
 
 def _ci(e: dict) -> str:
     """'36.6 % [33.0, 40.1]': the fluctuation error, mean over steps 1..h, and its 90 % interval."""
-    lo, hi = e.get("fluct_err_ci90", (None, None))
-    return f"{100 * e['fluct_err_mean']:.1f} %" + (f" [{100 * lo:.1f}, {100 * hi:.1f}]" if lo is not None else "")
+    return ci_text(e, unit=" %", count=False)
 
 
 def _verdict(ratio: float) -> str:

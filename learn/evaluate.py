@@ -386,12 +386,13 @@ def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
     return count
 
 
-def ci_text(e: dict, key: str = "fluct_err") -> str:
-    """'36.6 [33.0, 40.1] (n 12)': the mean in %, its block-bootstrap 90 % interval and the independent count."""
+def ci_text(e: dict, key: str = "fluct_err", unit: str = "", count: bool = True) -> str:
+    """'36.6 [33.0, 40.1] (n 12)': the mean in %, its block-bootstrap 90 % interval and the
+    independent count; ``unit`` ' %' after the mean, ``count`` False leaves the count out."""
     lo, hi = e.get(f"{key}_ci90", (None, None))
     ci = f" [{100 * lo:.1f}, {100 * hi:.1f}]" if lo is not None else ""
-    n = f" (n {e['independent']})" if "independent" in e else ""
-    return f"{100 * e[f'{key}_mean']:.1f}{ci}{n}"
+    n = f" (n {e['independent']})" if count and "independent" in e else ""
+    return f"{100 * e[f'{key}_mean']:.1f}{unit}{ci}{n}"
 
 
 def clip_text(clip: dict) -> str:

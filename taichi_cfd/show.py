@@ -119,7 +119,7 @@ def field_gif(panels: list[tuple[str, np.ndarray]], extent, captions: list[str],
             px = (t - tf[0]) / max(tf[-1] - tf[0], 1e-9) * (width - 1)
             py = y + strip / 2 - u / span * (strip / 2 - 4)
             keep = (px >= 0) & (px <= width - 1)
-            d.line([(y_, y + strip / 2) for y_ in (0, width - 1)], fill=(200, 200, 200))
+            d.line([(0, y + strip / 2), (width - 1, y + strip / 2)], fill=(200, 200, 200))  # u = 0
             d.line(list(zip(px[keep], py[keep])), fill=(31, 119, 180))
             xm = (tf[i] - tf[0]) / max(tf[-1] - tf[0], 1e-9) * (width - 1)
             d.line([(xm, y), (xm, height - 1)], fill=(214, 39, 40))

@@ -552,18 +552,29 @@ def mpc(
 @mpc_app.command("analyze")
 def mpc_analyze(
     run: Annotated[Path, typer.Argument(help="A koop mpc run folder.")],
-    max_lag: Annotated[int, typer.Option(help="Largest lag (intervals) between v and u searched.")] = 8,
+    max_lag: Annotated[int, typer.Option(min=0, help="Largest lag (intervals) between v and u searched.")] = 8,
+    region: Annotated[str, typer.Option(help="Sensor candidates: centreline (y = 0, the paper's) or wake (every point).")] = "centreline",
+    tie: Annotated[float, typer.Option(min=0.0, max=0.999, help="Near-ties: local maxima of R^2 within this of the best.")] = 0.02,
+    law: Annotated[bool, typer.Option("--law", help="The MPC's exact feedback map: du_0/dx through the encoder.")] = False,
+    validate: Annotated[bool, typer.Option("--validate", help="Run the derived P-law in closed loop from the MPC's start.")] = False,
+    config: ConfigOpt = Path("configs/quick.toml"),
+    set_: SetOpt = None,
     json_: JsonOpt = False,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
-    """The wake point whose v the MPC inputs follow (best lag) and the gain K of u = K v / U."""
-    from mpc.analyze import analyze_run
+    """The P-law u = K v(x, t - lag) / U that explains the MPC's inputs; optionally its exact law and a closed-loop check."""
+    from mpc.analyze import summary_rows
+    from mpc.law import analyze
 
-    r = analyze_run(run, max_lag=max_lag)
-    rows = [("d* behind the rear surface [D]", r["d_star_behind_rear"], None, "paper ~1.64"),
-            ("x / D, y / D", f"{r['x_over_d']:.2f}, {r['y_over_d']:.2f}", None, "paper 2.14, 0.02"),
-            ("gain K", r["gain"], None, "paper 0.4"), ("correlation", r["correlation"], None, ""),
-            ("lag [intervals]", r["lag"], None, ""), ("figure", r["figure"], None, "")]
-    err.print(_table(f"koop mpc analyze {run}", rows))
+    cfg = cc = None
+    if validate:
+        cfg, cc = _config(config, set_), _control_config(config, set_)
+        _init(cfg)
+    if law:
+        _torch_setup("cpu", 1)
+    r = analyze(run, max_lag=max_lag, region=region, tie=tie, law=law, validate=validate, cfg=cfg,
+                pc=cc.pcontrol if cc else None, progress=not quiet)
+    err.print(_table(f"koop mpc analyze {run}", summary_rows(r)))
     if json_:
         _emit_json(r)
 
@@ -660,7 +671,9 @@ def pcontrol(
     gain: Annotated[Optional[float], typer.Option(help="K in u = K v / U (pcontrol.gain).")] = None,
     steps: Annotated[Optional[int], typer.Option(help="Control intervals (pcontrol.steps).")] = None,
     every_step: Annotated[bool, typer.Option("--every-step", help="Update u at every solver step.")] = False,
-    from_mpc: Annotated[Optional[Path], typer.Option("--from-mpc", help="Take d* and K from `koop mpc analyze RUN`.")] = None,
+    lag: Annotated[Optional[int], typer.Option(min=0, help="Delayed sensor: u_k = K v_{k-lag} (pcontrol.lag).")] = None,
+    from_mpc: Annotated[Optional[Path], typer.Option("--from-mpc", help="Take the point, K and the lag from "
+                                                     "`koop mpc analyze RUN`.")] = None,
     start: StartOpt = Path("runs/start/shedding.h5"),
     config: ConfigOpt = Path("configs/quick.toml"),
     set_: SetOpt = None,
@@ -676,17 +689,17 @@ def pcontrol(
     from mpc.loop import ensure_start
     from mpc.pcontrol import run_pcontrol
 
-    if gain is not None and not math.isfinite(gain):
-        _refuse(f"--gain {gain} must be a finite number (the paper's K = 0.4)")
+    xy, law = None, None
+    if from_mpc is not None:
+        law = load_analysis(from_mpc)
+        xy, gain = (law["x_over_d"], law["y_over_d"]), gain if gain is not None else law["gain"]
+        lag = law["lag"] if lag is None else lag
     extra = tuple(x for x in (f"pcontrol.steps={steps}" if steps is not None else "",
-                              "pcontrol.every_step=true" if every_step else "") if x)
+                              "pcontrol.every_step=true" if every_step else "",
+                              f"pcontrol.lag={lag}" if lag is not None else "") if x)
     cfg = _config(config, set_)
     cc = _control_config(config, set_, extra)
     _init(cfg)
-    xy = None
-    if from_mpc is not None:
-        a = load_analysis(from_mpc)
-        xy, gain = (a["x_over_d"], a["y_over_d"]), gain if gain is not None else a["gain"]
     from mpc.config import parse_probe
     from mpc.pcontrol import check_probe
     from taichi_cfd.resources import check_output_folder
@@ -698,7 +711,8 @@ def pcontrol(
     start = ensure_start(cfg, start, progress=not quiet)
     r = run_pcontrol(cfg, cc.pcontrol, start, out_dir, gain=gain, probe=xy, resume=resume, progress=not quiet)
     rows = [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),
-            ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval")]
+            ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval"),
+            ("sensor lag [intervals]", r["lag"], None, "")]
     err.print(_table("koop pcontrol", rows + _loop_rows(r)))
     if json_:
         _emit_json(r)

@@ -91,7 +91,7 @@ class DMDModel:
     def to(self, device: str) -> "DMDModel":
         return self  # a few small matrices: stays on the CPU
 
-    def encode(self, x: torch.Tensor) -> torch.Tensor:  # (..., C, H, W) -> (..., r)
+    def encode(self, x: torch.Tensor, grad: bool = False) -> torch.Tensor:  # (..., C, H, W) -> (..., r); linear
         z = self.norm.apply(x.float())
         return z.reshape(*x.shape[:-3], -1) @ self.modes.T
 

@@ -45,7 +45,7 @@ class DynamicsModel(Protocol):
     meta: dict
     history: int | None
 
-    def encode(self, x: torch.Tensor) -> torch.Tensor: ...
+    def encode(self, x: torch.Tensor, grad: bool = False) -> torch.Tensor: ...
 
     def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> Any: ...
 
@@ -135,13 +135,14 @@ class NetworkModel:
     def device(self) -> torch.device:
         return next(self.net.parameters()).device
 
-    @torch.no_grad()
-    def encode(self, x: torch.Tensor) -> torch.Tensor:
-        """(..., C, H, W) physical -> (..., k) by ``net.encoder``, 256 frames at a time."""
+    def encode(self, x: torch.Tensor, grad: bool = False) -> torch.Tensor:
+        """(..., C, H, W) physical -> (..., k) by ``net.encoder``, 256 frames at a time; ``grad``: keep
+        the graph (the MPC's sensitivity map, ``mpc.law``)."""
         self.net.eval()
-        x = self.norm.apply(x.to(self.device, torch.float32))
-        flat = x.reshape(-1, *x.shape[-3:])
-        return torch.cat([self.net.encoder(part) for part in torch.split(flat, 256)]).reshape(*x.shape[:-3], -1)
+        with torch.set_grad_enabled(grad):
+            x = self.norm.apply(x.to(self.device, torch.float32))
+            flat = x.reshape(-1, *x.shape[-3:])
+            return torch.cat([self.net.encoder(part) for part in torch.split(flat, 256)]).reshape(*x.shape[:-3], -1)
 
     @torch.no_grad()
     def decode(self, c: torch.Tensor) -> torch.Tensor:

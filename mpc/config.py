@@ -91,6 +91,8 @@ class PControlConfig:
     """Control intervals (the paper's figure: 601)."""
     every_step: bool = False
     """Update u at every solver step instead of once per snapshot interval (the paper's rate)."""
+    lag: int = 0
+    """A delayed sensor: u_k = K v_{k-lag} (intervals; ``koop mpc analyze`` reports the MPC's)."""
 
     def __post_init__(self) -> None:
         _finite("pcontrol", self)
@@ -99,6 +101,11 @@ class PControlConfig:
             raise ConfigError(f"pcontrol.u_max = {self.u_max} must lie in (0, 3]")
         if not isinstance(self.steps, int) or self.steps < 1:
             raise ConfigError(f"pcontrol.steps = {self.steps!r} must be an integer >= 1")
+        if not isinstance(self.lag, int) or self.lag < 0:
+            raise ConfigError(f"pcontrol.lag = {self.lag!r} must be an integer >= 0 (intervals)")
+        if self.lag and self.every_step:
+            raise ConfigError(f"pcontrol.lag = {self.lag} needs pcontrol.every_step = false: the lag counts "
+                              "snapshot intervals, and every_step updates u within them")
 
 
 def parse_probe(text: str) -> tuple[float, float]:

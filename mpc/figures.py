@@ -83,6 +83,32 @@ def inputs_figure(run: Path, v: np.ndarray, gain: float, xy: tuple[float, float]
     return str(_save(fig, run / "mpc_inputs.png"))
 
 
+def law_figure(path: Path, xs: np.ndarray, ys: np.ndarray, score: np.ndarray, grad: np.ndarray, channel: str,
+               analysis: dict) -> str:
+    """The score of the P-law u = K v(x) at the analysis' lag (top) beside the MPC's sensitivity
+    du_0 / d channel (bottom), d* (star) and the analysis' point (circle) marked on both."""
+    from mpc.config import D_STAR
+
+    ext = [xs[0], xs[-1], ys[0], ys[-1]]
+    fig, axs = plt.subplots(2, 1, figsize=(6.5, 5.6), sharex=True)
+    im = axs[0].imshow(np.clip(score, 0, 1), origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=1)
+    fig.colorbar(im, ax=axs[0], label="R^2 of u = K v(x)")
+    lim = float(np.abs(grad).max()) or 1.0
+    im = axs[1].imshow(grad, origin="lower", extent=ext, cmap="RdBu_r", vmin=-lim, vmax=lim)
+    fig.colorbar(im, ax=axs[1], label=f"std({channel}) du_0 / d{channel}")
+    for ax in axs:
+        ax.plot(*D_STAR, "*", color="gold", ms=11, mec="k", label="d* (the paper)")
+        if analysis:
+            ax.plot(analysis["x_over_d"], analysis["y_over_d"], "o", mfc="none", mec="k", ms=9, mew=1.5,
+                    label=f"analysis: K {analysis['gain']:.3f}, lag {analysis['lag']}")
+        ax.set_ylabel("y/D")
+    axs[0].set_title(f"the P-law's fit to the MPC's inputs (lag {analysis.get('lag', 0)})", fontsize=9)
+    axs[1].set_title("the MPC's exact law: sensitivity of its first input", fontsize=9)
+    axs[1].set_xlabel("x/D")
+    axs[0].legend(fontsize=7, loc="lower right")
+    return str(_save(fig, Path(path)))
+
+
 def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
     """Residuals against t for several runs on one plot (the paper's figure 6, right)."""
     fig, ax = plt.subplots(figsize=(6.5, 3.2))

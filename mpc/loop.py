@@ -176,7 +176,10 @@ def load_run_json(run: Path, name: str = "summary.json",
     path = Path(run) / name
     if not path.is_file():
         raise DataFileError(f"{path} not found: {hint.format(run=run)}")
-    return json.loads(path.read_text())
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataFileError(f"{path} is not a JSON file ({e}): was the run interrupted? Rerun it") from None
 
 
 def load_summary(run: Path) -> dict:

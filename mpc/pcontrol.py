@@ -27,14 +27,16 @@ def check_probe(cfg: Config, xy: tuple[float, float]) -> None:
 
 def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
                     probe: str | tuple[float, float] | None = None) -> tuple[PPolicy, tuple]:
-    """The P-law policy and the probes to observe (the config's, plus the sensor)."""
+    """The P-law policy (``pc.lag``: a delayed sensor) and the probes to observe (the config's, plus the sensor)."""
     xy = parse_probe(probe or pc.probe) if not isinstance(probe, tuple) else probe
     check_probe(cfg, xy)
+    if gain is not None and not math.isfinite(gain):
+        raise ControlError(f"gain {gain} must be a finite number (the paper's K = 0.4)")
     probes = list(cfg.observation.probes)
     if xy not in probes:
         probes.append(xy)
     k = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
-    policy = PPolicy(probes.index(xy), xy, pc.gain if gain is None else gain, pc.u_max, substeps=k)
+    policy = PPolicy(probes.index(xy), xy, pc.gain if gain is None else gain, pc.u_max, substeps=k, lag=pc.lag)
     return policy, tuple(probes)
 
 
@@ -46,7 +48,7 @@ def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, ga
     check_start(cfg, start)
     lc = loop_config(cfg, start, pc.steps, probes)
     s = run_loop(lc, policy, out_dir, "pcontrol", resume=resume, progress=progress, cache=cache)
-    s.update({"probe_xy": list(policy.probe_xy), "gain": policy.gain, "every_step": pc.every_step})
+    s.update({"probe_xy": list(policy.probe_xy), "gain": policy.gain, "every_step": pc.every_step, "lag": pc.lag})
     from mpc.figures import loop_figures
     s["figures"] = loop_figures(Path(out_dir), "pcontrol")
     from taichi_cfd.datafile import write_json_atomic

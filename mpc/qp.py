@@ -28,9 +28,8 @@ import numpy as np
 from mpc.config import PLUGINS
 
 
-def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,
-             r: float) -> tuple[np.ndarray, np.ndarray]:
-    """(H (T, T), g (T,)) of the condensed QP; a (k, k), b (k,) or (k, 1), c0 and c_goal (k,)."""
+def prediction_matrices(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(F (T k, k), G (T k, T)) with the stacked states C = F c_0 + G U; a (k, k), b (k,) or (k, 1)."""
     k = a.shape[0]
     b = np.asarray(b, float).reshape(k)
     f = np.empty((horizon, k, k))  # F_t = A^{t+1}, t = 0..T-1 (state c_{t+1})
@@ -44,8 +43,14 @@ def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, h
     for t in range(horizon):
         for j in range(t + 1):
             g_mat[t, :, j] = ab[t - j]
-    g_mat = g_mat.reshape(horizon * k, horizon)
-    free = (f @ c0 - c_goal).reshape(horizon * k)  # F c0 - 1 (x) c_goal
+    return f.reshape(horizon * k, k), g_mat.reshape(horizon * k, horizon)
+
+
+def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,
+             r: float) -> tuple[np.ndarray, np.ndarray]:
+    """(H (T, T), g (T,)) of the condensed QP; a (k, k), b (k,) or (k, 1), c0 and c_goal (k,)."""
+    f, g_mat = prediction_matrices(a, b, horizon)
+    free = f @ c0 - np.tile(c_goal, horizon)  # F c0 - 1 (x) c_goal
     h = 2.0 * (g_mat.T @ g_mat + r * np.eye(horizon))
     return h, 2.0 * g_mat.T @ free
 

@@ -3,6 +3,7 @@
 An episode hands its policy an ``Observation`` after every snapshot and holds the u it returns
 over the next interval. Open-loop forcing signals are policies (``SignalPolicy``); so are the
 closed-loop laws that need no model: the proportional law u = clip(K v(probe) / U, +-u_max)
+(optionally from a delayed sensor)
 (``PPolicy``, the paper's section 5.2) and its switched, randomised form for data campaigns
 (``FeedbackPolicy``). Model-based controllers (MPC) live in ``mpc`` and build on ``Policy``.
 """
@@ -76,28 +77,44 @@ class SignalPolicy(Policy):
 
 
 class PPolicy(Policy):
-    """u = clip(K v(probe) / U, +-u_max) from probe ``index`` of the observation.
+    """u_k = clip(K v_{k-l}(probe) / U, +-u_max) from probe ``index`` of the observation.
 
-    ``substeps`` > 1 updates u that many times per snapshot interval (``every_step``: at every
-    solver step) instead of once.
+    ``lag`` l > 0 is a delayed sensor: the law acts on the v seen l intervals earlier (u = 0
+    until l intervals have passed). ``substeps`` > 1 updates u that many times per snapshot
+    interval (``every_step``: at every solver step) instead of once; it takes no lag.
     """
 
-    columns = ("v_probe",)
-
-    def __init__(self, index: int, probe_xy: tuple[float, float], gain: float, u_max: float, substeps: int = 1):
+    def __init__(self, index: int, probe_xy: tuple[float, float], gain: float, u_max: float, substeps: int = 1,
+                 lag: int = 0):
+        if lag < 0 or (lag and substeps > 1):
+            raise ValueError(f"lag {lag}: must be >= 0, and 0 when u is updated within the interval (substeps {substeps})")
         self.index, self.probe_xy, self.gain, self.u_max = index, tuple(probe_xy), gain, u_max
-        self.substeps = substeps
+        self.substeps, self.lag = substeps, lag
+        self.columns = ("v_probe",) if lag == 0 else ("v_probe", "v_delayed")
+        self.seen = np.zeros(0)  # the last lag + 1 probe values, oldest first
 
     def law(self, v: float) -> float:
         return float(np.clip(self.gain * v, -self.u_max, self.u_max))
 
     def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
         v = float(obs.probes[self.index, 1])  # v / U at the probe
-        return self.law(v), {"v_probe": v}
+        if self.lag == 0:
+            return self.law(v), {"v_probe": v}
+        self.seen = np.append(self.seen, v)[-(self.lag + 1):]
+        if len(self.seen) <= self.lag:
+            return 0.0, {"v_probe": v, "v_delayed": float("nan")}
+        return self.law(float(self.seen[0])), {"v_probe": v, "v_delayed": float(self.seen[0])}
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"seen": self.seen} if self.lag else {}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        if state and "seen" in state:
+            self.seen = np.asarray(state["seen"], float)
 
     def describe(self) -> dict:
         return {"kind": "pcontrol", "probe": list(self.probe_xy), "gain": self.gain, "u_max": self.u_max,
-                "substeps": self.substeps}
+                "substeps": self.substeps, "lag": self.lag}
 
 
 class FeedbackPolicy(Policy):

@@ -92,6 +92,50 @@ def test_mpc_interrupted_then_resumed_equals_an_uninterrupted_run(tiny):
         assert np.array_equal(a.control["cost"], b.control["cost"])
 
 
+def test_the_sensitivity_map_matches_finite_differences_through_the_encoder(tiny):
+    from mpc.law import sensitivity
+
+    model = load_model(tiny / "model")
+    with open_episode(tiny / "start.h5") as ep:
+        x = ep.snapshots[5:7].astype(np.float32)  # (2, C, H, W)
+    rng = np.random.default_rng(0)
+    k = rng.standard_normal((2, 6))
+    grad = sensitivity(model, x, k)  # mean over the two snapshots of d(k' g(x)) / dx
+    d = rng.standard_normal(x.shape[1:]) * x.std(axis=(0, 2, 3), keepdims=True)[0]  # a direction, channel-scaled
+    eps = 1e-2
+
+    def f(s):
+        with torch.inference_mode():
+            c = model.encode(torch.from_numpy((x + s * d).astype(np.float32))).double().numpy()
+        return float(np.mean(np.einsum("nk,nk->n", c, k)))
+    fd = (f(eps) - f(-eps)) / (2 * eps)
+    assert fd == pytest.approx(float((grad * d).sum()), rel=2e-2)
+
+
+def test_analyze_law_and_validate_on_a_tiny_mpc_run(tiny):
+    out = tiny / "mpc_analysed"
+    _ok(["mpc", "--model", str(tiny / "model"), "--goal", str(tiny / "goal.h5"), "--start", str(tiny / "start.h5"),
+         "--steps", "16", *TINY, *MPC_SETS, "--out", str(out), "--quiet"])
+    a = _ok(["mpc", "analyze", str(out), "--max-lag", "2", "--law", "--validate", *TINY, "--json", "--quiet"])
+    assert a["region"] == "centreline" and a["y_over_d"] == 0.0 and a["lag"] in (0, 1, 2)
+    assert a["near_ties"][0]["x_over_d"] == a["x_over_d"] and {"amplitude_ratio", "phase_deg"} <= set(a["spectrum"])
+    law = a["law"]  # the exact law reproduces the inputs the QP chose where no bound was active
+    assert law["free_intervals"] > 0 and law["max_abs_deviation"] < 1e-5
+    assert (out / "mpc_law.png").stat().st_size > 5000 and (out / "law.npz").is_file()
+    v = a["validation"]
+    assert v["steps"] == 16 and v["lag"] == a["lag"] and v["gain"] == pytest.approx(a["gain"])
+    assert {"lift_ratio", "residual_ratio", "u_mean", "cl_mean", "suppresses"} <= set(v) and "lift_ratio" in v["mpc"]
+    assert json.loads((out / "analysis.json").read_text())["validation"] == v
+    with open_episode(out / "validation" / "episode.h5") as ep:  # the delayed law, as derived
+        k = [tuple(p) for p in ep.probe_xy.tolist()].index((a["x_over_d"], a["y_over_d"]))
+        vk = ep.probes[:, k, 1]
+        lag = a["lag"]
+        np.testing.assert_allclose(ep.u[lag:], np.clip(a["gain"] * vk[: len(vk) - lag], -0.42, 0.42), atol=1e-9)
+    p = _ok(["pcontrol", "--from-mpc", str(out), "--steps", "8", "--start", str(tiny / "start.h5"), *TINY,
+             "--out", str(tiny / "from_mpc"), "--json", "--quiet"])
+    assert p["lag"] == a["lag"] and p["gain"] == pytest.approx(a["gain"])
+
+
 def test_vbf_and_unforced_models_are_refused(tiny):
     class Fake:
         name = "vbf"

@@ -1,0 +1,101 @@
+"""The analysis of MPC inputs on synthetic runs with a known law, the cross-spectrum, the exact
+law of the condensed QP, and the delayed-sensor P-law."""
+
+import numpy as np
+import pytest
+
+from mpc.analyze import centreline, cross_spectrum, find_law, local_maxima
+from mpc.law import affine_law
+from mpc.qp import BoxQP, condense
+from taichi_cfd.policy import Observation, PPolicy
+
+XS = np.linspace(-2.0, 9.0, 56)  # grid columns [D]; the rear surface at 0.5 D
+
+
+def _smooth_noise(rng, n, w, width=3):
+    """(n, 1, w) independent smooth random signals in time, one per column."""
+    z = rng.standard_normal((n + 2 * width, w))
+    k = np.hanning(2 * width + 1)
+    return np.stack([np.convolve(z[:, j], k, "valid") for j in range(w)], 1)[:n, None, :]
+
+
+def test_find_law_recovers_the_point_gain_and_lag_of_a_known_law():
+    rng = np.random.default_rng(0)
+    n, lag, j0, gain = 400, 3, 30, 0.4
+    v = _smooth_noise(rng, n, len(XS))
+    u = np.zeros(n)
+    u[lag:] = gain * v[: n - lag, 0, j0]  # u_k = K v_{k-3}(x0)
+    fits, ties = find_law(u[lag:], v[lag:], XS, 6, np.ones(n - lag, bool))
+    assert ties[0] == [lag, 0, j0] and len(ties) == 1
+    assert fits["gain"][lag, 0, j0] == pytest.approx(gain, rel=1e-9)
+    assert fits["score"][lag, 0, j0] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_the_fit_leaves_out_intervals_on_the_bound():
+    rng = np.random.default_rng(1)
+    n, j0 = 300, 20
+    v = _smooth_noise(rng, n, len(XS))
+    u = np.clip(0.4 * v[:, 0, j0], -0.5, 0.5)  # saturates often
+    free = np.abs(u) < 0.5 * (1 - 1e-6)
+    assert 0.2 < free.mean() < 0.9
+    fits, ties = find_law(u, v, XS, 0, free)
+    assert ties[0] == [0, 0, j0] and fits["gain"][0, 0, j0] == pytest.approx(0.4, rel=1e-9)
+
+
+def test_a_pure_travelling_wave_gives_near_ties_not_one_point():
+    t = np.arange(400) * 0.5
+    k, omega = 2 * np.pi / 5.0, 2 * np.pi * 0.13  # wavelength 5 D, St 0.13
+    v = np.sin(k * XS[None, :] - omega * t[:, None])[:, None, :]  # (N, 1, W)
+    j0 = int(np.argmin(np.abs(XS - 2.14)))
+    u = 0.4 * v[:, 0, j0]
+    fits, ties = find_law(u, v, XS, 4, np.ones(len(t), bool))
+    assert len(ties) >= 4  # every half wavelength, at every lag
+    assert [0, 0, j0] in ties and ties[0] == [0, 0, j0]  # the smallest lag, then the best fit
+    same_lag = [tt for tt in ties if tt[0] == 0]
+    gains = [fits["gain"][tuple(tt)] for tt in same_lag]
+    assert min(gains) < 0 < max(gains)  # half a wavelength apart: the opposite sign
+
+
+def test_local_maxima_and_the_centreline_interpolation():
+    s = np.array([[[0.0, 1.0, 0.0, 2.0, 1.0]]])
+    assert local_maxima(s)[0, 0].tolist() == [False, True, False, True, False]
+    ys = np.array([-0.3, -0.1, 0.1, 0.3])
+    v = np.arange(4.0)[None, :, None] * np.ones((2, 4, 3))  # v = row index
+    assert np.allclose(centreline(v, ys), 1.5)
+
+
+def test_cross_spectrum_finds_the_frequency_gain_and_phase():
+    dt, f = 0.5, 0.13
+    t = np.arange(600) * dt
+    v = np.sin(2 * np.pi * f * t)
+    u = -0.09 * v  # a negative gain: 180 degrees
+    sp = cross_spectrum(u, v, dt)
+    assert sp["frequency"] == pytest.approx(f, abs=2e-3)
+    assert sp["amplitude_ratio"] == pytest.approx(0.09, rel=1e-6)
+    assert abs(abs(sp["phase_deg"]) - 180) < 1e-6
+    late = 0.2 * np.sin(2 * np.pi * f * t - np.pi / 2)  # u lags v by a quarter period
+    assert cross_spectrum(late, v, dt)["phase_deg"] == pytest.approx(-90, abs=1.0)
+
+
+def test_the_affine_law_is_the_unconstrained_qp_solution():
+    rng = np.random.default_rng(2)
+    k, horizon, r = 5, 8, 0.3
+    a = 0.9 * np.linalg.qr(rng.standard_normal((k, k)))[0]
+    b, c0, goal = rng.standard_normal(k), rng.standard_normal(k), rng.standard_normal(k)
+    gain, k0 = affine_law(a, b, goal, horizon, r)
+    h, g = condense(a, b, c0, goal, horizon, r)
+    sol = BoxQP(horizon, 1e3).solve(h, g)  # a bound far away: inactive
+    assert sol.ok and sol.u[0] == pytest.approx(gain @ c0 + k0, rel=1e-8, abs=1e-10)
+
+
+def test_the_delayed_sensor_acts_on_v_lag_intervals_old_and_resumes():
+    p = PPolicy(0, (2.14, 0.0), gain=0.5, u_max=0.42, lag=2)
+    vs = [0.1, -0.2, 0.3, 0.05, -0.4]
+    obs = [Observation(k, 0.5 * k, None, np.array([[1.0, v]]), 0.0, 0.0, None) for k, v in enumerate(vs)]
+    us = [p.act(o)[0] for o in obs[:3]]
+    assert us == [0.0, 0.0, pytest.approx(0.05)]  # u = 0 until the sensor has seen two intervals
+    q = PPolicy(0, (2.14, 0.0), gain=0.5, u_max=0.42, lag=2)
+    q.set_state(p.state())  # a resumed loop continues with the same delayed values
+    assert [q.act(o)[0] for o in obs[3:]] == [p.act(o)[0] for o in obs[3:]] == [pytest.approx(-0.1), pytest.approx(0.15)]
+    with pytest.raises(ValueError, match="lag"):
+        PPolicy(0, (2.14, 0.0), 0.4, 0.42, substeps=4, lag=1)

@@ -689,6 +689,8 @@ def pcontrol(
     from mpc.loop import ensure_start
     from mpc.pcontrol import run_pcontrol
 
+    if gain is not None and not math.isfinite(gain):  # an argument check; run_pcontrol refuses it too
+        _refuse(f"--gain {gain} must be a finite number (the paper's K = 0.4)")
     xy, law = None, None
     if from_mpc is not None:
         law = load_analysis(from_mpc)

@@ -43,7 +43,7 @@ from typing import Callable
 from learn.config import LearnConfig
 from learn.evaluate import ci_text, clip_text
 from learn.pipeline import evaluate_files, train_files
-from mpc.config import ControlConfig
+from mpc.config import STEADY, SUPPRESSED, ControlConfig
 from taichi_cfd import validate as v
 from taichi_cfd.config import SECTIONS, Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
@@ -308,8 +308,8 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
              control: ControlConfig | None = None, raw: dict | None = None, campaign_scale: float = 0.5,
              control_steps: int = 400, dmd_r: float = 300.0, device: str = "cpu", progress: bool = True,
              log: Callable[[str], None] = print) -> dict:
-    from mpc.analyze import analyze_run
     from mpc.figures import compare_figure
+    from mpc.law import analyze
     from taichi_cfd.campaign import manifest_files, run_campaign
 
     if min(windows, unforced_epochs, baseline_updates, control_steps) < 1 or not 0 < campaign_scale <= 10:
@@ -348,11 +348,11 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     pc = replace(control.pcontrol, steps=control_steps)
     loops = {}
 
-    def pcontrol_job(name: str, probe, gain: float | None = None) -> tuple:
+    def pcontrol_job(name: str, probe, gain: float | None = None, lag: int = 0) -> tuple:
         folder = out / f"pcontrol_{name.replace('*', 'star').replace('/', '_')}"
-        fn = partial(loop_task, "pcontrol", cfg, pc=pc, start=start, out_dir=folder, gain=gain,
+        fn = partial(loop_task, "pcontrol", cfg, pc=replace(pc, lag=lag), start=start, out_dir=folder, gain=gain,
                      probe=probe if isinstance(probe, str) else tuple(probe), cache=out / "reference")
-        return (f"pcontrol_{name}", {"pcontrol": pc.__dict__, "probe": probe, "gain": gain}, [start],
+        return (f"pcontrol_{name}", {"pcontrol": replace(pc, lag=lag).__dict__, "probe": probe, "gain": gain}, [start],
                 [folder / "summary.json"], fn, "control")
 
     base = {**raw, "solver": {**raw.get("solver", {}), "threads": 1}}
@@ -428,12 +428,13 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     got = st.run_group("closed_loops", jobs, pool)
     loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"], **{f"pcontrol {p}": got[f"pcontrol_{p}"]
                                                                    for p in PROBES[1:]}})
-    analysis = st.run("analysis", {}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
-                      lambda: analyze_run(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3)),
+    # the law on the centreline the MPC's inputs follow, and the MPC's exact feedback map
+    analysis = st.run("analysis", {"region": "centreline"}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
+                      lambda: analyze(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3), law=True),
                       code="control")
-    # the law read off the MPC run, in closed loop: does it suppress by itself? (its lag is not applied)
+    # the law read off the MPC run, with its lag, in closed loop: does it suppress by itself?
     got = st.run_group("closed_loop_mpc_law", [pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]],
-                                                            analysis["gain"])], pool)
+                                                            analysis["gain"], analysis["lag"])], pool)
     loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
     pool.close()
     pfolders = [Path(loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
@@ -454,10 +455,17 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
                "budget_cut": any(b["budget_cut"] for b in budget.values()), "budget": budget,
                "solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
                "mpc": {k: loops["mpc"].get(k) for k in keys}, "mpc_dmd": {k: loops["mpc_dmd"].get(k) for k in keys},
-               "analysis": {k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "y_over_d", "gain",
-                                                     "correlation", "lag")},
+               "analysis": {**{k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "y_over_d", "gain", "lag",
+                                                        "score", "correlation", "region", "spectrum", "at_d_star")},
+                            "near_ties": len(analysis["near_ties"]),
+                            "law": {k: analysis["law"][k] for k in ("channel", "peak_x_over_d", "peak_y_over_d",
+                                                                    "channel_share", "max_abs_deviation")},
+                            "validation": {"lift_ratio": law["lift_ratio"], "residual_ratio": law["residual_ratio"],
+                                           "u_mean": law["u_mean"], "cl_mean": law["cl_mean"],
+                                           "suppresses": law["lift_ratio"] <= SUPPRESSED,
+                                           "steady": abs(law["u_mean"]) <= STEADY}},
                "pcontrol": {p: {k: loops[f"pcontrol {p}"][k] for k in steady} for p in PROBES},
-               "pcontrol_mpc_law": {"probe_xy": law["probe_xy"], "gain": law["gain"], "lag_not_applied": analysis["lag"],
+               "pcontrol_mpc_law": {"probe_xy": law["probe_xy"], "gain": law["gain"], "lag": analysis["lag"],
                                     **{k: law[k] for k in steady}},
                "data": {"unforced": unforced, "campaign": camp["campaign"]["files"],
                         "campaign_test": camp["campaign_test"]["files"]},
@@ -489,7 +497,6 @@ def _f(x, fmt=".3f") -> str:
 
 LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "takeishi": "Takeishi", "vbf": "Deep VBF",
           "mean_field": "mean field", "persistence": "persistence"}
-SUPPRESSED = 0.2  # lift ratio at or below which shedding counts as suppressed
 
 
 def _ci(e: dict) -> str:
@@ -523,7 +530,7 @@ def answer(s: dict) -> list[str]:
     """The five lines a researcher reads first: control, the P-laws, prediction twice, the cost."""
     m, d, a, law = s["mpc"], s["mpc_dmd"], s["analysis"], s["pcontrol_mpc_law"]
     p = s["pcontrol"]
-    lag = f", lag {a['lag']} not applied" if a.get("lag") else ""
+    lag = f", a sensor {a['lag']} intervals late" if a.get("lag") else ""
     cut = [k for k, b in s["budget"].items() if b["budget_cut"]]
     return [
         f"**Does MPC suppress shedding?** With Deep Koopman it {_verdict(m['lift_ratio'])} (lift ratio "
@@ -606,9 +613,16 @@ def report(s: dict, evaluated: dict) -> str:
     for label, paper, m in rows:
         lines.append(f"| {label} | {paper} | {_f(m['lift_ratio'])} | {_f(m['residual_ratio'])} | {_f(m['max_abs_u'])} | "
                      f"{_f(m.get('u_mean'), '+.4f')} | {_f(m.get('abs_u_mean'), '.4f')} | {_f(m.get('cl_mean'), '+.4f')} |")
-    lines += ["", f"`koop mpc analyze` on the MPC run: the point {a['d_star_behind_rear']:.2f} D behind the rear surface "
-              f"(x = {a['x_over_d']:.2f}, y = {a['y_over_d']:.2f} D), K = {a['gain']:.3f}, correlation "
-              f"{a['correlation']:.3f}, lag {a['lag']}. Controller / solver ms per interval: Deep Koopman "
+    lw, sp = a["law"], a["spectrum"]
+    lines += ["", f"`koop mpc analyze --law` on the MPC run (the {a['region']}): the law u = K v(x, t - lag) / U with "
+              f"the best fit at the smallest lag is at {a['d_star_behind_rear']:.2f} D behind the rear surface "
+              f"(x = {a['x_over_d']:.2f}, y = {a['y_over_d']:.2f} D), K = {a['gain']:.3f}, lag {a['lag']}, R^2 "
+              f"{a['score']:.3f} (correlation {a['correlation']:.3f}; at the shedding frequency |U/V| "
+              f"{sp['amplitude_ratio']:.3f}, phase {sp['phase_deg']:.0f} deg); {a['near_ties']} near-ties (one every "
+              f"half wavelength and lag: a travelling wave), listed in mpc/analysis.json. At d* the lag-0 law has K "
+              f"{a['at_d_star']['gain']:.3f}, R^2 {a['at_d_star']['score']:.2f}. The MPC's exact law u_0 = k'c + k_0 "
+              f"reproduces its inputs to {lw['max_abs_deviation']:.1e}; its sensitivity to v peaks at "
+              f"({lw['peak_x_over_d']:.2f}, {lw['peak_y_over_d']:.2f}) D (mpc/mpc_law.png). Controller / solver ms per interval: Deep Koopman "
               f"{_f(s['mpc']['controller_ms_per_step'], '.2f')} / {_f(s['mpc']['solver_ms_per_interval'], '.1f')}, "
               f"DMD {_f(s['mpc_dmd']['controller_ms_per_step'], '.2f')} / "
               f"{_f(s['mpc_dmd']['solver_ms_per_interval'], '.1f')}.", ""]
@@ -619,7 +633,7 @@ def report(s: dict, evaluated: dict) -> str:
     for name in ("mpc", "mpc_dmd"):
         lines += [f"![{name}]({name}/mpc_residual.png)", ""]
     lines += ["![MPC with DMD: lift](mpc_dmd/mpc_lift.png)", "", "![MPC snapshots](mpc/mpc_snapshots.png)", "",
-              "![MPC inputs vs K v(d*)](mpc/mpc_inputs.png)", "", "![P-law residuals](pcontrol_residuals.png)", ""]
+              "![MPC inputs vs K v(d*)](mpc/mpc_inputs.png)", "", "![the MPC's exact law](mpc/mpc_law.png)", "", "![P-law residuals](pcontrol_residuals.png)", ""]
     ep = s["epochs"]
     lines += ["## What the quick demo gives up", "",
               f"Against the full runs (docs/control.md): control episodes of {s['control_steps']} intervals instead of "

@@ -14,6 +14,7 @@ import numpy as np
 
 from mpc.config import PLUGINS, MPCConfig
 from mpc.qp import BoxQP, condense
+from taichi_cfd.config import ConfigError
 
 
 def synthetic_sequence(cfg: MPCConfig, solves: int, k: int = 32, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -64,7 +65,7 @@ def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -
 
 def bench_mpc(cfg: MPCConfig, model: Path | None = None, run: Path | None = None, solves: int = 200) -> dict:
     if (model is None) != (run is None):
-        raise ValueError("give both --model and --run (a koop mpc run with that model), or neither")
+        raise ConfigError("give both --model and --run (a koop mpc run with that model), or neither")
     seq = recorded_sequence(cfg, model, run, solves) if run else synthetic_sequence(cfg, solves)
     ref_qp = BoxQP(cfg.horizon, cfg.u_max, "qpoases", cfg.tol)
     ref = [ref_qp.solve(h, g).u for h, g in seq]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 import time
 from pathlib import Path
@@ -112,6 +113,8 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     data - ``train_data``, default the files in its model.json - and two oracles).
     """
     check_output_folder(out_dir)
+    if max_radius is not None and not (math.isfinite(max_radius) and max_radius >= 0):
+        raise ModelError(f"max_radius = {max_radius} must be a finite number >= 0 (0: no eigenvalue clip)")
     models = {}
     for d in model_dirs:
         m = load_model(d, device)
@@ -121,10 +124,7 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
         models[name] = m
     first = next(iter(models.values()))
     cfg = cfg or LearnConfig.from_dict(first.meta["learn_config"]).eval
-    try:
-        episodes = load_episodes(data)
-    except DataFileError as e:
-        raise ModelError(str(e)) from None
+    episodes = load_episodes(data)  # a bad data file raises its own DataFileError
     t0 = time.perf_counter()
     orc = None
     if limits:

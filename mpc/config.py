@@ -20,6 +20,8 @@ PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
 # d*/2 and 2 d* are measured from the rear surface too (Morton et al. 2018).
 REAR = 0.5
 D_STAR = (2.14, 0.02)
+SUPPRESSED = 0.2  # lift ratio at or below which a controller is said to suppress the shedding
+STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
 NAMED_PROBES = {"d*": D_STAR, "d*/2": (REAR + (D_STAR[0] - REAR) / 2, D_STAR[1]),
                 "2d*": (REAR + 2 * (D_STAR[0] - REAR), D_STAR[1])}
 

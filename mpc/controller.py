@@ -82,12 +82,12 @@ class MPCPolicy(Policy):
         n = self.cfg.history
         self.latents = np.vstack([self.latents, c])[-(n + 1):]
         cost = float(np.linalg.norm(c - self.c_goal))
-        u, qp_ms, ok, iters = 0.0, 0.0, 1.0, 0
+        u, qp_ms, ok, iters = 0.0, 0.0, float("nan"), 0  # qp_ok NaN: no QP ran (the buffer fills)
         if len(self.latents) == n + 1:  # inputs[-n:] are those after latents[:-1]
             sol = self.plan(c, self.refit(self.latents, self.inputs[-n:]))
             qp_ms, iters = sol.ms, sol.iterations
             if sol.ok:
-                u, self.prev = float(sol.u[0]), sol.u
+                ok, u, self.prev = 1.0, float(sol.u[0]), sol.u
             else:
                 ok = 0.0
                 self.prev = np.zeros(self.cfg.horizon)

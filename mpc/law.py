@@ -29,12 +29,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mpc.config import D_STAR, REAR, MPCConfig, PControlConfig
+from mpc.config import D_STAR, REAR, STEADY, SUPPRESSED, MPCConfig, PControlConfig
 from mpc.qp import prediction_matrices
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
-
-SUPPRESSED = 0.2  # lift ratio at or below which a law is said to suppress the shedding (docs/control.md)
-STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
 
 
 def affine_law(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float) -> tuple[np.ndarray, float]:

@@ -16,6 +16,7 @@ import csv
 import hashlib
 import json
 import os
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -42,11 +43,15 @@ DEFAULT_START = Path("runs/start/shedding.h5")
 
 
 def ensure_start(cfg: Config, path: Path, progress: bool = True) -> Path:
-    """``path``, or - for the default start only, when it is missing - a developed Re shedding
-    state simulated once with ``cfg`` (warm-up until the lift peaks settle, then 16 snapshots)."""
+    """``path``, or - for the default start only (however it is spelt), when it is missing - a developed
+    shedding state simulated once with ``cfg`` (warm-up until the lift peaks settle, then 16 snapshots).
+    Any other missing path is refused: a mistyped name should not start a simulation."""
     path = Path(path)
-    if path.exists() or path != DEFAULT_START:
+    if path.exists():
         return path
+    if path.resolve() != DEFAULT_START.resolve():
+        raise DataFileError(f"start file {path} not found: give an existing file (koop sim --out {path} writes one), "
+                            f"or leave --start out to simulate the default {DEFAULT_START} once")
     c = replace(cfg, sim=replace(cfg.sim, snapshots=16, initial=""), forcing=replace(cfg.forcing, kind="none"))
     run_episode(c, path, progress=progress, label="start state")
     return path
@@ -85,21 +90,40 @@ def goal_snapshot(cfg: Config, path: str | Path) -> np.ndarray:
 
 
 def reference_run(cfg: Config, cache: Path, progress: bool = True) -> Path:
-    """The uncontrolled run of ``cfg`` (a loop config), cached under ``cache`` by a hash of
-    the config and the start file's content. Its probes are the default ones whatever the
-    loop observes, so that every controller from one start shares one reference."""
+    """The uncontrolled run of ``cfg`` (a loop config), cached under ``cache`` by a hash of exactly
+    what its checkpoint is checked against (the config, with the start file's path) and of the start
+    file's content. Its probes are the default ones whatever the loop observes, so that every
+    controller from one start shares one reference. A lock on the entry (``filelock``) lets one
+    process simulate it while others wait and then reuse the finished file."""
+    from filelock import FileLock, Timeout
+
     cfg = replace(cfg, observation=replace(cfg.observation, probes=ObservationConfig().probes))
     with open_episode(cfg.sim.initial) as ep:
         start_hash = str(ep.attrs.get("content_hash", ""))
-    key = hashlib.sha256((cfg.to_json().replace(cfg.sim.initial, "") + start_hash).encode()).hexdigest()[:16]
+    key = hashlib.sha256((cfg.to_json() + start_hash).encode()).hexdigest()[:16]
     path = Path(cache) / f"reference_{key}.h5"
     if path.exists():
         return path
-    resume = checkpoint_path(path).exists()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(path) + ".lock")
     try:
-        run_episode(cfg, path, resume=resume, progress=progress, label="uncontrolled reference")
-    except DataFileError:
-        run_episode(cfg, path, progress=progress, label="uncontrolled reference")
+        lock.acquire(timeout=0)
+    except Timeout:
+        if progress:
+            print(f"waiting for another run to finish the uncontrolled reference {path}", file=sys.stderr, flush=True)
+        lock.acquire()
+    try:
+        if path.exists():  # finished while this process waited
+            return path
+        resume = checkpoint_path(path).exists()
+        try:
+            run_episode(cfg, path, resume=resume, progress=progress, label="uncontrolled reference")
+        except DataFileError:
+            if not resume:
+                raise
+            run_episode(cfg, path, progress=progress, label="uncontrolled reference")  # a stale checkpoint
+    finally:
+        lock.release()
     return path
 
 
@@ -115,7 +139,7 @@ def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
         n = min(len(ep.cl), len(ref.cl))
         w = min(window, n)
         sl = slice(n - w, n)
-        lift, lift_ref = amplitude(None, ep.cl[sl]), amplitude(None, ref.cl[sl])
+        lift, lift_ref = amplitude(ep.cl[sl]), amplitude(ref.cl[sl])
         res, res_ref = residual_norm(ep.residual[sl]).mean(), residual_norm(ref.residual[sl]).mean()
         return {"lift_ratio": float(lift / lift_ref), "residual_ratio": float(res / res_ref),
                 "lift_amplitude": float(lift), "lift_amplitude_reference": float(lift_ref),
@@ -149,9 +173,11 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
              progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
     """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary."""
     out_dir = check_output_folder(out_dir)
+    episode = out_dir / "episode.h5"
+    if resume and not checkpoint_path(episode).is_file():  # before the reference is simulated
+        raise DataFileError(f"{checkpoint_path(episode)}: no checkpoint to resume from; start the run without --resume")
     out_dir.mkdir(parents=True, exist_ok=True)
     ref = reference_run(cfg, cache or out_dir.parent / "reference", progress)
-    episode = out_dir / "episode.h5"
     info = run_episode(cfg, episode, resume=resume, progress=progress, policy=policy, label=name,
                        on_snapshot=on_snapshot)
     m = metrics(episode, ref)

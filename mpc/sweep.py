@@ -14,14 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc.config import D_STAR, PControlConfig
+from mpc.config import D_STAR, SUPPRESSED, PControlConfig
 from mpc.loop import check_start, loop_config, metrics, reference_run
 from mpc.pcontrol import check_probe
 from taichi_cfd.campaign import EpisodeSpec, run_campaign
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import write_json_atomic
 
-SUPPRESSED = 0.2
 
 
 def parse_range(text: str, name: str) -> np.ndarray:
@@ -45,6 +44,7 @@ def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.nd
     for x in xs:
         check_probe(cfg, (float(x), y))
     probes = list(cfg.observation.probes)
+    substeps = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
     specs = []
     for x in xs:
         xy = (float(x), float(y))
@@ -52,8 +52,10 @@ def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.nd
         for k in gains:
             sets = (f"sim.snapshots={pc.steps}", f"sim.initial={json.dumps(str(start))}", "forcing.kind='none'",
                     f"observation.probes={json.dumps([list(p) for p in pr])}")
-            specs.append(EpisodeSpec(f"x{x:g}_K{k:+g}", sets, {"kind": "pcontrol", "probe": list(xy),
-                                                                  "gain": float(k), "u_max": pc.u_max}))
+            law = {"kind": "pcontrol", "probe": list(xy), "gain": float(k), "u_max": pc.u_max}
+            if substeps > 1 or pc.lag:  # only then: the keys of earlier sweeps' finished cases stay valid
+                law.update(substeps=substeps, lag=pc.lag)
+            specs.append(EpisodeSpec(f"x{x:g}_K{k:+g}", sets, law))
     lc = loop_config(cfg, start, pc.steps)
     ref = reference_run(lc, out_dir / "reference", progress)
     m = run_campaign(raw, specs, out_dir / "cases", scheduler=scheduler, workers=workers, progress=progress, log=log)
@@ -70,7 +72,7 @@ def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.nd
                "best_case": {"x": float(xs[best[0]]), "gain": float(gains[best[1]]), "lift_ratio": float(lift[best])},
                "suppressing_gain_range_by_x": {f"{x:g}": ([float(gains[ok[i]].min()), float(gains[ok[i]].max())]
                                                          if ok[i].any() else None) for i, x in enumerate(xs)},
-               "steps": pc.steps, "reference": str(ref), "out": str(out_dir)}
+               "steps": pc.steps, "every_step": pc.every_step, "lag": pc.lag, "reference": str(ref), "out": str(out_dir)}
     summary["figure"] = str(sweep_figure(summary, out_dir / "sweep_map.png"))
     write_json_atomic(out_dir / "sweep.json", summary)
     return summary

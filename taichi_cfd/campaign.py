@@ -47,7 +47,8 @@ class EpisodeSpec:
     name: str
     overrides: tuple[str, ...] = ()
     policy: dict = field(default_factory=dict, hash=False)
-    """A closed-loop law instead of the config's forcing: {"kind": "pcontrol", "probe": [x, y], "gain": K}."""
+    """A closed-loop law instead of the config's forcing: {"kind": "pcontrol", "probe": [x, y], "gain": K,
+    "u_max": u_max} and optionally "substeps" (updates per interval) and "lag" (a delayed sensor)."""
 
     @property
     def key(self) -> str:
@@ -104,7 +105,7 @@ def episode_config(base: dict, spec: EpisodeSpec) -> Config:
 
 def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
     """Run (or resume) one episode on this process; returns its manifest entry. Runs on a worker."""
-    from taichi_cfd.datafile import open_episode
+    from taichi_cfd.datafile import DataFileError, open_episode
     from taichi_cfd.episode import checkpoint_path, run_episode
     from taichi_cfd.runtime import ensure_taichi
 
@@ -117,7 +118,8 @@ def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
 
         xy = tuple(spec.policy["probe"])
         probes = list(cfg.observation.probes)
-        policy = PPolicy(probes.index(xy), xy, float(spec.policy["gain"]), float(spec.policy["u_max"]))
+        policy = PPolicy(probes.index(xy), xy, float(spec.policy["gain"]), float(spec.policy["u_max"]),
+                         substeps=int(spec.policy.get("substeps", 1)), lag=int(spec.policy.get("lag", 0)))
     t0 = time.perf_counter()
     resume = checkpoint_path(path).exists()
     running = Path(out_dir) / ".running" / f"{spec.name}.pid"  # which process runs what, while it runs
@@ -125,10 +127,10 @@ def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
     running.write_text(str(os.getpid()))
     try:
         info = run_episode(cfg, path, resume=resume, progress=False, policy=policy)
-    except Exception:
+    except DataFileError:  # a stale or unreadable checkpoint: start afresh (a diverged run is not retried)
         if not resume:
             raise
-        info = run_episode(cfg, path, progress=False, policy=policy)  # a stale checkpoint: start afresh
+        info = run_episode(cfg, path, progress=False, policy=policy)
     finally:
         running.unlink(missing_ok=True)
     with open_episode(path) as ep:
@@ -175,6 +177,8 @@ def run_campaign(base: dict, specs: list[EpisodeSpec], out_dir: Path, scheduler:
 
     from taichi_cfd.resources import check_output_folder
 
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers = {workers!r} must be an integer >= 1 (None: one per {'{'}solver.threads{'}'} cores)")
     out_dir = check_output_folder(out_dir)
     cfgs = [episode_config(base, s) for s in specs]  # every episode validated before any runs
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,9 @@
     env = gymnasium.make("taichi_cfd.env:koop/Cylinder-v0", config="configs/quick.toml")
 
 - action: Box(-u_max, u_max, (1,), float32), u = Omega D / U (counter-clockwise positive),
-  held over one snapshot interval / ``substeps``;
+  held over one snapshot interval / ``substeps``; ``action_scale="unit"``: Box(-1, 1) and
+  u = a u_max (the normalised, symmetric box RL libraries expect). An action outside the box is
+  clipped (gymnasium's convention), with one warning per environment; a non-finite one is refused;
 - observation (``obs``): "probes" - (u, v) / U at the probe points, (2 P,); "forces" -
   (C_D, C_L); "snapshot" - the observation grid's channels (C, H, W); all float32;
 - reward (``reward``), averaged over the step: "lift" -C_L^2, "drag" -C_D (HydroGym's), or
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -35,6 +38,7 @@ from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.solver import SimulationDiverged
 
 OBSERVATIONS = ("probes", "forces", "snapshot")
+ACTION_SCALES = ("physical", "unit")
 REWARDS = ("lift", "drag", "residual")
 # the three paper probes (d*/2, d*, 2 d*) plus a small wake grid, x in {1, 2, 3, 4}, y in {-1, 1}
 DEFAULT_PROBES = ((1.32, 0.02), (2.14, 0.02), (3.78, 0.02)) + tuple(
@@ -57,9 +61,13 @@ class CylinderEnv(gym.Env):
 
     def __init__(self, config: str = "configs/quick.toml", obs: str = "probes", reward: str = "lift",
                  substeps: int = 1, probes=DEFAULT_PROBES, start: str | None = None, u_max: float = 0.42,
-                 cache: str = "runs/env", sets: tuple[str, ...] = ()):
+                 cache: str = "runs/env", sets: tuple[str, ...] = (), action_scale: str = "physical"):
         if obs not in OBSERVATIONS or reward not in REWARDS:
             raise ValueError(f"obs must be one of {OBSERVATIONS} and reward one of {REWARDS}, got {obs!r}, {reward!r}")
+        if action_scale not in ACTION_SCALES:
+            raise ValueError(f"action_scale must be one of {ACTION_SCALES}, got {action_scale!r}")
+        if not (np.isfinite(u_max) and 0 < u_max <= 3):
+            raise ValueError(f"u_max = {u_max} must lie in (0, 3] (the paper: ~0.42)")
         cfg = load_config(config, list(sets))
         cfg = replace(cfg, observation=replace(cfg.observation, probes=tuple(tuple(p) for p in probes)))
         n = cfg.flow.units.steps(cfg.sim.snapshot_interval)
@@ -72,7 +80,10 @@ class CylinderEnv(gym.Env):
         with open_episode(self.start) as ep:
             self._state = ep.final_state()
         self.runner = FlowRunner(cfg)
-        self.action_space = gym.spaces.Box(-self.u_max, self.u_max, (1,), np.float32)
+        self.scale = self.u_max if action_scale == "unit" else 1.0  # u = scale * action
+        bound = 1.0 if action_scale == "unit" else self.u_max
+        self.action_space = gym.spaces.Box(-bound, bound, (1,), np.float32)
+        self._warned = False
         o = cfg.observation
         shape = {"probes": (2 * len(o.probes),), "forces": (2,), "snapshot": (len(o.channels), o.ny, o.nx)}[obs]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
@@ -102,7 +113,15 @@ class CylinderEnv(gym.Env):
         return x, self._info(ob)
 
     def step(self, action):
-        u = float(np.clip(np.asarray(action, float).reshape(-1)[0], -self.u_max, self.u_max))
+        a = np.asarray(action, float).reshape(-1)
+        if a.size != 1 or not np.isfinite(a[0]):
+            raise ValueError(f"action {action!r}: give one finite number in [{self.action_space.low[0]:g}, "
+                             f"{self.action_space.high[0]:g}]")
+        u = float(np.clip(self.scale * a[0], -self.u_max, self.u_max))
+        if u != self.scale * a[0] and not self._warned:
+            warnings.warn(f"action {a[0]:g} lies outside the action space [{self.action_space.low[0]:g}, "
+                          f"{self.action_space.high[0]:g}]: clipped (warned once per environment)", stacklevel=2)
+            self._warned = True
         s = self.runner.solver
         s.set_input(u)
         cd, cl = [], []

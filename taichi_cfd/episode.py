@@ -95,7 +95,7 @@ def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
                     developed = True
                     break
     s.set_input(0.0)
-    amp = amplitude(None, np.array(cl_hist[-100:])) if cl_hist else math.nan
+    amp = amplitude(np.array(cl_hist[-100:])) if cl_hist else math.nan
     return {"warmup_t": s.t, "developed": developed, "warmup_cl_amplitude": amp}
 
 
@@ -243,7 +243,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         res = f["residual"][rows - 1] if rows else [math.nan, math.nan]
         return {"path": str(out), "snapshots": rows, "st": strouhal(t, cl) if rows > 2 else math.nan,
                 "cd_mean": float(np.mean(cd)) if rows else math.nan,
-                "cl_amplitude": amplitude(t, cl) if rows else math.nan,
+                "cl_amplitude": amplitude(cl) if rows else math.nan,
                 "residual_last": [float(x) for x in res], "t_recorded": float(rows * sim.snapshot_interval),
                 "u_min": float(np.min(u)) if rows else math.nan,
                 "u_max": float(np.max(u)) if rows else math.nan, **warm}
@@ -267,7 +267,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
                         _save_npz_atomic(ckpt, **run.state(), rows=k + 1, warm=json.dumps(warm),
                                          config=cfg.to_json(), policy=attrs["policy"], **extra)
                 recent_cl.append(ob.cl)
-                note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(None, list(recent_cl)):.3g}"
+                note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(list(recent_cl)):.3g}"
                 if "qp_ms" in info:
                     note += f"  QP {info['qp_ms']:.2f} ms"
                 p.update(ob.t + sim.snapshot_interval, s.it, note=f"{k + 1}/{sim.snapshots}  {note}")
@@ -341,7 +341,7 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
     asym = float(max(np.abs(ux - ux[:, ::-1]).max(), np.abs(uy + uy[:, ::-1]).max()) / u)
     info = {"path": str(out), "kind": kind, "snapshots": 1, "converged": converged, "t": s.t,
             "residual_last": [float(hist[-1, 1]), float(hist[-1, 2])], "residual_min": float(hist[:, 1:3].max(1).min()),
-            "cd": cd, "cl": cl, "asymmetry": asym, "lift_amplitude_last": amplitude(None, hist[-20:, 3])}
+            "cd": cd, "cl": cl, "asymmetry": asym, "lift_amplitude_last": amplitude(hist[-20:, 3])}
     writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)
     writer.append(obs.snapshot(rho, ux, uy), 0.0, 0.0, cd, cl, obs.probes(ux, uy), hist[-1, 1:3])
     writer.f.create_dataset("residual_history", data=hist)  # (M, 4): t, residual x, residual y, C_L

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 from taichi_cfd.config import Config, ConfigError
@@ -82,12 +83,22 @@ def existing_ancestor(path: Path) -> Path:
     return p
 
 
+def _writable(base: Path, what: str, path: Path) -> None:
+    """Refuse a folder no file can be created in - tried, not inferred from permission bits (root
+    passes those even on /proc)."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=base, prefix=".koop-write-test-")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise ConfigError(f"{what} {path}: cannot write in {base} ({e.strerror or e}); choose a writable folder") from None
+
+
 def _check_parent(path: Path, what: str) -> None:
     base = existing_ancestor(path.parent)
     if not base.is_dir():
         raise ConfigError(f"{what} {path}: {base} is a file, not a folder; choose another path")
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise ConfigError(f"{what} {path}: cannot write in {base} (permission denied); choose a writable folder")
+    _writable(base, what, path)
 
 
 def check_output_file(path: Path | str, what: str = "--out") -> Path:
@@ -109,8 +120,7 @@ def check_output_folder(path: Path | str, what: str = "--out") -> Path:
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{what} {path} is an existing file, not a folder; give a folder path")
     if path.is_dir():
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise ConfigError(f"{what} {path}: cannot write in it (permission denied); choose a writable folder")
+        _writable(path, what, path)
         return path
     _check_parent(path, what)
     return path

@@ -36,8 +36,8 @@ def peaks(t: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t[k] + d * dt, y0 - 0.25 * (ym - yp) * d
 
 
-def amplitude(t: np.ndarray, y: np.ndarray) -> float:
-    """Half the peak-to-peak of y."""
+def amplitude(y: np.ndarray) -> float:
+    """Half the peak-to-peak of y (any sampling)."""
     return 0.5 * float(np.max(y) - np.min(y)) if len(y) else math.nan
 
 

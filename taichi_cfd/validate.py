@@ -144,7 +144,7 @@ def saturated_shedding(cfg: Config, t_end: float = 200.0, t_kick: float = 5.0, k
     eps = blockage_epsilon(cfg.flow.blockage, float(np.mean(cd[m])))
     res = {"re": cfg.flow.re, "st": st, "st_corrected": st / (1 + eps), "cd_mean": float(np.mean(cd[m])),
            "cl_mean": float(np.mean(cl[m])),
-           "cl_amplitude": amplitude(t[m], cl[m]), "mlups": s.it * s.geometry.cells / wall / 1e6,
+           "cl_amplitude": amplitude(cl[m]), "mlups": s.it * s.geometry.cells / wall / 1e6,
            "cells": s.geometry.cells, "steps": s.it, "blockage": cfg.flow.blockage, "blockage_eps": eps}
     return s, hist, res
 

@@ -118,6 +118,8 @@ MAKERS = {
     "m_pickle": lambda a, p: _model(a, p, raw=pickle.dumps({"meta": _Evil()}, protocol=4)),
     "m_foreign": lambda a, p: _model(a, p, raw=_torch_bytes({"weights": torch.zeros(2)})),
     "t_garbage": lambda a, p: _ckpt_folder(p, b"garbage" * 50),
+    "run_badjson": lambda a, p: (p.mkdir(), (p / "summary.json").write_text('{"policy": {"kind": "mpc"')),
+    "run_nokeys": lambda a, p: (p.mkdir(), (p / "analysis.json").write_text('{"x_over_d": 2.0}')),
     "t_trunc": lambda a, p: _ckpt_folder(p, _torch_bytes({"model": torch.zeros(1000)})[:300]),
 }
 
@@ -241,11 +243,21 @@ CASES = [
     (["mpc", "--model", "{dmd}", "--goal", G, *Q, "--out", "{tmp}/r"], 1, "not an HDF5 file"),
     (["mpc", "--model", M, *MPC, "--out", "{f:file}"], 2, "is an existing file"),
     (["mpc", "analyze", "{tmp}/nowhere"], 1, "summary.json not found"),
+    (["mpc", "analyze", "{f:run_badjson}"], 1, "is not a JSON file"),
+    (["mpc", "analyze", "{f:run_badjson}", "--region", "everywhere"], 1, "region 'everywhere'"),
+    (["mpc", "analyze", "{f:run_badjson}", "--max-lag", "-1"], 2, "--max-lag"),
+    (["mpc", "--model", M, *MPC, "--start", E, "--resume", "--out", "{tmp}/r"], 1, "no checkpoint to resume from"),
+    (["mpc", "--model", M, *MPC, "--start", "{tmp}/typo.h5", "--out", "{tmp}/r"], 1, "start file"),
+    (["bench", "mpc", *Q, "--model", M], 2, "give both --model and --run"),
+    (["sim", *Q, "--out", "/proc/koop.h5"], 2, "cannot write in /proc"),
     # -- pcontrol ----------------------------------------------------------------------------
     (["pcontrol", *Q, "--probe", "0.1,0.1"], 1, "inside the cylinder"),
     (["pcontrol", *Q, "--probe", "50,0"], 1, "off the observation grid"),
     (["pcontrol", *Q, "--probe", "d**"], 2, "give d*, d*/2, 2d* or X,Y"),
     (["pcontrol", *Q, "--gain", "nan"], 2, "--gain nan must be a finite number"),
+    (["pcontrol", *Q, "--from-mpc", "{f:run_nokeys}"], 1, "lacks y_over_d, gain, lag"),
+    (["pcontrol", *Q, "--lag", "-1"], 2, "--lag"),
+    (["pcontrol", *Q, "--lag", "2", "--every-step"], 2, "pcontrol.lag = 2 needs pcontrol.every_step = false"),
     (["pcontrol", *Q, "--set", "pcontrol.steps=2.5"], 2, "pcontrol.steps = 2.5 must be a whole number"),
     (["pcontrol", *Q, "--out", "{f:file}"], 2, "is an existing file"),
     (["pcontrol", *Q, "--start", G, "--out", "{tmp}/p"], 1, "not an HDF5 file"),
@@ -381,3 +393,41 @@ def test_the_library_api_refuses_what_the_cli_refuses(tmp_path):
     with pytest.raises(ConfigError, match="is not a torch device"):  # --device foo
         configure_torch("foo", 2)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, tmp_path):
+    """The control and data cases of the table, called from Python."""
+    from benchmarks.mpc import bench_mpc
+    from learn.dynamics import ModelError
+    from learn.pipeline import evaluate_files
+    from mpc.analyze import analyze_run, load_analysis
+    from mpc.config import MPCConfig, PControlConfig
+    from mpc.controller import ControlError
+    from mpc.loop import load_summary
+    from mpc.pcontrol import pcontrol_policy
+    from taichi_cfd.campaign import EpisodeSpec, run_campaign
+    from taichi_cfd.config import ConfigError, load_config
+    from taichi_cfd.datafile import DataFileError
+
+    cfg = load_config(Path(TINY), [])
+    with pytest.raises(ControlError, match="finite"):  # koop pcontrol --gain nan
+        pcontrol_policy(cfg, PControlConfig(), gain=float("nan"))
+    with pytest.raises(ConfigError, match="needs pcontrol.every_step = false"):  # --lag 2 --every-step
+        PControlConfig(lag=2, every_step=True)
+    with pytest.raises(ModelError, match="max_radius = -1"):  # was: silently no clip
+        evaluate_files([assets["model"]], [assets["test"]], tmp_path / "e", max_radius=-1.0)
+    with pytest.raises(ConfigError, match="give both --model and --run"):  # koop bench mpc --model M
+        bench_mpc(MPCConfig(), model=assets["model"])
+    with pytest.raises(ConfigError, match="workers = 0"):  # was: silently the default
+        run_campaign({}, [EpisodeSpec("a")], tmp_path / "c", workers=0)
+    bad = tmp_path / "bad"
+    MAKERS["run_badjson"](assets, bad)
+    with pytest.raises(DataFileError, match="is not a JSON file"):
+        load_summary(bad)
+    with pytest.raises(DataFileError, match="region"):
+        analyze_run(bad, region="everywhere")
+    keys = tmp_path / "keys"
+    MAKERS["run_nokeys"](assets, keys)
+    with pytest.raises(DataFileError, match="lacks y_over_d, gain, lag"):
+        load_analysis(keys)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad", "keys"]

@@ -208,3 +208,20 @@ def test_goal_or_start_of_another_grid_is_refused_naming_the_field(tiny):
     r = runner.invoke(app, ["mpc", "--model", str(tiny / "model"), *TINY, "--goal", str(tiny / "goal.h5"),
                             "--start", str(tiny / "start.h5"), "--set", "mpc.plugin=hpipm"])
     assert r.exit_code == 2 and "stage-wise" in r.output
+
+
+def test_two_runs_at_once_share_one_reference(tiny):
+    """Two terminals, one output folder: the second waits on the reference's lock and reuses it."""
+    import subprocess
+    import sys
+
+    runs = tiny / "together"
+    cmds = [[sys.executable, "cli.py", "pcontrol", "--probe", probe, "--gain", "0.4", "--steps", "10",
+             "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(runs / name),
+             "--quiet", "--json"] for probe, name in (("d*", "a"), ("2d*", "b"))]
+    procs = [subprocess.Popen(c, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in cmds]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err
+    refs = [json.loads(out.strip().splitlines()[-1])["reference"] for out, _ in outs]
+    assert refs[0] == refs[1] and len(list((runs / "reference").glob("reference_*.h5"))) == 1

@@ -124,3 +124,31 @@ def test_bench_env_reports_rate_and_solver_share(start):
 
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert d["steps"] == 3 and d["steps_per_s"] > 0 and 0 < d["solver_fraction"] < 1
+
+
+def test_actions_non_finite_refused_outside_the_box_clipped_with_one_warning(start):
+    env = make(start).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan], np.float32))
+    with pytest.warns(UserWarning, match="outside the action space"):
+        env.step(np.array([5.0], np.float32))
+    assert env.runner.solver.u == pytest.approx(0.42)  # clipped to u_max
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the second time: no warning
+        env.step(np.array([-5.0], np.float32))
+
+
+def test_unit_action_scale_is_the_symmetric_normalised_box(start):
+    unit = make(start, action_scale="unit").unwrapped
+    phys = make(start).unwrapped
+    assert (unit.action_space.low[0], unit.action_space.high[0]) == (-1.0, 1.0)
+    unit.reset(seed=0)
+    phys.reset(seed=0)
+    a = unit.step(np.array([0.5], np.float32))  # u = 0.5 u_max
+    b = phys.step(np.array([0.21], np.float32))
+    np.testing.assert_array_equal(a[0], b[0])
+    with pytest.raises(ValueError, match="action_scale"):
+        make(start, action_scale="percent")

@@ -20,7 +20,7 @@ def test_growth_rate_of_a_growing_oscillation():
 
 def test_amplitude_and_references():
     t = np.linspace(0, 10, 1001)
-    assert amplitude(t, 0.2 * np.sin(2 * math.pi * t)) == pytest.approx(0.2, rel=1e-4)
+    assert amplitude(0.2 * np.sin(2 * math.pi * t)) == pytest.approx(0.2, rel=1e-4)
     assert williamson_st(50) == pytest.approx(0.1231, abs=1e-4)  # Williamson 1996
     assert blockage_epsilon(0.0, 1.4) == 0.0
     assert blockage_epsilon(0.1, 1.4) == pytest.approx(math.pi**2 / 1200 + 0.035)

@@ -516,6 +516,27 @@ def _loop_rows(r: dict) -> list:
     return rows + [("run folder", r["out"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
 
 
+StartsOpt = Annotated[int, typer.Option(min=1, help="Run from N phases of the shedding cycle (sim.lead spread over "
+                                        "one period), each against its own reference; report median / min / max.")]
+WorkersOpt = Annotated[Optional[int], typer.Option(min=1, help="Dask workers for --starts (default: solver.threads).")]
+SchedulerOpt = Annotated[Optional[str], typer.Option(help="A running Dask scheduler's address for --starts.")]
+
+
+def _spread(kind: str, cfg, starts: int, start: Path, out_dir: Path, workers, scheduler, resume: bool, quiet: bool,
+            json_: bool, **kwargs) -> None:
+    """--starts N: the loop from N phases on the Dask runner, one table of spreads."""
+    from mpc.loop import check_start
+    from mpc.spread import run_spread, spread_rows
+
+    if resume:
+        _refuse("--resume runs one phase; with --starts N rerun the command (finished references are reused)")
+    check_start(cfg, start)
+    r = run_spread(kind, cfg, starts, start, out_dir, workers=workers, scheduler=scheduler, progress=not quiet, **kwargs)
+    err.print(_table(f"koop {kind} --starts {starts}", spread_rows(r)))
+    if json_:
+        _emit_json(r)
+
+
 @mpc_app.callback()
 def mpc(
     ctx: typer.Context,
@@ -527,6 +548,9 @@ def mpc(
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/mpc/run"),
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    starts: StartsOpt = 1,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -542,6 +566,12 @@ def mpc(
     cc = _control_config(config, set_, (f"mpc.steps={steps}",) if steps is not None else ())
     _init(cfg)
     _torch_setup("cpu", 1)
+    if starts > 1:
+        from mpc.loop import ensure_start
+
+        start = ensure_start(cfg, start, progress=not quiet)
+        return _spread("mpc", cfg, starts, start, out_dir, workers, scheduler, resume, quiet, json_, mc=cc.mpc,
+                       model_dir=model, goal=goal)
     r = run_mpc(cfg, cc.mpc, model, goal, start, out_dir, resume=resume, progress=not quiet)
     err.print(_table(f"koop mpc ({r['policy']['model']}, R = {r['policy']['r']:g} ||B||^2, "
                      f"u_max {r['policy']['u_max']:g})", _loop_rows(r)))
@@ -679,6 +709,9 @@ def pcontrol(
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/pcontrol/run"),
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    starts: StartsOpt = 1,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ) -> None:
@@ -711,6 +744,9 @@ def pcontrol(
     check_probe(cfg, xy or parse_probe(cc.pcontrol.probe))  # before any simulation
     check_output_folder(out_dir)
     start = ensure_start(cfg, start, progress=not quiet)
+    if starts > 1:
+        return _spread("pcontrol", cfg, starts, start, out_dir, workers, scheduler, resume, quiet, json_,
+                       pc=cc.pcontrol, gain=gain, probe=xy if xy is not None else cc.pcontrol.probe)
     r = run_pcontrol(cfg, cc.pcontrol, start, out_dir, gain=gain, probe=xy, resume=resume, progress=not quiet)
     rows = [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),
             ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval"),
@@ -790,6 +826,7 @@ def demo(
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
     dmd_r: Annotated[float, typer.Option(help="MPC input weight r for the DMD model (Deep Koopman: the config's mpc.r).")] = 300.0,
+    starts: Annotated[int, typer.Option(min=1, help="Start phases of both MPCs and the P-law at d*.")] = 3,
     unforced_epochs: Annotated[Optional[int], typer.Option(help="Epochs of the unforced Deep Koopman model (the "
                                                                  "forced one: train.epochs) [default: 4].")] = None,
     baseline_updates: Annotated[Optional[int], typer.Option(help="Optimizer updates of Takeishi and the Deep VBF, "
@@ -819,7 +856,7 @@ def demo(
     _torch_setup(device, learn_cfg.train.threads)
     summary = run_demo(cfg, learn_cfg, out_dir, validate_cells=validate_cells, windows=windows, baselines=baselines,
                        **epochs, control=cc, raw=raw,
-                       campaign_scale=campaign_scale, control_steps=control_steps, dmd_r=dmd_r, device=device,
+                       campaign_scale=campaign_scale, control_steps=control_steps, dmd_r=dmd_r, starts=starts, device=device,
                        progress=not quiet, log=lambda m: err.print(escape(m), soft_wrap=True))
     for line in summary["answer"]:
         err.print(escape(line.replace("**", "")), soft_wrap=True)

@@ -40,14 +40,17 @@ from functools import partial
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from learn.config import LearnConfig
 from learn.evaluate import ci_text, clip_text
 from learn.pipeline import evaluate_files, train_files
 from mpc.config import STEADY, SUPPRESSED, ControlConfig
+from mpc.spread import SPREAD_KEYS, Pool, loop_task, phase_leads
 from taichi_cfd import validate as v
 from taichi_cfd.config import SECTIONS, Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
-from taichi_cfd.episode import checkpoint_path, run_episode, run_steady
+from taichi_cfd.episode import resume_or_restart, run_steady
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
@@ -64,6 +67,7 @@ FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
 UNFORCED_EPOCHS = 4   # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
 BASELINE_UPDATES = 20  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
 PROBES = ("d*", "d*/2", "2d*")
+STARTS = 3  # start phases of the MPC (both models) and the P-law at d*: the first is the demo's start
 ROOT = Path(__file__).resolve().parent
 # the source files each kind of stage runs; a change to one re-runs the stages that depend on it
 CODE = {"sim": ("taichi_cfd",), "learn": ("taichi_cfd", "learn"), "control": ("taichi_cfd", "learn", "mpc"),
@@ -162,55 +166,6 @@ def _timed(fn: Callable[[], dict]) -> tuple[dict, float]:
     return fn(), time.perf_counter() - t0
 
 
-class Pool:
-    """The demo's Dask LocalCluster, started on first use: ``workers`` processes of one thread
-    each, for the campaigns and the closed loops (independent runs scale better across processes
-    than one run across threads). Every task runs with one solver and one torch thread, so the
-    numbers do not depend on the pool's size."""
-
-    def __init__(self, workers: int):
-        self.workers, self.cluster, self.client = workers, None, None
-
-    def _start(self):
-        if self.client is None:
-            from dask.distributed import Client, LocalCluster
-
-            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=":0", silence_logs=40)
-            self.client = Client(self.cluster)
-        return self.client
-
-    @property
-    def address(self) -> str:
-        return self._start().scheduler.address
-
-    def submit(self, fn, key: str):
-        return self._start().submit(fn, key=key, pure=False)
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.close()
-            self.cluster.close()
-            self.client = self.cluster = None
-
-
-def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
-    """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
-    from learn.runtime import configure_torch
-    from taichi_cfd.runtime import ensure_taichi
-
-    cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
-    ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
-    configure_torch("cpu", 1)
-    if kind == "mpc":
-        from mpc.run import run_mpc
-
-        return run_mpc(cfg, progress=False, **kwargs)
-    from mpc.pcontrol import run_pcontrol
-
-    return run_pcontrol(cfg, progress=False, **kwargs)
-
-
 def steady_task(cfg: Config, path: Path) -> dict:
     """``run_steady`` on a worker, one solver thread."""
     from taichi_cfd.runtime import ensure_taichi
@@ -229,16 +184,6 @@ def _content_hash(path: Path) -> str:
     if path.name == "manifest.json":
         return hashlib.sha256(path.read_bytes()).hexdigest()
     return hashlib.sha256((path / "model.pt").read_bytes()).hexdigest()
-
-
-def _episode(cfg: Config, path: Path, progress: bool) -> dict:
-    """run_episode, continuing from a checkpoint left by an interrupted demo."""
-    if checkpoint_path(path).exists():
-        try:
-            return run_episode(cfg, path, resume=True, progress=progress)
-        except DataFileError:
-            pass  # another config: start afresh
-    return run_episode(cfg, path, progress=progress)
 
 
 def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapshots: int = 325,
@@ -306,16 +251,16 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> d
 def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, validate_cells: int = 20, windows: int = 10,
              baselines: bool = True, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
              control: ControlConfig | None = None, raw: dict | None = None, campaign_scale: float = 0.5,
-             control_steps: int = 400, dmd_r: float = 300.0, device: str = "cpu", progress: bool = True,
-             log: Callable[[str], None] = print) -> dict:
+             control_steps: int = 400, dmd_r: float = 300.0, starts: int = STARTS, device: str = "cpu",
+             progress: bool = True, log: Callable[[str], None] = print) -> dict:
     from mpc.figures import compare_figure
     from mpc.law import analyze
     from taichi_cfd.campaign import manifest_files, run_campaign
 
-    if min(windows, unforced_epochs, baseline_updates, control_steps) < 1 or not 0 < campaign_scale <= 10:
+    if min(windows, unforced_epochs, baseline_updates, control_steps, starts) < 1 or not 0 < campaign_scale <= 10:
         raise ConfigError(f"demo: windows = {windows}, unforced_epochs = {unforced_epochs}, baseline_updates = "
-                          f"{baseline_updates} and control_steps = {control_steps} must all be >= 1 and "
-                          f"0 < campaign_scale = {campaign_scale} <= 10")
+                          f"{baseline_updates}, control_steps = {control_steps} and starts = {starts} must all be "
+                          f">= 1 and 0 < campaign_scale = {campaign_scale} <= 10")
     out = check_output_folder(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     control = control or ControlConfig()
@@ -332,7 +277,7 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
 
     def sim(name: str, c: Config, inputs: list[Path]):
         path = out / f"{name}.h5"
-        return st.run(f"sim_{name}", c.to_dict(), inputs, [path], lambda: _episode(c, path, progress))
+        return st.run(f"sim_{name}", c.to_dict(), inputs, [path], lambda: resume_or_restart(c, path, progress=progress))
 
     none = replace(cfg.forcing, kind="none")
     start = out / "unforced.h5"
@@ -428,6 +373,27 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     got = st.run_group("closed_loops", jobs, pool)
     loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"], **{f"pcontrol {p}": got[f"pcontrol_{p}"]
                                                                    for p in PROBES[1:]}})
+    # the same three controllers from the other start phases, each against its own reference
+    leads, period, _ = phase_leads(cfg, start, starts)
+    jobs = []
+    for j, lead in enumerate(leads[1:], 1):
+        pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
+        for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
+            folder = folders_by["forced"][kind]
+            jobs.append((f"{name}_phase{j}", {"mpc": m.__dict__, "lead": lead}, [folder, goal, start],
+                         [out / f"{name}_phase{j}" / "summary.json"],
+                         partial(loop_task, "mpc", pcfg, mc=m, model_dir=folder, goal=goal, start=start,
+                                 out_dir=out / f"{name}_phase{j}", cache=out / "reference"), "control"))
+        jobs.append((f"pcontrol_d*_phase{j}", {"pcontrol": pc.__dict__, "lead": lead}, [start],
+                     [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
+                     partial(loop_task, "pcontrol", pcfg, pc=pc, start=start, out_dir=out / f"pcontrol_dstar_phase{j}",
+                             probe="d*", cache=out / "reference"), "control"))
+    phases = st.run_group("closed_loop_phases", jobs, pool) if jobs else {}
+    spreads = {}
+    for name, first in (("mpc", loops["mpc"]), ("mpc_dmd", loops["mpc_dmd"]), ("pcontrol_d*", loops["pcontrol d*"])):
+        runs = [first, *(phases[f"{name}_phase{j}"] for j in range(1, len(leads)))]
+        spreads[name] = {k: {"median": float(np.median([r[k] for r in runs])), "min": float(min(r[k] for r in runs)),
+                             "max": float(max(r[k] for r in runs))} for k in SPREAD_KEYS}
     # the law on the centreline the MPC's inputs follow, and the MPC's exact feedback map
     analysis = st.run("analysis", {"region": "centreline"}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
                       lambda: analyze(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3), law=True),
@@ -451,7 +417,8 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
         loops[name]["r"] = loops[name]["policy"]["r"]
     law = loops["pcontrol mpc_law"]
     budget = {k: {x: r[x] for x in ("epochs", "stopped_by", "budget_cut")} for k, r in trained.items()}
-    summary = {"machine": machine(), "windows": windows,
+    summary = {"machine": machine(), "windows": windows, "starts": starts, "leads": leads, "period": period,
+               "spreads": spreads,
                "budget_cut": any(b["budget_cut"] for b in budget.values()), "budget": budget,
                "solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
                "mpc": {k: loops["mpc"].get(k) for k in keys}, "mpc_dmd": {k: loops["mpc_dmd"].get(k) for k in keys},
@@ -528,17 +495,23 @@ def _cost(wall: dict) -> str:
 
 def answer(s: dict) -> list[str]:
     """The five lines a researcher reads first: control, the P-laws, prediction twice, the cost."""
-    m, d, a, law = s["mpc"], s["mpc_dmd"], s["analysis"], s["pcontrol_mpc_law"]
+    m, a, law = s["mpc"], s["analysis"], s["pcontrol_mpc_law"]
     p = s["pcontrol"]
     lag = f", a sensor {a['lag']} intervals late" if a.get("lag") else ""
     cut = [k for k, b in s["budget"].items() if b["budget_cut"]]
+    sp, n = s["spreads"], s["starts"]
+
+    def worst(name: str, key: str = "lift_ratio") -> str:
+        v = sp[name][key]
+        return f"{v['max']:.3f} (median {v['median']:.3f})" if n > 1 else f"{v['max']:.3f}"
     return [
-        f"**Does MPC suppress shedding?** With Deep Koopman it {_verdict(m['lift_ratio'])} (lift ratio "
-        f"{m['lift_ratio']:.3f}, residual ratio {m['residual_ratio']:.3f}, mean u {m['u_mean']:+.4f}); with DMD it "
-        f"{_verdict(d['lift_ratio'])} ({d['lift_ratio']:.3f} / {d['residual_ratio']:.3f}) - last 100 of "
-        f"{s['control_steps']} intervals against the uncontrolled run from the same start (one start phase); "
-        f"<= {SUPPRESSED:g} counts as suppressed.",
-        f"**The P-law:** 0.4 v(d*)/U {_verdict(p['d*']['lift_ratio'])} (lift ratio {p['d*']['lift_ratio']:.3f}; at "
+        f"**Does MPC suppress shedding?** With Deep Koopman it {_verdict(sp['mpc']['lift_ratio']['max'])} (worst lift "
+        f"ratio over {n} start phases {worst('mpc')}, residual ratio {worst('mpc', 'residual_ratio')}, mean u "
+        f"{m['u_mean']:+.4f} from the first); with DMD it {_verdict(sp['mpc_dmd']['lift_ratio']['max'])} "
+        f"({worst('mpc_dmd')} / {worst('mpc_dmd', 'residual_ratio')}) - last 100 of {s['control_steps']} intervals "
+        f"against the uncontrolled run from the same phase; <= {SUPPRESSED:g} counts as suppressed.",
+        f"**The P-law:** 0.4 v(d*)/U {_verdict(sp['pcontrol_d*']['lift_ratio']['max'])} (worst lift ratio "
+        f"{worst('pcontrol_d*')}; at "
         f"d*/2 {p['d*/2']['lift_ratio']:.2f}, at 2 d* {p['2d*']['lift_ratio']:.2f}); the law read off the MPC run, "
         f"u = {law['gain']:.3f} v at ({law['probe_xy'][0]:.2f}, {law['probe_xy'][1]:.2f}) D{lag}, "
         f"{_verdict(law['lift_ratio'])} in closed loop (lift ratio {law['lift_ratio']:.3f}, mean u "
@@ -613,6 +586,17 @@ def report(s: dict, evaluated: dict) -> str:
     for label, paper, m in rows:
         lines.append(f"| {label} | {paper} | {_f(m['lift_ratio'])} | {_f(m['residual_ratio'])} | {_f(m['max_abs_u'])} | "
                      f"{_f(m.get('u_mean'), '+.4f')} | {_f(m.get('abs_u_mean'), '.4f')} | {_f(m.get('cl_mean'), '+.4f')} |")
+    if s["starts"] > 1:
+        lines += ["", f"From {s['starts']} phases of the shedding cycle (leads "
+                  f"{', '.join(f'{x:.2f}' for x in s['leads'])} D/U after the start, period {s['period']:.2f} D/U), "
+                  "each against its own uncontrolled reference: median [min, max].", "",
+                  "| controller | lift ratio | residual ratio | mean u | mean C_L |", "|---|---|---|---|---|"]
+        for name, label in (("mpc", "MPC, Deep Koopman"), ("mpc_dmd", "MPC, DMD"), ("pcontrol_d*", "P-law 0.4 v/U at d*")):
+            sp = s["spreads"][name]
+            lines.append(f"| {label} | " + " | ".join(
+                f"{sp[k]['median']:{f}} [{sp[k]['min']:{f}}, {sp[k]['max']:{f}}]"
+                for k, f in (("lift_ratio", ".3f"), ("residual_ratio", ".3f"), ("u_mean", "+.4f"), ("cl_mean", "+.4f")))
+                + " |")
     lw, sp = a["law"], a["spectrum"]
     lines += ["", f"`koop mpc analyze --law` on the MPC run (the {a['region']}): the law u = K v(x, t - lag) / U with "
               f"the best fit at the smallest lag is at {a['d_star_behind_rear']:.2f} D behind the rear surface "
@@ -715,7 +699,12 @@ def summary_rows(s: dict) -> list[tuple]:
         m = s[name]
         rows.append((f"{name}: lift / residual ratio, mean u", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}, "
                      f"{m['u_mean']:+.4f}", None, PAPER["mpc"] if name == "mpc" else ""))
-    rows.append(("d* behind rear, K", f"{a['d_star_behind_rear']:.2f} D, {a['gain']:.3f}", None, PAPER["analysis"]))
+    for name, spread in s["spreads"].items():
+        lr = spread["lift_ratio"]
+        rows.append((f"{name}: lift ratio over {s['starts']} phases", f"median {lr['median']:.3f}, worst {lr['max']:.3f}",
+                     None, ""))
+    rows.append(("d* behind rear, K, lag", f"{a['d_star_behind_rear']:.2f} D, {a['gain']:.3f}, {a['lag']}", None,
+                 PAPER["analysis"]))
     for p, m in s["pcontrol"].items():
         rows.append((f"P-law at {p}: lift / residual ratio", f"{m['lift_ratio']:.3f} / {m['residual_ratio']:.3f}",
                      None, PAPER["pcontrol"] if p == "d*" else ""))

@@ -31,12 +31,8 @@ from learn.config import LearnConfig
 from learn.data import Normaliser
 from learn.files import save_folder
 from learn.linear import rollout
-from learn.train import train
-from taichi_cfd.errors import KoopError
+from taichi_cfd.errors import ModelError
 
-
-class ModelError(KoopError, ValueError):
-    """A model folder that is missing, malformed or does not fit the data; says what to do."""
 
 
 @runtime_checkable
@@ -124,6 +120,8 @@ class NetworkModel:
                                  "than the config's")
         if init is None:
             model.prepare(episodes, split)
+        from learn.train import train  # here, not at the top: learn.train sits above the models, never below
+
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 

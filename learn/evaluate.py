@@ -37,7 +37,6 @@ independent samples, not the overlapping ones. Data a model was trained on
 from __future__ import annotations
 
 import csv
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +46,8 @@ import torch
 from learn.config import EvalConfig
 from learn.data import EpisodeArrays
 from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, check_data
+from taichi_cfd.datafile import atomic_path
+from taichi_cfd.observation import velocity
 from taichi_cfd.show import vorticity_of
 
 
@@ -100,12 +101,7 @@ def probe_sampler(ep: EpisodeArrays, h: int, w: int):
 
 def y_velocity(x: np.ndarray, channels: list[str]) -> np.ndarray | None:
     """(..., C, H, W) -> (..., H, W) v / U, or None when the channels do not give it."""
-    if "uy" in channels:
-        return x[..., channels.index("uy"), :, :]
-    if "my" in channels:
-        rho = x[..., channels.index("rho"), :, :] if "rho" in channels else 1.0
-        return x[..., channels.index("my"), :, :] / rho
-    return None
+    return velocity(x, channels, "y")
 
 
 def model_history(model: DynamicsModel, default: int) -> int:
@@ -458,14 +454,11 @@ def write_csv(result: dict, path: Path) -> Path:
         for key, label in (("rel", "error"), ("fluct", "fluct"), ("probe", "probe")):
             cols += [f"{label}_{name}_mean", f"{label}_{name}_std"]
             data += [e[key].mean(0), e[key].std(0)]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
         for row in zip(*data):
             w.writerow([int(row[0])] + [f"{x:.6g}" for x in row[1:]])
-    os.replace(tmp, path)
     return path
 
 
@@ -502,7 +495,8 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
                      f"(steps fitted: {fits})".strip(), fontsize=10)
         fig.tight_layout()
         p = folder / f"error_{h}.png"
-        fig.savefig(p)
+        with atomic_path(p) as tmp:
+            fig.savefig(tmp)
         plt.close(fig)
         paths.append(p)
     return paths

@@ -3,30 +3,25 @@
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import warnings
 from pathlib import Path
 
 import torch
 
-from taichi_cfd.datafile import write_json_atomic
+from taichi_cfd.datafile import atomic_path, write_json_atomic
+from taichi_cfd.errors import ModelError
 
 
 def save_atomic(obj: dict, path: Path) -> None:
     """torch.save to a temp file beside ``path``, flushed to disk, then renamed over it."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def load_torch(path: Path, hint: str, device: str = "cpu") -> dict:
     """``torch.load(weights_only=True)`` of a file koop wrote; a damaged, truncated or foreign file
     is a ``ModelError`` that names it and says what to do (``hint``), never torch's own advice."""
-    from learn.dynamics import ModelError
 
     path = Path(path)
     if path.stat().st_size == 0:
@@ -49,7 +44,6 @@ def load_torch(path: Path, hint: str, device: str = "cpu") -> dict:
 
 def require_finite(state: dict, path: Path, hint: str) -> None:
     """Every tensor of a state dict is finite, else a ``ModelError`` naming the first that is not."""
-    from learn.dynamics import ModelError
 
     for name, t in state.items():
         if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t).all():

@@ -29,6 +29,8 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.files import load_torch, save_atomic
+from taichi_cfd.datafile import atomic_path
+from taichi_cfd.errors import ModelError
 
 if TYPE_CHECKING:  # the trainer knows the model's interface, not its module (imports run one way)
     from learn.dynamics import NetworkModel
@@ -86,7 +88,6 @@ def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, l
           cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
           progress: bool = False, on_epoch=None) -> dict:
     """Train ``model`` in place (ending with its best validation weights); returns the history."""
-    from learn.dynamics import ModelError  # learn.dynamics imports this module
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -206,7 +207,7 @@ def loss_figure(hist: dict, path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return path

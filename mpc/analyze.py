@@ -29,18 +29,18 @@ import numpy as np
 
 from mpc.config import D_STAR, REAR, STEADY, SUPPRESSED
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
+from taichi_cfd.observation import velocity
 
 REGIONS = ("centreline", "wake")
 TIE = 0.02  # near-ties: local maxima of the score within this of the best
 
 
 def v_field(snapshots: np.ndarray, channels: list[str]) -> np.ndarray:
-    """(N, H, W) y-velocity / U from the snapshot channels."""
-    if "uy" in channels:
-        return snapshots[:, channels.index("uy")]
-    if "my" in channels and "rho" in channels:
-        return snapshots[:, channels.index("my")] / snapshots[:, channels.index("rho")]
-    raise DataFileError(f"the run's channels {channels} hold no y-velocity (need uy, or my and rho)")
+    """(N, H, W) y-velocity / U from the snapshot channels (``taichi_cfd.observation.velocity``)."""
+    v = velocity(snapshots, channels, "y")
+    if v is None:
+        raise DataFileError(f"the run's channels {channels} hold no y-velocity (need uy or my)")
+    return v
 
 
 def centreline(v: np.ndarray, ys: np.ndarray) -> np.ndarray:

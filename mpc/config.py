@@ -10,20 +10,14 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from taichi_cfd.config import ConfigError, build_section
+from taichi_cfd.config import D_STAR, NAMED_PROBES, REAR, ConfigError, build_section  # noqa: F401 (the probes, re-exported)
 
 # HPIPM is left out: it needs the stage-wise (sparse) form, and CasADi 3.8.2's interface
 # crashes (SIGSEGV) when given the condensed dense QP.
 PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
 
-# The paper's probe (x, y) = (2.14, 0.02) D, 1.64 D behind the rear surface at x = 0.5 D;
-# d*/2 and 2 d* are measured from the rear surface too (Morton et al. 2018).
-REAR = 0.5
-D_STAR = (2.14, 0.02)
 SUPPRESSED = 0.2  # lift ratio at or below which a controller is said to suppress the shedding
 STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
-NAMED_PROBES = {"d*": D_STAR, "d*/2": (REAR + (D_STAR[0] - REAR) / 2, D_STAR[1]),
-                "2d*": (REAR + 2 * (D_STAR[0] - REAR), D_STAR[1])}
 
 
 def _finite(section: str, obj) -> None:

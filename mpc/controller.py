@@ -21,12 +21,9 @@ import torch
 from learn.dynamics import input_matrix
 from mpc.config import MPCConfig
 from mpc.qp import BoxQP, condense
-from taichi_cfd.errors import KoopError
+from taichi_cfd.errors import ControlError
 from taichi_cfd.policy import Observation, Policy
 
-
-class ControlError(KoopError, ValueError):
-    """A model, goal or probe a controller cannot use; says what to do instead."""
 
 
 def require_linear(model) -> None:

@@ -12,14 +12,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mpc.loop import residual_norm  # noqa: E402
-from taichi_cfd.datafile import open_episode  # noqa: E402
+from taichi_cfd.datafile import atomic_path, open_episode  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=130, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
     plt.close(fig)
-    tmp.replace(path)
     return path
 
 

@@ -31,7 +31,7 @@ import torch
 
 from mpc.config import D_STAR, REAR, STEADY, SUPPRESSED, MPCConfig, PControlConfig
 from mpc.qp import prediction_matrices
-from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
+from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, write_json_atomic
 
 
 def affine_law(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float) -> tuple[np.ndarray, float]:
@@ -129,9 +129,9 @@ def exact_law(run: Path, sample: int = 64) -> dict:
          "rms_u": float(np.sqrt(np.mean(u[steps] ** 2))), "sampled": int(len(pick))}
     if analysis:
         r["at_pick"] = at(analysis["x_over_d"], analysis["y_over_d"])
-    tmp = run / "law.tmp.npz"
-    np.savez(tmp, sensitivity=grad, contribution=contrib, k=ks, k0=k0s, steps=steps, x=xs, y=ys, channels=np.array(channels))
-    tmp.replace(run / "law.npz")
+    with atomic_path(run / "law.npz") as tmp:
+        np.savez(tmp, sensitivity=grad, contribution=contrib, k=ks, k0=k0s, steps=steps, x=xs, y=ys,
+                 channels=np.array(channels))
     r["figure"] = law_figure(run / "mpc_law.png", xs, ys, scores, contrib[vch], channels[vch], analysis)
     return r
 

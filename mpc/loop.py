@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import os
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -23,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from taichi_cfd.config import Config, ObservationConfig
-from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
-from taichi_cfd.episode import checkpoint_path, run_episode
+from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, write_json_atomic
+from taichi_cfd.episode import checkpoint_path, resume_or_restart, run_episode
 from taichi_cfd.policy import Policy
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.signals import amplitude
@@ -115,13 +114,7 @@ def reference_run(cfg: Config, cache: Path, progress: bool = True) -> Path:
     try:
         if path.exists():  # finished while this process waited
             return path
-        resume = checkpoint_path(path).exists()
-        try:
-            run_episode(cfg, path, resume=resume, progress=progress, label="uncontrolled reference")
-        except DataFileError:
-            if not resume:
-                raise
-            run_episode(cfg, path, progress=progress, label="uncontrolled reference")  # a stale checkpoint
+        resume_or_restart(cfg, path, progress=progress, label="uncontrolled reference")
     finally:
         lock.release()
     return path
@@ -159,13 +152,11 @@ def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None)
             cols[f"v_{x:.2f}_{y:.2f}"] = ep.probes[:, p, 1]
         cols.update(ep.control or {})
     cols.update(extra or {})
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(list(cols))
         for row in zip(*cols.values()):
             w.writerow([f"{float(v):.8g}" for v in row])
-    os.replace(tmp, path)
     return path
 
 

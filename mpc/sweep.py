@@ -19,7 +19,7 @@ from mpc.loop import check_start, loop_config, metrics, reference_run
 from mpc.pcontrol import check_probe
 from taichi_cfd.campaign import EpisodeSpec, run_campaign
 from taichi_cfd.config import Config, ConfigError
-from taichi_cfd.datafile import write_json_atomic
+from taichi_cfd.datafile import atomic_path, write_json_atomic
 
 
 
@@ -93,8 +93,7 @@ def sweep_figure(s: dict, path: Path) -> Path:
     ax.set(xlabel="gain K", ylabel="sensor x / D", title=f"Re {s['re']:g}: lift ratio (white: {SUPPRESSED})")
     fig.colorbar(im, ax=ax, label="lift amplitude / uncontrolled")
     ax.legend(fontsize=7, loc="upper right")
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=130, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=130, bbox_inches="tight")
     plt.close(fig)
-    tmp.replace(path)
     return path

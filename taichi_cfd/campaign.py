@@ -105,8 +105,8 @@ def episode_config(base: dict, spec: EpisodeSpec) -> Config:
 
 def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
     """Run (or resume) one episode on this process; returns its manifest entry. Runs on a worker."""
-    from taichi_cfd.datafile import DataFileError, open_episode
-    from taichi_cfd.episode import checkpoint_path, run_episode
+    from taichi_cfd.datafile import open_episode
+    from taichi_cfd.episode import checkpoint_path, resume_or_restart
     from taichi_cfd.runtime import ensure_taichi
 
     cfg = episode_config(base, spec)
@@ -126,11 +126,7 @@ def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
     running.parent.mkdir(exist_ok=True)
     running.write_text(str(os.getpid()))
     try:
-        info = run_episode(cfg, path, resume=resume, progress=False, policy=policy)
-    except DataFileError:  # a stale or unreadable checkpoint: start afresh (a diverged run is not retried)
-        if not resume:
-            raise
-        info = run_episode(cfg, path, progress=False, policy=policy)
+        info = resume_or_restart(cfg, path, progress=False, policy=policy)
     finally:
         running.unlink(missing_ok=True)
     with open_episode(path) as ep:

@@ -16,14 +16,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from taichi_cfd.errors import KoopError
+from taichi_cfd.errors import ConfigError
 from taichi_cfd.units import Units
 
-
-class ConfigError(KoopError, ValueError):
-    """A configuration that is invalid; the message says what to change."""
-
-    exit_code = 2
 
 
 CASES = ("unconfined", "dfg")
@@ -174,6 +169,14 @@ class SolverConfig:
         return 0.53 if self.collision == "bgk" else 0.505
 
 
+# The paper's probe (x, y) = (2.14, 0.02) D, 1.64 D behind the rear surface at x = 0.5 D; d*/2
+# and 2 d* are measured from the rear surface too (Morton et al. 2018; docs/method.md).
+REAR = 0.5
+D_STAR = (2.14, 0.02)
+NAMED_PROBES = {"d*": D_STAR, "d*/2": (round(REAR + (D_STAR[0] - REAR) / 2, 10), D_STAR[1]),
+                "2d*": (round(REAR + 2 * (D_STAR[0] - REAR), 10), D_STAR[1])}
+
+
 @dataclass(frozen=True)
 class ObservationConfig:
     """The observation grid (the paper's 128 x 256 points) and the point probes."""
@@ -188,7 +191,7 @@ class ObservationConfig:
     y_max: float = 3.0
     channels: tuple[str, ...] = ("rho", "mx", "my", "energy")
     """Sampled fields: rho, mx, my, energy (conservative, as the paper), ux, uy, p, vorticity."""
-    probes: tuple[tuple[float, float], ...] = ((1.32, 0.02), (2.14, 0.02), (3.78, 0.02))
+    probes: tuple[tuple[float, float], ...] = (NAMED_PROBES["d*/2"], D_STAR, NAMED_PROBES["2d*"])
     """Velocity probes (x, y) in D; default d*/2, d* (the paper's (2.14, 0.02)) and 2 d*."""
 
     def __post_init__(self) -> None:

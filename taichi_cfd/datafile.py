@@ -27,22 +27,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from taichi_cfd.errors import KoopError
+from taichi_cfd.errors import DataFileError
 
 FORMAT = "koop-episode"
 FULL_FIELDS = ("u", "v", "p", "vorticity")  # sim.full_fields: fields/<name> (N, ny, nx) on the lattice
 FORMAT_VERSION = 1
 SERIES = ("u", "t", "cd", "cl")
 
-
-class DataFileError(KoopError, ValueError):
-    """An episode file that is missing, malformed or of another format; names file and field."""
 
 
 def package_version() -> str:
@@ -64,17 +62,29 @@ def fsync_path(path: Path) -> None:
         os.close(fd)
 
 
-def write_text_atomic(path: Path, text: str) -> Path:
-    """Write text to a temp file in the same folder, flush it to disk, then rename it over ``path``."""
+@contextmanager
+def atomic_path(path: Path | str):
+    """``with atomic_path(p) as tmp: write(tmp)``: the one way koop writes a file. ``tmp`` sits beside
+    ``p`` with the same suffix (so writers that infer the format from it still do); when the block
+    ends it is flushed to disk and renamed over ``p`` (a crash leaves the old file or the new one,
+    never a torn one); when the block raises it is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")
+    try:
+        yield tmp
+        fsync_path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text_atomic(path: Path, text: str) -> Path:
+    """Write text through ``atomic_path``."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:

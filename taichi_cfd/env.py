@@ -31,7 +31,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from taichi_cfd.config import load_config
+from taichi_cfd.config import ObservationConfig, load_config
 from taichi_cfd.datafile import open_episode
 from taichi_cfd.episode import FlowRunner, run_episode
 from taichi_cfd.runtime import ensure_taichi
@@ -41,7 +41,7 @@ OBSERVATIONS = ("probes", "forces", "snapshot")
 ACTION_SCALES = ("physical", "unit")
 REWARDS = ("lift", "drag", "residual")
 # the three paper probes (d*/2, d*, 2 d*) plus a small wake grid, x in {1, 2, 3, 4}, y in {-1, 1}
-DEFAULT_PROBES = ((1.32, 0.02), (2.14, 0.02), (3.78, 0.02)) + tuple(
+DEFAULT_PROBES = ObservationConfig().probes + tuple(
     (float(x), float(y)) for x in (1, 2, 3, 4) for y in (-1, 1))
 
 

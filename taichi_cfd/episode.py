@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import threading
 from collections import deque
@@ -23,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, EpisodeWriter, fsync_path, open_episode, partial_path
+from taichi_cfd.datafile import DataFileError, EpisodeWriter, atomic_path, open_episode, partial_path
 from taichi_cfd.policy import Observation, Policy, policy_for
 from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
@@ -50,10 +49,8 @@ def checkpoint_path(path: Path) -> Path:
 
 
 def _save_npz_atomic(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    fsync_path(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:  # path ends in .npz, so does tmp: np.savez adds nothing
+        np.savez(tmp, **arrays)
 
 
 @contextmanager
@@ -292,6 +289,19 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
     ckpt.unlink(missing_ok=True)
     info["file_mb"] = out.stat().st_size / 1e6
     return info
+
+
+def resume_or_restart(cfg: Config, out: Path, **kwargs) -> dict:
+    """``run_episode`` that continues from ``out``'s checkpoint when there is one and starts afresh
+    when that checkpoint is stale (written with another config or controller, or unreadable):
+    the one policy of every run that must finish (references, campaign episodes, the demo's).
+    A diverged run is not retried: it raises ``SimulationDiverged``."""
+    if checkpoint_path(Path(out)).exists():
+        try:
+            return run_episode(cfg, out, resume=True, **kwargs)
+        except DataFileError:
+            pass
+    return run_episode(cfg, out, **kwargs)
 
 
 def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | None = None,

@@ -112,3 +112,16 @@ class Observer:
 
     def set_residual_state(self, t: float, mx: np.ndarray, my: np.ndarray) -> None:
         self._prev = (float(t), np.asarray(mx), np.asarray(my))
+
+
+def velocity(x: np.ndarray, channels: list[str], axis: str) -> np.ndarray | None:
+    """(..., C, H, W) snapshots -> (..., H, W) u / U (axis 'x') or v / U ('y'): the channel u<axis>
+    itself, else m<axis> / rho - with rho = 1 where the rho channel is absent (the weakly
+    compressible flow's density is 1 + O(Ma^2)); None when the channels give neither."""
+    ch = list(channels)
+    if f"u{axis}" in ch:
+        return x[..., ch.index(f"u{axis}"), :, :]
+    if f"m{axis}" in ch:
+        rho = x[..., ch.index("rho"), :, :] if "rho" in ch else 1.0
+        return x[..., ch.index(f"m{axis}"), :, :] / rho
+    return None

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_cfd.datafile import Episode
+from taichi_cfd.datafile import DataFileError, Episode, atomic_path
+from taichi_cfd.observation import velocity
 
 LABELS = {"rho": "$\\rho/\\rho_0$", "mx": "$\\rho u/\\rho_0 U$", "my": "$\\rho v/\\rho_0 U$",
           "energy": "$E/\\rho_0 U^2$", "ux": "$u/U$", "uy": "$v/U$", "p": "$p/\\rho_0 U^2$",
@@ -40,11 +41,9 @@ def vorticity_of(snaps: np.ndarray, channels: list[str], extent) -> np.ndarray:
     x0, x1, y0, y1 = extent
     h, w = snaps.shape[-2:]
     dx, dy = (x1 - x0) / (w - 1), (y1 - y0) / (h - 1)
-    if "ux" in channels:
-        u, v = snaps[..., channels.index("ux"), :, :], snaps[..., channels.index("uy"), :, :]
-    else:
-        rho = snaps[..., channels.index("rho"), :, :] if "rho" in channels else 1.0
-        u, v = snaps[..., channels.index("mx"), :, :] / rho, snaps[..., channels.index("my"), :, :] / rho
+    u, v = velocity(snaps, channels, "x"), velocity(snaps, channels, "y")
+    if u is None or v is None:
+        raise DataFileError(f"channels {list(channels)} give no velocity (need ux, uy or mx, my) for the vorticity")
     return np.gradient(v, dx, axis=-1) - np.gradient(u, dy, axis=-2)
 
 
@@ -75,7 +74,8 @@ def channels_figure(ep: Episode, index: int, path: Path) -> Path:
         axes[c // cols][c % cols].axis("off")
     fig.suptitle(f"{ep.path.name}: snapshot {index}, t = {ep.t[index]:.1f} D/U, u = {ep.u[index]:+.2f}")
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=130)
     plt.close(fig)
     return path
 
@@ -126,7 +126,8 @@ def field_gif(panels: list[tuple[str, np.ndarray]], extent, captions: list[str],
             d.text((4, y + 1), f"u (max |u| {span:.2f})", fill="black")
         frames.append(im.convert("P", palette=Image.ADAPTIVE))
     path = Path(path)
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    with atomic_path(path) as tmp:
+        frames[0].save(tmp, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
     return path
 
 
@@ -160,6 +161,7 @@ def residual_figure(ep: Episode, path: Path) -> Path | None:
     ax[1].set_ylabel("$C_L$")
     fig.suptitle(f"{ep.path.name}: {ep.attrs.get('kind')} at Re {ep.attrs.get('re'):g}")
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=130)
     plt.close(fig)
     return path

@@ -30,15 +30,12 @@ import taichi as ti
 
 from taichi_cfd.collision import _equilibria, bgk, equilibrium, moments, trt, trt_omegas
 from taichi_cfd.config import Config
-from taichi_cfd.errors import KoopError
+from taichi_cfd.errors import SimulationDiverged
 from taichi_cfd.geometry import CellKind, Geometry, build_geometry
 from taichi_cfd import lattice
 from taichi_cfd.runtime import default_precision
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
 
-
-class SimulationDiverged(KoopError, RuntimeError):
-    """The run blew up; the message gives the step, the cause and what to change."""
 
 
 @ti.data_oriented

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_cfd.config import Config, load_config
+from taichi_cfd.datafile import atomic_path
 from taichi_cfd.progress import RunProgress
 from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, harmonic_fit, strouhal, williamson_st
 from taichi_cfd.solver import Solver
@@ -260,9 +261,11 @@ def plot(result: dict, path: str | Path) -> Path:
         ax[1].legend(fontsize=8)
         ax[0].set_title(f"Unconfined cylinder, {result['cells_per_d']} cells per D, blockage {result['blockage']:.3f}")
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=150)
     plt.close(fig)
     hists = {"": result["_hist"]} if case != "shedding" else \
         {**{f"re{k:g}_": h for k, h in result["_hist"].items()}, "saturated_": result["_saturated"]}
-    np.savez_compressed(path.with_suffix(".npz"), **{p + k: np.asarray(v) for p, h in hists.items() for k, v in h.items()})
+    with atomic_path(path.with_suffix(".npz")) as tmp:
+        np.savez_compressed(tmp, **{p + k: np.asarray(v) for p, h in hists.items() for k, v in h.items()})
     return path

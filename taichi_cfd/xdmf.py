@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from xml.sax.saxutils import escape
 
-from taichi_cfd.datafile import FULL_FIELDS, open_episode
+from taichi_cfd.datafile import FULL_FIELDS, open_episode, write_text_atomic
 
 
 def _slab(ref: str, dims: str, start: list[int], count: list[int], full: str) -> str:
@@ -63,7 +63,4 @@ def write_xdmf(path: str | Path, out: str | Path | None = None) -> Path:
                       for name in FULL_FIELDS]
             body += _collection("lattice", ep.t, fh, fw, (oy, ox), (dx, dx), fattrs)
     text = '<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>\n' + "\n".join(body) + "\n</Domain></Xdmf>\n"
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, out)
-    return out
+    return write_text_atomic(out, text)

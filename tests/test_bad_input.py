@@ -257,6 +257,8 @@ CASES = [
     (["pcontrol", *Q, "--gain", "nan"], 2, "--gain nan must be a finite number"),
     (["pcontrol", *Q, "--from-mpc", "{f:run_nokeys}"], 1, "lacks y_over_d, gain, lag"),
     (["pcontrol", *Q, "--lag", "-1"], 2, "--lag"),
+    (["pcontrol", *Q, "--starts", "0"], 2, "--starts"),
+    (["mpc", "--model", M, *MPC, "--starts", "2", "--workers", "0"], 2, "--workers"),
     (["pcontrol", *Q, "--lag", "2", "--every-step"], 2, "pcontrol.lag = 2 needs pcontrol.every_step = false"),
     (["pcontrol", *Q, "--set", "pcontrol.steps=2.5"], 2, "pcontrol.steps = 2.5 must be a whole number"),
     (["pcontrol", *Q, "--out", "{f:file}"], 2, "is an existing file"),
@@ -267,6 +269,7 @@ CASES = [
     # -- demo: every option refused before the first stage -----------------------------------
     (["demo", *Q, "--control-steps", "0"], 2, "--control-steps >= 1"),
     (["demo", *Q, "--windows", "0"], 2, "--windows >= 1"),
+    (["demo", *Q, "--starts", "0"], 2, "--starts"),
     (["demo", *Q, "--baseline-updates", "0"], 2, "--baseline-updates >= 1"),
     (["demo", *Q, "--set", "train.threads=0"], 2, "train.threads = 0 must be >= 1"),
     (["demo", *Q, "--set", "train.max_minutes=-1"], 2, "train.max_minutes = -1"),
@@ -418,6 +421,12 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
         evaluate_files([assets["model"]], [assets["test"]], tmp_path / "e", max_radius=-1.0)
     with pytest.raises(ConfigError, match="give both --model and --run"):  # koop bench mpc --model M
         bench_mpc(MPCConfig(), model=assets["model"])
+    from mpc.spread import phase_leads
+
+    with pytest.raises(ConfigError, match="starts = 0"):  # --starts 0
+        phase_leads(cfg, assets["ep"], 0)
+    with pytest.raises(ConfigError, match="period = -1"):
+        phase_leads(cfg, assets["ep"], 3, period=-1.0)
     with pytest.raises(ConfigError, match="workers = 0"):  # was: silently the default
         run_campaign({}, [EpisodeSpec("a")], tmp_path / "c", workers=0)
     bad = tmp_path / "bad"

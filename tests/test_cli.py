@@ -106,7 +106,7 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
             "--campaign-scale", "1", "--control-steps", "20", "--set", "sim.snapshots=24",
             "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "mpc.horizon=6",
             "--set", "mpc.history=6", *TINY_LEARN, "--set", "eval.sequences=8", "--unforced-epochs", "2",
-            "--baseline-updates", "2",
+            "--baseline-updates", "2", "--starts", "2",
             "--json", "--quiet"]
     r = runner.invoke(app, [*args, "--out", str(tmp_path / "a")])
     assert r.exit_code == 0, r.output
@@ -125,7 +125,10 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert d["budget"]["forced_vbf"]["stopped_by"] in ("updates", "plateau") and d["training"]["unforced"]["epochs"] <= 2
     assert set(d["pcontrol"]) == {"d*", "d*/2", "2d*"} and d["mpc"]["max_abs_u"] <= 0.42 + 1e-9
     assert {"u_mean", "abs_u_mean", "cl_mean"} <= set(d["mpc"]) and len(d["answer"]) == 5
-    assert {"d_star_behind_rear", "x_over_d", "gain", "correlation"} <= set(d["analysis"])
+    assert {"d_star_behind_rear", "x_over_d", "gain", "correlation", "lag", "law", "validation"} <= set(d["analysis"])
+    assert d["starts"] == 2 and set(d["spreads"]) == {"mpc", "mpc_dmd", "pcontrol_d*"}
+    lr = d["spreads"]["mpc"]["lift_ratio"]
+    assert lr["min"] <= d["mpc"]["lift_ratio"] <= lr["max"] and d["leads"][0] == 0.0 < d["leads"][1]
     out = tmp_path / "a"
     summary = json.loads((out / "summary.json").read_text())
     assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 5  # unforced + 2 steps + 2 feedback

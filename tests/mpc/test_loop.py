@@ -225,3 +225,22 @@ def test_two_runs_at_once_share_one_reference(tiny):
         assert p.returncode == 0, err
     refs = [json.loads(out.strip().splitlines()[-1])["reference"] for out, _ in outs]
     assert refs[0] == refs[1] and len(list((runs / "reference").glob("reference_*.h5"))) == 1
+
+
+def test_starts_2_runs_two_phases_each_against_its_own_reference(tiny):
+    d = _ok(["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "8", "--starts", "2", "--workers", "2",
+             "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(tiny / "spread"),
+             "--json", "--quiet"])
+    assert d["starts"] == 2 and len(d["phases"]) == 2 and d["leads"][0] == 0.0 < d["leads"][1] < d["period"]
+    assert len(list((tiny / "spread" / "reference").glob("reference_*.h5"))) == 2  # one per phase
+    for k in ("lift_ratio", "residual_ratio", "u_mean"):
+        s = d["spread"][k]
+        vals = [p[k] for p in d["phases"]]
+        assert s["min"] == min(vals) <= s["median"] <= s["max"] == max(vals)
+    with open_episode(tiny / "spread" / "phase_1" / "episode.h5") as a, \
+            open_episode(tiny / "spread" / "phase_0" / "episode.h5") as b:
+        assert not np.array_equal(a.snapshots[0], b.snapshots[0])  # another phase of the cycle
+    assert json.loads((tiny / "spread" / "spread.json").read_text())["spread"] == d["spread"]
+    r = runner.invoke(app, ["pcontrol", "--starts", "2", "--resume", "--start", str(tiny / "start.h5"), *TINY,
+                            "--out", str(tiny / "spread")])
+    assert r.exit_code == 2 and "--resume runs one phase" in r.output

@@ -187,3 +187,18 @@ def test_divergence_between_periodic_checks_leaves_no_nan_file(taichi, tmp_path,
     with pytest.raises(SimulationDiverged, match=r"diverged at step \d+"):
         run_episode(cfg, out, progress=False, policy=_BlowUp(at))
     assert list(tmp_path.iterdir()) == []  # no file, no partial file, no checkpoint
+
+
+def test_atomic_path_keeps_the_old_file_when_a_write_fails(tmp_path):
+    from taichi_cfd.datafile import atomic_path, write_text_atomic
+
+    p = write_text_atomic(tmp_path / "a.csv", "old\n")
+    with pytest.raises(RuntimeError):
+        with atomic_path(p) as tmp:
+            assert tmp.suffix == ".csv" and tmp.parent == p.parent  # same folder: the rename is atomic
+            tmp.write_text("half a new fi")
+            raise RuntimeError("disk full")
+    assert p.read_text() == "old\n" and sorted(x.name for x in tmp_path.iterdir()) == ["a.csv"]
+    with atomic_path(p) as tmp:
+        tmp.write_text("new\n")
+    assert p.read_text() == "new\n" and sorted(x.name for x in tmp_path.iterdir()) == ["a.csv"]

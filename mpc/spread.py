@@ -1,0 +1,156 @@
+"""Closed loops as Dask tasks, and ``--starts N``: one controller from N phases of the limit cycle.
+
+Phase j of N (j = 0..N-1) starts the loop lead_j = j T / N D/U after the start file's final
+state (``sim.lead``: the unforced flow advanced first), T the shedding period (1 / St of the
+start file's lift when it holds two periods, else Williamson's fit at the config's Re). Each
+phase is one task on a ``Pool`` (a Dask LocalCluster of one-thread workers, or a running
+scheduler) and runs against its own uncontrolled reference from the same phase; the spread is
+the median, min and max of each ratio over the phases.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from taichi_cfd.config import Config, ConfigError
+from taichi_cfd.datafile import open_episode, write_json_atomic
+from taichi_cfd.signals import strouhal, williamson_st
+
+SPREAD_KEYS = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
+
+
+class Pool:
+    """A Dask LocalCluster started on first use - ``workers`` processes of one thread each - or a
+    running scheduler (``scheduler``: its address), for campaigns and closed loops (independent
+    runs scale better across processes than one run across threads). Every task runs with one
+    solver and one torch thread, so the numbers do not depend on the pool's size."""
+
+    def __init__(self, workers: int, scheduler: str | None = None):
+        self.workers, self.scheduler, self.cluster, self.client = workers, scheduler, None, None
+
+    def _start(self):
+        if self.client is None:
+            from dask.distributed import Client, LocalCluster
+
+            if self.scheduler:
+                self.client = Client(self.scheduler)
+            else:
+                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                            dashboard_address=":0", silence_logs=40)
+                self.client = Client(self.cluster)
+        return self.client
+
+    @property
+    def address(self) -> str:
+        return self.scheduler or self._start().scheduler.address
+
+    def submit(self, fn, key: str):
+        return self._start().submit(fn, key=key, pure=False)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+            self.client = self.cluster = None
+
+
+def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
+    """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
+    from learn.runtime import configure_torch
+    from taichi_cfd.runtime import ensure_taichi
+
+    cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
+    ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
+    configure_torch("cpu", 1)
+    if kind == "mpc":
+        from mpc.run import run_mpc
+
+        return run_mpc(cfg, progress=False, **kwargs)
+    from mpc.pcontrol import run_pcontrol
+
+    return run_pcontrol(cfg, progress=False, **kwargs)
+
+
+def shedding_period(cfg: Config, start: Path) -> tuple[float, str]:
+    """T = 1 / St in D/U and where it came from: the start file's lift, or Williamson's fit."""
+    with open_episode(start) as ep:
+        st = strouhal(ep.t, ep.cl) if len(ep.t) > 2 else float("nan")
+    if np.isfinite(st) and st > 0:
+        return 1.0 / st, "the start file's lift"
+    return 1.0 / williamson_st(cfg.flow.re), f"Williamson's St(Re = {cfg.flow.re:g}) fit (the start file holds < 2 periods)"
+
+
+def phase_leads(cfg: Config, start: Path, starts: int, period: float | None = None) -> tuple[list[float], float, str]:
+    """The leads j T / N, j = 0..N-1, rounded to whole solver steps; T and its source."""
+    if not isinstance(starts, int) or starts < 1:
+        raise ConfigError(f"starts = {starts!r} must be an integer >= 1")
+    if period is not None and not (np.isfinite(period) and period > 0):
+        raise ConfigError(f"period = {period} must be a finite time > 0 (D/U)")
+    t, source = (period, "given") if period is not None else shedding_period(cfg, start)
+    dt = 1.0 / cfg.flow.units.steps_per_tc  # one solver step in D/U
+    return [round(round(j * t / starts / dt) * dt, 9) for j in range(starts)], t, source
+
+
+def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, workers: int | None = None,
+               scheduler: str | None = None, period: float | None = None, progress: bool = True, **kwargs) -> dict:
+    """``kind`` ('mpc' or 'pcontrol', with its ``kwargs`` for run_mpc / run_pcontrol) from ``starts``
+    phases: OUT/phase_j run folders, OUT/reference, OUT/spread.json, OUT/spread_residuals.png."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from mpc.figures import compare_figure
+    from taichi_cfd.resources import check_output_folder
+
+    out = check_output_folder(out_dir)
+    leads, t, source = phase_leads(cfg, start, starts, period)
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers = {workers!r} must be an integer >= 1")
+    out.mkdir(parents=True, exist_ok=True)
+    pool = Pool(workers or min(starts, max(cfg.solver.threads, 1)), scheduler)
+    try:
+        futs = []
+        for j, lead in enumerate(leads):
+            c = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
+            futs.append(pool.submit(_phase_task(kind, c, start, out / f"phase_{j}", out / "reference", kwargs),
+                                    key=f"{kind}-phase-{j}-{out.name}"))
+        cols = (TextColumn(f"[bold]{kind} x {starts} phases"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                TimeRemainingColumn())
+        runs = []
+        with Progress(*cols, disable=not progress) as bar:
+            task = bar.add_task("phases", total=starts)
+            for f in futs:
+                runs.append(f.result())
+                bar.advance(task)
+    finally:
+        pool.close()
+    phases = [{"phase": j, "lead": lead, **{k: r[k] for k in SPREAD_KEYS}, "out": r["out"]}
+              for j, (lead, r) in enumerate(zip(leads, runs))]
+    spread = {k: {"median": float(np.median([p[k] for p in phases])), "min": float(min(p[k] for p in phases)),
+                  "max": float(max(p[k] for p in phases))} for k in SPREAD_KEYS}
+    s = {"kind": kind, "starts": starts, "period": t, "period_from": source, "leads": leads, "phases": phases,
+         "spread": spread, "steps": runs[0]["steps"], "window": runs[0]["window"], "out": str(out),
+         "policy": runs[0]["policy"]}
+    s["figure"] = str(compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
+                                     labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases]))
+    write_json_atomic(out / "spread.json", s)
+    return s
+
+
+def _phase_task(kind: str, cfg: Config, start: Path, out_dir: Path, cache: Path, kwargs: dict):
+    from functools import partial
+
+    return partial(loop_task, kind, cfg, start=start, out_dir=out_dir, cache=cache, **kwargs)
+
+
+def spread_rows(s: dict) -> list[tuple[str, object, None, str]]:
+    """(quantity, value, reference, source) rows of a spread for the CLI's table."""
+    rows = [("start phases", s["starts"], None, f"leads {', '.join(f'{x:.2f}' for x in s['leads'])} D/U; "
+                                                  f"T = {s['period']:.2f} D/U from {s['period_from']}")]
+    for k in SPREAD_KEYS:
+        v = s["spread"][k]
+        rows.append((f"{k.replace('_', ' ')}: median", v["median"], None, f"min {v['min']:.4g}, max {v['max']:.4g}"))
+    return rows + [("intervals", s["steps"], None, f"ratios over the last {s['window']}"),
+                   ("run folder", s["out"], None, ""), ("figure", s["figure"], None, "")]

@@ -1,7 +1,8 @@
 """An XDMF 3 index of an episode file, so that ParaView opens its snapshots as a time series.
 
-The XML points into the HDF5 file (no copy of the data): one uniform 2D grid per snapshot,
-a ``2DCoRectMesh`` (Dimensions "H W", origin and spacing in (y, x) order, in D), with one
+The XML points into the HDF5 file (no copy of the data): one uniform grid per snapshot, a
+``3DCoRectMesh`` one point thick (Dimensions "1 H W", origin and spacing in (z, y, x) order, in
+D: XDMF's order, so that VTK's reader - ParaView's - puts it in the x-y plane), with one
 scalar attribute per channel, each a hyperslab of ``snapshots`` (N, C, H, W) at (k, c). With
 ``sim.full_fields`` a second temporal collection does the same for ``fields/u, v, p,
 vorticity`` on the whole lattice.
@@ -31,14 +32,14 @@ def _collection(name: str, times, h: int, w: int, origin_yx, step_yx, attrs) -> 
     out = [f'<Grid Name="{name}" GridType="Collection" CollectionType="Temporal">']
     for k, t in enumerate(times):
         out += [f'<Grid Name="{name}_{k}" GridType="Uniform"><Time Value="{float(t):.10g}"/>',
-                f'<Topology TopologyType="2DCoRectMesh" Dimensions="{h} {w}"/>',
-                '<Geometry GeometryType="ORIGIN_DXDY">'
-                f'<DataItem Dimensions="2" NumberType="Float" Format="XML">{origin_yx[0]:.10g} {origin_yx[1]:.10g}</DataItem>'
-                f'<DataItem Dimensions="2" NumberType="Float" Format="XML">{step_yx[0]:.10g} {step_yx[1]:.10g}</DataItem>'
+                f'<Topology TopologyType="3DCoRectMesh" Dimensions="1 {h} {w}"/>',
+                '<Geometry GeometryType="ORIGIN_DXDYDZ">'
+                f'<DataItem Dimensions="3" NumberType="Float" Format="XML">0 {origin_yx[0]:.10g} {origin_yx[1]:.10g}</DataItem>'
+                f'<DataItem Dimensions="3" NumberType="Float" Format="XML">1 {step_yx[0]:.10g} {step_yx[1]:.10g}</DataItem>'
                 '</Geometry>']
         for label, ref, start, count, full in attrs:
             out.append(f'<Attribute Name="{escape(label)}" AttributeType="Scalar" Center="Node">'
-                       f'{_slab(ref, f"{h} {w}", start(k), count, full)}</Attribute>')
+                       f'{_slab(ref, f"1 {h} {w}", start(k), count, full)}</Attribute>')
         out.append("</Grid>")
     return out + ["</Grid>"]
 

@@ -66,3 +66,42 @@ def test_campaign_kill_a_worker_mid_episode_then_resume_skips_finished(tmp_path)
     again = run_campaign(_base(), SPECS, out, workers=2, progress=False, log=lambda *_: None)
     assert time.time() - t0 < 10 and again["episodes"]["e1"]["wall_s"] == m["episodes"]["e1"]["wall_s"]
     assert read_manifest(out)["episodes"].keys() == {"e0", "e1", "e2"}
+
+
+def test_campaign_on_a_scheduler_and_worker_started_as_separate_processes(tmp_path):
+    """As on a cluster: `dask scheduler` and `dask worker` are their own processes (the dask CLI),
+    and the campaign is submitted to the scheduler's address."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    dask = shutil.which("dask") or pytest.skip("the dask command is not on PATH")
+    sched_file = tmp_path / "scheduler.json"
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}  # the worker unpickles koop's task functions
+    procs = [subprocess.Popen([dask, "scheduler", "--scheduler-file", str(sched_file), "--port", "0",
+                               "--dashboard-address", ":0", "--no-show"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL, env=env)]
+    try:
+        t0 = time.time()
+        while not sched_file.exists() and time.time() - t0 < 60:
+            time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen([dask, "worker", address, "--nthreads", "1", "--nworkers", "1",
+                                       "--no-nanny", "--dashboard-address", ":0"], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL, env=env))
+        from dask.distributed import Client
+
+        with Client(address) as c:
+            c.wait_for_workers(1, timeout=120)
+            worker_pids = set(c.run(os.getpid).values())
+        m = run_campaign(_base(), SPECS[:2], tmp_path / "c", scheduler=address, progress=False, log=lambda *_: None)
+        assert all(e["status"] == "done" for e in m["episodes"].values())
+        assert {e["worker_pid"] for e in m["episodes"].values()} <= worker_pids  # ran in the separate worker
+        assert os.getpid() not in worker_pids and sys.executable
+        local = run_campaign(_base(), SPECS[:1], tmp_path / "local", workers=1, progress=False, log=lambda *_: None)
+        assert local["episodes"]["e0"]["content_hash"] == m["episodes"]["e0"]["content_hash"]  # the same bits
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            p.wait(timeout=30)

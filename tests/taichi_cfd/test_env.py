@@ -104,7 +104,7 @@ def test_xdmf_index_points_into_the_episode_file(tmp_path):
     frames = obs.findall("Grid")
     assert [float(g.find("Time").get("Value")) for g in frames] == pytest.approx(list(times))
     assert [a.get("Name") for a in frames[1].findall("Attribute")] == channels
-    assert frames[0].find("Topology").get("Dimensions") == f"{shape[2]} {shape[3]}"
+    assert frames[0].find("Topology").get("Dimensions") == f"1 {shape[2]} {shape[3]}"  # z y x: the x-y plane
     assert [a.get("Name") for a in lattice.findall("Grid")[0].findall("Attribute")] == ["u", "v", "p", "vorticity"]
     with h5py.File(out) as f:
         for grid in (frames[2], lattice.findall("Grid")[2]):
@@ -115,6 +115,34 @@ def test_xdmf_index_points_into_the_episode_file(tmp_path):
             assert ref.text.split(":")[0] == "e.h5" and tuple(f[name].shape) == tuple(int(v) for v in ref.get("Dimensions").split())
             assert start[0] == 2  # the third snapshot
         assert f["fields/u"].shape[1:] == (80, 131)  # the whole tiny lattice, (ny, nx)
+
+
+def test_vtk_xdmf_reader_opens_the_index_in_the_x_y_plane_with_the_hdf5_data(tmp_path):
+    """The reader ParaView uses (vtkXdmfReader): the observation grid is W x H x 1 at (x_min, y_min, 0),
+    and its arrays at a time step equal the episode file's snapshot."""
+    vtk = pytest.importorskip("vtk", reason="the vtk wheel is not installed (pip install vtk)")
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    out = tmp_path / "e.h5"
+    r = CliRunner().invoke(app, ["sim", "--config", "configs/tiny.toml", "--out", str(out), "--snapshots", "3",
+                                 "--set", "sim.warmup_min=5", "--set", "sim.warmup_max=5", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert CliRunner().invoke(app, ["show", str(out), "--out", str(tmp_path), "--no-gif", "--xdmf"]).exit_code == 0
+    with open_episode(out) as ep:
+        snaps, times, channels = ep.snapshots[...], ep.t.copy(), ep.channels
+        x0, _, y0, _ = (float(v) for v in ep.attrs["grid_extent"])
+    reader = vtk.vtkXdmfReader()
+    reader.SetFileName(str(tmp_path / "e.xdmf"))
+    reader.UpdateInformation()
+    reader.UpdateTimeStep(float(times[2]))
+    grid = reader.GetOutputDataObject(0)
+    grid = grid.GetBlock(0) if grid.IsA("vtkMultiBlockDataSet") else grid
+    n, c, h, w = snaps.shape
+    assert grid.GetDimensions() == (w, h, 1)
+    assert grid.GetOrigin()[:2] == pytest.approx((x0, y0)) and grid.GetOrigin()[2] == 0.0
+    for ci, name in enumerate(channels):
+        got = vtk_to_numpy(grid.GetPointData().GetArray(name)).reshape(h, w)  # x fastest
+        np.testing.assert_array_equal(got, snaps[2, ci])
 
 
 def test_bench_env_reports_rate_and_solver_share(start):
@@ -152,3 +180,26 @@ def test_unit_action_scale_is_the_symmetric_normalised_box(start):
     np.testing.assert_array_equal(a[0], b[0])
     with pytest.raises(ValueError, match="action_scale"):
         make(start, action_scale="percent")
+
+
+def test_stable_baselines3_checks_the_env_and_ppo_learns_a_few_hundred_steps(start):
+    """A real RL client: SB3's own env checker (no warning about the box with action_scale='unit')
+    and PPO for 128 steps on the tiny flow."""
+    import warnings
+
+    pytest.importorskip("stable_baselines3", reason="stable-baselines3 is not installed (pip install -e '.[test]')")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_checker import check_env
+
+    env = make(start, action_scale="unit")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, warn=True)
+    assert not [w for w in caught if "symmetric" in str(w.message) or "normalized" in str(w.message)], \
+        [str(w.message) for w in caught]
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=16, n_epochs=2, seed=0, device="cpu", verbose=0)
+    model.learn(total_timesteps=128)
+    assert model.num_timesteps >= 128
+    x, _ = env.reset(seed=3)
+    a, _ = model.predict(x, deterministic=True)
+    assert env.action_space.contains(np.asarray(a, np.float32))

@@ -11,8 +11,9 @@ training continues from its checkpoint):
 3. ``campaign``          the control data (``[campaign]`` of the config, trimmed to the demo's
    budget: chirps, steps, a multisine, switched P-feedback), run as Dask tasks;
    ``campaign_test``    held-out episodes, also on Dask: the unforced continuation, ``windows`` x
-   (longest horizon + 1) snapshots, and random steps and feedback, two of each with other seeds
-   and gains, long enough for ``windows`` frame-disjoint 64-step sequences per kind;
+   (longest horizon + 1) snapshots, and random steps and switched feedback, one of each with other
+   seeds and gains than any training episode, together long enough for ``windows`` frame-disjoint
+   64-step sequences (run first: the unforced continuation is the longest task);
    ``pcontrol_d*``      the paper's P-law at d* in closed loop: a result, and a training episode of the
    suppressed wake (the states MPC drives the flow into);
 4. ``figures``           channels and vorticity of the unforced and the first forced episode;
@@ -21,9 +22,11 @@ training continues from its checkpoint):
    safety cap, reported as ``budget_cut`` when it stops a model);
 6. ``eval_*``            the paper's protocol beside the mean-field and persistence predictors, with
    a block-bootstrap 90 % interval over the independent windows;
-7. ``mpc``, ``mpc_dmd``  MPC from the developed state with each model; ``analysis`` the point and K
-   the inputs follow; ``pcontrol_*`` the P-law at d*/2 and 2 d*, and the law read off the MPC run
-   (``pcontrol_mpc_law``) in closed loop; the residuals on one figure;
+7. ``mpc``, ``mpc_dmd``  MPC from the developed state with each model, beside ``pcontrol_*`` the
+   P-law at d*/2 and 2 d*; ``analysis`` the point and K the inputs follow, and the MPC's exact law;
+   then on the pool at once the law read off the MPC run (``pcontrol_mpc_law``) in closed loop and
+   both MPCs and the P-law at d* from the other ``starts - 1`` phases (``*_phase{j}``); the
+   residuals on one figure;
 8. ``report.md``, ``report.html`` (figures embedded, animations beside it) and ``summary.json``;
    the report opens with the answer (``answer``: five lines).
 """
@@ -40,13 +43,11 @@ from functools import partial
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from learn.config import LearnConfig
 from learn.evaluate import ci_text, clip_text
 from learn.pipeline import evaluate_files, train_files
 from mpc.config import STEADY, SUPPRESSED, ControlConfig
-from mpc.spread import SPREAD_KEYS, Pool, loop_task, phase_leads
+from mpc.spread import Pool, loop_task, phase_leads, spread_of
 from taichi_cfd import validate as v
 from taichi_cfd.config import SECTIONS, Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
@@ -64,10 +65,10 @@ PAPER = {"st": "0.123 (Williamson 1996 fit)", "cd_mean": "1.40-1.45 (unconfined,
          "pcontrol": "0.4 v(d*) suppresses; d*/2 and 2 d* do not"}
 BASELINES = ("takeishi", "vbf")
 FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
-UNFORCED_EPOCHS = 4   # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
-BASELINE_UPDATES = 20  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
+UNFORCED_EPOCHS = 3   # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
+BASELINE_UPDATES = 10  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
 PROBES = ("d*", "d*/2", "2d*")
-STARTS = 3  # start phases of the MPC (both models) and the P-law at d*: the first is the demo's start
+STARTS = 2  # start phases of the MPC (both models) and the P-law at d*: the demo's start and half a period on
 ROOT = Path(__file__).resolve().parent
 # the source files each kind of stage runs; a change to one re-runs the stages that depend on it
 CODE = {"sim": ("taichi_cfd",), "learn": ("taichi_cfd", "learn"), "control": ("taichi_cfd", "learn", "mpc"),
@@ -190,7 +191,7 @@ def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapsho
                   unforced_snapshots: int = 1290) -> list:
     """The demo's control campaign: the config's episodes with snapshots scaled by ``scale``
     (training), or the held-out set (``test``): the unforced continuation (``unforced_snapshots``,
-    first: the longest task), then random steps and switched feedback, two episodes of each
+    first: the longest task), then random steps and switched feedback, one episode of each
     (``test_snapshots`` each) with other seeds and gains than any training episode."""
     from taichi_cfd.campaign import EpisodeSpec, expand
 
@@ -204,7 +205,7 @@ def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapsho
         steps = ("forcing.kind='steps'", "forcing.amplitude=0.6")
         return [EpisodeSpec("test_unforced", (init, f"sim.snapshots={unforced_snapshots}", "forcing.kind='none'")),
                 *(EpisodeSpec(f"test_{kind}_s{seed}", (init, f"sim.snapshots={m}", *extra, f"forcing.seed={seed}"))
-                  for kind, extra, seeds in (("steps", steps, (11, 12)), ("feedback", fb, (21, 22))) for seed in seeds)]
+                  for kind, extra, seeds in (("steps", steps, (11,)), ("feedback", fb, (21,))) for seed in seeds)]
     out = []
     for s in specs:
         snaps = next((int(o.split("=")[1]) for o in reversed(s.overrides) if o.startswith("sim.snapshots=")), n)
@@ -214,9 +215,9 @@ def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapsho
 
 
 def held_out_lengths(eval_cfg, windows: int, forced_max: int = FORCED_HORIZON) -> tuple[int, int, tuple[int, ...]]:
-    """Snapshots of the unforced test episode and of each of the four held-out forced ones, and the
-    forced horizons, so that every horizon has ``windows`` frame-disjoint test sequences (per
-    signal kind, two episodes each, for the forced ones)."""
+    """Snapshots of the unforced test episode and of each of the two held-out forced ones (random
+    steps, switched feedback), and the forced horizons, so that every horizon has ``windows``
+    frame-disjoint test sequences per signal kind (unforced; forced, half in each episode)."""
     forced = tuple(h for h in eval_cfg.horizons if h <= forced_max) or eval_cfg.horizons[:1]
     return windows * (max(eval_cfg.horizons) + 1), -(-windows // 2) * (max(forced) + 1), forced
 
@@ -237,10 +238,28 @@ def machine() -> str:
     return f"{os.cpu_count()} cores, {name}"
 
 
+def check_options(windows: int = 10, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
+                  control_steps: int = 400, starts: int = STARTS, campaign_scale: float = 0.5, validate_cells: int = 20,
+                  dmd_r: float = 300.0, **_) -> None:
+    """Refuse demo options no stage can run with, before any work starts."""
+    import math
+
+    if min(windows, unforced_epochs, baseline_updates, control_steps, starts) < 1 or not 0 < campaign_scale <= 10:
+        raise ConfigError(f"demo: windows = {windows}, unforced_epochs = {unforced_epochs}, baseline_updates = "
+                          f"{baseline_updates}, control_steps = {control_steps} and starts = {starts} must all be "
+                          f">= 1 and 0 < campaign_scale = {campaign_scale} <= 10")
+    if validate_cells < 10 or validate_cells % 10:
+        raise ConfigError(f"demo: validate_cells = {validate_cells} must be a multiple of 10 (the DFG channel), >= 10")
+    if not (math.isfinite(dmd_r) and dmd_r > 0):
+        raise ConfigError(f"demo: dmd_r = {dmd_r} must be a finite number > 0 (R = r |B|^2)")
+
+
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> dict:
     """Every stage in order (module docstring) on one config; returns the summary (also
     ``summary.json``). ``options``: those of ``_run_demo`` (windows, baselines, epochs, control
     steps, ...). The campaigns and closed loops run on a Dask pool of ``solver.threads`` workers."""
+    check_options(**options)
+    check_output_folder(out_dir)
     pool = Pool(cfg.solver.threads)
     try:
         return _run_demo(cfg, learn_cfg, out_dir, pool, **options)
@@ -257,10 +276,6 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     from mpc.law import analyze
     from taichi_cfd.campaign import manifest_files, run_campaign
 
-    if min(windows, unforced_epochs, baseline_updates, control_steps, starts) < 1 or not 0 < campaign_scale <= 10:
-        raise ConfigError(f"demo: windows = {windows}, unforced_epochs = {unforced_epochs}, baseline_updates = "
-                          f"{baseline_updates}, control_steps = {control_steps} and starts = {starts} must all be "
-                          f">= 1 and 0 < campaign_scale = {campaign_scale} <= 10")
     out = check_output_folder(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     control = control or ControlConfig()
@@ -304,7 +319,7 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     camp = {}
 
     def campaigns():
-        for name, test in (("campaign", False), ("campaign_test", True)):
+        for name, test in (("campaign_test", True), ("campaign", False)):  # the longest task first
             specs = demo_campaign(raw, start, test, campaign_scale, forced_len, unforced_len)
             folder = out / name
             camp[name] = st.run(name, {"specs": [s.overrides for s in specs], "base": base}, [start],
@@ -373,35 +388,38 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     got = st.run_group("closed_loops", jobs, pool)
     loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"], **{f"pcontrol {p}": got[f"pcontrol_{p}"]
                                                                    for p in PROBES[1:]}})
-    # the same three controllers from the other start phases, each against its own reference
-    leads, period, _ = phase_leads(cfg, start, starts)
-    jobs = []
-    for j, lead in enumerate(leads[1:], 1):
-        pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
-        for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
-            folder = folders_by["forced"][kind]
-            jobs.append((f"{name}_phase{j}", {"mpc": m.__dict__, "lead": lead}, [folder, goal, start],
-                         [out / f"{name}_phase{j}" / "summary.json"],
-                         partial(loop_task, "mpc", pcfg, mc=m, model_dir=folder, goal=goal, start=start,
-                                 out_dir=out / f"{name}_phase{j}", cache=out / "reference"), "control"))
-        jobs.append((f"pcontrol_d*_phase{j}", {"pcontrol": pc.__dict__, "lead": lead}, [start],
-                     [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
-                     partial(loop_task, "pcontrol", pcfg, pc=pc, start=start, out_dir=out / f"pcontrol_dstar_phase{j}",
-                             probe="d*", cache=out / "reference"), "control"))
-    phases = st.run_group("closed_loop_phases", jobs, pool) if jobs else {}
-    spreads = {}
-    for name, first in (("mpc", loops["mpc"]), ("mpc_dmd", loops["mpc_dmd"]), ("pcontrol_d*", loops["pcontrol d*"])):
-        runs = [first, *(phases[f"{name}_phase{j}"] for j in range(1, len(leads)))]
-        spreads[name] = {k: {"median": float(np.median([r[k] for r in runs])), "min": float(min(r[k] for r in runs)),
-                             "max": float(max(r[k] for r in runs))} for k in SPREAD_KEYS}
     # the law on the centreline the MPC's inputs follow, and the MPC's exact feedback map
     analysis = st.run("analysis", {"region": "centreline"}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
                       lambda: analyze(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3), law=True),
                       code="control")
-    # the law read off the MPC run, with its lag, in closed loop: does it suppress by itself?
-    got = st.run_group("closed_loop_mpc_law", [pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]],
-                                                            analysis["gain"], analysis["lag"])], pool)
+    # on the pool at once: the law read off the MPC run, with its lag, in closed loop (does it suppress
+    # by itself?), and the same three controllers from the other start phases, each against its own
+    # reference. Ordered so that no job waits for a reference another job is simulating: the first
+    # run of each phase (it simulates the phase's reference), then the law (the demo's start: its
+    # reference exists), then the other runs of each phase.
+    leads, period, _ = phase_leads(cfg, start, starts)
+    by_phase = []
+    for j, lead in enumerate(leads[1:], 1):
+        pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
+        phase = []
+        for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
+            folder = folders_by["forced"][kind]
+            phase.append((f"{name}_phase{j}", {"mpc": m.__dict__, "lead": lead}, [folder, goal, start],
+                          [out / f"{name}_phase{j}" / "summary.json"],
+                          partial(loop_task, "mpc", pcfg, mc=m, model_dir=folder, goal=goal, start=start,
+                                  out_dir=out / f"{name}_phase{j}", cache=out / "reference"), "control"))
+        phase.append((f"pcontrol_d*_phase{j}", {"pcontrol": pc.__dict__, "lead": lead}, [start],
+                      [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
+                      partial(loop_task, "pcontrol", pcfg, pc=pc, start=start, out_dir=out / f"pcontrol_dstar_phase{j}",
+                              probe="d*", cache=out / "reference"), "control"))
+        by_phase.append(phase)
+    law_job = pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"], analysis["lag"])
+    jobs = [p[0] for p in by_phase] + [law_job] + [job for round_ in zip(*(p[1:] for p in by_phase)) for job in round_]
+    got = st.run_group("closed_loop_phases_law", jobs, pool)
     loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
+    spreads = {}
+    for name, first in (("mpc", loops["mpc"]), ("mpc_dmd", loops["mpc_dmd"]), ("pcontrol_d*", loops["pcontrol d*"])):
+        spreads[name] = spread_of([first, *(got[f"{name}_phase{j}"] for j in range(1, len(leads)))])
     pool.close()
     pfolders = [Path(loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
     compare_figure(pfolders, out / "pcontrol_residuals.png",

@@ -20,7 +20,12 @@ from pathlib import Path
 def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads: int = 2, workers: int = 2,
                    initial: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
     from taichi_cfd.campaign import EpisodeSpec, run_campaign
-    from taichi_cfd.config import load_raw
+    from taichi_cfd.config import ConfigError, load_raw
+
+    if min(episodes, snapshots, workers) < 1:
+        raise ConfigError(f"episodes = {episodes}, snapshots = {snapshots} and workers = {workers} must be >= 1")
+    if initial is not None and not Path(initial).is_file():
+        raise ConfigError(f"initial = {initial}: no such file (koop sim writes one)")
 
     def run(n: int, threads_: int, workers_: int) -> float:
         sets = [f"solver.threads={threads_}", *overrides] + ([f"sim.initial='{initial}'"] if initial else [])
@@ -42,3 +47,11 @@ def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads:
     return {"config": config, "episodes": episodes, "snapshots": snapshots, "threads": threads, "workers": workers,
             "one_episode_s": t1, "serial_s": ts, "parallel_s": tp, "n_times_one_s": episodes * t1,
             "speedup_serial": episodes * t1 / ts, "speedup_parallel": episodes * t1 / tp}
+
+
+def table(r: dict, episodes: int, snapshots: int, workers: int) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+    """(columns, rows) of a ``bench_campaign`` result."""
+    return (("run", "workers x threads", "wall [s]", f"{episodes} x one episode / wall"),
+            [("one episode", f"1 x {r['threads']}", f"{r['one_episode_s']:.1f}", "-"),
+             (f"{episodes} episodes, serial", f"1 x {r['threads']}", f"{r['serial_s']:.1f}", f"{r['speedup_serial']:.2f}"),
+             (f"{episodes} episodes, parallel", f"{workers} x 1", f"{r['parallel_s']:.1f}", f"{r['speedup_parallel']:.2f}")])

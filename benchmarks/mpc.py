@@ -66,6 +66,8 @@ def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -
 def bench_mpc(cfg: MPCConfig, model: Path | None = None, run: Path | None = None, solves: int = 200) -> dict:
     if (model is None) != (run is None):
         raise ConfigError("give both --model and --run (a koop mpc run with that model), or neither")
+    if solves < 1:
+        raise ConfigError(f"solves = {solves} must be >= 1")
     seq = recorded_sequence(cfg, model, run, solves) if run else synthetic_sequence(cfg, solves)
     ref_qp = BoxQP(cfg.horizon, cfg.u_max, "qpoases", cfg.tol)
     ref = [ref_qp.solve(h, g).u for h, g in seq]
@@ -87,3 +89,10 @@ def bench_mpc(cfg: MPCConfig, model: Path | None = None, run: Path | None = None
     return {"solves": len(seq), "horizon": cfg.horizon, "u_max": cfg.u_max, "tol": cfg.tol,
             "source": f"run {run}" if run else "synthetic 32-state system", "bound_active_fraction": active,
             "plugins": plugins}
+
+
+def table(r: dict) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+    """(columns, rows) of a ``bench_mpc`` result."""
+    return (("plugin", "ms median", "ms p95", "iterations (median)", "max |u - u_ref|", "failures"),
+            [(name, f"{p['ms_median']:.3f}", f"{p['ms_p95']:.3f}", f"{p['iterations_median']:g}",
+              f"{p['max_deviation']:.2e}", str(p["failures"])) for name, p in r["plugins"].items()])

@@ -27,6 +27,7 @@ import taichi as ti
 from benchmarks.numba_lbm import NumbaBulk, numba_available
 from benchmarks.numpy_lbm import NumpyLBM
 from taichi_cfd.config import Config
+from taichi_cfd.errors import ConfigError
 from taichi_cfd.lattice import Q
 from taichi_cfd.runtime import init_taichi
 
@@ -121,7 +122,7 @@ def bench_solver(config: Config, threads: tuple[int, ...] = (1, 2), scales: tupl
     times the cells runs ``s^2`` times fewer (at least 2), the same work per repeat.
     """
     if steps < 2 or numpy_steps < 1 or repeats < 1 or not threads or not scales or min(threads) < 1 or min(scales) < 1:
-        raise ValueError(f"bench_solver needs steps >= 2, numpy_steps >= 1, repeats >= 1 and thread counts and "
+        raise ConfigError(f"bench_solver needs steps >= 2, numpy_steps >= 1, repeats >= 1 and thread counts and "
                          f"scales >= 1; got steps={steps}, numpy_steps={numpy_steps}, repeats={repeats}, "
                          f"threads={threads}, scales={scales}")
     if config.solver.arch != "cpu":
@@ -188,3 +189,10 @@ def rows(r: dict) -> list[tuple[str, ...]]:
             out.append((grid, f"{ts[0]} -> {ts[-1]}", "thread scaling", f"Taichi {g['ratios']['scaling_taichi']:.2f} x",
                         "" if sn is None else f"numba {sn:.2f} x"))
     return out
+
+
+COLUMNS = ("grid", "threads", "implementation", "throughput", "Taichi against it")
+
+
+def title(r: dict) -> str:
+    return f"koop bench solver: {r['precision']}, {r['collision']}, {r['arch']}, lanes {r['lanes']}, best of {r['repeats']}"

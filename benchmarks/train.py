@@ -21,10 +21,12 @@ from learn.data import EpisodeArrays, Normaliser
 from learn.model import KoopmanAutoencoder
 from learn.koopman import koopman_loss
 from learn.train import batch_frames, batches
-from taichi_cfd.config import Config
+from taichi_cfd.config import Config, ConfigError
 
 
 def bench_train(sim_cfg: Config, cfg: LearnConfig, n_batches: int = 3, device: str = "cpu") -> dict:
+    if n_batches < 1:
+        raise ConfigError(f"n_batches = {n_batches} must be >= 1 (timed batches per setting)")
     obs, tc, mc = sim_cfg.observation, cfg.train, cfg.model
     c, h, w = len(obs.channels), obs.ny, obs.nx
     n_frames = tc.batch * tc.window  # room for windows that share no frame
@@ -62,3 +64,14 @@ def bench_train(sim_cfg: Config, cfg: LearnConfig, n_batches: int = 3, device: s
     out["bf16_speedup"] = out["fp32"]["step_s"] / out["bf16"]["step_s"]
     out["sharing_speedup"] = out["bf16_unshared"]["step_s"] / out["bf16"]["step_s"]
     return out
+
+
+def table(results: dict) -> tuple[tuple[str, ...], list[tuple[str, ...]]]:
+    """(columns, rows) of ``bench_train`` results by config name."""
+    rows = []
+    for name, r in results.items():
+        for prec in ("fp32", "bf16", "bf16_unshared"):
+            p = r[prec]
+            rows.append((name, r["input"], prec, f"{p['frames_per_s']:.1f}", f"{p['windows_per_s']:.2f}",
+                         f"{r['train_windows'] / p['windows_per_s']:.0f} ({r['train_windows']} windows)"))
+    return ("config", "input", "precision", "frames/s", "windows/s", "s per epoch"), rows

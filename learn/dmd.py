@@ -23,7 +23,7 @@ from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.dynamics import LinearDynamics, ModelError
 from learn.files import save_folder
-from learn.linear import clip_spectral_radius
+from learn.linear import clip_spectral_radius, pod
 
 
 class DMDModel:
@@ -43,8 +43,7 @@ class DMDModel:
         """POD of the given training frames (episode, index), then least squares on their consecutive pairs."""
         r, forced = config.model.latent, config.model.forced
         z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
-        _, _, vt = torch.linalg.svd(z, full_matrices=False)  # z (N, D) = U S Vt
-        modes = vt[:r]  # (r, D)
+        modes, energy = pod(z, r)  # (r, D)
         coef = z @ modes.T  # (N, r)
         pos = {f: k for k, f in enumerate(frames)}
         pairs = [(pos[(e, i)], pos[(e, i + 1)]) for e, i in frames if (e, i + 1) in pos]
@@ -56,7 +55,7 @@ class DMDModel:
         ab = torch.linalg.lstsq(x0, coef[list(dst)]).solution.T  # (r, r [+ 1])
         a, b = ab[:, :r], (ab[:, r:] if forced else None)
         meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(),
-                "pod_energy": float((torch.linalg.svdvals(z)[:r] ** 2).sum() / (z**2).sum())}
+                "pod_energy": energy}
         return cls(modes.float(), a.float(), None if b is None else b.float(), norm, config, meta)
 
     @classmethod

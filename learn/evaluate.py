@@ -46,6 +46,7 @@ import torch
 from learn.config import EvalConfig
 from learn.data import EpisodeArrays
 from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, check_data
+from learn.linear import pod
 from taichi_cfd.datafile import atomic_path
 from taichi_cfd.observation import velocity
 from taichi_cfd.show import vorticity_of
@@ -163,9 +164,8 @@ def lift_readout(episodes: list[EpisodeArrays], ranges: list[tuple[int, int]], m
     x = np.stack([episodes[e].frames[i] for e, i in idx]).astype(np.float64)  # (N, C, H, W)
     mean = x.mean(0)
     scale = np.sqrt(((x - mean) ** 2).mean(axis=(0, 2, 3)))[:, None, None] + 1e-12
-    z = ((x - mean) / scale).reshape(len(x), -1)  # (N, D)
-    _, _, vt = np.linalg.svd(z, full_matrices=False)
-    p = vt[:modes]  # (k, D)
+    z = ((x - mean) / scale).reshape(len(x), -1)  # (N, D), N <= frames << D
+    p = pod(torch.from_numpy(z), modes)[0].numpy()  # (k, D)
     cl = np.array([episodes[e].cl[i] for e, i in idx])
     feats = np.column_stack([z @ p.T, [episodes[e].u[i] for e, i in idx], [episodes[e].u[i - 1] for e, i in idx],
                              np.ones(len(idx))])

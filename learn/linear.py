@@ -68,3 +68,23 @@ def clip_spectral_radius(a: torch.Tensor, radius: float) -> torch.Tensor:
         vg = v[grow]
         out[grow] = (vg @ torch.diag_embed(lam2) @ torch.linalg.inv(vg)).real.to(a.dtype)
     return out
+
+
+def pod(z: torch.Tensor, k: int) -> tuple[torch.Tensor, float]:
+    """The first ``k`` POD modes of snapshots ``z`` (N, D): the leading right singular vectors Vt_k
+    (k, D), and the fraction of sum z^2 they hold. For N < D from the N x N Gram matrix,
+
+        z z' = U S^2 U'   =>   Vt_k = S_k^-1 U_k' z,
+
+    in float64 (~15x faster than an SVD of z on the demo's 1750 x 32768 frames; the same
+    subspace). Each mode's sign is fixed so that its largest entry is positive."""
+    z = z.double()
+    if z.shape[0] > z.shape[1]:  # more snapshots than entries: the SVD is the cheap side
+        _, s, vt = torch.linalg.svd(z, full_matrices=False)
+        lam, vt = s[:k] ** 2, vt[:k]
+    else:
+        w, u = torch.linalg.eigh(z @ z.T)  # ascending
+        lam, u = w.flip(0)[:k].clamp_min(0.0), u.flip(1)[:, :k]
+        vt = (u.T @ z) / lam.clamp_min(1e-300).sqrt()[:, None]
+    sign = torch.sign(vt.gather(1, vt.abs().argmax(1, keepdim=True)))
+    return vt * sign, float(lam.sum() / (z * z).sum().clamp_min(1e-300))

@@ -22,6 +22,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from learn.linear import pod
+
 
 class Bottleneck(nn.Module):
     """Pre-activation residual bottleneck: x + f(x), f = 1x1 n/2 -> 3x3 n/2 -> 1x1 n."""
@@ -115,12 +117,10 @@ class KoopmanAutoencoder(nn.Module):
     def set_pod(self, frames: torch.Tensor) -> float:
         """Phi from normalised training frames (N, C, H, W): the first ``latent`` right singular
         vectors; returns the fraction of their energy the modes hold."""
-        z = frames.flatten(1).double()
-        _, sv, vt = torch.linalg.svd(z, full_matrices=False)
-        k = self.encoder.pod.shape[0]
-        self.encoder.pod.copy_(vt[:k].float())
-        self.decoder.pod.copy_(vt[:k].float())
-        return float((sv[:k] ** 2).sum() / (sv**2).sum())
+        vt, energy = pod(frames.flatten(1), self.encoder.pod.shape[0])
+        self.encoder.pod.copy_(vt.float())
+        self.decoder.pod.copy_(vt.float())
+        return energy
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """(..., C, H, W) -> (..., latent), frames encoded as one batch."""

@@ -18,6 +18,7 @@ from learn.evaluate import error_figures, evaluate, prediction_gif, table_markdo
 from learn.train import loss_figure
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
+from taichi_cfd.errors import ConfigError
 from taichi_cfd.resources import check_output_folder
 
 
@@ -114,7 +115,8 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     """
     check_output_folder(out_dir)
     if max_radius is not None and not (math.isfinite(max_radius) and max_radius >= 0):
-        raise ModelError(f"max_radius = {max_radius} must be a finite number >= 0 (0: no eigenvalue clip)")
+        raise ConfigError(f"max_radius = {max_radius} must be a finite number >= 0 (0: no eigenvalue clip, 1: clip to "
+                          "the unit circle)")
     models = {}
     for d in model_dirs:
         m = load_model(d, device)
@@ -151,3 +153,52 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
                "wall_s": time.perf_counter() - t0}
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
+
+
+MODELS_DIR = Path("runs/models")  # koop train's default parent folder: runs/models/<kind>
+
+
+def model_folders(names: str | None = None, folders: list[Path] | None = None) -> list[Path]:
+    """``folders`` and the comma-separated ``names`` (a path, or a folder of runs/models) as model
+    folders; none at all is refused."""
+    out = [Path(f) for f in folders or []]
+    for entry in filter(None, (m.strip() for m in (names or "").split(","))):
+        out.append(Path(entry) if Path(entry).is_dir() or "/" in entry else MODELS_DIR / entry)
+    if not out:
+        raise ConfigError("no model: give --models koopman,dmd (folders in runs/models or paths) or --model DIR")
+    return out
+
+
+def train_rows(r: dict) -> list[tuple]:
+    """(quantity, value, reference, note) rows of a ``train_files`` result."""
+    w = r["windows"]
+    return [("model", r["model"], None, r["out"]), ("epochs", r["epochs"], None, f"best {r['best_epoch']}"),
+            ("windows train / val / test", f"{w['train']} / {w['val']} / {w['test']}", None, ""),
+            ("training loss", r["train_loss"], None, "last epoch"), ("validation loss", r["val_loss"], None, "best"),
+            ("loss curve", r["figure"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
+
+
+def evaluate_tables(r: dict) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
+    """(title, columns, rows) of an ``evaluate_files`` result: errors per horizon, per single
+    step, and (for forced models) the MPC's view."""
+    from learn.evaluate import ci_text, clip_text
+
+    fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
+    errors = [(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}", ci_text(e),
+               f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
+              for name, hs in r["models"].items() for h, e in hs.items()]
+    steps = list(next(iter(r["table"].values())))
+    single = [(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
+              for name, row in r["table"].items()]
+    tables = [(f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}; eigenvalue clip: "
+               f"{clip_text(r['max_radius'])}",
+               ("model", "horizon", "rel. error mean [%]", "rel. error max [%]",
+                "fluct. error mean [90 % CI] (independent) [%]", "fluct. error max [%]", "probe v error mean"), errors),
+              ("mean error at single steps [%]: relative / fluctuation", ("model", *(f"step {k}" for k in steps)), single)]
+    if r["control"]:
+        proto = r["control_protocol"]
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        tables.append((f"the MPC's view: {proto['horizon']} steps from the newest frame after {proto['history']} "
+                       "fitted (error / rms of the truth)", ("model", "probe v error", "lift proxy error"),
+                       [(name, fmt(c["probe_err_mean"]), fmt(c["lift_err_mean"])) for name, c in r["control"].items()]))
+    return tables

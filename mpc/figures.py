@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import matplotlib
@@ -22,10 +21,10 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def loop_figures(run: Path, name: str) -> list[str]:
-    """residual (and scaled cost) against t; lift beside the uncontrolled run; x-momentum at four times."""
+def loop_figures(run: Path, name: str, summary: dict) -> list[str]:
+    """residual (and scaled cost) against t; lift beside the uncontrolled run (``summary``: the
+    run's, naming its reference); x-momentum at four times."""
     run = Path(run)
-    summary = json.loads((run / "summary.json").read_text())
     out = []
     with open_episode(run / "episode.h5") as ep, open_episode(summary["reference"]) as ref:
         n = len(ep.t)
@@ -109,11 +108,15 @@ def law_figure(path: Path, xs: np.ndarray, ys: np.ndarray, score: np.ndarray, gr
 
 
 def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
-    """Residuals against t for several runs on one plot (the paper's figure 6, right)."""
+    """Residuals against t for several runs on one plot (the paper's figure 6, right); a folder that
+    is not a finished run is refused before anything is drawn."""
+    from mpc.loop import load_summary
+
+    summaries = [load_summary(run) for run in runs]
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
     ref_drawn = False
-    for k, run in enumerate(runs):
-        s = json.loads((Path(run) / "summary.json").read_text())
+    for k, (run, s) in enumerate(zip(runs, summaries)):
         with open_episode(Path(run) / "episode.h5") as ep:
             label = labels[k] if labels else f"probe x = {s.get('probe_xy', ['?'])[0]:.2f} D, K = {s.get('gain', '?')}"
             ax.plot(ep.t, residual_norm(ep.residual), label=f"{label} (lift ratio {s['lift_ratio']:.2f})")

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_cfd.config import Config, ObservationConfig
-from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, write_json_atomic
+from taichi_cfd.datafile import DataFileError, atomic_path, open_episode
 from taichi_cfd.episode import checkpoint_path, resume_or_restart, run_episode
 from taichi_cfd.policy import Policy
 from taichi_cfd.resources import check_output_folder
@@ -162,7 +162,8 @@ def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None)
 
 def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,
              progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
-    """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary."""
+    """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary
+    (the caller adds its own keys and writes summary.json once)."""
     out_dir = check_output_folder(out_dir)
     episode = out_dir / "episode.h5"
     if resume and not checkpoint_path(episode).is_file():  # before the reference is simulated
@@ -183,7 +184,6 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
         summary["qp_ms_median"] = float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0
         summary["qp_failures"] = int(np.sum(ctrl["qp_ok"] == 0))
     write_csv(episode, out_dir / f"{name}.csv")
-    write_json_atomic(out_dir / "summary.json", summary)
     return summary
 
 
@@ -201,3 +201,18 @@ def load_run_json(run: Path, name: str = "summary.json",
 
 def load_summary(run: Path) -> dict:
     return load_run_json(run)
+
+
+def summary_rows(r: dict) -> list[tuple]:
+    """(quantity, value, reference, note) rows of a closed-loop summary (MPC or P-law)."""
+    rows = [("lift ratio", r["lift_ratio"], None, f"last {r['window']} intervals vs uncontrolled"),
+            ("residual ratio", r["residual_ratio"], None, "mean |momentum residual|, same intervals"),
+            ("lift amplitude", r["lift_amplitude"], None, f"uncontrolled {r['lift_amplitude_reference']:.4f}"),
+            ("max |u|", r["max_abs_u"], None, ""), ("intervals", r["steps"], None, ""),
+            ("solver ms / interval", r["solver_ms_per_interval"], None, "")]
+    if "controller_ms_per_step" in r:
+        rows += [("controller ms / interval", r["controller_ms_per_step"], None,
+                  f"{100 * r['controller_ms_per_step'] / r['solver_ms_per_interval']:.1f} % of the solver's"),
+                 ("QP ms (median)", r["qp_ms_median"], None, r["policy"]["plugin"]),
+                 ("QP failures", r["qp_failures"], None, "u = 0 for those intervals")]
+    return rows + [("run folder", r["out"], None, ""), ("wall time [s]", r["wall_s"], None, "")]

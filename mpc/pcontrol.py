@@ -7,8 +7,8 @@ from pathlib import Path
 
 from mpc.config import PControlConfig, parse_probe
 from mpc.controller import ControlError
-from mpc.loop import check_start, loop_config, run_loop
-from taichi_cfd.config import Config
+from mpc.loop import check_start, ensure_start, loop_config, run_loop, summary_rows
+from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.policy import PPolicy
 from taichi_cfd.resources import check_output_folder
 
@@ -31,7 +31,7 @@ def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
     xy = parse_probe(probe or pc.probe) if not isinstance(probe, tuple) else probe
     check_probe(cfg, xy)
     if gain is not None and not math.isfinite(gain):
-        raise ControlError(f"gain {gain} must be a finite number (the paper's K = 0.4)")
+        raise ConfigError(f"gain {gain} must be a finite number (the paper's K = 0.4)")
     probes = list(cfg.observation.probes)
     if xy not in probes:
         probes.append(xy)
@@ -44,13 +44,30 @@ def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, ga
                  probe: str | tuple[float, float] | None = None, resume: bool = False, progress: bool = True,
                  cache: Path | None = None) -> dict:
     check_output_folder(out_dir)
-    policy, probes = pcontrol_policy(cfg, pc, gain, probe)
+    policy, probes = pcontrol_policy(cfg, pc, gain, probe)  # a bad gain or probe: refused before any simulation
+    start = ensure_start(cfg, start, progress)
     check_start(cfg, start)
     lc = loop_config(cfg, start, pc.steps, probes)
     s = run_loop(lc, policy, out_dir, "pcontrol", resume=resume, progress=progress, cache=cache)
     s.update({"probe_xy": list(policy.probe_xy), "gain": policy.gain, "every_step": pc.every_step, "lag": pc.lag})
     from mpc.figures import loop_figures
-    s["figures"] = loop_figures(Path(out_dir), "pcontrol")
+    s["figures"] = loop_figures(Path(out_dir), "pcontrol", s)
     from taichi_cfd.datafile import write_json_atomic
     write_json_atomic(Path(out_dir) / "summary.json", s)
     return s
+
+
+def law_from_mpc(run: Path, gain: float | None = None, lag: int | None = None) -> tuple[tuple[float, float], float, int]:
+    """The point, gain and lag ``koop mpc analyze RUN`` derived (``gain`` / ``lag`` given: they win)."""
+    from mpc.analyze import load_analysis
+
+    law = load_analysis(run)
+    return ((float(law["x_over_d"]), float(law["y_over_d"])), float(law["gain"]) if gain is None else gain,
+            int(law["lag"]) if lag is None else lag)
+
+
+def pcontrol_rows(r: dict) -> list[tuple]:
+    """(quantity, value, reference, note) rows of a ``run_pcontrol`` summary."""
+    return [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),
+            ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval"),
+            ("sensor lag [intervals]", r["lag"], None, ""), *summary_rows(r)]

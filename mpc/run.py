@@ -30,7 +30,6 @@ def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path
                  cache=cache, on_snapshot=on_snapshot)
     s.update({"model": str(model_dir), "plugin": mc.plugin, "goal": str(goal), "start": str(start),
               "qp_failure_log": [{"interval": k, "status": st} for k, st in policy.failures]})
-    write_json_atomic(Path(out_dir) / "summary.json", s)
-    s["figures"] = loop_figures(Path(out_dir), "mpc")
+    s["figures"] = loop_figures(Path(out_dir), "mpc", s)
     write_json_atomic(Path(out_dir) / "summary.json", s)
     return s

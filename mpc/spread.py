@@ -58,6 +58,12 @@ class Pool:
             self.client = self.cluster = None
 
 
+def spread_of(runs: list[dict], keys: tuple[str, ...] = SPREAD_KEYS) -> dict:
+    """{key: {median, min, max}} of each closed-loop summary value over ``runs`` (the phases)."""
+    return {k: {"median": float(np.median([r[k] for r in runs])), "min": float(min(r[k] for r in runs)),
+                "max": float(max(r[k] for r in runs))} for k in keys}
+
+
 def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
     """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
     from learn.runtime import configure_torch
@@ -96,7 +102,8 @@ def phase_leads(cfg: Config, start: Path, starts: int, period: float | None = No
 
 
 def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, workers: int | None = None,
-               scheduler: str | None = None, period: float | None = None, progress: bool = True, **kwargs) -> dict:
+               scheduler: str | None = None, period: float | None = None, progress: bool = True,
+               resume: bool = False, **kwargs) -> dict:
     """``kind`` ('mpc' or 'pcontrol', with its ``kwargs`` for run_mpc / run_pcontrol) from ``starts``
     phases: OUT/phase_j run folders, OUT/reference, OUT/spread.json, OUT/spread_residuals.png."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -104,10 +111,21 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
     from mpc.figures import compare_figure
     from taichi_cfd.resources import check_output_folder
 
-    out = check_output_folder(out_dir)
-    leads, t, source = phase_leads(cfg, start, starts, period)
+    from mpc.loop import check_start, ensure_start
+
+    if resume:
+        raise ConfigError("--resume runs one phase; with --starts N rerun the command (finished references are reused)")
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"workers = {workers!r} must be an integer >= 1")
+    out = check_output_folder(out_dir)
+    if kind == "pcontrol":  # a bad gain or probe: refused before any simulation
+        from mpc.config import PControlConfig
+        from mpc.pcontrol import pcontrol_policy
+
+        pcontrol_policy(cfg, kwargs.get("pc") or PControlConfig(), kwargs.get("gain"), kwargs.get("probe"))
+    start = ensure_start(cfg, start, progress)
+    check_start(cfg, start)
+    leads, t, source = phase_leads(cfg, start, starts, period)
     out.mkdir(parents=True, exist_ok=True)
     pool = Pool(workers or min(starts, max(cfg.solver.threads, 1)), scheduler)
     try:
@@ -128,8 +146,7 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
         pool.close()
     phases = [{"phase": j, "lead": lead, **{k: r[k] for k in SPREAD_KEYS}, "out": r["out"]}
               for j, (lead, r) in enumerate(zip(leads, runs))]
-    spread = {k: {"median": float(np.median([p[k] for p in phases])), "min": float(min(p[k] for p in phases)),
-                  "max": float(max(p[k] for p in phases))} for k in SPREAD_KEYS}
+    spread = spread_of(phases)
     s = {"kind": kind, "starts": starts, "period": t, "period_from": source, "leads": leads, "phases": phases,
          "spread": spread, "steps": runs[0]["steps"], "window": runs[0]["window"], "out": str(out),
          "policy": runs[0]["policy"]}

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from mpc.config import D_STAR, SUPPRESSED, PControlConfig
-from mpc.loop import check_start, loop_config, metrics, reference_run
+from mpc.loop import check_start, ensure_start, loop_config, metrics, reference_run
 from mpc.pcontrol import check_probe
 from taichi_cfd.campaign import EpisodeSpec, run_campaign
 from taichi_cfd.config import Config, ConfigError
@@ -40,9 +40,12 @@ def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.nd
               out_dir: Path, y: float = D_STAR[1], scheduler: str | None = None, workers: int | None = None,
               progress: bool = True, log=print) -> dict:
     out_dir = Path(out_dir)
-    check_start(cfg, start)
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers = {workers!r} must be an integer >= 1")
     for x in xs:
         check_probe(cfg, (float(x), y))
+    start = ensure_start(cfg, start, progress)
+    check_start(cfg, start)
     probes = list(cfg.observation.probes)
     substeps = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
     specs = []
@@ -97,3 +100,12 @@ def sweep_figure(s: dict, path: Path) -> Path:
         fig.savefig(tmp, dpi=130, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def summary_rows(r: dict) -> list[tuple]:
+    """(quantity, value, reference, note) rows of a ``run_sweep`` result."""
+    b = r["best_case"]
+    return [("cases", r["cases"], None, f"Re {r['re']:g}, {r['steps']} intervals each"),
+            ("suppressing cases", r["suppressing_cases"], None, f"lift ratio <= {SUPPRESSED:g}"),
+            ("best case", f"x = {b['x']:g} D, K = {b['gain']:g}", None, f"lift ratio {b['lift_ratio']:.3f}"),
+            ("map", r["figure"], None, "")]

@@ -239,3 +239,17 @@ def _episode_path(folder: Path, recorded: str) -> Path:
     does not exist - the campaign was run elsewhere or moved - the file of that name beside the manifest."""
     p = Path(recorded)
     return p if p.exists() or not (folder / p.name).exists() else folder / p.name
+
+
+COLUMNS = ("episode", "status", "snapshots", "wall s", "resumed")
+
+
+def manifest_rows(m: dict) -> list[tuple[str, ...]]:
+    """One row per episode of a manifest, under ``COLUMNS``."""
+    return [(e["name"], e["status"], str(e.get("snapshots", "")), f"{e.get('wall_s', 0):.0f}", str(e.get("resumed", "")))
+            for e in m["episodes"].values()]
+
+
+def unfinished(m: dict) -> list[str]:
+    """Names of the manifest's episodes that are not done (the same command retries them)."""
+    return [e["name"] for e in m["episodes"].values() if e["status"] != "done"]

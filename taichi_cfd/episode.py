@@ -28,7 +28,7 @@ from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
 from taichi_cfd.resources import check_disk, check_memory, check_output_file
 from taichi_cfd.signals import amplitude, peaks, strouhal
-from taichi_cfd.solver import SimulationDiverged, Solver
+from taichi_cfd.solver import SimulationDiverged, Solver, leased_solver
 
 
 def load_checkpoint(path: Path):
@@ -103,9 +103,9 @@ class FlowRunner:
     by the Gymnasium environment (no files), so both step the flow the same way.
     """
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, solver: Solver | None = None):
         self.cfg = cfg
-        self.solver = Solver(cfg)
+        self.solver = solver or Solver(cfg)  # ``solver``: one leased for this config (leased_solver)
         self.observer = Observer(self.solver.geometry, cfg.observation, self.solver.units)
         self.interval_steps = self.solver.units.steps(cfg.sim.snapshot_interval)
         self.t0 = 0.0
@@ -189,7 +189,18 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         with open_episode(sim.initial):  # refused now, not after the solver is built
             pass
     t_start = time.perf_counter()
-    run = FlowRunner(cfg)
+    with leased_solver(cfg) as solver:
+        return _record(cfg, out, FlowRunner(cfg, solver), policy, c, t_start, progress, on_snapshot, label)
+
+
+def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start: float, progress: bool,
+            on_snapshot: Callable[[int], None] | None, label: str) -> dict:
+    """run_episode's recording, on a runner whose solver is leased for the call (``c``: the
+    checkpoint resumed from, or None)."""
+    sim, o = cfg.sim, cfg.observation
+    times = np.arange(sim.snapshots) * sim.snapshot_interval
+    ckpt = checkpoint_path(out)
+    resume = c is not None
     s, obs = run.solver, run.observer
     attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
              "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
@@ -314,11 +325,16 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
     so that a steady result cannot be an artefact of the mirror symmetry.
     """
     out = check_output_file(out)
-    sim, o = cfg.sim, cfg.observation
     check_memory(cfg)
     check_disk(cfg, 1, out)
     t_start = time.perf_counter()
-    s = Solver(cfg)
+    with leased_solver(cfg) as s:
+        return _steady(cfg, out, s, sfd, kick, t_start, progress)
+
+
+def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_start: float, progress: bool) -> dict:
+    """run_steady on a solver leased for the call."""
+    sim, o = cfg.sim, cfg.observation
     obs = Observer(s.geometry, o, s.units)
     if sfd:
         s.enable_sfd(sim.sfd_chi, sim.sfd_delta)
@@ -359,3 +375,21 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
     writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
     info["file_mb"] = out.stat().st_size / 1e6
     return info
+
+
+def summary_rows(r: dict, cfg: Config) -> list[tuple]:
+    """(quantity, value, reference or None, note) rows of a ``run_episode`` or ``run_steady`` result."""
+    if r.get("kind") in ("steady", "base_flow"):
+        rows = [("file", r["path"], None, f"{r['file_mb']:.2f} MB"), ("kind", r["kind"], None, ""),
+                ("converged", str(r["converged"]), None, f"tol {cfg.sim.steady_tol:g} at t = {r['t']:.0f} D/U"),
+                ("residual x", r["residual_last"][0], None, ""), ("residual y", r["residual_last"][1], None, ""),
+                ("C_D", r["cd"], None, ""), ("C_L", r["cl"], None, ""),
+                ("asymmetry", r["asymmetry"], None, "max |u(y) - u(-y)|, |v(y) + v(-y)| / U")]
+    else:
+        rows = [("file", r["path"], None, f"{r['file_mb']:.1f} MB"), ("snapshots", r["snapshots"], None, ""),
+                ("warm-up", r["warmup_t"], None, "developed" if r["developed"] else "NOT developed (warmup_max)"),
+                ("St (recorded)", r["st"], None, f"forcing {cfg.forcing.kind}"),
+                ("C_D mean", r["cd_mean"], None, ""), ("C_L amplitude", r["cl_amplitude"], None, ""),
+                ("input range", f"{r['u_min']:+.2f} .. {r['u_max']:+.2f}", None, f"|u| <= {cfg.forcing.u_max}"),
+                ("residual (last)", max(r["residual_last"]), None, "")]
+    return rows + [("wall time [s]", r["wall_s"], None, "")]

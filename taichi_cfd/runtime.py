@@ -14,8 +14,10 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     constants (lattice weights, relaxation rates) inside the kernels; it must match the
     solver's population precision.
     """
+    global _GENERATION
     if arch not in ARCHS:
         raise ValueError(f"unknown Taichi arch {arch!r}; choose from {', '.join(ARCHS)}")
+    _GENERATION += 1  # every field and kernel made before this call is gone
     ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
             default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
     got = running_arch()
@@ -24,6 +26,14 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
 
         print(f"warning: solver.arch = {arch!r} is not available on this machine; Taichi runs on the {got} "
               f"backend instead (set solver.arch = 'cpu' to silence this)", file=sys.stderr)
+
+
+_GENERATION = 0  # how many times this process has (re)initialised Taichi
+
+
+def generation() -> int:
+    """Counts ``init_taichi`` calls: a solver made in an earlier generation has lost its fields."""
+    return _GENERATION
 
 
 def running_arch() -> str:

@@ -165,3 +165,32 @@ def residual_figure(ep: Episode, path: Path) -> Path | None:
         fig.savefig(tmp, dpi=130)
     plt.close(fig)
     return path
+
+
+def show_file(path: str | Path, out_dir: str | Path | None = None, index: int = 0, gif: bool = True,
+              xdmf: bool = False) -> dict:
+    """``koop show``: a data file's summary rows, snapshot ``index``'s channels figure, the residual
+    history, the vorticity GIF (``gif``) and an XDMF index for ParaView (``xdmf``), in ``out_dir``
+    (default: beside the file)."""
+    from taichi_cfd.datafile import open_episode
+    from taichi_cfd.errors import ConfigError
+    from taichi_cfd.resources import check_output_folder
+
+    path = Path(path)
+    with open_episode(path) as ep:
+        r = {"rows": summary_rows(ep)}
+        folder = check_output_folder(out_dir or path.parent)
+        n = ep.snapshots.shape[0]
+        if not 0 <= index < n:
+            raise ConfigError(f"--index {index} is outside 0..{n - 1} (the file has {n} snapshots)")
+        folder.mkdir(parents=True, exist_ok=True)
+        r["figure"] = str(channels_figure(ep, index, folder / f"{path.stem}_channels.png"))
+        res = residual_figure(ep, folder / f"{path.stem}_residual.png")
+        r["residual"] = str(res) if res is not None else None
+        if gif and n > 1:
+            r["animation"] = str(vorticity_gif(ep, folder / f"{path.stem}_vorticity.gif"))
+    if xdmf:
+        from taichi_cfd.xdmf import write_xdmf
+
+        r["xdmf"] = str(write_xdmf(path))
+    return r

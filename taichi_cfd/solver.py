@@ -23,7 +23,10 @@ between any two steps costs one scalar write.
 
 
 
+import json
 import math
+from contextlib import contextmanager
+from dataclasses import asdict
 
 import numpy as np
 import taichi as ti
@@ -33,7 +36,7 @@ from taichi_cfd.config import Config
 from taichi_cfd.errors import SimulationDiverged
 from taichi_cfd.geometry import CellKind, Geometry, build_geometry
 from taichi_cfd import lattice
-from taichi_cfd.runtime import default_precision
+from taichi_cfd.runtime import default_precision, generation
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
 
 
@@ -77,7 +80,7 @@ class Solver:
         if self.blocked:
             # the blocked kernels do the inlet and outlet columns and the side rows themselves
             # (as blocks); the list keeps the cylinder: its wall links and the nodes inside
-            i, j = g.nodes[:, 0], g.nodes[:, 1]
+            j = g.nodes[:, 1]
             kind = g.node_kind
             listed = (kind != CellKind.INLET) & (kind != CellKind.OUTLET) & \
                 ~((kind == CellKind.EDGE) & ((j == 0) | (j == self.ny - 1)) & (g.q.max(axis=1) <= 0))
@@ -118,6 +121,15 @@ class Solver:
         self.fbar = None  # SFD filtered state, allocated by enable_sfd
         self._sfd: tuple[float, float] | None = None
         self._check_steps = self.units.steps(sol.check_every)
+        self.generation = generation()
+        self.reset()
+
+    def renew(self, config: Config) -> None:
+        """The state of a new ``Solver(config)`` for a config with the same flow and solver
+        sections: the second buffer zeroed as allocated, no SFD, then ``reset()``."""
+        self.config = config
+        self.f[1].fill(0)
+        self._sfd = None
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -505,3 +517,36 @@ class Solver:
         fx, fy, tz = self.b_force.to_numpy().sum(axis=0)
         u = self.units
         return u.force_coefficient(fx), u.force_coefficient(fy), u.torque_coefficient(tz)
+
+
+# Idle solvers of this process, by their flow and solver sections. Every new ``Solver`` pays
+# seconds of Taichi's Python front end (the kernels of a data-oriented instance are built per
+# instance, docs/solver.md), so runs one after another in one process (a Dask worker, the
+# demo) lease one and give it back.
+_IDLE: dict[str, list[Solver]] = {}
+_KEEP = 2  # idle solvers kept per key
+
+
+def _solver_key(config: Config) -> str:
+    return json.dumps({"flow": asdict(config.flow), "solver": asdict(config.solver)}, sort_keys=True, default=str)
+
+
+@contextmanager
+def leased_solver(config: Config):
+    """A solver for ``config`` in the state of a new one: an idle one of this process renewed,
+    or a new one; it goes back to the idle set when the block ends, however it ends."""
+    now = generation()
+    for key in list(_IDLE):  # a Taichi re-initialisation freed every older solver's fields
+        _IDLE[key] = [s for s in _IDLE[key] if s.generation == now]
+    key = _solver_key(config)
+    idle = _IDLE.setdefault(key, [])
+    if idle:
+        s = idle.pop()
+        s.renew(config)
+    else:
+        s = Solver(config)
+    try:
+        yield s
+    finally:
+        if s.generation == generation() and len(_IDLE.setdefault(key, [])) < _KEEP:
+            _IDLE[key].append(s)

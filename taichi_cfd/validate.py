@@ -19,6 +19,7 @@ import numpy as np
 
 from taichi_cfd.config import Config, load_config
 from taichi_cfd.datafile import atomic_path
+from taichi_cfd.errors import ConfigError
 from taichi_cfd.progress import RunProgress
 from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, harmonic_fit, strouhal, williamson_st
 from taichi_cfd.solver import Solver
@@ -269,3 +270,51 @@ def plot(result: dict, path: str | Path) -> Path:
     with atomic_path(path.with_suffix(".npz")) as tmp:
         np.savez_compressed(tmp, **{p + k: np.asarray(v) for p, h in hists.items() for k, v in h.items()})
     return path
+
+
+CASES = ("dfg1", "dfg2", "shedding")
+
+
+def run_case(case: str, cells_per_d: int | None = None, u_lattice: float = 0.05, config: Config | None = None,
+             extra: tuple[str, ...] = (), progress: bool = True) -> dict:
+    """``koop validate CASE``: the case (``cells_per_d`` default 40 for DFG, the config's for
+    shedding; ``extra``: overrides for the DFG configs); refuses a lattice speed or resolution the
+    case cannot run with before any solver is built."""
+    if case not in CASES:
+        raise ConfigError(f"unknown validation case {case!r}; choose from {', '.join(CASES)}")
+    if not (math.isfinite(u_lattice) and 0 < u_lattice <= 0.2):
+        raise ConfigError(f"--u-lattice {u_lattice}: the lattice inflow speed must lie in (0, 0.2]; 0.05 is usual for DFG")
+    if cells_per_d is not None and cells_per_d < 8:
+        raise ConfigError(f"--cells-per-d {cells_per_d} is too coarse to resolve the cylinder: use at least 8 "
+                          "(a multiple of 10 for the DFG channel, 20 or more for quantitative results)")
+    if case == "dfg1":
+        return dfg1(cells_per_d or 40, u_lattice, progress=progress, extra=extra)
+    if case == "dfg2":
+        return dfg2(cells_per_d or 40, u_lattice, progress=progress, extra=extra)
+    return shedding(cells_per_d=cells_per_d, config=config, progress=progress)
+
+
+def summary_rows(r: dict) -> list[tuple]:
+    """(quantity, value, reference band or None, source) rows of a case's result."""
+    case = r["case"]
+    if case == "dfg1":
+        rows = [("C_D", r["cd"], DFG1_REF["cd"], "Schafer & Turek 1996"),
+                ("C_L", r["cl"], DFG1_REF["cl"], "Schafer & Turek 1996"),
+                ("dp [Pa]", r["dp"], DFG1_REF["dp"], "Schafer & Turek 1996"),
+                ("steady by t [D/U]", r["t_end"], None, "converged" if r["converged"] else "NOT converged")]
+    elif case == "dfg2":
+        rows = [("St", r["st"], DFG2_REF["st"], "Schafer & Turek 1996"),
+                ("C_D,max", r["cd_max"], DFG2_REF["cd_max"], "Schafer & Turek 1996"),
+                ("C_L,max", r["cl_max"], DFG2_REF["cl_max"], "Schafer & Turek 1996"),
+                ("C_D,max raw", r["cd_max_raw"], None, "with acoustic noise"),
+                ("C_L,max raw", r["cl_max_raw"], None, "with acoustic noise")]
+    else:
+        rows = [("St (Re 50)", r["st"], None, "measured"),
+                ("St blockage-corrected", r["st_corrected"], SHEDDING_REF["st"], "Williamson 1996 +-5 %"),
+                ("St Williamson at Re_eff", r["st_williamson"], None, f"Re_eff = {r['re_effective']:.2f}"),
+                ("C_D mean", r["cd"], None, f"corrected {r['cd_corrected']:.3f}"),
+                ("C_L amplitude", r["cl_amplitude"], None, ""),
+                ("Re_c", r["re_c"], None, f"effective {r['re_c_effective']:.2f}"),
+                ("Re_c effective", r["re_c_effective"], SHEDDING_REF["re_c"], "Jackson 1987; Provansal 1987")]
+        rows += [(f"sigma (Re {re})", run["sigma"], None, "growth rate U/D") for re, run in r["runs"].items()]
+    return rows + [("wall time [s]", r["wall_s"], None, "")]

@@ -181,11 +181,11 @@ CASES = [
     (["validate", "dfg1", "--u-lattice", "-0.05"], 2, "must lie in (0, 0.2]"),
     (["validate", "dfg1", "--out", "{f:file}"], 2, "is an existing file"),
     # -- bench -------------------------------------------------------------------------------
-    (["bench", "solver", *Q, "--numpy-steps", "0"], 2, "--numpy-steps 0"),
-    (["bench", "solver", *Q, "--steps", "-5"], 2, "--steps -5"),
-    (["bench", "train", "--batches", "0"], 2, "--batches 0 must be >= 1"),
-    (["bench", "env", "--steps", "0"], 2, "--steps 0 must be >= 1"),
-    (["bench", "mpc", "--solves", "0"], 2, "--solves 0 must be >= 1"),
+    (["bench", "solver", *Q, "--numpy-steps", "0"], 2, "Invalid value for '--numpy-steps'"),
+    (["bench", "solver", *Q, "--steps", "-5"], 2, "Invalid value for '--steps'"),
+    (["bench", "train", "--batches", "0"], 2, "Invalid value for '--batches'"),
+    (["bench", "env", "--steps", "0"], 2, "Invalid value for '--steps'"),
+    (["bench", "mpc", "--solves", "0"], 2, "Invalid value for '--solves'"),
     (["bench", "train", "--device", "foo"], 2, "is not a torch device"),
     # -- train -------------------------------------------------------------------------------
     ([*T, "--data", "{tmp}/missing.h5", "--out", "{tmp}/m"], 1, "no such episode file"),
@@ -207,8 +207,8 @@ CASES = [
     ([*T, "--data", E, "--out", "{tmp}/m", "--init", "{f:m_evil}"], 1, "refuses to load it"),
     ([*T, "--data", E, "--out", "{tmp}/m", "--init", "{tmp}/nomodel"], 1, "train a model first"),
     # -- evaluate ----------------------------------------------------------------------------
-    (["evaluate", "--model", M, "--data", E, "--max-radius", "-1"], 2, "--max-radius -1"),
-    (["evaluate", "--model", M, "--data", E, "--max-radius", "nan"], 2, "--max-radius nan"),
+    (["evaluate", "--model", M, "--data", E, "--max-radius", "-1"], 2, "max_radius = -1.0 must be a finite number"),
+    (["evaluate", "--model", M, "--data", E, "--max-radius", "nan"], 2, "max_radius = nan must be a finite number"),
     (["evaluate", "--data", E], 2, "no model"),
     (["evaluate", "--model", "{f:m_garbage}", "--data", E], 1, "damaged or not written by koop"),
     (["evaluate", "--model", "{f:m_empty}", "--data", E], 1, "the file is empty (0 bytes)"),
@@ -231,7 +231,7 @@ CASES = [
     # -- campaign ----------------------------------------------------------------------------
     (["campaign", "--config", str(ROOT / "configs" / "paper.toml"), "--out", "{tmp}/c"], 2, "no episodes"),
     (["campaign", *Q, "--out", "{f:file}"], 2, "is an existing file"),
-    (["campaign", *Q, "--workers", "0", "--out", "{tmp}/c"], 2, "--workers 0 must be >= 1"),
+    (["campaign", *Q, "--workers", "0", "--out", "{tmp}/c"], 2, "Invalid value for '--workers'"),
     (["campaign", *Q, "--set", "campaign.snapshots=0", "--out", "{tmp}/c"], 2, "sim.snapshots"),
     # -- mpc ---------------------------------------------------------------------------------
     (["mpc", "--model", M, *MPC, "--set", "mpc.plugin='hpipm'"], 2, "stage-wise"),
@@ -254,7 +254,7 @@ CASES = [
     (["pcontrol", *Q, "--probe", "0.1,0.1"], 1, "inside the cylinder"),
     (["pcontrol", *Q, "--probe", "50,0"], 1, "off the observation grid"),
     (["pcontrol", *Q, "--probe", "d**"], 2, "give d*, d*/2, 2d* or X,Y"),
-    (["pcontrol", *Q, "--gain", "nan"], 2, "--gain nan must be a finite number"),
+    (["pcontrol", *Q, "--gain", "nan"], 2, "gain nan must be a finite number"),
     (["pcontrol", *Q, "--from-mpc", "{f:run_nokeys}"], 1, "lacks y_over_d, gain, lag"),
     (["pcontrol", *Q, "--lag", "-1"], 2, "--lag"),
     (["pcontrol", *Q, "--starts", "0"], 2, "--starts"),
@@ -265,17 +265,17 @@ CASES = [
     (["pcontrol", *Q, "--start", G, "--out", "{tmp}/p"], 1, "not an HDF5 file"),
     (["pcontrol", "compare", "{tmp}/nowhere"], 1, "summary.json not found"),
     (["pcontrol", "sweep", *Q, "--x", "5:1:0.5"], 2, "start:stop:step"),
-    (["pcontrol", "sweep", *Q, "--workers", "0"], 2, "--workers 0 must be >= 1"),
+    (["pcontrol", "sweep", *Q, "--workers", "0"], 2, "Invalid value for '--workers'"),
     # -- demo: every option refused before the first stage -----------------------------------
-    (["demo", *Q, "--control-steps", "0"], 2, "--control-steps >= 1"),
-    (["demo", *Q, "--windows", "0"], 2, "--windows >= 1"),
+    (["demo", *Q, "--control-steps", "0"], 2, "control_steps = 0"),
+    (["demo", *Q, "--windows", "0"], 2, "windows = 0"),
     (["demo", *Q, "--starts", "0"], 2, "--starts"),
-    (["demo", *Q, "--baseline-updates", "0"], 2, "--baseline-updates >= 1"),
+    (["demo", *Q, "--baseline-updates", "0"], 2, "baseline_updates = 0"),
     (["demo", *Q, "--set", "train.threads=0"], 2, "train.threads = 0 must be >= 1"),
     (["demo", *Q, "--set", "train.max_minutes=-1"], 2, "train.max_minutes = -1"),
-    (["demo", *Q, "--campaign-scale", "0"], 2, "0 < --campaign-scale <= 10"),
-    (["demo", *Q, "--validate-cells", "15"], 2, "--validate-cells a multiple of 10"),
-    (["demo", *Q, "--dmd-r", "nan"], 2, "--dmd-r > 0"),
+    (["demo", *Q, "--campaign-scale", "0"], 2, "0 < campaign_scale = 0.0 <= 10"),
+    (["demo", *Q, "--validate-cells", "15"], 2, "validate_cells = 15 must be a multiple of 10"),
+    (["demo", *Q, "--dmd-r", "nan"], 2, "dmd_r = nan must be a finite number > 0"),
     (["demo", *Q, "--out", "{f:file}"], 2, "is an existing file"),
     (["demo", *Q, "--device", "foo"], 2, "is not a torch device"),
     (["demo", *Q, "--set", "train.lr=0"], 2, "train.lr and train.clip must be > 0"),
@@ -401,11 +401,9 @@ def test_the_library_api_refuses_what_the_cli_refuses(tmp_path):
 def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, tmp_path):
     """The control and data cases of the table, called from Python."""
     from benchmarks.mpc import bench_mpc
-    from learn.dynamics import ModelError
     from learn.pipeline import evaluate_files
     from mpc.analyze import analyze_run, load_analysis
     from mpc.config import MPCConfig, PControlConfig
-    from mpc.controller import ControlError
     from mpc.loop import load_summary
     from mpc.pcontrol import pcontrol_policy
     from taichi_cfd.campaign import EpisodeSpec, run_campaign
@@ -413,11 +411,11 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
     from taichi_cfd.datafile import DataFileError
 
     cfg = load_config(Path(TINY), [])
-    with pytest.raises(ControlError, match="finite"):  # koop pcontrol --gain nan
+    with pytest.raises(ConfigError, match="finite"):  # koop pcontrol --gain nan
         pcontrol_policy(cfg, PControlConfig(), gain=float("nan"))
     with pytest.raises(ConfigError, match="needs pcontrol.every_step = false"):  # --lag 2 --every-step
         PControlConfig(lag=2, every_step=True)
-    with pytest.raises(ModelError, match="max_radius = -1"):  # was: silently no clip
+    with pytest.raises(ConfigError, match="max_radius = -1"):  # was: silently no clip
         evaluate_files([assets["model"]], [assets["test"]], tmp_path / "e", max_radius=-1.0)
     with pytest.raises(ConfigError, match="give both --model and --run"):  # koop bench mpc --model M
         bench_mpc(MPCConfig(), model=assets["model"])
@@ -440,3 +438,42 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
     with pytest.raises(DataFileError, match="lacks y_over_d, gain, lag"):
         load_analysis(keys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad", "keys"]
+
+
+def test_the_library_api_refuses_what_the_cli_refuses_arguments(assets, tmp_path):
+    """The argument cases of the table whose library function has the same check, called from Python:
+    each refuses before any work (no solver, no file, no Dask cluster)."""
+    from benchmarks.campaign import bench_campaign
+    from benchmarks.solver import bench_solver
+    from benchmarks.train import bench_train
+    from demo import check_options
+    from learn.config import LearnConfig
+    from learn.pipeline import model_folders
+    from mpc.config import PControlConfig
+    from mpc.spread import run_spread
+    from mpc.sweep import run_sweep
+    from taichi_cfd.config import ConfigError, load_config
+    from taichi_cfd.show import show_file
+    from taichi_cfd.validate import run_case
+
+    cfg = load_config(Path(TINY), [])
+    cases = [
+        (lambda: run_case("dfg1", u_lattice=0.5), "must lie in \\(0, 0.2\\]"),  # koop validate --u-lattice 0.5
+        (lambda: run_case("dfg1", cells_per_d=3), "--cells-per-d 3 is too coarse"),
+        (lambda: bench_solver(cfg, steps=1), "steps >= 2"),  # koop bench solver --steps 1
+        (lambda: bench_train(cfg, LearnConfig(), n_batches=0), "n_batches = 0"),  # --batches 0
+        (lambda: bench_campaign(TINY, episodes=0), "episodes = 0"),  # --episodes 0
+        (lambda: bench_campaign(TINY, initial=str(tmp_path / "no.h5")), "no such file"),  # --initial missing
+        (lambda: model_folders(None, None), "no model"),  # koop evaluate without --model
+        (lambda: show_file(assets["ep"], tmp_path / "figs", index=99), "--index 99 is outside"),
+        (lambda: run_sweep(cfg, {}, PControlConfig(), assets["ep"], [2.0], [0.4], tmp_path / "s", workers=0),
+         "workers = 0"),  # koop pcontrol sweep --workers 0
+        (lambda: run_spread("pcontrol", cfg, 2, assets["ep"], tmp_path / "p", resume=True), "--resume runs one phase"),
+        (lambda: run_spread("pcontrol", cfg, 2, assets["ep"], tmp_path / "p", gain=float("nan")), "finite"),
+        (lambda: check_options(validate_cells=15), "validate_cells = 15"),  # koop demo --validate-cells 15
+        (lambda: check_options(dmd_r=float("nan")), "dmd_r = nan"),
+    ]
+    for call, phrase in cases:
+        with pytest.raises(ConfigError, match=phrase):
+            call()
+    assert list(tmp_path.iterdir()) == []

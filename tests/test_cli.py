@@ -68,7 +68,7 @@ def test_bench_campaign_times_real_campaigns():
     assert d["episodes"] == 2 and min(d["one_episode_s"], d["serial_s"], d["parallel_s"]) > 0
     assert d["speedup_parallel"] == pytest.approx(2 * d["one_episode_s"] / d["parallel_s"])
     r = runner.invoke(app, ["bench", "campaign", "--config", "configs/tiny.toml", "--episodes", "0"])
-    assert r.exit_code == 2 and "must be >= 1" in r.output
+    assert r.exit_code == 2 and "Invalid value for '--episodes'" in r.output
 
 
 def test_validate_dfg1_json_and_figure(tmp_path):
@@ -119,7 +119,7 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert set(e) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean", "fluct_err_max", "fluct_err_ci90", "independent"}
     assert e["fluct_err_ci90"][0] <= e["fluct_err_mean"] <= e["fluct_err_ci90"][1]
     assert d["prediction"]["koopman_unforced"]["8"]["independent"] == 2  # --windows 2: two frame-disjoint windows
-    assert d["prediction"]["koopman_forced"]["8"]["independent"] == 4  # two per signal kind
+    assert d["prediction"]["koopman_forced"]["8"]["independent"] == 2  # one in each of the two forced episodes
     assert d["budget_cut"] is False and all(b["stopped_by"] in ("epochs", "updates", "plateau", "closed form")
                                             for b in d["budget"].values())
     assert d["budget"]["forced_vbf"]["stopped_by"] in ("updates", "plateau") and d["training"]["unforced"]["epochs"] <= 2
@@ -131,7 +131,7 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert lr["min"] <= d["mpc"]["lift_ratio"] <= lr["max"] and d["leads"][0] == 0.0 < d["leads"][1]
     out = tmp_path / "a"
     summary = json.loads((out / "summary.json").read_text())
-    assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 5  # unforced + 2 steps + 2 feedback
+    assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 3  # unforced, steps, feedback
     for name in ("dfg1.png", "unforced_channels.png", "model_forced/loss.png", "eval_forced/error_8.png",
                  "mpc/mpc_lift.png", "mpc_dmd/mpc_residual.png", "pcontrol_residuals.png", "report.md", "report.html"):
         assert (out / name).stat().st_size > 1000, name

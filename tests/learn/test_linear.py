@@ -81,3 +81,22 @@ def test_spectral_clip_scales_only_the_growing_eigenvalues():
     assert sorted(lam.abs().tolist()) == pytest.approx([0.5, 1.0, 1.0], abs=1e-6)
     assert sorted(lam.angle().abs().tolist()) == pytest.approx([0.0, th, th], abs=1e-6)  # phases kept
     assert torch.equal(out[1], a[1]) and out.dtype == a.dtype
+
+
+def test_pod_from_the_gram_matrix_is_the_svds_leading_subspace():
+    """learn.linear.pod (the N x N Gram route) against torch's SVD: the same modes (up to sign, which
+    pod fixes: each mode's largest entry positive) and the same energy fraction."""
+    from learn.linear import pod
+
+    g = torch.Generator().manual_seed(0)
+    u = torch.linalg.qr(torch.randn(300, 40, generator=g, dtype=torch.float64))[0]
+    v = torch.linalg.qr(torch.randn(5000, 40, generator=g, dtype=torch.float64))[0]
+    z = (u * torch.logspace(0, -5, 40, dtype=torch.float64)) @ v.T  # (N, D), N < D, decaying spectrum
+    vt, energy = pod(z.float(), 12)
+    _, s, ref = torch.linalg.svd(z, full_matrices=False)
+    assert vt.shape == (12, 5000)
+    assert torch.allclose((vt * ref[:12]).sum(1).abs(), torch.ones(12, dtype=torch.float64), atol=1e-6)
+    assert abs(energy - float((s[:12] ** 2).sum() / (s**2).sum())) < 1e-9
+    assert (vt.gather(1, vt.abs().argmax(1, keepdim=True)) > 0).all()
+    tall, _ = pod(z[:, :100].T.contiguous(), 5)  # N > D: the SVD branch, same conventions
+    assert tall.shape == (5, 300) and (tall.gather(1, tall.abs().argmax(1, keepdim=True)) > 0).all()

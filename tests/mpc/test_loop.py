@@ -102,14 +102,19 @@ def test_the_sensitivity_map_matches_finite_differences_through_the_encoder(tiny
     k = rng.standard_normal((2, 6))
     grad = sensitivity(model, x, k)  # mean over the two snapshots of d(k' g(x)) / dx
     d = rng.standard_normal(x.shape[1:]) * x.std(axis=(0, 2, 3), keepdims=True)[0]  # a direction, channel-scaled
-    eps = 1e-2
+    xt, dt, kt = (torch.from_numpy(np.asarray(a, np.float32)) for a in (x, np.broadcast_to(d, x.shape), k))
 
-    def f(s):
-        with torch.inference_mode():
-            c = model.encode(torch.from_numpy((x + s * d).astype(np.float32))).double().numpy()
-        return float(np.mean(np.einsum("nk,nk->n", c, k)))
-    fd = (f(eps) - f(-eps)) / (2 * eps)
-    assert fd == pytest.approx(float((grad * d).sum()), rel=2e-2)
+    def f(y):  # mean over n of k_n' g(y_n)
+        return (model.encode(y, grad=True) * kt).sum(1).mean()
+    # forward mode (a Jacobian-vector product) against the map's reverse mode: the same derivative
+    # by another route, exact where the encoder is piecewise linear (finite differences are not:
+    # at the POD start most ReLUs of the network parts sit at their kink)
+    _, jvp = torch.func.jvp(f, (xt,), (dt,))
+    assert float(jvp) == pytest.approx(float((grad * d).sum()), rel=1e-4)
+    eps = 1e-3  # and a finite difference that crosses few kinks, loosely
+    with torch.inference_mode():
+        fd = float((f(xt + eps * dt) - f(xt - eps * dt)) / (2 * eps))
+    assert np.sign(fd) == np.sign(float(jvp))
 
 
 def test_analyze_law_and_validate_on_a_tiny_mpc_run(tiny):

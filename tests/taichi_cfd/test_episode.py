@@ -202,3 +202,27 @@ def test_atomic_path_keeps_the_old_file_when_a_write_fails(tmp_path):
     with atomic_path(p) as tmp:
         tmp.write_text("new\n")
     assert p.read_text() == "new\n" and sorted(x.name for x in tmp_path.iterdir()) == ["a.csv"]
+
+
+def test_a_leased_solver_runs_as_a_new_one(taichi, tmp_path):
+    """Runs one after another in a process share one solver (solver.leased_solver); renewed,
+    it gives the file a new solver gives, bit for bit, whatever ran on it before."""
+    from taichi_cfd import solver as solver_module
+
+    cfg = _cfg("sim.snapshots=12")
+    run_episode(cfg, tmp_path / "first.h5", progress=False)
+    key = solver_module._solver_key(cfg)
+    (used,) = solver_module._IDLE[key]
+    run_steady(cfg, tmp_path / "sfd.h5", sfd=True, progress=False)  # leaves SFD on, another state
+    run_episode(cfg, tmp_path / "again.h5", progress=False)
+    assert solver_module._IDLE[key] == [used]  # the same solver, every time
+    with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "again.h5") as b:
+        assert np.array_equal(a.snapshots[...], b.snapshots[...]) and np.array_equal(a.final_state(), b.final_state())
+        assert a.attrs["content_hash"] == b.attrs["content_hash"]
+    from taichi_cfd.runtime import init_taichi
+
+    init_taichi("cpu", threads=2, precision="fp32")  # frees every field: no stale solver is handed out
+    run_episode(cfg, tmp_path / "fresh.h5", progress=False)
+    assert solver_module._IDLE[key] != [used]
+    with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "fresh.h5") as b:
+        assert a.attrs["content_hash"] == b.attrs["content_hash"]

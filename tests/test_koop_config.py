@@ -1,0 +1,32 @@
+"""koop_config: every section of a TOML file loaded once, each refused by its own section."""
+
+from pathlib import Path
+
+import pytest
+
+from koop_config import KNOWN, load
+from learn.config import LearnConfig
+from taichi_cfd.config import Config, ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_one_load_builds_every_section_with_overrides_applied():
+    k = load(ROOT / "configs" / "quick.toml", ["mpc.r=900", "train.epochs=3"], extra=("flow.re=45",))
+    assert k.sim.flow.re == 45 and k.learn.train.epochs == 3 and k.control.mpc.r == 900
+    assert len(k.campaign["episodes"]) == 7 and k.raw["mpc"]["r"] == 900
+    d = load()  # no file: the built-in defaults
+    assert d.sim == Config() and d.learn == LearnConfig() and d.raw == {} and d.campaign == {}
+
+
+def test_unknown_section_names_every_known_one_and_bad_values_their_section(tmp_path):
+    with pytest.raises(ConfigError, match="unknown config section") as e:
+        load(None, ["nosuch.x=1"])
+    for name in ("flow", "train", "mpc", "pcontrol", "campaign"):
+        assert name in str(e.value) and name in KNOWN
+    with pytest.raises(ConfigError, match="mpc"):
+        load(None, ["mpc.horizon=0"])
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[campaign]\nsnapshots = 10\n")
+    with pytest.raises(ConfigError, match="no episodes"):  # the campaign table is checked on load too
+        load(bad)

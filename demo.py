@@ -732,3 +732,40 @@ def summary_rows(s: dict) -> list[tuple]:
     rows.append(("budget cut", "yes" if s["budget_cut"] else "no", None, "train.max_minutes is a safety cap"))
     rows += [(f"wall time {k} [s]", w, None, "") for k, w in s["wall_s"].items()]
     return rows
+
+
+def comparable(x, out: str = ""):
+    """A summary without what may differ between two runs on the same inputs: times (``*_s``, ms),
+    rates, the file size on disk, the run folder's name (``out``), the solver's thread count and
+    the answer (its fifth line is the wall time)."""
+    if isinstance(x, dict):
+        return {k: comparable(v, out) for k, v in x.items()
+                if not (any(t in k for t in ("wall", "mlups", "_ms", "ms_per")) or k.endswith("_s"))
+                and k not in ("threads", "answer", "file_mb")}
+    if isinstance(x, list):
+        return [comparable(v, out) for v in x]
+    if isinstance(x, float) and x != x:
+        return "nan"  # NaN != NaN: compare it as a word
+    return x.replace(out, "<out>") if out and isinstance(x, str) else x
+
+
+def differences(a, b, path: str = "") -> list[str]:
+    """Where two comparable summaries differ, as 'key.path: a != b' lines."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str) for d in differences(a.get(k), b.get(k), f"{path}.{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in differences(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path.lstrip('.')}: {a!r} != {b!r}"]
+
+
+def leaves(x) -> int:
+    return sum(map(leaves, x.values())) if isinstance(x, dict) else sum(map(leaves, x)) if isinstance(x, list) else 1
+
+
+if __name__ == "__main__":  # python demo.py A/summary.json B/summary.json: do two demos agree outside times?
+    import sys
+
+    a, b = (comparable(json.loads(Path(f).read_text())) for f in sys.argv[1:3])
+    diff = differences(a, b)
+    print("\n".join(diff) or f"the same: {leaves(a)} values outside wall times")
+    sys.exit(1 if diff else 0)

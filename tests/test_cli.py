@@ -7,6 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
+from demo import comparable, differences
 
 runner = CliRunner()
 
@@ -86,21 +87,6 @@ TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set"
               "--set", "eval.history=4", "--set", "eval.horizons=[8]", "--set", "eval.sequences=3"]
 
 
-def _comparable(x, out: str):
-    """A summary without what may differ between two runs on the same inputs: times (``*_s``, ms),
-    rates, the file size on disk, the run folder's name, and the solver's thread count (the one
-    setting the two runs differ in)."""
-    if isinstance(x, dict):
-        return {k: _comparable(v, out) for k, v in x.items()
-                if not (any(t in k for t in ("wall", "mlups", "_ms", "ms_per")) or k.endswith("_s"))
-                and k not in ("threads", "answer", "file_mb")}
-    if isinstance(x, list):
-        return [_comparable(v, out) for v in x]
-    if isinstance(x, float) and x != x:
-        return "nan"  # NaN != NaN: compare it as a word
-    return x.replace(out, "<out>") if isinstance(x, str) else x
-
-
 def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_again(tmp_path):
     args = ["demo", "--config", "configs/tiny.toml", "--validate-cells", "10", "--windows", "2",
             "--campaign-scale", "1", "--control-steps", "20", "--set", "sim.snapshots=24",
@@ -148,7 +134,8 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     one = runner.invoke(app, [*args, "--out", str(tmp_path / "b"), "--set", "solver.threads=1"])
     assert one.exit_code == 0, one.output
     b = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert _comparable(b, str(tmp_path / "b")) == _comparable(summary, str(out))
+    assert comparable(b, str(tmp_path / "b")) == comparable(summary, str(out))
+    assert differences(comparable(b, str(tmp_path / "b")), comparable(summary, str(out))) == []
     assert b["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
 
 
@@ -277,3 +264,12 @@ def test_ctrl_c_leaves_a_truncated_file_that_resumes(tmp_path):
     assert r.returncode == 0, r.stderr
     with open_episode(out) as ep:
         assert not ep.truncated and ep.snapshots.shape[0] == 400
+
+
+def test_comparable_drops_times_and_differences_name_the_path():
+    a = {"mpc": {"lift_ratio": 0.18, "wall_s": 100.0, "qp_ms_median": 0.3}, "leads": [0.0, 3.72], "x": float("nan")}
+    b = {"mpc": {"lift_ratio": 0.18, "wall_s": 250.0, "qp_ms_median": 0.9}, "leads": [0.0, 3.72], "x": float("nan")}
+    assert differences(comparable(a), comparable(b)) == []  # only times differ
+    b["leads"][1] = 3.73
+    b["mpc"]["lift_ratio"] = 0.19
+    assert differences(comparable(a), comparable(b)) == ["leads[1]: 3.72 != 3.73", "mpc.lift_ratio: 0.18 != 0.19"]

@@ -350,7 +350,8 @@ def mpc(
     else:
         r = run_mpc(k.sim, k.control.mpc, model, goal, start, out_dir, resume=resume, progress=not quiet)
         p = r["policy"]
-        _rows(f"koop mpc ({p['model']}, R = {p['r']:g} ||B||^2, u_max {p['u_max']:g})", summary_rows(r))
+        weight = "||B||^2" if p.get("scale", "step") == "step" else "tr(G'G)/T"
+        _rows(f"koop mpc ({p['model']}, R = {p['r']:g} {weight}, u_max {p['u_max']:g})", summary_rows(r))
     _done(r, json_)
 
 

@@ -94,15 +94,21 @@ class DMDModel:
         z = self.norm.apply(x.float())
         return z.reshape(*x.shape[:-3], -1) @ self.modes.T
 
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None) -> LinearDynamics:
-        """The global A and B (``ridge`` is unused: nothing is refitted)."""
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None,
+                     max_radius: float | None = None) -> LinearDynamics:
+        """The global A and B (``ridge`` is unused: nothing is refitted); A clipped to ``max_radius``
+        (default: ``self.max_radius``)."""
         a = self.a.expand(c.shape[0], -1, -1)
-        if self.max_radius > 0:
-            a = clip_spectral_radius(a.contiguous(), self.max_radius)
+        radius = self.max_radius if max_radius is None else max_radius
+        if radius > 0:
+            a = clip_spectral_radius(a.contiguous(), radius)
         return LinearDynamics(a, self.b if u is not None else None, c[:, 0])
 
     def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
         return dyn.rollout(u, steps)
+
+    def input_matrix(self) -> torch.Tensor | None:
+        return self.b
 
     def decode(self, c: torch.Tensor) -> torch.Tensor:  # (..., r) -> (..., C, H, W)
         z = (c.float() @ self.modes).reshape(*c.shape[:-1], *self.shape)

@@ -5,9 +5,14 @@ history of latents and inputs, rolls them out under given inputs and decodes the
 
     c = model.encode(x)                 # (..., C, H, W) physical  -> (..., k)
     dyn = model.fit_dynamics(c, u)      # c (B, n + 1, k), u (B, n)  -> model-specific state
+                                        #   (LinearDynamics: A (B, k, k), B (k, m) for linear models)
     c_hat = model.rollout(dyn, u, T)    # (B, T, k): latents of frames 1..T of the history's start
     x_hat = model.decode(c_hat)         # (..., k) -> (..., C, H, W) physical
 
+A linear model (``linear_dynamics``: Deep Koopman, Takeishi, DMD) fits c_{t+1} = A c_t + B u_t:
+its ``fit_dynamics`` returns ``LinearDynamics`` with A clipped to ``max_radius`` (the model's own
+``model.max_radius`` unless the caller names one: the MPC's ``mpc.max_radius``), and
+``input_matrix()`` is its B (None when trained without inputs). MPC needs both.
 ``encode`` may return features rather than the state itself (the VBF's recognition inputs);
 ``history`` says how many transitions a model fits on at test time (None: ``eval.history``).
 The models: ``learn.koopman`` (Deep Koopman, Morton et al. 2018, and the Takeishi et al.
@@ -40,10 +45,15 @@ class DynamicsModel(Protocol):
     name: str
     meta: dict
     history: int | None
+    linear_dynamics: bool  # fit_dynamics gives LinearDynamics (c_{t+1} = A c_t + B u_t)
+    max_radius: float  # the eigenvalue clip of A at prediction (0: A as fitted)
 
     def encode(self, x: torch.Tensor, grad: bool = False) -> torch.Tensor: ...
 
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> Any: ...
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None,
+                     max_radius: float | None = None) -> Any: ...
+
+    def input_matrix(self) -> torch.Tensor | None: ...
 
     def rollout(self, dyn: Any, u: torch.Tensor | None, steps: int) -> torch.Tensor: ...
 
@@ -75,6 +85,7 @@ class NetworkModel:
 
     name = "network"
     history: int | None = None
+    linear_dynamics = False
 
     def __init__(self, net: torch.nn.Module, norm: Normaliser, config: LearnConfig, meta: dict):
         self.net, self.norm, self.config, self.meta = net, norm, config, meta
@@ -125,6 +136,10 @@ class NetworkModel:
         hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
         return model, hist
 
+    def input_matrix(self) -> torch.Tensor | None:
+        """B (k, m) of the network (None: trained without inputs, or no linear dynamics)."""
+        return getattr(self.net, "b", None)
+
     def to(self, device: str) -> "NetworkModel":
         self.net.to(device)
         return self
@@ -161,12 +176,6 @@ class NetworkModel:
         model = cls.build(cfg, meta["channels"], tuple(meta["grid"]), meta, norm)
         model.net.load_state_dict(blob["state"])
         return model
-
-
-def input_matrix(model) -> torch.Tensor | None:
-    """B (k, m) of a linear latent model: its own (DMD) or its network's; None when unforced."""
-    b = getattr(model, "b", None)
-    return b if b is not None else getattr(getattr(model, "net", None), "b", None)
 
 
 def check_data(model: DynamicsModel, channels: list[str], grid: tuple[int, int], source: str) -> None:

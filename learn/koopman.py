@@ -108,9 +108,11 @@ class KoopmanModel(NetworkModel):
         return koopman_loss(self.net, frames, idx, u, cfg, self.fit_steps(cfg), self.recursive)
 
     @torch.no_grad()
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None) -> LinearDynamics:
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None,
+                     max_radius: float | None = None) -> LinearDynamics:
         """A from all n transitions of the history c (B, n + 1, k), inputs u (B, >= n), given the
-        global B; ridge lambda ``ridge`` (default: the training's ``train.ridge``)."""
+        global B; ridge lambda ``ridge`` (default: the training's ``train.ridge``), eigenvalues
+        clipped to ``max_radius`` (default: ``self.max_radius``; 0: as fitted)."""
         n = c.shape[1] - 1
         b = self.net.b
         uu = u[:, :n, None].to(c) if (b is not None and u is not None) else None
@@ -119,8 +121,9 @@ class KoopmanModel(NetworkModel):
             a = self.net.a.detach().to(c).expand(c.shape[0], -1, -1).contiguous()
         else:
             a = fit_a(c, uu, b if uu is not None else None, n=n, ridge=lam)
-        if self.max_radius > 0:
-            a = clip_spectral_radius(a, self.max_radius)
+        radius = self.max_radius if max_radius is None else max_radius
+        if radius > 0:
+            a = clip_spectral_radius(a, radius)
         return LinearDynamics(a, b if uu is not None else None, c[:, 0])
 
     @torch.no_grad()

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from learn.data import EpisodeArrays, load_episodes
-from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, input_matrix
+from learn.dynamics import DynamicsModel, LinearDynamics, ModelError
 from learn.linear import clip_spectral_radius, fit_a, rollout
 
 
@@ -37,7 +37,7 @@ class GlobalA:
         self.model, self.a = model, a
         self.name, self.meta = f"{model.name}+globalA", model.meta
         self.norm = getattr(model, "norm", None)
-        self.max_radius = getattr(model, "max_radius", 0.0)
+        self.max_radius = model.max_radius
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.model.encode(x)
@@ -45,11 +45,16 @@ class GlobalA:
     def decode(self, c: torch.Tensor) -> torch.Tensor:
         return self.model.decode(c)
 
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None) -> LinearDynamics:
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None,
+                     max_radius: float | None = None) -> LinearDynamics:
         a = self.a.to(c).expand(c.shape[0], -1, -1).contiguous()
-        if self.max_radius > 0:
-            a = clip_spectral_radius(a, self.max_radius)
-        return LinearDynamics(a, input_matrix(self.model) if u is not None else None, c[:, 0])
+        radius = self.max_radius if max_radius is None else max_radius
+        if radius > 0:
+            a = clip_spectral_radius(a, radius)
+        return LinearDynamics(a, self.model.input_matrix() if u is not None else None, c[:, 0])
+
+    def input_matrix(self) -> torch.Tensor | None:
+        return self.model.input_matrix()
 
     def rollout(self, dyn: LinearDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
         return dyn.rollout(u, steps)
@@ -75,7 +80,7 @@ def training_frames(model: DynamicsModel, data: list[Path] | None = None) -> lis
 @torch.no_grad()
 def global_a(model: DynamicsModel, episodes: list[EpisodeArrays], ridge: float = 1.0) -> torch.Tensor:
     """A (k, k) by ridge least squares over every consecutive pair of frames of ``episodes``."""
-    b = input_matrix(model)
+    b = model.input_matrix()
     xs, ys = [], []
     for ep in episodes:
         c = model.encode(torch.from_numpy(ep.frames)).double()  # (N, k)
@@ -91,14 +96,14 @@ def global_a(model: DynamicsModel, episodes: list[EpisodeArrays], ridge: float =
 
 def oracles(name: str, model: DynamicsModel, ridge: float = 1.0) -> dict:
     """name:hindsight and name:recon, as ``evaluate(oracles=...)`` predictors f(truth, u)."""
-    b = input_matrix(model)
+    b = model.input_matrix()
 
     @torch.no_grad()
     def hindsight(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         c = model.encode(torch.from_numpy(x))  # (S, L, k)
         uu = torch.from_numpy(u)[..., None].to(c) if b is not None else None
         a = fit_a(c, uu, b, ridge=ridge)
-        if getattr(model, "max_radius", 0) > 0:
+        if model.max_radius > 0:
             a = clip_spectral_radius(a, model.max_radius)
         return model.decode(rollout(a, c[:, 0], c.shape[1], uu, b)).cpu().numpy()
 
@@ -113,7 +118,7 @@ def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None
     """The +globalA predictors (for models that refit A on the history) and the oracles of every linear model."""
     extra, orc = {}, {}
     for name, m in models.items():
-        if not getattr(m, "linear_dynamics", False):
+        if not m.linear_dynamics:
             continue
         ridge = float(getattr(getattr(m, "config", None), "train", None).ridge) if hasattr(m, "config") else 1.0
         if m.name != "dmd" and getattr(getattr(m, "net", None), "a", None) is None:  # not global already

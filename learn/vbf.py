@@ -136,7 +136,8 @@ class VBFModel(NetworkModel):
     # encode (x -> the features f the filter reads) and decode (z -> x) are NetworkModel's
 
     @torch.no_grad()
-    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None) -> FilterState:
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None,
+                     max_radius: float | None = None) -> FilterState:
         """Reconstruct the history: features c (B, n + 1, F), inputs u (B, >= n)."""
         self.net.eval()
         uu = u[..., None].to(c) if (u is not None and self.net.inputs) else None

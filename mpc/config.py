@@ -16,6 +16,7 @@ from taichi_cfd.config import D_STAR, NAMED_PROBES, REAR, ConfigError, build_sec
 # crashes (SIGSEGV) when given the condensed dense QP.
 PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
 
+SCALES = ("step", "horizon")  # mpc.scale: how the relative input weight r becomes R
 SUPPRESSED = 0.2  # lift ratio at or below which a controller is said to suppress the shedding
 STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
 
@@ -44,6 +45,9 @@ class MPCConfig:
     demo's 6-min one; with the POD path and a learned global A (``model.pod``, ``model.global_a``,
     the quick config's model) 300 does (lift ratio 0.0046) and 3000 is too gentle (0.80):
     configs/quick.toml sets 300."""
+    scale: str = "step"
+    """How r becomes R (``mpc.qp.input_weight``): "step", R = r ||B||^2; "horizon", R = r tr(G'G) / T,
+    the input's mean squared latent effect over the horizon under the A of that interval."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0
@@ -65,6 +69,8 @@ class MPCConfig:
         for name in ("horizon", "history", "steps"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ConfigError(f"mpc.{name} = {getattr(self, name)!r} must be an integer >= 1")
+        if self.scale not in SCALES:
+            raise ConfigError(f"mpc.scale = {self.scale!r} is not one of {', '.join(SCALES)}")
         if self.r < 0 or self.ridge < 0 or self.max_radius < 0:
             raise ConfigError("mpc.r, mpc.ridge and mpc.max_radius must be >= 0")
         if not 0 < self.u_max <= 3:

@@ -18,20 +18,19 @@ import time
 import numpy as np
 import torch
 
-from learn.dynamics import input_matrix
 from mpc.config import MPCConfig
-from mpc.qp import BoxQP, condense
+from mpc.qp import BoxQP, condense, input_weight
 from taichi_cfd.errors import ControlError
 from taichi_cfd.policy import Observation, Policy
 
 
 
 def require_linear(model) -> None:
-    if not getattr(model, "linear_dynamics", False):
+    if not model.linear_dynamics:
         raise ControlError(f"model kind {getattr(model, 'name', '?')!r} has no linear latent dynamics "
                            "c_{t+1} = A c_t + B u_t (the VBF's transitions are state-dependent mixtures): "
                            "use a koopman, takeishi or dmd model for MPC")
-    if input_matrix(model) is None:
+    if model.input_matrix() is None:
         raise ControlError(f"the {model.name} model was trained without inputs (model.forced = false): "
                            "train it on forced data with model.forced = true")
 
@@ -44,10 +43,8 @@ class MPCPolicy(Policy):
     def __init__(self, model, goal: np.ndarray, cfg: MPCConfig, warm_start: bool = True):
         require_linear(model)
         self.model, self.cfg, self.warm_start = model, cfg, warm_start
-        model.max_radius = cfg.max_radius  # explicit: the [mpc] option, never the model's default
-        self.b = input_matrix(model).detach().double().numpy()
+        self.b = model.input_matrix().detach().double().numpy()
         self.b = self.b.reshape(-1)  # (k,)
-        self.r = cfg.r * float(self.b @ self.b)  # R = r ||B||^2
         self.c_goal = self._encode(goal)
         self.qp = BoxQP(cfg.horizon, cfg.u_max, cfg.plugin, cfg.tol)
         k = len(self.c_goal)
@@ -65,11 +62,16 @@ class MPCPolicy(Policy):
         with torch.inference_mode():
             c = torch.from_numpy(latents).float()[None]
             u = torch.from_numpy(inputs).float()[None]
-            dyn = self.model.fit_dynamics(c, u, ridge=self.cfg.ridge)
+            # the [mpc] clip, never the model's own default (model.max_radius)
+            dyn = self.model.fit_dynamics(c, u, ridge=self.cfg.ridge, max_radius=self.cfg.max_radius)
         return dyn.a[0].double().numpy()
 
+    def weight(self, a: np.ndarray) -> float:
+        """R for the interval's A (mpc.scale: r ||B||^2, or r tr(G'G) / T)."""
+        return input_weight(a, self.b, self.cfg.horizon, self.cfg.r, self.cfg.scale)
+
     def plan(self, c0: np.ndarray, a: np.ndarray):
-        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.r)
+        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight(a))
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
         return self.qp.solve(h, g, u0)
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -23,7 +22,7 @@ import numpy as np
 
 from taichi_cfd.config import Config, ObservationConfig
 from taichi_cfd.datafile import DataFileError, atomic_path, open_episode
-from taichi_cfd.episode import checkpoint_path, resume_or_restart, run_episode
+from taichi_cfd.episode import checkpoint_path, run_episode, simulate_once
 from taichi_cfd.policy import Policy
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.signals import amplitude
@@ -52,8 +51,7 @@ def ensure_start(cfg: Config, path: Path, progress: bool = True) -> Path:
         raise DataFileError(f"start file {path} not found: give an existing file (koop sim --out {path} writes one), "
                             f"or leave --start out to simulate the default {DEFAULT_START} once")
     c = replace(cfg, sim=replace(cfg.sim, snapshots=16, initial=""), forcing=replace(cfg.forcing, kind="none"))
-    run_episode(c, path, progress=progress, label="start state")
-    return path
+    return simulate_once(c, path, "start state", progress)
 
 
 def check_start(cfg: Config, path: str | Path, what: str = "start") -> None:
@@ -93,31 +91,12 @@ def reference_run(cfg: Config, cache: Path, progress: bool = True) -> Path:
     what its checkpoint is checked against (the config, with the start file's path) and of the start
     file's content. Its probes are the default ones whatever the loop observes, so that every
     controller from one start shares one reference. A lock on the entry (``filelock``) lets one
-    process simulate it while others wait and then reuse the finished file."""
-    from filelock import FileLock, Timeout
-
+    process simulate it while others wait and then reuse the finished file (``simulate_once``)."""
     cfg = replace(cfg, observation=replace(cfg.observation, probes=ObservationConfig().probes))
     with open_episode(cfg.sim.initial) as ep:
         start_hash = str(ep.attrs.get("content_hash", ""))
     key = hashlib.sha256((cfg.to_json() + start_hash).encode()).hexdigest()[:16]
-    path = Path(cache) / f"reference_{key}.h5"
-    if path.exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(str(path) + ".lock")
-    try:
-        lock.acquire(timeout=0)
-    except Timeout:
-        if progress:
-            print(f"waiting for another run to finish the uncontrolled reference {path}", file=sys.stderr, flush=True)
-        lock.acquire()
-    try:
-        if path.exists():  # finished while this process waited
-            return path
-        resume_or_restart(cfg, path, progress=progress, label="uncontrolled reference")
-    finally:
-        lock.release()
-    return path
+    return simulate_once(cfg, Path(cache) / f"reference_{key}.h5", "uncontrolled reference", progress)
 
 
 def residual_norm(res: np.ndarray) -> np.ndarray:

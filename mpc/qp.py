@@ -46,6 +46,25 @@ def prediction_matrices(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.
     return f.reshape(horizon * k, k), g_mat.reshape(horizon * k, horizon)
 
 
+def input_weight(a: np.ndarray, b: np.ndarray, horizon: int, r: float, scale: str = "step") -> float:
+    """The absolute input weight R from the relative one r (``mpc.r``, ``mpc.scale``):
+
+        step:     R = r ||B||^2            one unit of input priced like the latent step it causes
+        horizon:  R = r tr(G'G) / T        ... like the latent displacement it causes over the horizon
+                                           (G'G's mean eigenvalue: the Hessian H = 2 (G'G + R I) is
+                                           regularised by the same fraction of the model's own reach)
+
+    Both leave U* unchanged when the latent is rescaled (c -> s c); only ``horizon`` also leaves
+    H's conditioning unchanged when A amplifies the input more or less over the horizon."""
+    b = np.asarray(b, float).reshape(-1)
+    if scale == "step":
+        return r * float(b @ b)
+    if scale == "horizon":
+        _, g_mat = prediction_matrices(a, b, horizon)
+        return r * float(np.sum(g_mat * g_mat)) / horizon
+    raise ValueError(f"unknown input-weight scale {scale!r}; choose step or horizon")
+
+
 def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,
              r: float) -> tuple[np.ndarray, np.ndarray]:
     """(H (T, T), g (T,)) of the condensed QP; a (k, k), b (k,) or (k, 1), c0 and c_goal (k,)."""

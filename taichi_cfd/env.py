@@ -33,7 +33,7 @@ import numpy as np
 
 from taichi_cfd.config import ObservationConfig, load_config
 from taichi_cfd.datafile import open_episode
-from taichi_cfd.episode import FlowRunner, run_episode
+from taichi_cfd.episode import FlowRunner, simulate_once
 from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.solver import SimulationDiverged
 
@@ -49,11 +49,8 @@ def developed_state(cfg, cache: Path) -> Path:
     """A developed shedding state for ``cfg``'s flow, simulated once and cached by a hash of the flow config."""
     key = hashlib.sha256(str((cfg.flow, cfg.solver.precision, cfg.solver.collision, cfg.solver.equilibrium,
                               cfg.sim.warmup_min, cfg.sim.warmup_max, cfg.sim.kick)).encode()).hexdigest()[:16]
-    path = Path(cache) / f"developed_{key}.h5"
-    if not path.exists():
-        c = replace(cfg, sim=replace(cfg.sim, snapshots=2, initial=""), forcing=replace(cfg.forcing, kind="none"))
-        run_episode(c, path, progress=False, label="developed state")
-    return path
+    c = replace(cfg, sim=replace(cfg.sim, snapshots=2, initial=""), forcing=replace(cfg.forcing, kind="none"))
+    return simulate_once(c, Path(cache) / f"developed_{key}.h5", "developed state", progress=False)
 
 
 class CylinderEnv(gym.Env):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import signal
+import sys
 import threading
 from collections import deque
 import time
@@ -313,6 +314,32 @@ def resume_or_restart(cfg: Config, out: Path, **kwargs) -> dict:
         except DataFileError:
             pass
     return run_episode(cfg, out, **kwargs)
+
+
+def simulate_once(cfg: Config, path: str | Path, label: str, progress: bool = True) -> Path:
+    """``path`` - one entry of a cache, named by the caller's key - simulated with ``cfg`` unless it
+    exists: the one simulate-and-cache of the developed state (``env``), the default start and the
+    uncontrolled references (``mpc.loop``). A lock on the entry (``filelock``) lets one process
+    simulate it while others wait and then reuse the finished file; an interrupted entry resumes."""
+    from filelock import FileLock, Timeout
+
+    path = Path(path)
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(path) + ".lock")
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        if progress:
+            print(f"waiting for another run to finish the {label} {path}", file=sys.stderr, flush=True)
+        lock.acquire()
+    try:
+        if not path.exists():  # else: finished while this process waited
+            resume_or_restart(cfg, path, progress=progress, label=label)
+    finally:
+        lock.release()
+    return path
 
 
 def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | None = None,

@@ -14,6 +14,7 @@ class Persistence:
 
     name = "persistence"
     history = None  # the evaluation's eval.history
+    linear_dynamics, max_radius = False, 0.0
 
     def __init__(self, channels, grid, hashes=()):
         self.meta = {"channels": channels, "grid": list(grid), "data": {"hashes": list(hashes),
@@ -23,8 +24,11 @@ class Persistence:
     def encode(self, x):
         return x.reshape(*x.shape[:-3], -1)
 
-    def fit_dynamics(self, c, u):
+    def fit_dynamics(self, c, u, ridge=None, max_radius=None):
         return c[:, 0]
+
+    def input_matrix(self):
+        return None
 
     def rollout(self, dyn, u, steps):
         return dyn[:, None].expand(-1, steps, -1)

@@ -103,3 +103,20 @@ def test_the_eigenvalue_clip_never_acts_in_training_but_does_in_use():
     a_clip = clipped.fit_dynamics(c, u).a
     rho = lambda a: torch.linalg.eigvals(a.double()).abs().max().item()
     assert rho(a_free) > 0.5 and abs(rho(a_clip) - 0.5) < 1e-6
+    # a caller's clip (the MPC's mpc.max_radius) acts on that fit alone: the model's own is untouched
+    a_call = free.fit_dynamics(c, u, max_radius=0.5).a
+    assert abs(rho(a_call) - 0.5) < 1e-6 and free.max_radius == 0.0
+    assert rho(clipped.fit_dynamics(c, u, max_radius=0.0).a) > 0.5 and clipped.max_radius == 0.5
+
+
+def test_every_model_kind_meets_the_dynamics_protocol():
+    """DynamicsModel names what MPC and evaluation use: linear_dynamics, max_radius, input_matrix()."""
+    from learn.dynamics import DynamicsModel
+    from learn.registry import model_classes
+
+    for kind, cls in model_classes().items():
+        for name in ("linear_dynamics", "input_matrix", "fit_dynamics", "encode", "decode", "rollout"):
+            assert hasattr(cls, name), (kind, name)
+    m = _model()
+    assert isinstance(m, DynamicsModel) and m.linear_dynamics
+    assert m.input_matrix() is m.net.b and m.input_matrix().shape == (6, 1)

@@ -142,9 +142,15 @@ def test_analyze_law_and_validate_on_a_tiny_mpc_run(tiny):
 
 
 def test_vbf_and_unforced_models_are_refused(tiny):
-    class Fake:
-        name = "vbf"
+    class Fake:  # what the DynamicsModel protocol says MPC reads
+        name, linear_dynamics = "vbf", False
+
+        def input_matrix(self):
+            return None
     with pytest.raises(ControlError, match="linear"):
+        MPCPolicy(Fake(), None, MPCConfig())
+    Fake.name, Fake.linear_dynamics = "koopman", True
+    with pytest.raises(ControlError, match="without inputs"):
         MPCPolicy(Fake(), None, MPCConfig())
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mpc.config import PLUGINS, MPCConfig
-from mpc.qp import BoxQP, condense
+from mpc.qp import BoxQP, condense, input_weight, prediction_matrices
 
 K, T = 6, 16
 
@@ -89,3 +89,38 @@ def test_qpoases_keeps_no_state_between_solves():
     after = used.solve(h2, g2, u0=np.full(T, 0.1)).u
     fresh = BoxQP(T, 0.2, "qpoases").solve(h2, g2, u0=np.full(T, 0.1)).u
     assert np.array_equal(after, fresh)
+
+
+def test_input_weight_known_answers_and_latent_scale_invariance():
+    a, b, c0, cg = system(3)
+    assert input_weight(a, b, T, 2.0, "step") == pytest.approx(2.0 * b @ b)
+    # horizon: r times the mean over inputs u_j of sum_t |dc_t / du_j|^2, by simulating unit pulses
+    reach = 0.0
+    for j in range(T):
+        c = np.zeros(K)
+        for t in range(T):
+            c = a @ c + b * (t == j)
+            reach += c @ c
+    assert input_weight(a, b, T, 2.0, "horizon") == pytest.approx(2.0 * reach / T, rel=1e-12)
+    # c -> s c (b, c0, c_goal with it): the same inputs under either scale
+    for scale in ("step", "horizon"):
+        sols = []
+        for s in (1.0, 7.0):
+            r = input_weight(a, s * b, T, 0.5, scale)
+            h, g = condense(a, s * b, s * c0, s * cg, T, r)
+            sols.append(np.linalg.solve(h, -g))
+        assert np.allclose(sols[0], sols[1], rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="step or horizon"):
+        input_weight(a, b, T, 1.0, "unit")
+
+
+def test_horizon_scale_keeps_the_hessian_conditioning_when_a_amplifies():
+    """A more amplifying A (radius 0.98 -> 1.02) changes G'G; R = r tr(G'G) / T follows it, so
+    cond(H) stays within the bound 1 + T / r that the step scale does not keep."""
+    for radius in (0.9, 0.98, 1.02):
+        a, b, _, _ = system(1, radius)
+        _, g_mat = prediction_matrices(a, b, T)
+        ev = np.linalg.eigvalsh(g_mat.T @ g_mat)
+        r = input_weight(a, b, T, 0.5, "horizon")
+        cond = (ev.max() + r) / (ev.min() + r)
+        assert cond <= 1 + T / 0.5 + 1e-9  # ev.max() <= tr = T R / r

@@ -24,7 +24,7 @@ import torch
 
 from learn.data import EpisodeArrays, load_episodes
 from learn.dynamics import DynamicsModel, LinearDynamics, ModelError
-from learn.linear import clip_spectral_radius, fit_a, rollout
+from learn.linear import clip_spectral_radius, fit_a, ridge_fit, rollout
 
 
 class GlobalA:
@@ -90,8 +90,7 @@ def global_a(model: DynamicsModel, episodes: list[EpisodeArrays], ridge: float =
         xs.append(c[:-1])
         ys.append(y)
     x, y = torch.cat(xs), torch.cat(ys)  # (P, k)
-    gram = x.T @ x + ridge * torch.eye(x.shape[1], dtype=x.dtype)
-    return torch.linalg.solve(gram, x.T @ y).T.float()
+    return ridge_fit(x, y, ridge).float()
 
 
 def oracles(name: str, model: DynamicsModel, ridge: float = 1.0) -> dict:

@@ -15,6 +15,13 @@ from __future__ import annotations
 import torch
 
 
+def ridge_fit(x: torch.Tensor, y: torch.Tensor, ridge: float) -> torch.Tensor:
+    """W (q, p) minimising ||Y - X W'||^2 + lambda ||W||^2 over rows x (N, p), y (N, q):
+    W' = (X'X + lambda I)^-1 X'Y (the normal equations; ``fit_a`` is its batched, windowed form)."""
+    gram = x.T @ x + ridge * torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+    return torch.linalg.solve(gram, x.T @ y).T
+
+
 def fit_a(latents: torch.Tensor, inputs: torch.Tensor | None = None, b: torch.Tensor | None = None,
           n: int | None = None, ridge: float = 0.0) -> torch.Tensor:
     """A (batch, k, k) from the first ``n`` transitions of each window (default all T - 1)."""

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from learn.linear import pod
+from learn.linear import pod, ridge_fit
 
 
 class Bottleneck(nn.Module):
@@ -106,8 +106,7 @@ class KoopmanAutoencoder(nn.Module):
         x = torch.cat([torch.cat([c0, u], 1) if (u is not None and self.b is not None) else c0
                        for c0, _, u in pairs]).double()  # (N, k [+ m])
         y = torch.cat([c1 for _, c1, _ in pairs]).double()
-        gram = x.T @ x + ridge * torch.eye(x.shape[1], dtype=x.dtype)
-        ab = torch.linalg.solve(gram, x.T @ y).T  # (k, k [+ m])
+        ab = ridge_fit(x, y, ridge)  # (k, k [+ m])
         k = y.shape[1]
         self.a.copy_(ab[:, :k].float())
         if self.b is not None and ab.shape[1] > k:

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from learn.linear import fit_a, rollout
+from learn.linear import fit_a, ridge_fit, rollout
 
 
 def _system(k=6, m=1, t=40, batch=3, seed=0):
@@ -42,6 +42,17 @@ def test_least_squares_recovers_a_given_b():
 def test_ridge_shrinks_towards_zero():
     _, b, u, c = _system(m=1)
     assert fit_a(c, u, b, ridge=1e3).norm() < fit_a(c, u, b).norm()
+
+
+def test_ridge_fit_is_fit_a_on_stacked_pairs():
+    """[A B] by ridge_fit on all (c_t, u_t) -> c_{t+1} rows recovers the system; with B known it
+    equals fit_a of one window (the same normal equations)."""
+    a, b, u, c = _system(m=2, batch=1)
+    x = torch.cat([c[0, :-1], u[0, :-1]], 1)  # (N, k + m)
+    ab = ridge_fit(x, c[0, 1:], 0.0)
+    assert torch.allclose(ab, torch.cat([a, b], 1), atol=1e-8)
+    y = c[0, 1:] - u[0, :-1] @ b.T
+    assert torch.allclose(ridge_fit(c[0, :-1], y, 0.5), fit_a(c, u, b, ridge=0.5)[0], atol=1e-10)
 
 
 def test_gradients_flow_through_the_fit():

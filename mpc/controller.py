@@ -38,7 +38,7 @@ def require_linear(model) -> None:
 class MPCPolicy(Policy):
     """MPC with the latent model ``model`` towards ``goal`` (C, H, W) in physical units."""
 
-    columns = ("qp_ms", "controller_ms", "qp_ok", "cost", "iterations")
+    columns = ("qp_ms", "controller_ms", "qp_ok", "cost", "iterations", "weight")
 
     def __init__(self, model, goal: np.ndarray, cfg: MPCConfig, warm_start: bool = True):
         require_linear(model)
@@ -70,8 +70,9 @@ class MPCPolicy(Policy):
         """R for the interval's A (mpc.scale: r ||B||^2, or r tr(G'G) / T)."""
         return input_weight(a, self.b, self.cfg.horizon, self.cfg.r, self.cfg.scale)
 
-    def plan(self, c0: np.ndarray, a: np.ndarray):
-        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight(a))
+    def plan(self, c0: np.ndarray, a: np.ndarray, weight: float | None = None):
+        """The QP's solution from c0 under A (``weight``: R, default ``self.weight(a)``)."""
+        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight(a) if weight is None else weight)
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
         return self.qp.solve(h, g, u0)
 
@@ -81,9 +82,11 @@ class MPCPolicy(Policy):
         n = self.cfg.history
         self.latents = np.vstack([self.latents, c])[-(n + 1):]
         cost = float(np.linalg.norm(c - self.c_goal))
-        u, qp_ms, ok, iters = 0.0, 0.0, float("nan"), 0  # qp_ok NaN: no QP ran (the buffer fills)
+        u, qp_ms, ok, iters, weight = 0.0, 0.0, float("nan"), 0, float("nan")  # NaN: no QP ran (the buffer fills)
         if len(self.latents) == n + 1:  # inputs[-n:] are those after latents[:-1]
-            sol = self.plan(c, self.refit(self.latents, self.inputs[-n:]))
+            a = self.refit(self.latents, self.inputs[-n:])
+            weight = self.weight(a)
+            sol = self.plan(c, a, weight)
             qp_ms, iters = sol.ms, sol.iterations
             if sol.ok:
                 ok, u, self.prev = 1.0, float(sol.u[0]), sol.u
@@ -93,7 +96,7 @@ class MPCPolicy(Policy):
                 self.failures.append((obs.k, sol.status))
         self.inputs = np.append(self.inputs, u)[-n:]
         return u, {"qp_ms": qp_ms, "controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ok": ok,
-                   "cost": cost, "iterations": float(iters)}
+                   "cost": cost, "iterations": float(iters), "weight": weight}
 
     def state(self) -> dict[str, np.ndarray]:
         return {"latents": self.latents, "inputs": self.inputs, "prev": self.prev}

@@ -194,73 +194,114 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         return _record(cfg, out, FlowRunner(cfg, solver), policy, c, t_start, progress, on_snapshot, label)
 
 
+class Checkpointer:
+    """The episode's checkpoint (``out.h5.ckpt.npz``), a callback of the recording loop: after
+    every ``sim.checkpoint_every`` rows (but the last) the writer is flushed, then the runner's
+    and the policy's state, the row count and the warm-up record are saved atomically, with the
+    config and controller they belong to - a resume with other ones is refused."""
+
+    def __init__(self, out: Path, cfg: Config, policy_json: str, warm: dict | None = None):
+        self.path, self.cfg, self.policy_json, self.warm = checkpoint_path(out), cfg, policy_json, warm
+        self.every, self.total = cfg.sim.checkpoint_every, cfg.sim.snapshots
+
+    def check(self, c) -> None:
+        """Refuse a checkpoint ``c`` (the loaded npz) written with another config or controller."""
+        if str(c["config"]) != self.cfg.to_json() or str(c["policy"]) != self.policy_json:
+            raise DataFileError(f"{self.path}: the checkpoint was written with another config or controller; "
+                                "resume with the same one")
+
+    def after_row(self, k: int, writer: EpisodeWriter, run: "FlowRunner", policy: Policy) -> None:
+        if (k + 1) % self.every == 0 and k + 1 < self.total:
+            with deferred_interrupt():
+                writer.flush()
+                extra = {f"policy_{n}": v for n, v in policy.state().items()}
+                _save_npz_atomic(self.path, **run.state(), rows=k + 1, warm=json.dumps(self.warm),
+                                 config=self.cfg.to_json(), policy=self.policy_json, **extra)
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+class ProgressNote:
+    """The recording loop's progress line: u, the residual, the lift amplitude over the last 16
+    rows (about one shedding period) and, for MPC, the QP time."""
+
+    def __init__(self, rows: int):
+        self.rows, self.recent_cl = rows, deque(maxlen=16)
+
+    def line(self, k: int, ob: Observation, u: float, info: dict) -> str:
+        self.recent_cl.append(ob.cl)
+        note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(list(self.recent_cl)):.3g}"
+        if "qp_ms" in info:
+            note += f"  QP {info['qp_ms']:.2f} ms"
+        return f"{k + 1}/{self.rows}  {note}"
+
+
+def _begin(cfg: Config, run: "FlowRunner", progress: bool) -> dict:
+    """A fresh episode's start: the start file's final state (run on for ``sim.lead`` D/U), or the
+    warm-up; returns the warm-up record every summary carries."""
+    sim, s = cfg.sim, run.solver
+    if not sim.initial:
+        warm = warm_up(s, cfg, progress)
+        run.start(None)  # one more interval primes the residual, so that row 0 has a finite one
+        return warm
+    with open_episode(sim.initial) as src:
+        state = src.final_state()
+    try:
+        run.start(state)
+    except DataFileError as e:
+        raise DataFileError(f"{sim.initial}: field 'final_state': {e}") from None
+    if sim.lead > 0:  # unforced flow for `lead` D/U: another phase from the same start file
+        s.step(s.units.steps(sim.lead))
+        run.start(None)  # re-primes the residual at the current flow
+    return {"warmup_t": 0.0, "developed": True, "warmup_cl_amplitude": math.nan, "initial": sim.initial,
+            "lead": sim.lead}
+
+
+def _summary(writer: EpisodeWriter, out: Path, cfg: Config, warm: dict, rows: int) -> dict:
+    """The run summary of the first ``rows`` rows written (st, mean C_D, C_L amplitude, ...)."""
+    f = writer.f
+    t, cd, cl, u = f["t"][:rows], f["cd"][:rows], f["cl"][:rows], f["u"][:rows]
+    res = f["residual"][rows - 1] if rows else [math.nan, math.nan]
+    return {"path": str(out), "snapshots": rows, "st": strouhal(t, cl) if rows > 2 else math.nan,
+            "cd_mean": float(np.mean(cd)) if rows else math.nan,
+            "cl_amplitude": amplitude(cl) if rows else math.nan,
+            "residual_last": [float(x) for x in res], "t_recorded": float(rows * cfg.sim.snapshot_interval),
+            "u_min": float(np.min(u)) if rows else math.nan,
+            "u_max": float(np.max(u)) if rows else math.nan, **warm}
+
+
 def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start: float, progress: bool,
             on_snapshot: Callable[[int], None] | None, label: str) -> dict:
     """run_episode's recording, on a runner whose solver is leased for the call (``c``: the
-    checkpoint resumed from, or None)."""
+    checkpoint resumed from, or None). Each row: observe, act, write, step; then the callbacks
+    (checkpoint, progress line, ``on_snapshot``)."""
     sim, o = cfg.sim, cfg.observation
-    times = np.arange(sim.snapshots) * sim.snapshot_interval
-    ckpt = checkpoint_path(out)
-    resume = c is not None
     s, obs = run.solver, run.observer
     attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
              "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
              "policy": json.dumps(policy.describe(), sort_keys=True, default=float)}
-
     full = (s.ny, s.nx) if sim.full_fields else None
     if full:
         g = s.geometry
         attrs["lattice_origin"], attrs["lattice_spacing"] = [g.x0, g.y0 + 0.5 * g.h], g.h  # node (0, 0), in D
-
-    def writer_for(rows: int | None) -> EpisodeWriter:
-        return EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, resume_rows=rows,
-                             columns=policy.columns, full_shape=full)
-
-    if resume:
-        if str(c["config"]) != cfg.to_json() or str(c["policy"]) != attrs["policy"]:
-            raise DataFileError(f"{ckpt}: the checkpoint was written with another config or controller; "
-                                "resume with the same one")
+    ckpt = Checkpointer(out, cfg, attrs["policy"])
+    if c is not None:
+        ckpt.check(c)
         run.set_state(c)
         policy.set_state({k[7:]: c[k] for k in c.files if k.startswith("policy_")})
-        k0 = int(c["rows"])
-        warm = json.loads(str(c["warm"]))
-        writer = writer_for(k0)
+        k0, ckpt.warm = int(c["rows"]), json.loads(str(c["warm"]))
     else:
-        for stale in (ckpt, partial_path(out)):
+        for stale in (ckpt.path, partial_path(out)):
             stale.unlink(missing_ok=True)
-        if sim.initial:
-            with open_episode(sim.initial) as src:
-                state = src.final_state()
-            try:
-                run.start(state)
-            except DataFileError as e:
-                raise DataFileError(f"{sim.initial}: field 'final_state': {e}") from None
-            if sim.lead > 0:  # unforced flow for `lead` D/U: another phase from the same start file
-                s.step(s.units.steps(sim.lead))
-                run.start(None)  # re-primes the residual at the current flow
-            warm = {"warmup_t": 0.0, "developed": True, "warmup_cl_amplitude": math.nan, "initial": sim.initial,
-                    "lead": sim.lead}
-        else:
-            warm = warm_up(s, cfg, progress)
-            run.start(None)  # one more interval primes the residual, so that row 0 has a finite one
-        k0 = 0
-        writer = writer_for(None)
-
-    def summary(rows: int) -> dict:
-        f = writer.f
-        t, cd, cl, u = f["t"][:rows], f["cd"][:rows], f["cl"][:rows], f["u"][:rows]
-        res = f["residual"][rows - 1] if rows else [math.nan, math.nan]
-        return {"path": str(out), "snapshots": rows, "st": strouhal(t, cl) if rows > 2 else math.nan,
-                "cd_mean": float(np.mean(cd)) if rows else math.nan,
-                "cl_amplitude": amplitude(cl) if rows else math.nan,
-                "residual_last": [float(x) for x in res], "t_recorded": float(rows * sim.snapshot_interval),
-                "u_min": float(np.min(u)) if rows else math.nan,
-                "u_max": float(np.max(u)) if rows else math.nan, **warm}
-
-    k, it0, t_rec_wall = k0, s.it, time.perf_counter()
-    recent_cl: deque[float] = deque(maxlen=16)  # for the progress line: the lift amplitude over one period
+        k0, ckpt.warm = 0, _begin(cfg, run, progress)
+    warm = ckpt.warm
+    writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, columns=policy.columns,
+                           resume_rows=k0 if c is not None else None, full_shape=full)
+    note = ProgressNote(sim.snapshots)
+    it0, t_rec_wall = s.it, time.perf_counter()
     try:
-        with RunProgress(label, float(times[-1] + sim.snapshot_interval), s.geometry.cells,
+        with RunProgress(label, sim.snapshots * sim.snapshot_interval, s.geometry.cells,
                          s.units.steps_per_tc, progress) as p:
             for k in range(k0, sim.snapshots):
                 ob = run.observe(k)
@@ -269,36 +310,26 @@ def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start:
                     writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info,
                                   full=obs.full_fields(*s.fields()) if full else None)
                 run.step(u, policy, k)
-                if (k + 1) % sim.checkpoint_every == 0 and k + 1 < sim.snapshots:
-                    with deferred_interrupt():
-                        writer.flush()
-                        extra = {f"policy_{n}": v for n, v in policy.state().items()}
-                        _save_npz_atomic(ckpt, **run.state(), rows=k + 1, warm=json.dumps(warm),
-                                         config=cfg.to_json(), policy=attrs["policy"], **extra)
-                recent_cl.append(ob.cl)
-                note = f"u = {u:+.2f}  residual {np.hypot(*ob.residual):.3g}  C_L amp {amplitude(list(recent_cl)):.3g}"
-                if "qp_ms" in info:
-                    note += f"  QP {info['qp_ms']:.2f} ms"
-                p.update(ob.t + sim.snapshot_interval, s.it, note=f"{k + 1}/{sim.snapshots}  {note}")
+                ckpt.after_row(k, writer, run, policy)
+                p.update(ob.t + sim.snapshot_interval, s.it, note=note.line(k, ob, u, info))
                 if on_snapshot is not None:
                     on_snapshot(k)
             s.check()  # the final state too: the periodic check may not have seen the last steps
     except KeyboardInterrupt:
-        rows = writer.n
-        info = summary(rows)
-        writer.close(truncated=True, attrs={"summary": json.dumps(info, default=float)})
+        writer.close(truncated=True, attrs={"summary": json.dumps(_summary(writer, out, cfg, warm, writer.n),
+                                                                   default=float)})
         raise
     except SimulationDiverged:  # nothing to resume from: no partial file, no checkpoint left behind
         writer.discard()
-        ckpt.unlink(missing_ok=True)
+        ckpt.remove()
         raise
-    info = summary(writer.n)
+    info = _summary(writer, out, cfg, warm, writer.n)
     info["wall_s"] = time.perf_counter() - t_start
     info["solver_s"] = run.step_s  # advancing the flow only (this process's intervals)
     info["intervals_run"] = sim.snapshots - k0
     info["mlups"] = (s.it - it0) * s.geometry.cells / (time.perf_counter() - t_rec_wall) / 1e6
     writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
-    ckpt.unlink(missing_ok=True)
+    ckpt.remove()
     info["file_mb"] = out.stat().st_size / 1e6
     return info
 

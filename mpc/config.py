@@ -16,7 +16,7 @@ from taichi_cfd.config import D_STAR, NAMED_PROBES, REAR, ConfigError, build_sec
 # crashes (SIGSEGV) when given the condensed dense QP.
 PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
 
-SCALES = ("step", "horizon")  # mpc.scale: how the relative input weight r becomes R
+SCALES = ("step", "horizon", "field")  # mpc.scale: how the relative input weight r becomes R
 SUPPRESSED = 0.2  # lift ratio at or below which a controller is said to suppress the shedding
 STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
 
@@ -47,7 +47,9 @@ class MPCConfig:
     configs/quick.toml sets 300."""
     scale: str = "step"
     """How r becomes R (``mpc.qp.input_weight``): "step", R = r ||B||^2; "horizon", R = r tr(G'G) / T,
-    the input's mean squared latent effect over the horizon under the A of that interval."""
+    the input's mean squared latent effect over the horizon under the A of that interval; "field",
+    Q = J'J (the decoder's metric at the goal) and R = r B'QB: state and input priced by the
+    normalised field they decode to, whatever the latent coordinates (the same as "step" for DMD)."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0

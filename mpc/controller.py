@@ -35,6 +35,19 @@ def require_linear(model) -> None:
                            "train it on forced data with model.forced = true")
 
 
+def decoder_metric(model, c: np.ndarray, rel_step: float = 1e-3) -> np.ndarray:
+    """Q = J'J (k, k), J (D, k) the Jacobian of the normalised decoded field (the training loss's
+    units, D = C H W values) at the latent c, by central differences of step rel_step (1 + |c|):
+    |dc|_Q is the size of the field change dc decodes to (Q = I for DMD's orthonormal POD modes)."""
+    c = np.asarray(c, float)
+    h = rel_step * (1.0 + float(np.linalg.norm(c)))
+    pm = np.concatenate([c + h * np.eye(len(c)), c - h * np.eye(len(c))])  # (2k, k)
+    with torch.inference_mode():
+        z = model.norm.apply(model.decode(torch.from_numpy(pm).float())).double().reshape(2 * len(c), -1)
+    jac = ((z[:len(c)] - z[len(c):]) / (2 * h)).numpy()  # (k, D): row i = dz / dc_i
+    return jac @ jac.T
+
+
 class MPCPolicy(Policy):
     """MPC with the latent model ``model`` towards ``goal`` (C, H, W) in physical units."""
 
@@ -46,6 +59,7 @@ class MPCPolicy(Policy):
         self.b = model.input_matrix().detach().double().numpy()
         self.b = self.b.reshape(-1)  # (k,)
         self.c_goal = self._encode(goal)
+        self.q = decoder_metric(model, self.c_goal) if cfg.scale == "field" else None  # (k, k) or I
         self.qp = BoxQP(cfg.horizon, cfg.u_max, cfg.plugin, cfg.tol)
         k = len(self.c_goal)
         self.latents = np.zeros((0, k))  # the last history + 1 latents
@@ -68,11 +82,12 @@ class MPCPolicy(Policy):
 
     def weight(self, a: np.ndarray) -> float:
         """R for the interval's A (mpc.scale: r ||B||^2, or r tr(G'G) / T)."""
-        return input_weight(a, self.b, self.cfg.horizon, self.cfg.r, self.cfg.scale)
+        return input_weight(a, self.b, self.cfg.horizon, self.cfg.r, self.cfg.scale, self.q)
 
     def plan(self, c0: np.ndarray, a: np.ndarray, weight: float | None = None):
         """The QP's solution from c0 under A (``weight``: R, default ``self.weight(a)``)."""
-        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight(a) if weight is None else weight)
+        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight(a) if weight is None else weight,
+                        self.q)
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
         return self.qp.solve(h, g, u0)
 

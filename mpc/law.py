@@ -30,16 +30,19 @@ import numpy as np
 import torch
 
 from mpc.config import D_STAR, REAR, STEADY, SUPPRESSED, MPCConfig, PControlConfig
-from mpc.qp import prediction_matrices
+from mpc.qp import prediction_matrices, weigh
 from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, write_json_atomic
 
 
-def affine_law(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float) -> tuple[np.ndarray, float]:
-    """(k (k,), k_0) of the unconstrained first input u_0 = k' c_0 + k_0; a (k, k), b (k,), R = r."""
+def affine_law(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float,
+               q: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """(k (k,), k_0) of the unconstrained first input u_0 = k' c_0 + k_0; a (k, k), b (k,), R = r,
+    q the state weight (None: I)."""
     f, g = prediction_matrices(a, b, horizon)
-    h = 2.0 * (g.T @ g + r * np.eye(horizon))
+    qg = g if q is None else weigh(q, g, horizon)
+    h = 2.0 * (g.T @ qg + r * np.eye(horizon))
     row = np.linalg.solve(h, np.eye(horizon)[0])  # e_0' H^-1 (H symmetric)
-    w = 2.0 * row @ g.T  # (T k,)
+    w = 2.0 * row @ qg.T  # (T k,)
     return -w @ f, float(w @ np.tile(c_goal, horizon))
 
 
@@ -94,7 +97,7 @@ def exact_law(run: Path, sample: int = 64) -> dict:
     ks, k0s = np.zeros((len(steps), lat.shape[1])), np.zeros(len(steps))
     for m, k in enumerate(steps):  # A as the MPC refitted it at interval k (a global A: the same each time)
         a = pol.refit(lat[k - hist: k + 1], u[k - hist: k])
-        ks[m], k0s[m] = affine_law(a, pol.b, pol.c_goal, mc.horizon, pol.weight(a))
+        ks[m], k0s[m] = affine_law(a, pol.b, pol.c_goal, mc.horizon, pol.weight(a), pol.q)
     law_u = np.einsum("nk,nk->n", ks, lat[steps]) + k0s
     free = np.abs(u[steps]) < mc.u_max * (1 - 1e-6)
     dev = np.abs(law_u - u[steps])[free]

@@ -1,12 +1,16 @@
 """The input-constrained MPC problem over c_{t+1} = A c_t + B u_t, condensed to a QP in u alone.
 
     minimise   sum_{t=1..T} (c_t - c_goal)' Q (c_t - c_goal) + R sum_{t=0..T-1} u_t^2
-    subject to c_0 given, c_{t+1} = A c_t + B u_t, |u_t| <= u_max           (Q = I)
+    subject to c_0 given, c_{t+1} = A c_t + B u_t, |u_t| <= u_max
+
+(Q = I, the paper's; or, ``mpc.scale = "field"``, the decoder's metric Q = J'J at the goal, so
+that the state is priced by the normalised field it decodes to.)
 
 With c_t = A^t c_0 + sum_{j<t} A^{t-1-j} B u_j, the stacked states are C = F c_0 + G U
 (F (T k, k), G (T k, T) block lower-triangular), and the problem is the dense QP
 
-    minimise 1/2 U' H U + g' U,   H = 2 (G' G + R I),   g = 2 G' (F c_0 - 1 (x) c_goal),
+    minimise 1/2 U' H U + g' U,   H = 2 (G' Q G + R I),   g = 2 G' Q (F c_0 - 1 (x) c_goal),
+    (Q here block-diagonal, I_T (x) Q)
     subject to -u_max <= U <= u_max.
 
 H changes every interval (A is refitted); its sparsity (dense T x T) does not, so the CasADi
@@ -46,32 +50,48 @@ def prediction_matrices(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.
     return f.reshape(horizon * k, k), g_mat.reshape(horizon * k, horizon)
 
 
-def input_weight(a: np.ndarray, b: np.ndarray, horizon: int, r: float, scale: str = "step") -> float:
+def input_weight(a: np.ndarray, b: np.ndarray, horizon: int, r: float, scale: str = "step",
+                 q: np.ndarray | None = None) -> float:
     """The absolute input weight R from the relative one r (``mpc.r``, ``mpc.scale``):
 
         step:     R = r ||B||^2            one unit of input priced like the latent step it causes
         horizon:  R = r tr(G'G) / T        ... like the latent displacement it causes over the horizon
                                            (G'G's mean eigenvalue: the Hessian H = 2 (G'G + R I) is
                                            regularised by the same fraction of the model's own reach)
+        field:    R = r B'QB               ... like the change of the decoded field it causes in one
+                                           step, with Q (k, k) the decoder's metric (``q``)
 
-    Both leave U* unchanged when the latent is rescaled (c -> s c); only ``horizon`` also leaves
-    H's conditioning unchanged when A amplifies the input more or less over the horizon."""
+    All leave U* unchanged when the latent is rescaled (c -> s c); ``field`` under any invertible
+    change of latent coordinates (Q and B transform together); ``horizon`` also keeps H's
+    conditioning when A amplifies the input more or less over the horizon."""
     b = np.asarray(b, float).reshape(-1)
     if scale == "step":
         return r * float(b @ b)
     if scale == "horizon":
         _, g_mat = prediction_matrices(a, b, horizon)
         return r * float(np.sum(g_mat * g_mat)) / horizon
-    raise ValueError(f"unknown input-weight scale {scale!r}; choose step or horizon")
+    if scale == "field":
+        if q is None:
+            raise ValueError("scale 'field' needs the decoder's metric q (k, k)")
+        return r * float(b @ q @ b)
+    raise ValueError(f"unknown input-weight scale {scale!r}; choose step, horizon or field")
 
 
 def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,
-             r: float) -> tuple[np.ndarray, np.ndarray]:
-    """(H (T, T), g (T,)) of the condensed QP; a (k, k), b (k,) or (k, 1), c0 and c_goal (k,)."""
+             r: float, q: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(H (T, T), g (T,)) of the condensed QP; a (k, k), b (k,) or (k, 1), c0 and c_goal (k,),
+    q (k, k) the state weight (None: I)."""
     f, g_mat = prediction_matrices(a, b, horizon)
     free = f @ c0 - np.tile(c_goal, horizon)  # F c0 - 1 (x) c_goal
-    h = 2.0 * (g_mat.T @ g_mat + r * np.eye(horizon))
-    return h, 2.0 * g_mat.T @ free
+    qg = g_mat if q is None else weigh(q, g_mat, horizon)  # (I_T (x) Q) G
+    h = 2.0 * (g_mat.T @ qg + r * np.eye(horizon))
+    return h, 2.0 * qg.T @ free
+
+
+def weigh(q: np.ndarray, m: np.ndarray, horizon: int) -> np.ndarray:
+    """(I_T (x) Q) M for M (T k, n): Q applied to each of the T stacked states."""
+    k = q.shape[0]
+    return np.einsum("ij,tjn->tin", q, m.reshape(horizon, k, -1)).reshape(m.shape)
 
 
 def plugin_options(plugin: str, tol: float) -> dict:

@@ -86,6 +86,31 @@ def test_the_affine_law_is_the_unconstrained_qp_solution():
     h, g = condense(a, b, c0, goal, horizon, r)
     sol = BoxQP(horizon, 1e3).solve(h, g)  # a bound far away: inactive
     assert sol.ok and sol.u[0] == pytest.approx(gain @ c0 + k0, rel=1e-8, abs=1e-10)
+    q = np.diag(rng.uniform(0.5, 2.0, k))  # a state weight (mpc.scale = "field")
+    gain, k0 = affine_law(a, b, goal, horizon, r, q)
+    sol = BoxQP(horizon, 1e3).solve(*condense(a, b, c0, goal, horizon, r, q))
+    assert sol.ok and sol.u[0] == pytest.approx(gain @ c0 + k0, rel=1e-8, abs=1e-10)
+
+
+def test_the_decoder_metric_is_the_jacobian_gram_matrix():
+    """decoder_metric(model, c) = J'J with J the autograd Jacobian of the normalised decoder."""
+    import torch
+
+    from learn.config import LearnConfig
+    from learn.data import Normaliser
+    from learn.koopman import KoopmanModel
+    from mpc.controller import decoder_metric
+
+    cfg = LearnConfig.from_dict({"model": {"widths": [4, 8], "latent": 6, "forced": True}})
+    torch.manual_seed(0)
+    norm = Normaliser(np.full((2, 1, 1), 1.0, np.float32), np.array([0.5, 2.0], np.float32))
+    model = KoopmanModel.build(cfg, ["rho", "my"], (16, 16), {"channels": ["rho", "my"], "grid": [16, 16]}, norm)
+    c = np.random.default_rng(3).standard_normal(6)
+    model.net.eval()  # as decode runs it
+    jac = torch.autograd.functional.jacobian(lambda z: model.net.decoder(z[None]).reshape(-1), torch.tensor(c).float())
+    q = decoder_metric(model, c)
+    assert q.shape == (6, 6) and np.allclose(q, q.T)
+    assert np.allclose(q, (jac.T @ jac).double().numpy(), rtol=1e-2, atol=2e-3 * np.abs(q).max())  # fp32 differences
 
 
 def test_the_delayed_sensor_acts_on_v_lag_intervals_old_and_resumes():

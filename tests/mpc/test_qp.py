@@ -110,7 +110,7 @@ def test_input_weight_known_answers_and_latent_scale_invariance():
             h, g = condense(a, s * b, s * c0, s * cg, T, r)
             sols.append(np.linalg.solve(h, -g))
         assert np.allclose(sols[0], sols[1], rtol=1e-9, atol=1e-12)
-    with pytest.raises(ValueError, match="step or horizon"):
+    with pytest.raises(ValueError, match="step, horizon or field"):
         input_weight(a, b, T, 1.0, "unit")
 
 
@@ -124,3 +124,23 @@ def test_horizon_scale_keeps_the_hessian_conditioning_when_a_amplifies():
         r = input_weight(a, b, T, 0.5, "horizon")
         cond = (ev.max() + r) / (ev.min() + r)
         assert cond <= 1 + T / 0.5 + 1e-9  # ev.max() <= tr = T R / r
+
+
+def test_field_scale_is_invariant_under_a_change_of_latent_coordinates():
+    """c -> M c (A -> M A M^-1, B -> M B, Q -> M^-T Q M^-1): the same QP, so the same inputs; with
+    Q = I the weighted condensed QP is the plain one."""
+    a, b, c0, cg = system(4)
+    rng = np.random.default_rng(5)
+    m = rng.normal(size=(K, K)) + 3 * np.eye(K)
+    mi = np.linalg.inv(m)
+    q = np.diag(rng.uniform(0.5, 2.0, K))
+    h1, g1 = condense(a, b, c0, cg, T, input_weight(a, b, T, 0.7, "field", q), q)
+    q2 = mi.T @ q @ mi
+    h2, g2 = condense(m @ a @ mi, m @ b, m @ c0, m @ cg, T, input_weight(m @ a @ mi, m @ b, T, 0.7, "field", q2), q2)
+    assert np.allclose(h1, h2, rtol=1e-8) and np.allclose(g1, g2, rtol=1e-8, atol=1e-10)
+    hp, gp = condense(a, b, c0, cg, T, 0.3)
+    hq, gq = condense(a, b, c0, cg, T, 0.3, np.eye(K))
+    assert np.allclose(hp, hq) and np.allclose(gp, gq)
+    assert input_weight(a, b, T, 0.7, "field", np.eye(K)) == pytest.approx(input_weight(a, b, T, 0.7, "step"))
+    with pytest.raises(ValueError, match="decoder's metric"):
+        input_weight(a, b, T, 1.0, "field")

@@ -350,7 +350,7 @@ def mpc(
     else:
         r = run_mpc(k.sim, k.control.mpc, model, goal, start, out_dir, resume=resume, progress=not quiet)
         p = r["policy"]
-        weight = "||B||^2" if p.get("scale", "step") == "step" else "tr(G'G)/T"
+        weight = "||B||^2" if p.get("scale", "step") == "step" else "B'QB"
         _rows(f"koop mpc ({p['model']}, R = {p['r']:g} {weight}, u_max {p['u_max']:g})", summary_rows(r))
     _done(r, json_)
 

@@ -29,7 +29,7 @@ def synthetic_sequence(cfg: MPCConfig, solves: int, k: int = 32, seed: int = 0) 
     b = rng.normal(size=k) * 0.1
     c = rng.normal(size=k)
     out, qp = [], BoxQP(cfg.horizon, cfg.u_max, "qpoases", cfg.tol)
-    r = input_weight(a0, b, cfg.horizon, cfg.r, cfg.scale, np.eye(k))  # no decoder here: Q = I
+    r = input_weight(b, cfg.r, cfg.scale, np.eye(k))  # no decoder here: Q = I
     for _ in range(solves):
         a = a0 + 1e-3 * rng.normal(size=(k, k))
         h, g = condense(a, b, c, np.zeros(k), cfg.horizon, r)
@@ -59,7 +59,7 @@ def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -
             pol.inputs[-1] = ep.u[k]  # what was applied in the run
             if len(pol.latents) == n + 1 and k < len(ep.u) - 1:
                 a = pol.refit(pol.latents, pol.inputs[-n:])
-                out.append(condense(a, pol.b, pol.latents[-1], pol.c_goal, cfg.horizon, pol.weight(a), pol.q))
+                out.append(condense(a, pol.b, pol.latents[-1], pol.c_goal, cfg.horizon, pol.weight, pol.q))
     return out[:solves]
 
 

@@ -16,7 +16,7 @@ from taichi_cfd.config import D_STAR, NAMED_PROBES, REAR, ConfigError, build_sec
 # crashes (SIGSEGV) when given the condensed dense QP.
 PLUGINS = ("qpoases", "osqp", "daqp", "proxqp", "highs")
 
-SCALES = ("step", "horizon", "field")  # mpc.scale: how the relative input weight r becomes R
+SCALES = ("step", "field")  # mpc.scale: how the relative input weight r becomes R
 SUPPRESSED = 0.2  # lift ratio at or below which a controller is said to suppress the shedding
 STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
 
@@ -38,7 +38,7 @@ class MPCConfig:
     """Transitions of the latest snapshots A is refitted on each interval (the code: 17 snapshots, 16 inputs);
     the first ``history`` intervals run with u = 0."""
     r: float = 300.0
-    """Input weight, relative: R = r ||B||^2, so r = 1 prices one unit of input like the latent
+    """Input weight, relative (``scale``): R = r ||B||^2, so r = 1 prices one unit of input like the latent
     displacement it causes in one step (the paper's R = 2e5 was in its own latent and input units).
     Measured on the quick config (docs/control.md): r = 1 and 30 saturate the inputs and raise
     the lift; 300 and 3000 suppress the shedding with the 12-min model, only 3000 with the quick
@@ -46,10 +46,10 @@ class MPCConfig:
     the quick config's model) 300 does (lift ratio 0.0046) and 3000 is too gentle (0.80):
     configs/quick.toml sets 300."""
     scale: str = "step"
-    """How r becomes R (``mpc.qp.input_weight``): "step", R = r ||B||^2; "horizon", R = r tr(G'G) / T,
-    the input's mean squared latent effect over the horizon under the A of that interval; "field",
-    Q = J'J (the decoder's metric at the goal) and R = r B'QB: state and input priced by the
-    normalised field they decode to, whatever the latent coordinates (the same as "step" for DMD)."""
+    """How r becomes R (``mpc.qp.input_weight``): "step", Q = I and R = r ||B||^2 (the paper's Q);
+    "field", Q = J'J (the decoder's metric at the goal) and R = r B'QB: state and input priced by
+    the normalised field they decode to, whatever the latent coordinates (the same as "step" for
+    DMD's orthonormal POD coefficients; docs/control.md, "The input weight")."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0

@@ -51,7 +51,7 @@ def decoder_metric(model, c: np.ndarray, rel_step: float = 1e-3) -> np.ndarray:
 class MPCPolicy(Policy):
     """MPC with the latent model ``model`` towards ``goal`` (C, H, W) in physical units."""
 
-    columns = ("qp_ms", "controller_ms", "qp_ok", "cost", "iterations", "weight")
+    columns = ("qp_ms", "controller_ms", "qp_ok", "cost", "iterations")
 
     def __init__(self, model, goal: np.ndarray, cfg: MPCConfig, warm_start: bool = True):
         require_linear(model)
@@ -60,6 +60,7 @@ class MPCPolicy(Policy):
         self.b = self.b.reshape(-1)  # (k,)
         self.c_goal = self._encode(goal)
         self.q = decoder_metric(model, self.c_goal) if cfg.scale == "field" else None  # (k, k) or I
+        self.weight = input_weight(self.b, cfg.r, cfg.scale, self.q)  # R
         self.qp = BoxQP(cfg.horizon, cfg.u_max, cfg.plugin, cfg.tol)
         k = len(self.c_goal)
         self.latents = np.zeros((0, k))  # the last history + 1 latents
@@ -80,14 +81,8 @@ class MPCPolicy(Policy):
             dyn = self.model.fit_dynamics(c, u, ridge=self.cfg.ridge, max_radius=self.cfg.max_radius)
         return dyn.a[0].double().numpy()
 
-    def weight(self, a: np.ndarray) -> float:
-        """R for the interval's A (mpc.scale: r ||B||^2, or r tr(G'G) / T)."""
-        return input_weight(a, self.b, self.cfg.horizon, self.cfg.r, self.cfg.scale, self.q)
-
-    def plan(self, c0: np.ndarray, a: np.ndarray, weight: float | None = None):
-        """The QP's solution from c0 under A (``weight``: R, default ``self.weight(a)``)."""
-        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight(a) if weight is None else weight,
-                        self.q)
+    def plan(self, c0: np.ndarray, a: np.ndarray):
+        h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight, self.q)
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
         return self.qp.solve(h, g, u0)
 
@@ -97,11 +92,9 @@ class MPCPolicy(Policy):
         n = self.cfg.history
         self.latents = np.vstack([self.latents, c])[-(n + 1):]
         cost = float(np.linalg.norm(c - self.c_goal))
-        u, qp_ms, ok, iters, weight = 0.0, 0.0, float("nan"), 0, float("nan")  # NaN: no QP ran (the buffer fills)
+        u, qp_ms, ok, iters = 0.0, 0.0, float("nan"), 0  # qp_ok NaN: no QP ran (the buffer fills)
         if len(self.latents) == n + 1:  # inputs[-n:] are those after latents[:-1]
-            a = self.refit(self.latents, self.inputs[-n:])
-            weight = self.weight(a)
-            sol = self.plan(c, a, weight)
+            sol = self.plan(c, self.refit(self.latents, self.inputs[-n:]))
             qp_ms, iters = sol.ms, sol.iterations
             if sol.ok:
                 ok, u, self.prev = 1.0, float(sol.u[0]), sol.u
@@ -111,7 +104,7 @@ class MPCPolicy(Policy):
                 self.failures.append((obs.k, sol.status))
         self.inputs = np.append(self.inputs, u)[-n:]
         return u, {"qp_ms": qp_ms, "controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ok": ok,
-                   "cost": cost, "iterations": float(iters), "weight": weight}
+                   "cost": cost, "iterations": float(iters)}
 
     def state(self) -> dict[str, np.ndarray]:
         return {"latents": self.latents, "inputs": self.inputs, "prev": self.prev}
@@ -121,4 +114,5 @@ class MPCPolicy(Policy):
             self.latents, self.inputs, self.prev = state["latents"], state["inputs"], state["prev"]
 
     def describe(self) -> dict:
-        return {"kind": "mpc", "model": self.model.name, **self.cfg.__dict__}
+        return {"kind": "mpc", "model": self.model.name, **self.cfg.__dict__, "weight": self.weight,
+                "b_norm2": float(self.b @ self.b)}

@@ -97,7 +97,7 @@ def exact_law(run: Path, sample: int = 64) -> dict:
     ks, k0s = np.zeros((len(steps), lat.shape[1])), np.zeros(len(steps))
     for m, k in enumerate(steps):  # A as the MPC refitted it at interval k (a global A: the same each time)
         a = pol.refit(lat[k - hist: k + 1], u[k - hist: k])
-        ks[m], k0s[m] = affine_law(a, pol.b, pol.c_goal, mc.horizon, pol.weight(a), pol.q)
+        ks[m], k0s[m] = affine_law(a, pol.b, pol.c_goal, mc.horizon, pol.weight, pol.q)
     law_u = np.einsum("nk,nk->n", ks, lat[steps]) + k0s
     free = np.abs(u[steps]) < mc.u_max * (1 - 1e-6)
     dev = np.abs(law_u - u[steps])[free]

@@ -162,10 +162,6 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
         summary["controller_ms_per_step"] = float(np.mean(ctrl["controller_ms"][active])) if active.any() else 0.0
         summary["qp_ms_median"] = float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0
         summary["qp_failures"] = int(np.sum(ctrl["qp_ok"] == 0))
-        if "weight" in ctrl and active.any():  # R of each planned interval (mpc.scale), and r ||B||^2 beside it
-            b = policy.b
-            summary["weight_mean"] = float(np.nanmean(ctrl["weight"][active]))
-            summary["weight_b2"] = float(policy.cfg.r * (b @ b))
     write_csv(episode, out_dir / f"{name}.csv")
     return summary
 
@@ -198,7 +194,8 @@ def summary_rows(r: dict) -> list[tuple]:
                   f"{100 * r['controller_ms_per_step'] / r['solver_ms_per_interval']:.1f} % of the solver's"),
                  ("QP ms (median)", r["qp_ms_median"], None, r["policy"]["plugin"]),
                  ("QP failures", r["qp_failures"], None, "u = 0 for those intervals")]
-    if "weight_mean" in r:
-        rows.append(("input weight R (mean)", r["weight_mean"], None,
-                     f"mpc.scale = {r['policy'].get('scale', 'step')}; r ||B||^2 = {r['weight_b2']:.4g}"))
+    if "weight" in r["policy"]:
+        p = r["policy"]
+        rows.append(("input weight R", p["weight"], None, f"mpc.scale = {p['scale']}, r = {p['r']:g}; "
+                     f"||B||^2 = {p['b_norm2']:.4g}"))
     return rows + [("run folder", r["out"], None, ""), ("wall time [s]", r["wall_s"], None, "")]

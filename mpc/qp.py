@@ -50,31 +50,23 @@ def prediction_matrices(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.
     return f.reshape(horizon * k, k), g_mat.reshape(horizon * k, horizon)
 
 
-def input_weight(a: np.ndarray, b: np.ndarray, horizon: int, r: float, scale: str = "step",
-                 q: np.ndarray | None = None) -> float:
+def input_weight(b: np.ndarray, r: float, scale: str = "step", q: np.ndarray | None = None) -> float:
     """The absolute input weight R from the relative one r (``mpc.r``, ``mpc.scale``):
 
-        step:     R = r ||B||^2            one unit of input priced like the latent step it causes
-        horizon:  R = r tr(G'G) / T        ... like the latent displacement it causes over the horizon
-                                           (G'G's mean eigenvalue: the Hessian H = 2 (G'G + R I) is
-                                           regularised by the same fraction of the model's own reach)
-        field:    R = r B'QB               ... like the change of the decoded field it causes in one
-                                           step, with Q (k, k) the decoder's metric (``q``)
+        step:     R = r ||B||^2     one unit of input priced like the latent step it causes (Q = I)
+        field:    R = r B'QB        ... like the change of the decoded field it causes in one step,
+                                    with Q (k, k) the decoder's metric (``q``, the state weight too)
 
-    All leave U* unchanged when the latent is rescaled (c -> s c); ``field`` under any invertible
-    change of latent coordinates (Q and B transform together); ``horizon`` also keeps H's
-    conditioning when A amplifies the input more or less over the horizon."""
+    Both leave U* unchanged when the latent is rescaled (c -> s c); ``field`` under any invertible
+    change of latent coordinates (Q and B transform together)."""
     b = np.asarray(b, float).reshape(-1)
     if scale == "step":
         return r * float(b @ b)
-    if scale == "horizon":
-        _, g_mat = prediction_matrices(a, b, horizon)
-        return r * float(np.sum(g_mat * g_mat)) / horizon
     if scale == "field":
         if q is None:
             raise ValueError("scale 'field' needs the decoder's metric q (k, k)")
         return r * float(b @ q @ b)
-    raise ValueError(f"unknown input-weight scale {scale!r}; choose step, horizon or field")
+    raise ValueError(f"unknown input-weight scale {scale!r}; choose step or field")
 
 
 def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,

@@ -238,7 +238,7 @@ CASES = [
     (["mpc", "--model", M, *MPC, "--set", "mpc.horizon=0"], 2, "mpc.horizon"),
     (["mpc", "--model", M, *MPC, "--set", "mpc.u_max=-1"], 2, "mpc.u_max"),
     (["mpc", "--model", M, *MPC, "--set", "mpc.r=nan"], 2, "finite"),
-    (["mpc", "--model", M, *MPC, "--set", "mpc.scale=unit"], 2, "is not one of step, horizon, field"),
+    (["mpc", "--model", M, *MPC, "--set", "mpc.scale=unit"], 2, "is not one of step, field"),
     (["mpc", *Q], 2, "needs --model DIR and --goal FILE"),
     (["mpc", "--model", "{f:m_garbage}", *MPC, "--out", "{tmp}/r"], 1, "damaged or not written by koop"),
     (["mpc", "--model", "{dmd}", "--goal", G, *Q, "--out", "{tmp}/r"], 1, "not an HDF5 file"),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mpc.config import PLUGINS, MPCConfig
-from mpc.qp import BoxQP, condense, input_weight, prediction_matrices
+from mpc.qp import BoxQP, condense, input_weight
 
 K, T = 6, 16
 
@@ -93,37 +93,20 @@ def test_qpoases_keeps_no_state_between_solves():
 
 def test_input_weight_known_answers_and_latent_scale_invariance():
     a, b, c0, cg = system(3)
-    assert input_weight(a, b, T, 2.0, "step") == pytest.approx(2.0 * b @ b)
-    # horizon: r times the mean over inputs u_j of sum_t |dc_t / du_j|^2, by simulating unit pulses
-    reach = 0.0
-    for j in range(T):
-        c = np.zeros(K)
-        for t in range(T):
-            c = a @ c + b * (t == j)
-            reach += c @ c
-    assert input_weight(a, b, T, 2.0, "horizon") == pytest.approx(2.0 * reach / T, rel=1e-12)
-    # c -> s c (b, c0, c_goal with it): the same inputs under either scale
-    for scale in ("step", "horizon"):
+    assert input_weight(b, 2.0, "step") == pytest.approx(2.0 * b @ b)
+    q = np.diag(np.arange(1.0, K + 1))
+    assert input_weight(b, 2.0, "field", q) == pytest.approx(2.0 * np.sum(np.arange(1.0, K + 1) * b * b))
+    # c -> s c (b, c0, c_goal with it; Q -> Q / s^2): the same inputs under either scale
+    for scale in ("step", "field"):
         sols = []
         for s in (1.0, 7.0):
-            r = input_weight(a, s * b, T, 0.5, scale)
-            h, g = condense(a, s * b, s * c0, s * cg, T, r)
+            qs = q / s ** 2 if scale == "field" else None
+            r = input_weight(s * b, 0.5, scale, qs)
+            h, g = condense(a, s * b, s * c0, s * cg, T, r, qs)
             sols.append(np.linalg.solve(h, -g))
         assert np.allclose(sols[0], sols[1], rtol=1e-9, atol=1e-12)
-    with pytest.raises(ValueError, match="step, horizon or field"):
-        input_weight(a, b, T, 1.0, "unit")
-
-
-def test_horizon_scale_keeps_the_hessian_conditioning_when_a_amplifies():
-    """A more amplifying A (radius 0.98 -> 1.02) changes G'G; R = r tr(G'G) / T follows it, so
-    cond(H) stays within the bound 1 + T / r that the step scale does not keep."""
-    for radius in (0.9, 0.98, 1.02):
-        a, b, _, _ = system(1, radius)
-        _, g_mat = prediction_matrices(a, b, T)
-        ev = np.linalg.eigvalsh(g_mat.T @ g_mat)
-        r = input_weight(a, b, T, 0.5, "horizon")
-        cond = (ev.max() + r) / (ev.min() + r)
-        assert cond <= 1 + T / 0.5 + 1e-9  # ev.max() <= tr = T R / r
+    with pytest.raises(ValueError, match="step or field"):
+        input_weight(b, 1.0, "unit")
 
 
 def test_field_scale_is_invariant_under_a_change_of_latent_coordinates():
@@ -134,13 +117,13 @@ def test_field_scale_is_invariant_under_a_change_of_latent_coordinates():
     m = rng.normal(size=(K, K)) + 3 * np.eye(K)
     mi = np.linalg.inv(m)
     q = np.diag(rng.uniform(0.5, 2.0, K))
-    h1, g1 = condense(a, b, c0, cg, T, input_weight(a, b, T, 0.7, "field", q), q)
+    h1, g1 = condense(a, b, c0, cg, T, input_weight(b, 0.7, "field", q), q)
     q2 = mi.T @ q @ mi
-    h2, g2 = condense(m @ a @ mi, m @ b, m @ c0, m @ cg, T, input_weight(m @ a @ mi, m @ b, T, 0.7, "field", q2), q2)
+    h2, g2 = condense(m @ a @ mi, m @ b, m @ c0, m @ cg, T, input_weight(m @ b, 0.7, "field", q2), q2)
     assert np.allclose(h1, h2, rtol=1e-8) and np.allclose(g1, g2, rtol=1e-8, atol=1e-10)
     hp, gp = condense(a, b, c0, cg, T, 0.3)
     hq, gq = condense(a, b, c0, cg, T, 0.3, np.eye(K))
     assert np.allclose(hp, hq) and np.allclose(gp, gq)
-    assert input_weight(a, b, T, 0.7, "field", np.eye(K)) == pytest.approx(input_weight(a, b, T, 0.7, "step"))
+    assert input_weight(b, 0.7, "field", np.eye(K)) == pytest.approx(input_weight(b, 0.7, "step"))
     with pytest.raises(ValueError, match="decoder's metric"):
-        input_weight(a, b, T, 1.0, "field")
+        input_weight(b, 1.0, "field")

@@ -30,3 +30,14 @@ def test_unknown_section_names_every_known_one_and_bad_values_their_section(tmp_
     bad.write_text("[campaign]\nsnapshots = 10\n")
     with pytest.raises(ConfigError, match="no episodes"):  # the campaign table is checked on load too
         load(bad)
+
+
+def test_every_shipped_config_loads_and_re60_is_the_quick_config_at_re_60():
+    for path in sorted((ROOT / "configs").glob("*.toml")):
+        load(path)  # every section checked
+    quick, re60 = load(ROOT / "configs" / "quick.toml"), load(ROOT / "configs" / "re60.toml")
+    assert re60.sim.flow.re == 60 and quick.sim.flow.re == 50
+    assert re60.sim.flow.units.tau < 0.61  # stable: tau = 0.5 + 3 U cells / Re
+    assert {k: v for k, v in re60.raw.items() if k not in ("flow", "campaign")} == \
+        {k: v for k, v in quick.raw.items() if k not in ("flow", "campaign")}
+    assert re60.campaign["episodes"] == quick.campaign["episodes"]

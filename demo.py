@@ -54,10 +54,10 @@ from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, 
 from taichi_cfd.episode import resume_or_restart, run_steady
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.show import channels_figure, vorticity_gif
-from taichi_cfd.signals import blockage_epsilon
+from taichi_cfd.signals import blockage_epsilon, williamson_st
 
 # the paper's numbers (Morton et al. 2018, sections 5-6) and the literature's
-PAPER = {"st": "0.123 (Williamson 1996 fit)", "cd_mean": "1.40-1.45 (unconfined, approx.)",
+PAPER = {"cd_mean": "1.40-1.45 (unconfined, approx.)",  # at Re 50; the St reference is Williamson's fit at the Re run
          "unforced_128": "mean relative error < 0.2 % over 128 steps (Koopman)",
          "forced_64": "errors stay bounded over 64 steps",
          "mpc": "shedding suppressed, residuals fall monotonically (~750 steps)",
@@ -559,9 +559,10 @@ def report(s: dict, evaluated: dict) -> str:
     lines += ["## Solver", "", "| quantity | reference | koop |", "|---|---|---|",
               f"| DFG 2D-1 C_D, C_L ({val['cells_per_d']} cells per D) | 5.57-5.59, 0.0104-0.0110 (Schafer & Turek) | "
               f"{val['cd']:.4f}, {val['cl']:.5f} |",
-              f"| Re {sol['re']:g} St (raw / blockage-corrected) | {PAPER['st']} | {sol['st']:.4f} / "
-              f"{sol['st_corrected']:.4f} |",
-              f"| Re {sol['re']:g} mean C_D | {PAPER['cd_mean']} | {sol['cd_mean']:.3f} |",
+              f"| Re {sol['re']:g} St (raw / blockage-corrected) | {williamson_st(sol['re']):.3f} (Williamson 1996 fit) "
+              f"| {sol['st']:.4f} / {sol['st_corrected']:.4f} |",
+              f"| Re {sol['re']:g} mean C_D | {PAPER['cd_mean'] if sol['re'] == 50 else 'n/a (the range is for Re 50)'} "
+              f"| {sol['cd_mean']:.3f} |",
               f"| solver MLUPS while recording | | {sol['mlups']:.1f} |", ""]
     lines += ["## Prediction", "",
               "Fluctuation-normalised error L1(x^ - x) / L1(x - x_mean), mean over steps 1..h, with its 90 % "

@@ -49,7 +49,7 @@ from learn.pipeline import evaluate_files, train_files
 from mpc.config import STEADY, SUPPRESSED, ControlConfig
 from mpc.spread import Pool, loop_task, phase_leads, spread_of
 from taichi_cfd import validate as v
-from taichi_cfd.config import SECTIONS, Config, ConfigError
+from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
 from taichi_cfd.episode import resume_or_restart, run_steady
 from taichi_cfd.resources import check_output_folder
@@ -68,7 +68,7 @@ FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
 UNFORCED_EPOCHS = 3   # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
 BASELINE_UPDATES = 10  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
 PROBES = ("d*", "d*/2", "2d*")
-STARTS = 2  # start phases of the MPC (both models) and the P-law at d*: the demo's start and half a period on
+STARTS = 3  # start phases of the MPC (both models) and the P-law at d*: 0, T/6 and T/3 after the start (half a period: the other half mirrors it)
 ROOT = Path(__file__).resolve().parent
 # the source files each kind of stage runs; a change to one re-runs the stages that depend on it
 CODE = {"sim": ("taichi_cfd",), "learn": ("taichi_cfd", "learn"), "control": ("taichi_cfd", "learn", "mpc"),
@@ -187,30 +187,30 @@ def _content_hash(path: Path) -> str:
     return hashlib.sha256((path / "model.pt").read_bytes()).hexdigest()
 
 
-def demo_campaign(raw: dict, start: Path, test: bool, scale: float, test_snapshots: int = 325,
+def demo_campaign(campaign: dict, start: Path, test: bool, scale: float, test_snapshots: int = 325,
                   unforced_snapshots: int = 1290) -> list:
-    """The demo's control campaign: the config's episodes with snapshots scaled by ``scale``
-    (training), or the held-out set (``test``): the unforced continuation (``unforced_snapshots``,
-    first: the longest task), then random steps and switched feedback, one episode of each
-    (``test_snapshots`` each) with other seeds and gains than any training episode."""
+    """The demo's control campaign: the config's episodes (the ``[campaign]`` table) with snapshots
+    scaled by ``scale`` (training), or the held-out set (``test``): the unforced continuation
+    (``unforced_snapshots``, first: the longest task), then random steps and switched feedback, one
+    episode of each (``test_snapshots`` each) with other seeds and gains than any training episode."""
     from taichi_cfd.campaign import EpisodeSpec, expand
 
-    specs = expand(raw.get("campaign") or {"episodes": [{"name": "steps", "set": {"forcing.kind": "steps"}}]})
-    init = f"sim.initial={json.dumps(str(start))}"
-    n = int((raw.get("campaign") or {}).get("snapshots", 300))
+    specs = expand(campaign or {"episodes": [{"name": "steps", "set": {"forcing.kind": "steps"}}]})
+    init = {"sim.initial": str(start)}
+    n = int((campaign or {}).get("snapshots", 300))
     if test:
-        m = test_snapshots
-        fb = ("forcing.kind='feedback'", "forcing.gain_lo=-1.3", "forcing.gain_hi=1.3",
-              "forcing.hold_min=15.0", "forcing.hold_max=50.0", "forcing.u_max=0.8")
-        steps = ("forcing.kind='steps'", "forcing.amplitude=0.6")
-        return [EpisodeSpec("test_unforced", (init, f"sim.snapshots={unforced_snapshots}", "forcing.kind='none'")),
-                *(EpisodeSpec(f"test_{kind}_s{seed}", (init, f"sim.snapshots={m}", *extra, f"forcing.seed={seed}"))
+        fb = {"forcing.kind": "feedback", "forcing.gain_lo": -1.3, "forcing.gain_hi": 1.3, "forcing.hold_min": 15.0,
+              "forcing.hold_max": 50.0, "forcing.u_max": 0.8}
+        steps = {"forcing.kind": "steps", "forcing.amplitude": 0.6}
+        return [EpisodeSpec("test_unforced", {**init, "sim.snapshots": unforced_snapshots, "forcing.kind": "none"}),
+                *(EpisodeSpec(f"test_{kind}_s{seed}", {**init, "sim.snapshots": test_snapshots, **extra,
+                                                         "forcing.seed": seed})
                   for kind, extra, seeds in (("steps", steps, (11,)), ("feedback", fb, (21,))) for seed in seeds)]
     out = []
     for s in specs:
-        snaps = next((int(o.split("=")[1]) for o in reversed(s.overrides) if o.startswith("sim.snapshots=")), n)
-        out.append(EpisodeSpec(s.name, (*[o for o in s.overrides if not o.startswith(("sim.initial=", "sim.snapshots="))],
-                                        init, f"sim.snapshots={max(int(round(snaps * scale)), 1)}")))
+        kept = {k: v for k, v in s.changes.items() if k not in ("sim.initial", "sim.snapshots")}
+        snaps = int(s.changes.get("sim.snapshots", n))
+        out.append(EpisodeSpec(s.name, {**kept, **init, "sim.snapshots": max(int(round(snaps * scale)), 1)}))
     return out
 
 
@@ -269,7 +269,7 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> d
 
 def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, validate_cells: int = 20, windows: int = 10,
              baselines: bool = True, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
-             control: ControlConfig | None = None, raw: dict | None = None, campaign_scale: float = 0.5,
+             control: ControlConfig | None = None, campaign: dict | None = None, campaign_scale: float = 0.5,
              control_steps: int = 400, dmd_r: float = 300.0, starts: int = STARTS, device: str = "cpu",
              progress: bool = True, log: Callable[[str], None] = print) -> dict:
     from mpc.figures import compare_figure
@@ -279,7 +279,6 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     out = check_output_folder(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     control = control or ControlConfig()
-    raw = raw or {k: v for k, v in cfg.to_dict().items() if k in SECTIONS}
     st = Stages(out, log)
     t_all = time.perf_counter()
     unforced_len, forced_len, forced_h = held_out_lengths(learn_cfg.eval, windows)
@@ -315,14 +314,14 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
         return (f"pcontrol_{name}", {"pcontrol": replace(pc, lag=lag).__dict__, "probe": probe, "gain": gain}, [start],
                 [folder / "summary.json"], fn, "control")
 
-    base = {**raw, "solver": {**raw.get("solver", {}), "threads": 1}}
+    base = replace(cfg, solver=replace(cfg.solver, threads=1))
     camp = {}
 
     def campaigns():
         for name, test in (("campaign_test", True), ("campaign", False)):  # the longest task first
-            specs = demo_campaign(raw, start, test, campaign_scale, forced_len, unforced_len)
+            specs = demo_campaign(campaign or {}, start, test, campaign_scale, forced_len, unforced_len)
             folder = out / name
-            camp[name] = st.run(name, {"specs": [s.overrides for s in specs], "base": base}, [start],
+            camp[name] = st.run(name, {"specs": [s.changes for s in specs], "base": base.to_dict()}, [start],
                                 [folder / "manifest.json"],
                                 lambda: {"files": [e["path"] for e in run_campaign(
                                     base, specs, folder, scheduler=pool.address, progress=progress,
@@ -607,8 +606,9 @@ def report(s: dict, evaluated: dict) -> str:
                      f"{_f(m.get('u_mean'), '+.4f')} | {_f(m.get('abs_u_mean'), '.4f')} | {_f(m.get('cl_mean'), '+.4f')} |")
     if s["starts"] > 1:
         lines += ["", f"From {s['starts']} phases of the shedding cycle (leads "
-                  f"{', '.join(f'{x:.2f}' for x in s['leads'])} D/U after the start, period {s['period']:.2f} D/U), "
-                  "each against its own uncontrolled reference: median [min, max].", "",
+                  f"{', '.join(f'{x:.2f}' for x in s['leads'])} D/U after the start, over half the period "
+                  f"{s['period']:.2f} D/U: the other half is their mirror image), each against its own uncontrolled "
+                  "reference: median [min, max].", "",
                   "| controller | lift ratio | residual ratio | mean u | mean C_L |", "|---|---|---|---|---|"]
         for name, label in (("mpc", "MPC, Deep Koopman"), ("mpc_dmd", "MPC, DMD"), ("pcontrol_d*", "P-law 0.4 v/U at d*")):
             sp = s["spreads"][name]

@@ -30,11 +30,8 @@ class KoopConfig:
     sim: Config = field(default_factory=Config)
     learn: LearnConfig = field(default_factory=LearnConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
-    raw: dict[str, Any] = field(default_factory=dict)  # the sections as read, overrides applied (campaign bases)
-
-    @property
-    def campaign(self) -> dict[str, Any]:
-        return self.raw.get("campaign", {})
+    campaign: dict[str, Any] = field(default_factory=dict)
+    """The [campaign] table as read (checked on load; ``taichi_cfd.campaign.expand`` turns it into episodes)."""
 
 
 def load(path: str | Path | None = None, sets: list[str] | tuple[str, ...] | None = None,
@@ -50,4 +47,5 @@ def load(path: str | Path | None = None, sets: list[str] | tuple[str, ...] | Non
         expand(raw["campaign"])
     return KoopConfig(Config.from_dict({k: v for k, v in raw.items() if k in SIM_SECTIONS}),
                       LearnConfig.from_dict({k: v for k, v in raw.items() if k in LEARN_SECTIONS}),
-                      ControlConfig.from_dict({k: v for k, v in raw.items() if k in CONTROL_SECTIONS}), raw)
+                      ControlConfig.from_dict({k: v for k, v in raw.items() if k in CONTROL_SECTIONS}),
+                      raw.get("campaign", {}))

@@ -20,7 +20,7 @@ from pathlib import Path
 def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads: int = 2, workers: int = 2,
                    initial: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
     from taichi_cfd.campaign import EpisodeSpec, run_campaign
-    from taichi_cfd.config import ConfigError, load_raw
+    from taichi_cfd.config import ConfigError, load_config
 
     if min(episodes, snapshots, workers) < 1:
         raise ConfigError(f"episodes = {episodes}, snapshots = {snapshots} and workers = {workers} must be >= 1")
@@ -29,9 +29,9 @@ def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads:
 
     def run(n: int, threads_: int, workers_: int) -> float:
         sets = [f"solver.threads={threads_}", *overrides] + ([f"sim.initial='{initial}'"] if initial else [])
-        base = load_raw(config, sets)
-        specs = [EpisodeSpec(f"b{i}", (f"sim.snapshots={snapshots}", "forcing.kind='steps'", "forcing.amplitude=0.5",
-                                       f"forcing.seed={i}")) for i in range(n)]
+        base = load_config(config, sets)
+        specs = [EpisodeSpec(f"b{i}", {"sim.snapshots": snapshots, "forcing.kind": "steps", "forcing.amplitude": 0.5,
+                                       "forcing.seed": i}) for i in range(n)]
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             m = run_campaign(base, specs, Path(tmp) / "c", workers=workers_, progress=False, log=lambda *_: None)

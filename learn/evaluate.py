@@ -47,7 +47,7 @@ from learn.config import EvalConfig
 from learn.data import EpisodeArrays
 from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, check_data
 from learn.linear import pod
-from taichi_cfd.datafile import atomic_path
+from taichi_cfd.datafile import atomic_path, save_figure
 from taichi_cfd.observation import velocity
 from taichi_cfd.show import vorticity_of
 
@@ -495,10 +495,7 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
                      f"(steps fitted: {fits})".strip(), fontsize=10)
         fig.tight_layout()
         p = folder / f"error_{h}.png"
-        with atomic_path(p) as tmp:
-            fig.savefig(tmp)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(save_figure(fig, p))
     return paths
 
 

@@ -29,7 +29,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.files import load_torch, save_atomic
-from taichi_cfd.datafile import atomic_path
+from taichi_cfd.datafile import save_figure
 from taichi_cfd.errors import ModelError
 
 if TYPE_CHECKING:  # the trainer knows the model's interface, not its module (imports run one way)
@@ -207,7 +207,4 @@ def loss_figure(hist: dict, path: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -11,14 +11,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mpc.loop import residual_norm  # noqa: E402
-from taichi_cfd.datafile import atomic_path, open_episode  # noqa: E402
+from taichi_cfd.datafile import open_episode, save_figure  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=130, bbox_inches="tight")
 
 
 def loop_figures(run: Path, name: str, summary: dict) -> list[str]:

@@ -66,6 +66,19 @@ def law_from_mpc(run: Path, gain: float | None = None, lag: int | None = None) -
             int(law["lag"]) if lag is None else lag)
 
 
+def resolve_law(probe: str | None, gain: float | None, lag: int | None,
+                from_mpc: Path | None) -> tuple[tuple[float, float] | None, float | None, int | None]:
+    """The sensor point, gain and lag of ``koop pcontrol``: those given win over the ones
+    ``koop mpc analyze FROM_MPC`` derived; None: the config's."""
+    from mpc.config import parse_probe
+
+    xy = parse_probe(probe) if probe is not None else None
+    if from_mpc is not None:
+        law_xy, gain, lag = law_from_mpc(from_mpc, gain, lag)
+        xy = xy or law_xy
+    return xy, gain, lag
+
+
 def pcontrol_rows(r: dict) -> list[tuple]:
     """(quantity, value, reference, note) rows of a ``run_pcontrol`` summary."""
     return [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),

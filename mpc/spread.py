@@ -1,8 +1,11 @@
 """Closed loops as Dask tasks, and ``--starts N``: one controller from N phases of the limit cycle.
 
-Phase j of N (j = 0..N-1) starts the loop lead_j = j T / N D/U after the start file's final
+Phase j of N (j = 0..N-1) starts the loop lead_j = j T / (2 N) D/U after the start file's final
 state (``sim.lead``: the unforced flow advanced first), T the shedding period (1 / St of the
-start file's lift when it holds two periods, else Williamson's fit at the config's Re). Each
+start file's lift when it holds two periods, else Williamson's fit at the config's Re). The
+phases span half a period, not one: half a period on, the shedding flow is the mirror image of
+itself (y -> -y, v -> -v, C_L -> -C_L), so a phase T/2 later repeats the first one's ratios (to
+1e-4 at Re 60) and is no independent sample. Each
 phase is one task on a ``Pool`` (a Dask LocalCluster of one-thread workers, or a running
 scheduler) and runs against its own uncontrolled reference from the same phase; the spread is
 the median, min and max of each ratio over the phases.
@@ -91,14 +94,15 @@ def shedding_period(cfg: Config, start: Path) -> tuple[float, str]:
 
 
 def phase_leads(cfg: Config, start: Path, starts: int, period: float | None = None) -> tuple[list[float], float, str]:
-    """The leads j T / N, j = 0..N-1, rounded to whole solver steps; T and its source."""
+    """The leads j T / (2 N), j = 0..N-1 (half a period: the other half is the mirror image),
+    rounded to whole solver steps; T and its source."""
     if not isinstance(starts, int) or starts < 1:
         raise ConfigError(f"starts = {starts!r} must be an integer >= 1")
     if period is not None and not (np.isfinite(period) and period > 0):
         raise ConfigError(f"period = {period} must be a finite time > 0 (D/U)")
     t, source = (period, "given") if period is not None else shedding_period(cfg, start)
     dt = 1.0 / cfg.flow.units.steps_per_tc  # one solver step in D/U
-    return [round(round(j * t / starts / dt) * dt, 9) for j in range(starts)], t, source
+    return [round(round(j * t / (2 * starts) / dt) * dt, 9) for j in range(starts)], t, source
 
 
 def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, workers: int | None = None,
@@ -171,3 +175,41 @@ def spread_rows(s: dict) -> list[tuple[str, object, None, str]]:
         rows.append((f"{k.replace('_', ' ')}: median", v["median"], None, f"min {v['min']:.4g}, max {v['max']:.4g}"))
     return rows + [("intervals", s["steps"], None, f"ratios over the last {s['window']}"),
                    ("run folder", s["out"], None, ""), ("figure", s["figure"], None, "")]
+
+
+def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: int = 1, workers: int | None = None,
+                    scheduler: str | None = None, resume: bool = False, progress: bool = True, **kwargs) -> dict:
+    """``koop mpc`` / ``koop pcontrol``: one run (``starts`` 1: run_mpc / run_pcontrol with ``kwargs``)
+    or the spread over ``starts`` phases (run_spread)."""
+    if kind not in ("mpc", "pcontrol"):
+        raise ConfigError(f"kind = {kind!r}: 'mpc' or 'pcontrol'")
+    if kind == "mpc" and (kwargs.get("model_dir") is None or kwargs.get("goal") is None):
+        raise ConfigError("koop mpc needs --model DIR and --goal FILE (e.g. koop sim --steady --re 45 --out "
+                          "runs/goal/steady_re45.h5)")
+    if not isinstance(starts, int) or starts < 1:
+        raise ConfigError(f"starts = {starts!r} must be an integer >= 1")
+    if starts > 1:
+        return run_spread(kind, cfg, starts, start, out_dir, workers=workers, scheduler=scheduler, progress=progress,
+                          resume=resume, **kwargs)
+    if kind == "mpc":
+        from mpc.run import run_mpc
+
+        return run_mpc(cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
+    from mpc.pcontrol import run_pcontrol
+
+    return run_pcontrol(cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
+
+
+def closed_loop_rows(kind: str, r: dict) -> tuple[str, list[tuple]]:
+    """The title and rows of run_closed_loop's result."""
+    if "phases" in r:
+        return f"koop {kind} --starts {r['starts']}", spread_rows(r)
+    if kind == "mpc":
+        from mpc.loop import summary_rows
+
+        p = r["policy"]
+        weight = "||B||^2" if p.get("scale", "step") == "step" else "B'QB"
+        return f"koop mpc ({p['model']}, R = {p['r']:g} {weight}, u_max {p['u_max']:g})", summary_rows(r)
+    from mpc.pcontrol import pcontrol_rows
+
+    return "koop pcontrol", pcontrol_rows(r)

@@ -9,7 +9,6 @@ is <= 0.2 (the issue's criterion).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from mpc.loop import check_start, ensure_start, loop_config, metrics, reference_
 from mpc.pcontrol import check_probe
 from taichi_cfd.campaign import EpisodeSpec, run_campaign
 from taichi_cfd.config import Config, ConfigError
-from taichi_cfd.datafile import atomic_path, write_json_atomic
+from taichi_cfd.datafile import save_figure, write_json_atomic
 
 
 
@@ -36,7 +35,7 @@ def parse_range(text: str, name: str) -> np.ndarray:
         raise ConfigError(f"--{name} {text!r}: give start:stop:step (stop included, step > 0) or a comma list") from None
 
 
-def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.ndarray, gains: np.ndarray,
+def run_sweep(cfg: Config, pc: PControlConfig, start: Path, xs: np.ndarray, gains: np.ndarray,
               out_dir: Path, y: float = D_STAR[1], scheduler: str | None = None, workers: int | None = None,
               progress: bool = True, log=print) -> dict:
     out_dir = Path(out_dir)
@@ -53,15 +52,15 @@ def run_sweep(cfg: Config, raw: dict, pc: PControlConfig, start: Path, xs: np.nd
         xy = (float(x), float(y))
         pr = probes + ([xy] if xy not in probes else [])
         for k in gains:
-            sets = (f"sim.snapshots={pc.steps}", f"sim.initial={json.dumps(str(start))}", "forcing.kind='none'",
-                    f"observation.probes={json.dumps([list(p) for p in pr])}")
+            sets = {"sim.snapshots": pc.steps, "sim.initial": str(start), "forcing.kind": "none",
+                    "observation.probes": [list(p) for p in pr]}
             law = {"kind": "pcontrol", "probe": list(xy), "gain": float(k), "u_max": pc.u_max}
-            if substeps > 1 or pc.lag:  # only then: the keys of earlier sweeps' finished cases stay valid
+            if substeps > 1 or pc.lag:  # only then, so that a plain case's key names only what it uses
                 law.update(substeps=substeps, lag=pc.lag)
             specs.append(EpisodeSpec(f"x{x:g}_K{k:+g}", sets, law))
     lc = loop_config(cfg, start, pc.steps)
     ref = reference_run(lc, out_dir / "reference", progress)
-    m = run_campaign(raw, specs, out_dir / "cases", scheduler=scheduler, workers=workers, progress=progress, log=log)
+    m = run_campaign(cfg, specs, out_dir / "cases", scheduler=scheduler, workers=workers, progress=progress, log=log)
     lift = np.full((len(xs), len(gains)), np.nan)
     for i, x in enumerate(xs):
         for j, k in enumerate(gains):
@@ -96,10 +95,7 @@ def sweep_figure(s: dict, path: Path) -> Path:
     ax.set(xlabel="gain K", ylabel="sensor x / D", title=f"Re {s['re']:g}: lift ratio (white: {SUPPRESSED})")
     fig.colorbar(im, ax=ax, label="lift amplitude / uncontrolled")
     ax.legend(fontsize=7, loc="upper right")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=130, bbox_inches="tight")
 
 
 def summary_rows(r: dict) -> list[tuple]:

@@ -1,8 +1,9 @@
 """``koop campaign``: many episodes as Dask distributed tasks, one ``koop sim`` file each.
 
 A campaign is the ``[campaign]`` section of a TOML file: a list of episodes, each a name and
-the overrides (``section.field = value``) that turn the file's flow config into that episode,
-and/or a generator ``kinds x amplitudes x seeds``::
+the field changes (``"section.field" = value``) that turn the file's flow config into that
+episode (``taichi_cfd.config.replace_fields``: ``dataclasses.replace``, every value checked as
+from a file), and/or a generator ``kinds x amplitudes x seeds``::
 
     [campaign]
     snapshots = 300
@@ -22,7 +23,9 @@ its own Taichi runtime; results come back as files on the shared output folder, 
 arrays. ``manifest.json`` records each episode's settings, path, content hash and status, and
 is rewritten atomically as episodes finish. Re-running skips finished episodes (file present,
 hash as recorded) and resumes interrupted ones from their checkpoints; a worker killed
-mid-episode has its task retried by the scheduler, which resumes from the checkpoint.
+mid-episode has its task retried by the scheduler, which resumes from the checkpoint; an episode
+that fails for a reason a retry cannot change (it diverged, a file is bad) is recorded as failed
+with its message, not rerun.
 """
 
 from __future__ import annotations
@@ -35,28 +38,25 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from taichi_cfd.config import ConfigError, Config, apply_overrides, SECTIONS
+from taichi_cfd.config import ConfigError, Config, replace_fields
 
 MANIFEST = "manifest.json"
 
 
 @dataclass(frozen=True)
 class EpisodeSpec:
-    """One episode: its name (the file stem) and the overrides of the base config."""
+    """One episode: its name (the file stem) and the field changes of the base config."""
 
     name: str
-    overrides: tuple[str, ...] = ()
+    changes: dict = field(default_factory=dict, hash=False)
+    """{"section.field": value} applied to the base config by ``replace_fields``."""
     policy: dict = field(default_factory=dict, hash=False)
     """A closed-loop law instead of the config's forcing: {"kind": "pcontrol", "probe": [x, y], "gain": K,
     "u_max": u_max} and optionally "substeps" (updates per interval) and "lag" (a delayed sensor)."""
 
     @property
     def key(self) -> str:
-        return hashlib.sha256(json.dumps([self.name, self.overrides, self.policy], sort_keys=True).encode()).hexdigest()[:12]
-
-
-def _toml_value(v) -> str:
-    return json.dumps(v) if not isinstance(v, bool) else ("true" if v else "false")
+        return hashlib.sha256(json.dumps([self.name, self.changes, self.policy], sort_keys=True).encode()).hexdigest()[:12]
 
 
 def expand(section: dict) -> list[EpisodeSpec]:
@@ -66,11 +66,7 @@ def expand(section: dict) -> list[EpisodeSpec]:
     known = {"snapshots", "initial", "generate", "episodes"}
     if set(section) - known:
         raise ConfigError(f"unknown field(s) {sorted(set(section) - known)} in [campaign]; known: {sorted(known)}")
-    common = []
-    if "snapshots" in section:
-        common.append(f"sim.snapshots={_toml_value(section['snapshots'])}")
-    if "initial" in section:
-        common.append(f"sim.initial={_toml_value(section['initial'])}")
+    common = {f"sim.{k}": section[k] for k in ("snapshots", "initial") if k in section}
     specs = []
     gen = section.get("generate")
     if gen:
@@ -78,14 +74,13 @@ def expand(section: dict) -> list[EpisodeSpec]:
             if not isinstance(gen.get(k), list) or not gen[k]:
                 raise ConfigError(f"campaign.generate.{k} must be a non-empty list")
         for kind, amp, seed in itertools.product(gen["kinds"], gen["amplitudes"], gen["seeds"]):
-            specs.append(EpisodeSpec(f"{kind}_a{amp:g}_s{seed}", tuple(common + [
-                f"forcing.kind={_toml_value(kind)}", f"forcing.amplitude={amp}", f"forcing.seed={seed}"])))
+            specs.append(EpisodeSpec(f"{kind}_a{amp:g}_s{seed}", {**common, "forcing.kind": kind,
+                                                                   "forcing.amplitude": amp, "forcing.seed": seed}))
     for i, ep in enumerate(section.get("episodes", [])):
         if not isinstance(ep, dict) or not isinstance(ep.get("set", {}), dict):
             raise ConfigError(f"campaign.episodes[{i}] must be a table with a name and a 'set' table")
         name = str(ep.get("name") or f"episode_{i}")
-        sets = tuple(f"{k}={_toml_value(v)}" for k, v in ep.get("set", {}).items())
-        specs.append(EpisodeSpec(name, tuple(common) + sets))
+        specs.append(EpisodeSpec(name, {**common, **ep.get("set", {})}))
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ConfigError(f"campaign episode names repeat: {sorted({n for n in names if names.count(n) > 1})}")
@@ -94,19 +89,19 @@ def expand(section: dict) -> list[EpisodeSpec]:
     return specs
 
 
-def episode_config(base: dict, spec: EpisodeSpec) -> Config:
+def episode_config(base: Config, spec: EpisodeSpec) -> Config:
     """The resolved flow config of one episode (validated: a bad episode is refused before any run)."""
-    raw = apply_overrides({k: v for k, v in base.items() if k in SECTIONS}, spec.overrides)
     try:
-        return Config.from_dict(raw)
+        return replace_fields(base, spec.changes)
     except ConfigError as e:
         raise ConfigError(f"campaign episode {spec.name!r}: {e}") from None
 
 
-def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
+def run_one(base: Config, spec: EpisodeSpec, out_dir: str) -> dict:
     """Run (or resume) one episode on this process; returns its manifest entry. Runs on a worker."""
     from taichi_cfd.datafile import open_episode
     from taichi_cfd.episode import checkpoint_path, resume_or_restart
+    from taichi_cfd.errors import KoopError
     from taichi_cfd.runtime import ensure_taichi
 
     cfg = episode_config(base, spec)
@@ -127,11 +122,14 @@ def run_one(base: dict, spec: EpisodeSpec, out_dir: str) -> dict:
     running.write_text(str(os.getpid()))
     try:
         info = resume_or_restart(cfg, path, progress=False, policy=policy)
+    except KoopError as e:  # deterministic (a divergence, a bad file): recorded, not retried by Dask
+        return {"name": spec.name, "key": spec.key, "set": spec.changes, "policy": spec.policy, "path": str(path),
+                "status": "failed", "error": str(e).splitlines()[0], "worker_pid": os.getpid()}
     finally:
         running.unlink(missing_ok=True)
     with open_episode(path) as ep:
         digest = str(ep.attrs["content_hash"])
-    return {"name": spec.name, "key": spec.key, "overrides": list(spec.overrides), "policy": spec.policy,
+    return {"name": spec.name, "key": spec.key, "set": spec.changes, "policy": spec.policy,
             "path": str(path), "content_hash": digest, "status": "done", "snapshots": info["snapshots"],
             "resumed": resume, "wall_s": time.perf_counter() - t0, "worker_pid": os.getpid()}
 
@@ -163,9 +161,10 @@ def default_workers(threads: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(threads, 1))
 
 
-def run_campaign(base: dict, specs: list[EpisodeSpec], out_dir: Path, scheduler: str | None = None,
+def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, scheduler: str | None = None,
                  workers: int | None = None, progress: bool = True, log=print) -> dict:
-    """Run every unfinished episode on Dask; returns the manifest (also ``out_dir/manifest.json``)."""
+    """Run every unfinished episode (``base`` with the spec's changes) on Dask; returns the manifest
+    (also ``out_dir/manifest.json``)."""
     from dask.distributed import Client, LocalCluster, as_completed
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -179,12 +178,12 @@ def run_campaign(base: dict, specs: list[EpisodeSpec], out_dir: Path, scheduler:
     cfgs = [episode_config(base, s) for s in specs]  # every episode validated before any runs
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(out_dir)
-    manifest["config"] = {k: v for k, v in base.items() if k in SECTIONS}
+    manifest["config"] = base.to_dict()
     entries = manifest.setdefault("episodes", {})
     todo = [s for s in specs if not finished(entries.get(s.name), s)]
     for s in specs:
         if s in todo:
-            entries[s.name] = {"name": s.name, "key": s.key, "overrides": list(s.overrides), "policy": s.policy,
+            entries[s.name] = {"name": s.name, "key": s.key, "set": s.changes, "policy": s.policy,
                                "path": str(out_dir / f"{s.name}.h5"), "status": "pending"}
     write_json_atomic(out_dir / MANIFEST, manifest)
     skipped = len(specs) - len(todo)

@@ -448,6 +448,28 @@ def apply_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]
     return out
 
 
+def replace_fields(cfg: Config, changes: dict[str, Any]) -> Config:
+    """``cfg`` with ``{"section.field": value}`` changed by ``dataclasses.replace``: each value is
+    checked as if it came from a file (the field exists, its type, the section's and the
+    cross-section checks), so a campaign episode is refused before any run, naming the field."""
+    by_section: dict[str, dict[str, Any]] = {}
+    for key, value in changes.items():
+        section, dot, name = key.partition(".")
+        if section not in SECTIONS or not dot:
+            raise ConfigError(f"{key!r}: expected section.field with section one of {', '.join(SECTIONS)}")
+        known = {f.name: f for f in fields(SECTIONS[section])}
+        if name not in known:
+            raise ConfigError(f"unknown field {name!r} in [{section}]; known: {sorted(known)}")
+        check_type(key, str(known[name].type), value)
+        by_section.setdefault(section, {})[name] = value
+    try:
+        return dataclasses.replace(cfg, **{s: dataclasses.replace(getattr(cfg, s), **kw) for s, kw in by_section.items()})
+    except (TypeError, ValueError) as e:  # values of the wrong shape reaching the checks
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"{', '.join(changes)}: {e}") from None
+
+
 # Sections of the same TOML file that belong to the packages downstream (learn, mpc).
 OTHER_SECTIONS = ("model", "train", "eval", "mpc", "pcontrol", "campaign")
 

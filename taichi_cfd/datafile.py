@@ -87,6 +87,17 @@ def write_text_atomic(path: Path, text: str) -> Path:
     return Path(path)
 
 
+def save_figure(fig, path: Path | str, **savefig) -> Path:
+    """Write a matplotlib figure through ``atomic_path`` (``savefig``: dpi, bbox_inches, ...) and
+    close it: the one way koop saves a figure."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, **savefig)
+    plt.close(fig)
+    return Path(path)
+
+
 def write_json_atomic(path: Path, obj: dict) -> Path:
     return write_text_atomic(path, json.dumps(obj, indent=2, default=float))
 

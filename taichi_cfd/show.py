@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_cfd.datafile import DataFileError, Episode, atomic_path
+from taichi_cfd.datafile import DataFileError, Episode, atomic_path, save_figure
 from taichi_cfd.observation import velocity
 
 LABELS = {"rho": "$\\rho/\\rho_0$", "mx": "$\\rho u/\\rho_0 U$", "my": "$\\rho v/\\rho_0 U$",
@@ -74,10 +74,7 @@ def channels_figure(ep: Episode, index: int, path: Path) -> Path:
         axes[c // cols][c % cols].axis("off")
     fig.suptitle(f"{ep.path.name}: snapshot {index}, t = {ep.t[index]:.1f} D/U, u = {ep.u[index]:+.2f}")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=130)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=130)
 
 
 def field_gif(panels: list[tuple[str, np.ndarray]], extent, captions: list[str], path: Path, fps: int = 12,
@@ -161,10 +158,7 @@ def residual_figure(ep: Episode, path: Path) -> Path | None:
     ax[1].set_ylabel("$C_L$")
     fig.suptitle(f"{ep.path.name}: {ep.attrs.get('kind')} at Re {ep.attrs.get('re'):g}")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=130)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=130)
 
 
 def show_file(path: str | Path, out_dir: str | Path | None = None, index: int = 0, gif: bool = True,

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from taichi_cfd.config import Config, load_config
-from taichi_cfd.datafile import atomic_path
+from taichi_cfd.datafile import atomic_path, save_figure
 from taichi_cfd.errors import ConfigError
 from taichi_cfd.progress import RunProgress
 from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, harmonic_fit, strouhal, williamson_st
@@ -262,9 +262,7 @@ def plot(result: dict, path: str | Path) -> Path:
         ax[1].legend(fontsize=8)
         ax[0].set_title(f"Unconfined cylinder, {result['cells_per_d']} cells per D, blockage {result['blockage']:.3f}")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=150)
-    plt.close(fig)
+    save_figure(fig, path, dpi=150)
     hists = {"": result["_hist"]} if case != "shedding" else \
         {**{f"re{k:g}_": h for k, h in result["_hist"].items()}, "saturated_": result["_saturated"]}
     with atomic_path(path.with_suffix(".npz")) as tmp:

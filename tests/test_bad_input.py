@@ -427,7 +427,7 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
     with pytest.raises(ConfigError, match="period = -1"):
         phase_leads(cfg, assets["ep"], 3, period=-1.0)
     with pytest.raises(ConfigError, match="workers = 0"):  # was: silently the default
-        run_campaign({}, [EpisodeSpec("a")], tmp_path / "c", workers=0)
+        run_campaign(cfg, [EpisodeSpec("a")], tmp_path / "c", workers=0)
     bad = tmp_path / "bad"
     MAKERS["run_badjson"](assets, bad)
     with pytest.raises(DataFileError, match="is not a JSON file"):
@@ -451,7 +451,7 @@ def test_the_library_api_refuses_what_the_cli_refuses_arguments(assets, tmp_path
     from learn.config import LearnConfig
     from learn.pipeline import model_folders
     from mpc.config import PControlConfig
-    from mpc.spread import run_spread
+    from mpc.spread import run_closed_loop, run_spread
     from mpc.sweep import run_sweep
     from taichi_cfd.config import ConfigError, load_config
     from taichi_cfd.show import show_file
@@ -467,10 +467,13 @@ def test_the_library_api_refuses_what_the_cli_refuses_arguments(assets, tmp_path
         (lambda: bench_campaign(TINY, initial=str(tmp_path / "no.h5")), "no such file"),  # --initial missing
         (lambda: model_folders(None, None), "no model"),  # koop evaluate without --model
         (lambda: show_file(assets["ep"], tmp_path / "figs", index=99), "--index 99 is outside"),
-        (lambda: run_sweep(cfg, {}, PControlConfig(), assets["ep"], [2.0], [0.4], tmp_path / "s", workers=0),
+        (lambda: run_sweep(cfg, PControlConfig(), assets["ep"], [2.0], [0.4], tmp_path / "s", workers=0),
          "workers = 0"),  # koop pcontrol sweep --workers 0
         (lambda: run_spread("pcontrol", cfg, 2, assets["ep"], tmp_path / "p", resume=True), "--resume runs one phase"),
         (lambda: run_spread("pcontrol", cfg, 2, assets["ep"], tmp_path / "p", gain=float("nan")), "finite"),
+        (lambda: run_closed_loop("mpc", cfg, assets["ep"], tmp_path / "m", mc=None, model_dir=None, goal=None),
+         "needs --model DIR and --goal FILE"),  # koop mpc without --model / --goal
+        (lambda: run_closed_loop("pcontrol", cfg, assets["ep"], tmp_path / "p", starts=0), "starts = 0"),
         (lambda: check_options(validate_cells=15), "validate_cells = 15"),  # koop demo --validate-cells 15
         (lambda: check_options(dmd_r=float("nan")), "dmd_r = nan"),
     ]

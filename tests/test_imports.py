@@ -12,7 +12,7 @@ CHECK = """
 import importlib, sys
 ours = {packages!r}
 def forget():
-    for k in [k for k in sys.modules if k.split(".")[0] in ours or k in ("cli", "demo", "koop_config")]:
+    for k in [k for k in sys.modules if k.split(".")[0] in ours or k in ("cli", "demo", "koop_config", "koop_console")]:
         del sys.modules[k]
 failed = []
 for name in {modules!r}:
@@ -33,7 +33,7 @@ print("\\n".join("IMPORT FAILED " + f for f in failed))
 
 def test_every_module_imports_alone_and_learn_dynamics_does_not_import_learn_train():
     modules = sorted(f"{p.parent.name}.{p.stem}" if p.stem != "__init__" else p.parent.name
-                     for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")) + ["cli", "demo", "koop_config"]
+                     for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")) + ["cli", "demo", "koop_config", "koop_console"]
     assert len(modules) > 40
     r = subprocess.run([sys.executable, "-c", CHECK.format(packages=PACKAGES, modules=modules)], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)

@@ -1,11 +1,13 @@
 """koop_config: every section of a TOML file loaded once, each refused by its own section."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from koop_config import KNOWN, load
 from learn.config import LearnConfig
+from mpc.config import ControlConfig
 from taichi_cfd.config import Config, ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -14,9 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_one_load_builds_every_section_with_overrides_applied():
     k = load(ROOT / "configs" / "quick.toml", ["mpc.r=900", "train.epochs=3"], extra=("flow.re=45",))
     assert k.sim.flow.re == 45 and k.learn.train.epochs == 3 and k.control.mpc.r == 900
-    assert len(k.campaign["episodes"]) == 7 and k.raw["mpc"]["r"] == 900
+    assert len(k.campaign["episodes"]) == 7 and k.campaign["snapshots"] == 300
     d = load()  # no file: the built-in defaults
-    assert d.sim == Config() and d.learn == LearnConfig() and d.raw == {} and d.campaign == {}
+    assert d.sim == Config() and d.learn == LearnConfig() and d.control == ControlConfig() and d.campaign == {}
 
 
 def test_unknown_section_names_every_known_one_and_bad_values_their_section(tmp_path):
@@ -38,6 +40,6 @@ def test_every_shipped_config_loads_and_re60_is_the_quick_config_at_re_60():
     quick, re60 = load(ROOT / "configs" / "quick.toml"), load(ROOT / "configs" / "re60.toml")
     assert re60.sim.flow.re == 60 and quick.sim.flow.re == 50
     assert re60.sim.flow.units.tau < 0.61  # stable: tau = 0.5 + 3 U cells / Re
-    assert {k: v for k, v in re60.raw.items() if k not in ("flow", "campaign")} == \
-        {k: v for k, v in quick.raw.items() if k not in ("flow", "campaign")}
+    assert (re60.learn, re60.control) == (quick.learn, quick.control)
+    assert replace(re60.sim, flow=quick.sim.flow) == quick.sim
     assert re60.campaign["episodes"] == quick.campaign["episodes"]

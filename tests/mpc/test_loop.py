@@ -238,11 +238,27 @@ def test_two_runs_at_once_share_one_reference(tiny):
     assert refs[0] == refs[1] and len(list((runs / "reference").glob("reference_*.h5"))) == 1
 
 
+def test_phase_leads_span_half_a_period_in_whole_solver_steps():
+    """j T / (2 N): the second half of the period is the mirror image of the first, no new start."""
+    from pathlib import Path
+
+    from mpc.spread import phase_leads
+    from taichi_cfd.config import load_config
+
+    cfg = load_config(Path("configs/tiny.toml"), [])
+    dt = 1.0 / cfg.flow.units.steps_per_tc
+    leads, t, source = phase_leads(cfg, Path("unused.h5"), 3, period=6.0)
+    assert (t, source) == (6.0, "given") and leads[0] == 0.0
+    assert leads == pytest.approx([0.0, 1.0, 2.0], abs=dt / 2)  # 0, T/6, T/3
+    assert all(abs(x / dt - round(x / dt)) < 1e-6 for x in leads)
+    assert phase_leads(cfg, Path("unused.h5"), 1, period=6.0)[0] == [0.0]
+
+
 def test_starts_2_runs_two_phases_each_against_its_own_reference(tiny):
     d = _ok(["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "8", "--starts", "2", "--workers", "2",
              "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(tiny / "spread"),
              "--json", "--quiet"])
-    assert d["starts"] == 2 and len(d["phases"]) == 2 and d["leads"][0] == 0.0 < d["leads"][1] < d["period"]
+    assert d["starts"] == 2 and len(d["phases"]) == 2 and d["leads"][0] == 0.0 < d["leads"][1] < d["period"] / 2
     assert len(list((tiny / "spread" / "reference").glob("reference_*.h5"))) == 2  # one per phase
     for k in ("lift_ratio", "residual_ratio", "u_mean"):
         s = d["spread"][k]

@@ -8,14 +8,14 @@ import time
 import pytest
 
 from taichi_cfd.campaign import EpisodeSpec, expand, read_manifest, run_campaign
-from taichi_cfd.config import ConfigError, load_raw
+from taichi_cfd.config import ConfigError, load_config
 from taichi_cfd.datafile import open_episode
 
 
 def test_generator_expands_kinds_amplitudes_seeds_and_refuses_repeats():
     specs = expand({"snapshots": 10, "generate": {"kinds": ["chirp", "steps"], "amplitudes": [0.5], "seeds": [1, 2]}})
     assert [s.name for s in specs] == ["chirp_a0.5_s1", "chirp_a0.5_s2", "steps_a0.5_s1", "steps_a0.5_s2"]
-    assert "forcing.seed=2" in specs[1].overrides and "sim.snapshots=10" in specs[1].overrides
+    assert specs[1].changes == {"sim.snapshots": 10, "forcing.kind": "chirp", "forcing.amplitude": 0.5, "forcing.seed": 2}
     with pytest.raises(ConfigError, match="repeat"):
         expand({"episodes": [{"name": "a"}, {"name": "a"}]})
     with pytest.raises(ConfigError, match="no episodes"):
@@ -23,12 +23,11 @@ def test_generator_expands_kinds_amplitudes_seeds_and_refuses_repeats():
 
 
 def _base():
-    raw = load_raw("configs/tiny.toml", ["sim.warmup_min=10", "sim.warmup_max=12", "sim.checkpoint_every=4",
-                                         "solver.threads=1"])
-    return raw
+    return load_config("configs/tiny.toml", ["sim.warmup_min=10", "sim.warmup_max=12", "sim.checkpoint_every=4",
+                                             "solver.threads=1"])
 
 
-SPECS = [EpisodeSpec(f"e{i}", ("sim.snapshots=16", "forcing.kind='steps'", f"forcing.seed={i}")) for i in range(3)]
+SPECS = [EpisodeSpec(f"e{i}", {"sim.snapshots": 16, "forcing.kind": "steps", "forcing.seed": i}) for i in range(3)]
 
 
 def test_campaign_kill_a_worker_mid_episode_then_resume_skips_finished(tmp_path):
@@ -105,3 +104,15 @@ def test_campaign_on_a_scheduler_and_worker_started_as_separate_processes(tmp_pa
         for p in reversed(procs):
             p.terminate()
             p.wait(timeout=30)
+
+
+def test_a_diverging_episode_is_recorded_failed_once_and_the_others_finish(tmp_path):
+    """A divergence is deterministic: run_one records it (its own entry, with the worker's pid and
+    the message) instead of raising, so Dask does not rerun it from scratch; the other episode goes on."""
+    blow = EpisodeSpec("blow", {"sim.snapshots": 16, "forcing.kind": "constant", "forcing.amplitude": 30.0,
+                                "forcing.u_max": 30.0})
+    m = run_campaign(_base(), [blow, SPECS[0]], tmp_path / "c", workers=1, progress=False, log=lambda *_: None)
+    e = m["episodes"]["blow"]
+    assert e["status"] == "failed" and "diverged" in e["error"] and "worker_pid" in e, e
+    assert m["episodes"]["e0"]["status"] == "done"
+    assert not (tmp_path / "c" / "blow.h5").exists()  # no NaN data file

@@ -64,3 +64,34 @@ def test_unknown_section_and_missing_file():
         load_config(None, ["trian.epochs=3"])
     with pytest.raises(ConfigError, match="not found"):
         load_config("configs/nope.toml")
+
+
+def test_replace_fields_equals_the_file_route_and_refuses_like_it(tmp_path):
+    """A campaign episode built by dataclasses.replace is the config the same changes give when
+    written into the file (every episode of configs/quick.toml), and a bad change is refused
+    naming its field, as --set would."""
+    import json
+
+    from taichi_cfd.campaign import expand
+    from taichi_cfd.config import SECTIONS, load_raw, replace_fields
+
+    raw = load_raw("configs/quick.toml")
+    base = Config.from_dict({k: v for k, v in raw.items() if k in SECTIONS})
+    specs = expand(raw["campaign"])
+    assert len(specs) == 7
+    start = tmp_path / "start.h5"  # sim.initial must name a file; its content is not read here
+    start.write_bytes(b"")
+    for s in specs:
+        changes = {**s.changes, "sim.initial": str(start)}
+        sets = [f"{k}={json.dumps(v)}" for k, v in changes.items()]
+        via_file = Config.from_dict({k: v for k, v in apply_overrides(raw, sets).items() if k in SECTIONS})
+        assert replace_fields(base, changes) == via_file, s.name
+    assert replace_fields(base, {}) == base
+    for changes, phrase in (({"flow.nosuch": 1}, "unknown field 'nosuch' in \\[flow\\]"),
+                            ({"nosuch.x": 1}, "expected section.field"),
+                            ({"sim.snapshots": 5.5}, "sim.snapshots = 5.5 must be a whole number"),
+                            ({"flow.re": float("nan")}, "finite"),
+                            ({"forcing.kind": "wobble"}, "forcing.kind"),
+                            ({"flow.re": 5000.0}, "unstable")):  # the cross-section check runs too
+        with pytest.raises(ConfigError, match=phrase):
+            replace_fields(base, changes)

@@ -1,0 +1,150 @@
+"""``koop mpc`` (and ``mpc analyze``) and ``koop pcontrol`` (and ``compare``, ``sweep``): the closed
+loops of this package, each command one call of ``mpc.spread.run_closed_loop`` or its sibling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from koop_console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, SchedulerOpt, SetOpt, StartOpt,
+                          StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
+
+mpc_app = typer.Typer(invoke_without_command=True, help="Model predictive control with a learned model; "
+                      "`koop mpc analyze RUN` finds the wake point the inputs follow.")
+pcontrol_app = typer.Typer(invoke_without_command=True, help="Proportional control u = K v(probe) / U; "
+                           "`compare` plots runs together, `sweep` maps sensor position x gain.")
+
+
+@mpc_app.callback()
+def mpc(
+    ctx: typer.Context,
+    model: Annotated[Optional[Path], typer.Option("--model", "-m", help="Model folder (koopman, takeishi or dmd).")] = None,
+    goal: Annotated[Optional[Path], typer.Option("--goal", help="Goal state file (koop sim --steady --re 45, or --base-flow).")] = None,
+    start: StartOpt = DEFAULT_START,
+    steps: Annotated[Optional[int], typer.Option(help="Control intervals (mpc.steps).")] = None,
+    config: ConfigOpt = QUICK,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/mpc/run"),
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    starts: StartsOpt = 1,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+    json_: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Close the loop: every interval encode, refit A, solve the QP, apply u_0 to the running solver."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from mpc.spread import closed_loop_rows, run_closed_loop
+
+    k = load(config, set_, mpc_steps=steps)
+    init(k)
+    init_torch("cpu", 1)
+    r = run_closed_loop("mpc", k.sim, start, out_dir, starts, workers=workers, scheduler=scheduler, resume=resume,
+                        progress=not quiet, mc=k.control.mpc, model_dir=model, goal=goal)
+    rows(*closed_loop_rows("mpc", r))
+    done(r, json_)
+
+
+@mpc_app.command("analyze")
+def mpc_analyze(
+    run: Annotated[Path, typer.Argument(help="A koop mpc run folder.")],
+    max_lag: Annotated[int, typer.Option(min=0, help="Largest lag (intervals) between v and u searched.")] = 8,
+    region: Annotated[str, typer.Option(help="Sensor candidates: centreline (y = 0, the paper's) or wake (every point).")] = "centreline",
+    tie: Annotated[float, typer.Option(min=0.0, max=0.999, help="Near-ties: local maxima of R^2 within this of the best.")] = 0.02,
+    law: Annotated[bool, typer.Option("--law", help="The MPC's exact feedback map: du_0/dx through the encoder.")] = False,
+    validate: Annotated[bool, typer.Option("--validate", help="Run the derived P-law in closed loop from the MPC's start.")] = False,
+    config: ConfigOpt = QUICK,
+    set_: SetOpt = None,
+    json_: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """The P-law u = K v(x, t - lag) / U that explains the MPC's inputs; optionally its exact law and a closed-loop check."""
+    from mpc.analyze import summary_rows
+    from mpc.law import analyze
+
+    k = None
+    if validate:
+        k = load(config, set_)
+        init(k)
+    if law:
+        init_torch("cpu", 1)
+    r = analyze(run, max_lag=max_lag, region=region, tie=tie, law=law, validate=validate, cfg=k and k.sim,
+                pc=k and k.control.pcontrol, progress=not quiet)
+    rows(f"koop mpc analyze {run}", summary_rows(r))
+    done(r, json_)
+
+
+@pcontrol_app.callback()
+def pcontrol(
+    ctx: typer.Context,
+    probe: Annotated[Optional[str], typer.Option(help="Sensor: d*, d*/2, 2d* or X,Y in D (pcontrol.probe).")] = None,
+    gain: Annotated[Optional[float], typer.Option(help="K in u = K v / U (pcontrol.gain).")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Control intervals (pcontrol.steps).")] = None,
+    every_step: Annotated[bool, typer.Option("--every-step", help="Update u at every solver step.")] = False,
+    lag: Annotated[Optional[int], typer.Option(min=0, help="Delayed sensor: u_k = K v_{k-lag} (pcontrol.lag).")] = None,
+    from_mpc: Annotated[Optional[Path], typer.Option("--from-mpc", help="Take the point, K and the lag from "
+                                                     "`koop mpc analyze RUN`.")] = None,
+    start: StartOpt = DEFAULT_START,
+    config: ConfigOpt = QUICK,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/pcontrol/run"),
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    starts: StartsOpt = 1,
+    workers: WorkersOpt = None,
+    scheduler: SchedulerOpt = None,
+    json_: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Run u = clip(K v(probe) / U, +-u_max) in closed loop beside the uncontrolled run."""
+    if ctx.invoked_subcommand is not None:
+        return
+    from mpc.pcontrol import resolve_law
+    from mpc.spread import closed_loop_rows, run_closed_loop
+
+    xy, gain, lag = resolve_law(probe, gain, lag, from_mpc)
+    k = load(config, set_, pcontrol_steps=steps, pcontrol_every_step=every_step or None, pcontrol_lag=lag)
+    init(k)
+    r = run_closed_loop("pcontrol", k.sim, start, out_dir, starts, workers=workers, scheduler=scheduler,
+                        resume=resume, progress=not quiet, pc=k.control.pcontrol, gain=gain, probe=xy)
+    rows(*closed_loop_rows("pcontrol", r))
+    done(r, json_)
+
+
+@pcontrol_app.command("compare")
+def pcontrol_compare(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders of koop pcontrol (or koop mpc).")],
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Figure (PNG).")] = Path("runs/pcontrol/compare.png"),
+) -> None:
+    """Residuals against t of several runs on one plot (the paper's figure 6)."""
+    from mpc.figures import compare_figure
+
+    err.print(f"figure: {compare_figure(runs, out_path)}", soft_wrap=True)
+
+
+@pcontrol_app.command("sweep")
+def pcontrol_sweep(
+    x: Annotated[str, typer.Option("--x", help="Sensor x / D: start:stop:step or a comma list.")] = "1:5:0.25",
+    gain: Annotated[str, typer.Option("--gain", help="Gains K: start:stop:step or a comma list.")] = "-1.5:1.5:0.1",
+    re: Annotated[Optional[float], typer.Option("--re", help="Reynolds number (the start state must be at it).")] = None,
+    start: StartOpt = DEFAULT_START,
+    steps: Annotated[Optional[int], typer.Option(help="Control intervals per case (pcontrol.steps).")] = None,
+    scheduler: SchedulerOpt = None,
+    workers: WorkersOpt = None,
+    config: ConfigOpt = QUICK,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Sweep folder.")] = Path("runs/pcontrol/sweep"),
+    json_: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """Every (sensor x, gain) pair as an episode on Dask; a heatmap of the lift ratio (resumable)."""
+    from mpc.sweep import parse_range, run_sweep, summary_rows
+
+    k = load(config, set_, flow_re=re, pcontrol_steps=steps)
+    init(k)
+    r = run_sweep(k.sim, k.control.pcontrol, start, parse_range(x, "x"), parse_range(gain, "gain"), out_dir,
+                  scheduler=scheduler, workers=workers, progress=not quiet, log=log)
+    rows("koop pcontrol sweep", summary_rows(r))
+    done(r, json_)

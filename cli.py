@@ -207,7 +207,7 @@ def demo(
                                                 "kind; sizes the test episodes.")] = 10,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
-    dmd_r: Annotated[float, typer.Option(help="MPC input weight r for the DMD model (Deep Koopman: the config's mpc.r).")] = 300.0,
+    dmd_r: Annotated[Optional[float], typer.Option(help="MPC input weight r for the DMD model [default: the config's mpc.r].")] = None,
     starts: Annotated[int, typer.Option(min=1, help="Start phases of both MPCs and the P-law at d* (spread over half a period).")] = 3,
     unforced_epochs: Annotated[Optional[int], typer.Option(help="Epochs of the unforced Deep Koopman model (the "
                                                                  "forced one: train.epochs) [default: 3].")] = None,

@@ -240,7 +240,7 @@ def machine() -> str:
 
 def check_options(windows: int = 10, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
                   control_steps: int = 400, starts: int = STARTS, campaign_scale: float = 0.5, validate_cells: int = 20,
-                  dmd_r: float = 300.0, **_) -> None:
+                  dmd_r: float | None = None, **_) -> None:
     """Refuse demo options no stage can run with, before any work starts."""
     import math
 
@@ -250,8 +250,8 @@ def check_options(windows: int = 10, unforced_epochs: int = UNFORCED_EPOCHS, bas
                           f">= 1 and 0 < campaign_scale = {campaign_scale} <= 10")
     if validate_cells < 10 or validate_cells % 10:
         raise ConfigError(f"demo: validate_cells = {validate_cells} must be a multiple of 10 (the DFG channel), >= 10")
-    if not (math.isfinite(dmd_r) and dmd_r > 0):
-        raise ConfigError(f"demo: dmd_r = {dmd_r} must be a finite number > 0 (R = r |B|^2)")
+    if dmd_r is not None and not (math.isfinite(dmd_r) and dmd_r > 0):
+        raise ConfigError(f"demo: dmd_r = {dmd_r} must be a finite number > 0 (the DMD MPC's mpc.r)")
 
 
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> dict:
@@ -270,7 +270,7 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> d
 def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, validate_cells: int = 20, windows: int = 10,
              baselines: bool = True, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
              control: ControlConfig | None = None, campaign: dict | None = None, campaign_scale: float = 0.5,
-             control_steps: int = 400, dmd_r: float = 300.0, starts: int = STARTS, device: str = "cpu",
+             control_steps: int = 400, dmd_r: float | None = None, starts: int = STARTS, device: str = "cpu",
              progress: bool = True, log: Callable[[str], None] = print) -> dict:
     from mpc.figures import compare_figure
     from mpc.law import analyze
@@ -373,12 +373,13 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
             lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", ec, device=device),
             code="learn")
 
-    # MPC with each model and the P-law at d*/2 and 2 d*: four loops on the pool at once. R = r |B|^2
-    # does not carry over between latent spaces (Deep Koopman's vs DMD's POD coefficients): each
-    # model gets its own r (measured, docs/control.md)
+    # MPC with each model and the P-law at d*/2 and 2 d*: four loops on the pool at once. Both models
+    # share the config's r (``dmd_r``: another for DMD); with mpc.scale = "field" one r prices the
+    # input alike in any latent coordinates (docs/control.md, "The input weight")
     mc = replace(control.mpc, steps=control_steps)
+    mc_dmd = mc if dmd_r is None else replace(mc, r=dmd_r)
     jobs = []
-    for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
+    for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", mc_dmd)):
         folder = folders_by["forced"][kind]
         jobs.append((name, {"mpc": m.__dict__}, [folder, goal, start], [out / name / "summary.json"],
                      partial(loop_task, "mpc", cfg, mc=m, model_dir=folder, goal=goal, start=start, out_dir=out / name,
@@ -401,7 +402,7 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
     for j, lead in enumerate(leads[1:], 1):
         pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
         phase = []
-        for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", replace(mc, r=dmd_r))):
+        for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", mc_dmd)):
             folder = folders_by["forced"][kind]
             phase.append((f"{name}_phase{j}", {"mpc": m.__dict__, "lead": lead}, [folder, goal, start],
                           [out / f"{name}_phase{j}" / "summary.json"],
@@ -429,9 +430,10 @@ def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, va
               "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
     prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
     steady = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
-    keys = (*steady, "controller_ms_per_step", "solver_ms_per_interval", "qp_failures", "r")
+    keys = (*steady, "controller_ms_per_step", "solver_ms_per_interval", "qp_failures", "r", "scale")
     for name in ("mpc", "mpc_dmd"):
         loops[name]["r"] = loops[name]["policy"]["r"]
+        loops[name]["scale"] = loops[name]["policy"].get("scale", "step")
     law = loops["pcontrol mpc_law"]
     budget = {k: {x: r[x] for x in ("epochs", "stopped_by", "budget_cut")} for k, r in trained.items()}
     summary = {"machine": machine(), "windows": windows, "starts": starts, "leads": leads, "period": period,
@@ -596,8 +598,8 @@ def report(s: dict, evaluated: dict) -> str:
               "| controller | paper | lift ratio | residual ratio | max abs u | mean u | mean abs u | mean C_L |",
               "|---|---|---|---|---|---|---|---|"]
     law = s["pcontrol_mpc_law"]
-    rows = [(f"MPC, Deep Koopman (r = {s['mpc']['r']:g})", PAPER["mpc"], s["mpc"]),
-            (f"MPC, DMD (r = {s['mpc_dmd']['r']:g})", "", s["mpc_dmd"])]
+    rows = [(f"MPC, Deep Koopman (r = {s['mpc']['r']:g}, {s['mpc'].get('scale', 'step')} scale)", PAPER["mpc"], s["mpc"]),
+            (f"MPC, DMD (r = {s['mpc_dmd']['r']:g}, {s['mpc_dmd'].get('scale', 'step')} scale)", "", s["mpc_dmd"])]
     rows += [(f"P-law 0.4 v/U at {p}", PAPER["pcontrol"] if p == "d*" else "", m) for p, m in s["pcontrol"].items()]
     rows.append((f"the law read off MPC: {law['gain']:.3f} v at ({law['probe_xy'][0]:.2f}, {law['probe_xy'][1]:.2f}) D",
                  PAPER["analysis"], law))

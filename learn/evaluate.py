@@ -186,13 +186,23 @@ def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarra
             "persistence": hold}, ("training data" if train_mean is not None else "test data (no field normaliser)")
 
 
-def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig,
-             chunk: int = 4, references: bool = True, oracles: dict | None = None) -> dict:
-    """Errors of every model on the same test sequences; returns per-step arrays and the summaries.
+@dataclass(frozen=True)
+class Protocol:
+    """What ``evaluate`` scores: the test sequences and their lengths, fixed before any prediction."""
 
-    ``oracles``: name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction, scored beside the
-    models; they may read the whole sequence (bounds of what a model could reach, ``learn.limits``).
-    """
+    ranges: list[tuple[int, int]]  # per episode: the unseen snapshots [lo, hi)
+    horizons: list[int]  # the eval.horizons the data are long enough for
+    length: int  # frames per sequence: the longest horizon + 1
+    history: dict[str, int]  # per model: the steps it fits its dynamics on
+    starts: list[tuple[int, int]]  # (episode, first frame) of each sequence
+    n_c: int  # the MPC's view: n_c fitted steps, then t_c predicted from the newest frame
+    t_c: int
+    control: bool  # the sequences are long enough for the MPC's view
+
+
+def protocol(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig) -> Protocol:
+    """Check the models against the data (channels, grid) and lay out the sequences; refuse data
+    too short for the shortest horizon, or a horizon a model's history covers."""
     if not models:
         raise ValueError("no models to evaluate")
     ms = list(models.values())
@@ -210,11 +220,22 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     if max(hist.values()) >= length:
         raise ModelError(f"a model fits its dynamics on {max(hist.values())} steps; the longest horizon "
                          f"{horizons[-1]} must exceed it (eval.horizons)")
-    n_c, t_c = cfg.history, cfg.control_horizon  # the MPC's view: n fitted steps, then T predicted
-    control = n_c + t_c + 1 <= length
-    starts = sequence_starts(ranges, length, cfg.sequences)
+    n_c, t_c = cfg.history, cfg.control_horizon
+    return Protocol(ranges, horizons, length, hist, sequence_starts(ranges, length, cfg.sequences), n_c, t_c,
+                    n_c + t_c + 1 <= length)
+
+
+@dataclass(frozen=True)
+class TruthStatistics:
+    """The truth side of the normalised errors, from each episode's unseen snapshots."""
+
+    mean_field: dict[int, np.ndarray]  # episode -> the time-mean field (C, H, W)
+    samplers: dict  # episode -> v field -> probe values (or None: no probes)
+    probe_scale: dict[int, np.ndarray]  # episode -> rms of v' at each probe (P,)
+
+
+def truth_statistics(episodes: list[EpisodeArrays], ranges: list[tuple[int, int]]) -> TruthStatistics:
     ch = episodes[0].channels
-    # the time-mean field and the probe statistics of the test data, for the normalised errors
     mean_field = {e: ep.frames[lo:hi].mean(0) for e, (ep, (lo, hi)) in enumerate(zip(episodes, ranges))}
     samplers = {e: probe_sampler(ep, *ep.frames.shape[2:]) for e, ep in enumerate(episodes)}
     probe_scale = {}
@@ -223,25 +244,40 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         if samplers[e] is not None and v is not None:
             pv = samplers[e](v)  # (N, P)
             probe_scale[e] = np.sqrt(((pv - pv.mean(0)) ** 2).mean(0)) + 1e-12
-    readout = lift_readout(episodes, ranges) if control else None
-    refs, mean_source = reference_predictors(models, mean_field[0], cfg.history) if references else ({}, None)
+    return TruthStatistics(mean_field, samplers, probe_scale)
+
+
+def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | None, pr: Protocol) -> tuple[dict, dict]:
+    """name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction (S, L, C, H, W): the models, the
+    reference predictors and the oracles; and the MPC's view (steps n..n+T from the newest frame,
+    (S, T + 1, C, H, W)): the linear latent models and the references."""
     taken = (set(refs) | set(oracles or {})) & set(models)
     if taken or set(refs) & set(oracles or {}):
         raise ModelError(f"model names {sorted(taken)} are taken by the reference predictors or oracles")
-    predictors = {name: (lambda x, uu, m=m, n=hist[name]: predict(m, torch.from_numpy(x), uu, n, length).cpu().numpy())
-                  for name, m in models.items()}
-    predictors.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})
-    predictors.update({name: (lambda x, uu, f=f: f(x, uu.numpy())) for name, f in (oracles or {}).items()})
-    # the MPC's view (steps n..n+T from the newest frame): linear latent models and the references
-    ctrl_pred = {}
-    if control:
+    full = {name: (lambda x, uu, m=m, n=pr.history[name]: predict(m, torch.from_numpy(x), uu, n, pr.length).cpu().numpy())
+            for name, m in models.items()}
+    full.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})
+    full.update({name: (lambda x, uu, f=f: f(x, uu.numpy())) for name, f in (oracles or {}).items()})
+    view = {}
+    if pr.control:
+        n_c, t_c = pr.n_c, pr.t_c
         for name, m in models.items():
-            ctrl_pred[name] = (lambda x, uu, m=m: _numpy(control_predict(m, torch.from_numpy(x), uu, n_c, t_c)))
+            view[name] = (lambda x, uu, m=m: _numpy(control_predict(m, torch.from_numpy(x), uu, n_c, t_c)))
         if refs:  # the mean field, and the newest frame held
-            ctrl_pred["mean_field"] = lambda x, uu: refs["mean_field"](x[:, n_c: n_c + t_c + 1])
-            ctrl_pred["persistence"] = lambda x, uu: np.repeat(x[:, n_c: n_c + 1], t_c + 1, axis=1)
-    errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in predictors}
-    cerrs = {name: {k: np.full((len(starts), t_c), np.nan) for k in ("probe", "lift")} for name in ctrl_pred}
+            view["mean_field"] = lambda x, uu: refs["mean_field"](x[:, n_c: n_c + t_c + 1])
+            view["persistence"] = lambda x, uu: np.repeat(x[:, n_c: n_c + 1], t_c + 1, axis=1)
+    return full, view
+
+
+def score(episodes: list[EpisodeArrays], pr: Protocol, ts: TruthStatistics, full: dict, view: dict,
+          readout: "LiftReadout | None", sample_from: set[str], chunk: int = 4) -> tuple[dict, dict, dict | None]:
+    """Every predictor on every sequence, ``chunk`` sequences at a time: per-step errors
+    {name: {rel, fluct, probe: (S, L)}}, the MPC's view {name: {probe, lift: (S, T)}}, and the
+    first sequence with the predictions of ``sample_from`` (for the animation)."""
+    ch = episodes[0].channels
+    n_c, t_c, length, starts = pr.n_c, pr.t_c, pr.length, pr.starts
+    errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in full}
+    cerrs = {name: {k: np.full((len(starts), t_c), np.nan) for k in ("probe", "lift")} for name in view}
     sample = None
     for s0 in range(0, len(starts), chunk):
         part = starts[s0: s0 + chunk]
@@ -250,28 +286,48 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         u = torch.from_numpy(np.stack([episodes[e].u[s: s + length] for e, s in part]))
         # the truth side of every error, once per chunk: L1(x), L1(x - x_mean), probe v
         l1 = np.abs(truth).sum(axis=(2, 3, 4))  # (S, L)
-        fl = np.stack([np.abs(truth[j] - mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
-        vt = [samplers[e](y_velocity(truth[j], ch)) if e in probe_scale else None for j, (e, _) in enumerate(part)]
-        for name, f in predictors.items():
+        fl = np.stack([np.abs(truth[j] - ts.mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
+        vt = [ts.samplers[e](y_velocity(truth[j], ch)) if e in ts.probe_scale else None for j, (e, _) in enumerate(part)]
+        for name, f in full.items():
             pred = f(truth, u)
             d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
             errs[name]["rel"][rows] = d / l1
             errs[name]["fluct"][rows] = d / fl
-            errs[name]["probe"][rows] = _probe_errors(pred, vt, part, samplers, probe_scale, ch)
-            if s0 == 0 and name in models:  # the first sequence, for the animation
+            errs[name]["probe"][rows] = _probe_errors(pred, vt, part, ts.samplers, ts.probe_scale, ch)
+            if s0 == 0 and name in sample_from:  # the first sequence, for the animation
                 sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
                                     "extent": episodes[part[0][0]].extent, "start": part[0]}
                 sample["pred"][name] = pred[0]
         tc = truth[:, n_c + 1: n_c + t_c + 1]  # (S, T, C, H, W): the steps the MPC predicts
-        for name, f in ctrl_pred.items():
+        for name, f in view.items():
             pred = f(truth, u)
             if pred is None:
                 continue
             pred = pred[:, 1:]
             cerrs[name]["probe"][rows] = _probe_errors(pred, [None if v is None else v[n_c + 1: n_c + t_c + 1] for v in vt],
-                                                       part, samplers, probe_scale, ch)
+                                                       part, ts.samplers, ts.probe_scale, ch)
             if readout is not None:
                 cerrs[name]["lift"][rows] = readout.error(pred, tc)
+    return errs, cerrs, sample
+
+
+def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig,
+             chunk: int = 4, references: bool = True, oracles: dict | None = None) -> dict:
+    """Errors of every model on the same test sequences; returns per-step arrays and the summaries.
+
+    The steps: ``protocol`` (the sequences), ``truth_statistics`` (mean field, probe scales),
+    ``predictors`` (models, references, oracles, the MPC's view), ``score``, then the summaries
+    (all sequences, per signal kind, and the count of frame-disjoint ones).
+    ``oracles``: name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction, scored beside the
+    models; they may read the whole sequence (bounds of what a model could reach, ``learn.limits``).
+    """
+    pr = protocol(models, episodes, cfg)
+    ts = truth_statistics(episodes, pr.ranges)
+    readout = lift_readout(episodes, pr.ranges) if pr.control else None
+    refs, mean_source = reference_predictors(models, ts.mean_field[0], cfg.history) if references else ({}, None)
+    full, view = predictors(models, refs, oracles, pr)
+    errs, cerrs, sample = score(episodes, pr, ts, full, view, readout, set(models), chunk)
+    starts, horizons, length = pr.starts, pr.horizons, pr.length
     kinds = [episodes[e].signal or "unknown" for e, _ in starts]
     summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length, starts)
     by_kind = {}
@@ -285,13 +341,13 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     # sequences whose frames do not overlap: an honest count of independent samples per horizon
     independent = {str(h): _disjoint(starts, h + 1) for h in horizons}
     return {"errors": errs, "summary": summary, "table": table, "horizons": horizons, "sequences": len(starts),
-            "length": length, "history": {**hist, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
+            "length": length, "history": {**pr.history, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
                                           **{n: length - 1 for n in (oracles or {})}},
             "sample": sample, "starts": starts, "kinds": kinds, "by_kind": by_kind,
             "control": _control_summary(cerrs, np.ones(len(starts), bool)), "control_errors": cerrs,
-            "control_protocol": {"history": n_c, "horizon": t_c, "probe": "decoded, then sampled bilinearly",
+            "control_protocol": {"history": pr.n_c, "horizon": pr.t_c, "probe": "decoded, then sampled bilinearly",
                                  "lift": "linear read-out of C_L from the decoded frame (learn.evaluate.LiftReadout)",
-                                 "lift_readout_r2": None if readout is None else readout.r2} if control else None,
+                                 "lift_readout_r2": None if readout is None else readout.r2} if pr.control else None,
             "independent_sequences": independent, "mean_field_from": mean_source}
 
 

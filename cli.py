@@ -16,8 +16,8 @@ import typer
 
 from benchmarks.cli import bench_app
 from mpc.cli import mpc_app, pcontrol_app
-from koop_console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, SchedulerOpt, SetOpt, WorkersOpt, done,
-                          err, grid, init, init_torch, load, log, out, rows, warn)
+from koop_console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, ResumeOpt, SchedulerOpt,
+                          SetOpt, WorkersOpt, done, err, grid, init, init_torch, load, log, out, rows, warn)
 
 app = typer.Typer(cls=KoopGroup, add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Simulate, learn and control unsteady cylinder flow (Morton et al. 2018).")
@@ -64,7 +64,7 @@ def sim(
     out_path: Annotated[Path, typer.Option("--out", "-o", help="Episode file (HDF5).")] = Path("runs/sim/episode.h5"),
     re: Annotated[Optional[float], typer.Option("--re", help="Reynolds number (flow.re).")] = None,
     snapshots: Annotated[Optional[int], typer.Option(help="Snapshots to record (sim.snapshots).")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    resume: ResumeOpt = False,
     steady: Annotated[bool, typer.Option("--steady", help="Run to a steady state (the goal state at Re 45).")] = False,
     base_flow: Annotated[bool, typer.Option("--base-flow", help="The unstable base flow by selective frequency damping.")] = False,
     json_: JsonOpt = False,

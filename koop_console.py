@@ -48,6 +48,7 @@ SetOpt = Annotated[Optional[list[str]], typer.Option("--set", help="Override a f
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object as the last stdout line.")]
 QuietOpt = Annotated[bool, typer.Option(help="No progress bar.")]
 DeviceOpt = Annotated[str, typer.Option("--device", help="torch device: cpu, cuda, ...")]
+ResumeOpt = Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")]
 StartOpt = Annotated[Path, typer.Option("--start", help="Episode file whose final state starts the loop "
                                          "(default: a developed Re 50 shedding state, simulated once).")]
 StartsOpt = Annotated[int, typer.Option(min=1, help="Run from N phases of the shedding cycle (sim.lead spread over "

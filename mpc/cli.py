@@ -8,8 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from koop_console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, SchedulerOpt, SetOpt, StartOpt,
-                          StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
+from koop_console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
+                          StartOpt, StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
 
 mpc_app = typer.Typer(invoke_without_command=True, help="Model predictive control with a learned model; "
                       "`koop mpc analyze RUN` finds the wake point the inputs follow.")
@@ -27,7 +27,7 @@ def mpc(
     config: ConfigOpt = QUICK,
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/mpc/run"),
-    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    resume: ResumeOpt = False,
     starts: StartsOpt = 1,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,
@@ -91,7 +91,7 @@ def pcontrol(
     config: ConfigOpt = QUICK,
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/pcontrol/run"),
-    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    resume: ResumeOpt = False,
     starts: StartsOpt = 1,
     workers: WorkersOpt = None,
     scheduler: SchedulerOpt = None,

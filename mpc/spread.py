@@ -67,6 +67,17 @@ def spread_of(runs: list[dict], keys: tuple[str, ...] = SPREAD_KEYS) -> dict:
                 "max": float(max(r[k] for r in runs))} for k in keys}
 
 
+def run_one_loop(kind: str, cfg: Config, **kwargs) -> dict:
+    """``run_mpc`` (kind 'mpc') or ``run_pcontrol`` (kind 'pcontrol') with ``kwargs``."""
+    if kind == "mpc":
+        from mpc.run import run_mpc
+
+        return run_mpc(cfg, **kwargs)
+    from mpc.pcontrol import run_pcontrol
+
+    return run_pcontrol(cfg, **kwargs)
+
+
 def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
     """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
     from learn.runtime import configure_torch
@@ -75,13 +86,7 @@ def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
     cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
     ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
     configure_torch("cpu", 1)
-    if kind == "mpc":
-        from mpc.run import run_mpc
-
-        return run_mpc(cfg, progress=False, **kwargs)
-    from mpc.pcontrol import run_pcontrol
-
-    return run_pcontrol(cfg, progress=False, **kwargs)
+    return run_one_loop(kind, cfg, progress=False, **kwargs)
 
 
 def shedding_period(cfg: Config, start: Path) -> tuple[float, str]:
@@ -191,13 +196,7 @@ def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: 
     if starts > 1:
         return run_spread(kind, cfg, starts, start, out_dir, workers=workers, scheduler=scheduler, progress=progress,
                           resume=resume, **kwargs)
-    if kind == "mpc":
-        from mpc.run import run_mpc
-
-        return run_mpc(cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
-    from mpc.pcontrol import run_pcontrol
-
-    return run_pcontrol(cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
+    return run_one_loop(kind, cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
 
 
 def closed_loop_rows(kind: str, r: dict) -> tuple[str, list[tuple]]:

@@ -59,6 +59,12 @@ class EpisodeSpec:
         return hashlib.sha256(json.dumps([self.name, self.changes, self.policy], sort_keys=True).encode()).hexdigest()[:12]
 
 
+def _entry(spec: EpisodeSpec, path: Path, **fields_) -> dict:
+    """A manifest entry: the episode's settings and file, then ``fields_`` (status, ...)."""
+    return {"name": spec.name, "key": spec.key, "set": spec.changes, "policy": spec.policy, "path": str(path),
+            **fields_}
+
+
 def expand(section: dict) -> list[EpisodeSpec]:
     """The ``[campaign]`` section -> episode specs (generator first, then the listed episodes)."""
     if not isinstance(section, dict):
@@ -123,15 +129,13 @@ def run_one(base: Config, spec: EpisodeSpec, out_dir: str) -> dict:
     try:
         info = resume_or_restart(cfg, path, progress=False, policy=policy)
     except KoopError as e:  # deterministic (a divergence, a bad file): recorded, not retried by Dask
-        return {"name": spec.name, "key": spec.key, "set": spec.changes, "policy": spec.policy, "path": str(path),
-                "status": "failed", "error": str(e).splitlines()[0], "worker_pid": os.getpid()}
+        return _entry(spec, path, status="failed", error=str(e).splitlines()[0], worker_pid=os.getpid())
     finally:
         running.unlink(missing_ok=True)
     with open_episode(path) as ep:
         digest = str(ep.attrs["content_hash"])
-    return {"name": spec.name, "key": spec.key, "set": spec.changes, "policy": spec.policy,
-            "path": str(path), "content_hash": digest, "status": "done", "snapshots": info["snapshots"],
-            "resumed": resume, "wall_s": time.perf_counter() - t0, "worker_pid": os.getpid()}
+    return _entry(spec, path, content_hash=digest, status="done", snapshots=info["snapshots"], resumed=resume,
+                  wall_s=time.perf_counter() - t0, worker_pid=os.getpid())
 
 
 def read_manifest(out_dir: Path) -> dict:
@@ -183,8 +187,7 @@ def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, schedule
     todo = [s for s in specs if not finished(entries.get(s.name), s)]
     for s in specs:
         if s in todo:
-            entries[s.name] = {"name": s.name, "key": s.key, "set": s.changes, "policy": s.policy,
-                               "path": str(out_dir / f"{s.name}.h5"), "status": "pending"}
+            entries[s.name] = _entry(s, out_dir / f"{s.name}.h5", status="pending")
     write_json_atomic(out_dir / MANIFEST, manifest)
     skipped = len(specs) - len(todo)
     if skipped:

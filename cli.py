@@ -94,14 +94,14 @@ def campaign(
     quiet: QuietOpt = False,
 ) -> None:
     """Run a campaign of episodes as Dask tasks; one episode file each plus manifest.json (resumable)."""
-    from taichi_cfd.campaign import COLUMNS, expand, manifest_rows, run_campaign, unfinished
+    from taichi_cfd.campaign import COLUMNS, expand, run_campaign
 
     k = load(config, set_)
     m = run_campaign(k.sim, expand(k.campaign), out_dir, scheduler=scheduler, workers=workers, progress=not quiet,
                      log=log)
-    grid(f"koop campaign -> {out_dir}", COLUMNS, manifest_rows(m))
+    grid(f"koop campaign -> {out_dir}", COLUMNS, m.rows())
     done(m, json_)
-    failed = unfinished(m)
+    failed = m.unfinished()
     if failed:
         err.print(f"[red]{len(failed)} episode(s) not done: {', '.join(failed)}; run the same command again[/red]")
         raise typer.Exit(1)
@@ -189,9 +189,9 @@ def evaluate(
                        animation=animation, max_radius=max_radius, limits=limits, train_data=train_data)
     for title, columns, table in evaluate_tables(r):
         grid(title, columns, table)
-    err.print(f"results: {out_dir} (errors.csv, table.md, {', '.join(Path(f).name for f in r['files']['figures'])})",
+    err.print(f"results: {out_dir} (errors.csv, table.md, {', '.join(Path(f).name for f in r.files['figures'])})",
               soft_wrap=True)
-    warn(r["warnings"])
+    warn(r.warnings)
     done(r, json_)
 
 

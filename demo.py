@@ -38,7 +38,7 @@ import hashlib
 import json
 import re
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Callable
@@ -46,11 +46,12 @@ from typing import Callable
 from learn.config import LearnConfig
 from learn.evaluate import ci_text, clip_text
 from learn.pipeline import evaluate_files, train_files
-from mpc.config import STEADY, SUPPRESSED, ControlConfig
+from mpc.config import STEADY, SUPPRESSED, ControlConfig, MPCConfig
 from mpc.spread import Pool, loop_task, phase_leads, spread_of
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
+from taichi_cfd.campaign import manifest_files
 from taichi_cfd.episode import resume_or_restart, run_steady
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.show import channels_figure, vorticity_gif
@@ -119,7 +120,7 @@ class Stages:
             return result
         self.log(f"[demo] {name} ...")
         t0 = time.perf_counter()
-        result = fn()
+        result = plain(fn())
         self.wall[name] = time.perf_counter() - t0
         self.done[name] = {"key": key, "result": result, "wall_s": self.wall[name]}
         write_json_atomic(self.path, self.done)
@@ -162,9 +163,14 @@ class Stages:
         return sum(d["wall_s"] for d in self.done.values() if not d.get("pool"))
 
 
+def plain(result) -> dict:
+    """A stage's record in ``stages.json``: a typed result's ``to_dict()``, or the dict itself."""
+    return result.to_dict() if hasattr(result, "to_dict") else result
+
+
 def _timed(fn: Callable[[], dict]) -> tuple[dict, float]:
     t0 = time.perf_counter()
-    return fn(), time.perf_counter() - t0
+    return plain(fn()), time.perf_counter() - t0
 
 
 def steady_task(cfg: Config, path: Path) -> dict:
@@ -238,239 +244,313 @@ def machine() -> str:
     return f"{os.cpu_count()} cores, {name}"
 
 
-def check_options(windows: int = 10, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
-                  control_steps: int = 400, starts: int = STARTS, campaign_scale: float = 0.5, validate_cells: int = 20,
-                  dmd_r: float | None = None, **_) -> None:
-    """Refuse demo options no stage can run with, before any work starts."""
-    import math
+@dataclass(frozen=True)
+class DemoOptions:
+    """The demo's budget and switches beside the configs (``koop demo``'s options); checked on
+    construction, so that a bad option is refused before any stage starts."""
 
-    if min(windows, unforced_epochs, baseline_updates, control_steps, starts) < 1 or not 0 < campaign_scale <= 10:
-        raise ConfigError(f"demo: windows = {windows}, unforced_epochs = {unforced_epochs}, baseline_updates = "
-                          f"{baseline_updates}, control_steps = {control_steps} and starts = {starts} must all be "
-                          f">= 1 and 0 < campaign_scale = {campaign_scale} <= 10")
-    if validate_cells < 10 or validate_cells % 10:
-        raise ConfigError(f"demo: validate_cells = {validate_cells} must be a multiple of 10 (the DFG channel), >= 10")
-    if dmd_r is not None and not (math.isfinite(dmd_r) and dmd_r > 0):
-        raise ConfigError(f"demo: dmd_r = {dmd_r} must be a finite number > 0 (the DMD MPC's mpc.r)")
+    validate_cells: int = 20  # DFG 2D-1 resolution (cells per D, a multiple of 10)
+    windows: int = 10  # independent test windows per horizon and signal kind
+    baselines: bool = True  # train and evaluate Takeishi and the Deep VBF
+    unforced_epochs: int = UNFORCED_EPOCHS
+    baseline_updates: int = BASELINE_UPDATES
+    control: ControlConfig = field(default_factory=ControlConfig)
+    campaign: dict = field(default_factory=dict)  # the config's [campaign] table
+    campaign_scale: float = 0.5  # of the campaign's snapshots, for training
+    control_steps: int = 400  # intervals of every closed loop
+    dmd_r: float | None = None  # the DMD MPC's mpc.r (None: the config's)
+    starts: int = STARTS  # start phases of both MPCs and the P-law at d*
+    device: str = "cpu"
+    progress: bool = True
+
+    def __post_init__(self):
+        import math
+
+        if (min(self.windows, self.unforced_epochs, self.baseline_updates, self.control_steps, self.starts) < 1
+                or not 0 < self.campaign_scale <= 10):
+            raise ConfigError(f"demo: windows = {self.windows}, unforced_epochs = {self.unforced_epochs}, "
+                              f"baseline_updates = {self.baseline_updates}, control_steps = {self.control_steps} and "
+                              f"starts = {self.starts} must all be >= 1 and 0 < campaign_scale = {self.campaign_scale} "
+                              "<= 10")
+        if self.validate_cells < 10 or self.validate_cells % 10:
+            raise ConfigError(f"demo: validate_cells = {self.validate_cells} must be a multiple of 10 (the DFG "
+                              "channel), >= 10")
+        if self.dmd_r is not None and not (math.isfinite(self.dmd_r) and self.dmd_r > 0):
+            raise ConfigError(f"demo: dmd_r = {self.dmd_r} must be a finite number > 0 (the DMD MPC's mpc.r)")
 
 
-def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, **options) -> dict:
+def check_options(**options) -> DemoOptions:
+    """The demo's options, refused before any work starts when no stage can run with them
+    (``control`` / ``campaign`` None: the defaults)."""
+    return DemoOptions(**{k: v for k, v in options.items() if not (k in ("control", "campaign") and v is None)})
+
+
+def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, log: Callable[[str], None] = print,
+             **options) -> dict:
     """Every stage in order (module docstring) on one config; returns the summary (also
-    ``summary.json``). ``options``: those of ``_run_demo`` (windows, baselines, epochs, control
+    ``summary.json``). ``options``: ``DemoOptions``' fields (windows, baselines, epochs, control
     steps, ...). The campaigns and closed loops run on a Dask pool of ``solver.threads`` workers."""
-    check_options(**options)
+    opts = check_options(**options)
     check_output_folder(out_dir)
     pool = Pool(cfg.solver.threads)
     try:
-        return _run_demo(cfg, learn_cfg, out_dir, pool, **options)
+        return Demo(cfg, learn_cfg, Path(out_dir), opts, pool, log).run()
     finally:
         pool.close()
 
 
-def _run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, pool: Pool, validate_cells: int = 20, windows: int = 10,
-             baselines: bool = True, unforced_epochs: int = UNFORCED_EPOCHS, baseline_updates: int = BASELINE_UPDATES,
-             control: ControlConfig | None = None, campaign: dict | None = None, campaign_scale: float = 0.5,
-             control_steps: int = 400, dmd_r: float | None = None, starts: int = STARTS, device: str = "cpu",
-             progress: bool = True, log: Callable[[str], None] = print) -> dict:
-    from mpc.figures import compare_figure
-    from mpc.law import analyze
-    from taichi_cfd.campaign import manifest_files, run_campaign
+class Demo:
+    """One demo run: each stage group a method, called in order by ``run``; what a stage makes that
+    a later one needs (the start file, the data, the model folders, the closed loops) is kept here.
+    Every stage goes through ``Stages`` (skipped when unchanged); the pool runs the independent ones."""
 
-    out = check_output_folder(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    control = control or ControlConfig()
-    st = Stages(out, log)
-    t_all = time.perf_counter()
-    unforced_len, forced_len, forced_h = held_out_lengths(learn_cfg.eval, windows)
+    def __init__(self, cfg: Config, learn_cfg: LearnConfig, out: Path, opts: DemoOptions, pool: Pool,
+                 log: Callable[[str], None] = print):
+        out = check_output_folder(out)
+        out.mkdir(parents=True, exist_ok=True)
+        self.cfg, self.learn_cfg, self.out, self.opts, self.pool, self.log = cfg, learn_cfg, out, opts, pool, log
+        self.st = Stages(out, log)
+        self.unforced_len, self.forced_len, self.forced_h = held_out_lengths(learn_cfg.eval, opts.windows)
+        self.start = out / "unforced.h5"  # its final state starts every later episode and closed loop
+        self.goal = out / "goal_re45.h5"  # MPC's target: the Re 45 steady state
+        self.reference = out / "reference"  # the uncontrolled runs, one per start phase
+        self.pc = replace(opts.control.pcontrol, steps=opts.control_steps)
+        # both models share the config's r (``dmd_r``: another for DMD); with mpc.scale = "field" one r
+        # prices the input alike in any latent coordinates (docs/control.md, "The input weight")
+        self.mc = replace(opts.control.mpc, steps=opts.control_steps)
+        self.mc_dmd = self.mc if opts.dmd_r is None else replace(self.mc, r=opts.dmd_r)
+        self.loops: dict[str, dict] = {}  # closed-loop summaries by label
+        self.camp: dict[str, dict] = {}  # campaign stage -> {"files": [...]}
+        # made by ``data``: the P-law episode at d*, the training and the held-out episode files
+        self.plaw: Path | None = None
+        self.forced_files: list[Path] = []
+        self.unforced_test: list[Path] = []
+        self.test_files: list[Path] = []
+        self.folders: dict[str, dict[str, Path]] = {}  # by ``train_and_evaluate``: data set -> kind -> model folder
 
-    def val():
-        r = v.dfg1(validate_cells, 0.05, t_max=150.0, tol=5e-4, progress=progress)
-        v.plot(r, out / "dfg1.png")
-        return {k: x for k, x in r.items() if not k.startswith("_")}
-    validation = st.run("validation", {"cells": validate_cells}, [], [out / "dfg1.png"], val)
+    def run(self) -> dict:
+        t_all = time.perf_counter()
+        validation = self.validation()
+        unforced, goal_info = self.data()
+        self.figures()
+        trained, evaluated = self.train_and_evaluate()
+        analysis = self.closed_loops()
+        leads, period, spreads = self.phases_and_law(analysis)
+        summary = self.summary(validation, unforced, goal_info, trained, evaluated, analysis, leads, period, spreads)
+        summary["wall_s"] = {**self.st.wall, "total": time.perf_counter() - t_all, "all_stages": self.st.full_wall()}
+        summary["answer"] = answer(summary)
+        text = report(summary, evaluated)
+        write_json_atomic(self.out / "summary.json", summary)
+        write_text_atomic(self.out / "report.md", text)
+        write_text_atomic(self.out / "report.html", report_html(text, self.out))
+        return summary
 
-    def sim(name: str, c: Config, inputs: list[Path]):
-        path = out / f"{name}.h5"
-        return st.run(f"sim_{name}", c.to_dict(), inputs, [path], lambda: resume_or_restart(c, path, progress=progress))
+    def validation(self) -> dict:
+        """DFG 2D-1 at ``validate_cells`` against Schafer & Turek."""
+        cells, out = self.opts.validate_cells, self.out
 
-    none = replace(cfg.forcing, kind="none")
-    start = out / "unforced.h5"
-    unforced = sim("unforced", replace(cfg, forcing=none), [])
-    goal_cfg = replace(cfg, flow=replace(cfg.flow, re=45.0), sim=replace(cfg.sim, steady_max=300.0), forcing=none)
-    goal = out / "goal_re45.h5"  # MPC's target: the Re 45 steady state, on the pool beside the campaigns
-    goal_job = ("goal", goal_cfg.to_dict(), [], [goal], partial(steady_task, goal_cfg, goal), "sim")
+        def val():
+            r = v.dfg1(cells, 0.05, t_max=150.0, tol=5e-4, progress=self.opts.progress)
+            v.plot(r, out / "dfg1.png")
+            return {k: x for k, x in r.items() if not k.startswith("_")}
+        return self.st.run("validation", {"cells": cells}, [], [out / "dfg1.png"], val)
 
-    # The goal, and the paper's P-law at d* in closed loop from the developed state - a result of its
-    # own, and the campaign's suppressed-wake episode (the states MPC must predict in) - run on the
-    # Dask pool beside the campaigns: the control data, and the held-out episodes with the unforced
-    # test continuation. Every episode one solver thread, as many workers as the config has threads.
-    pc = replace(control.pcontrol, steps=control_steps)
-    loops = {}
-
-    def pcontrol_job(name: str, probe, gain: float | None = None, lag: int = 0) -> tuple:
-        folder = out / f"pcontrol_{name.replace('*', 'star').replace('/', '_')}"
-        fn = partial(loop_task, "pcontrol", cfg, pc=replace(pc, lag=lag), start=start, out_dir=folder, gain=gain,
-                     probe=probe if isinstance(probe, str) else tuple(probe), cache=out / "reference")
-        return (f"pcontrol_{name}", {"pcontrol": replace(pc, lag=lag).__dict__, "probe": probe, "gain": gain}, [start],
+    def pcontrol_job(self, name: str, probe, gain: float | None = None, lag: int = 0) -> tuple:
+        """The stage of the P-law at ``probe`` (a name or (x, y)) from the demo's start."""
+        folder = self.out / f"pcontrol_{name.replace('*', 'star').replace('/', '_')}"
+        pc = replace(self.pc, lag=lag)
+        fn = partial(loop_task, "pcontrol", self.cfg, pc=pc, start=self.start, out_dir=folder, gain=gain,
+                     probe=probe if isinstance(probe, str) else tuple(probe), cache=self.reference)
+        return (f"pcontrol_{name}", {"pcontrol": pc.__dict__, "probe": probe, "gain": gain}, [self.start],
                 [folder / "summary.json"], fn, "control")
 
-    base = replace(cfg, solver=replace(cfg.solver, threads=1))
-    camp = {}
+    def mpc_job(self, name: str, kind: str, mc: MPCConfig, cfg: Config | None = None, settings: dict | None = None) -> tuple:
+        """The stage of MPC with the forced ``kind`` model (``cfg``: a phase's flow config)."""
+        folder = self.folders["forced"][kind]
+        return (name, {"mpc": mc.__dict__, **(settings or {})}, [folder, self.goal, self.start],
+                [self.out / name / "summary.json"],
+                partial(loop_task, "mpc", cfg or self.cfg, mc=mc, model_dir=folder, goal=self.goal, start=self.start,
+                        out_dir=self.out / name, cache=self.reference), "control")
 
-    def campaigns():
-        for name, test in (("campaign_test", True), ("campaign", False)):  # the longest task first
-            specs = demo_campaign(campaign or {}, start, test, campaign_scale, forced_len, unforced_len)
-            folder = out / name
-            camp[name] = st.run(name, {"specs": [s.changes for s in specs], "base": base.to_dict()}, [start],
-                                [folder / "manifest.json"],
-                                lambda: {"files": [e["path"] for e in run_campaign(
-                                    base, specs, folder, scheduler=pool.address, progress=progress,
-                                    log=log)["episodes"].values() if e["status"] == "done"]})
-    got = st.run_group("data_goal_pcontrol_d*", [goal_job, pcontrol_job("d*", "d*")], pool, while_running=campaigns)
-    goal_info = got["goal"]
-    loops["pcontrol d*"] = got["pcontrol_d*"]
-    plaw = Path(got["pcontrol_d*"]["out"]) / "episode.h5"
-    forced_files = manifest_files(out / "campaign" / "manifest.json")
-    held_out = manifest_files(out / "campaign_test" / "manifest.json")
-    unforced_test = [p for p in held_out if p.stem == "test_unforced"]
-    test_files = [p for p in held_out if p.stem != "test_unforced"]
-    if not unforced_test or not test_files:
-        raise DataFileError(f"{out / 'campaign_test'}: a held-out episode failed (manifest.json says which); "
-                            "run the demo again to retry it")
+    def data(self) -> tuple[dict, dict]:
+        """The unforced episode, then on the Dask pool: the goal and the P-law at d* from the developed
+        state (a result of its own, and the campaign's suppressed-wake episode: the states MPC must
+        predict in) beside the campaigns - the control data and the held-out episodes with the unforced
+        test continuation. Every episode one solver thread, as many workers as the config has threads."""
+        cfg, out, progress = self.cfg, self.out, self.opts.progress
+        none = replace(cfg.forcing, kind="none")
+        c = replace(cfg, forcing=none)
+        unforced = self.st.run("sim_unforced", c.to_dict(), [], [self.start],
+                               lambda: resume_or_restart(c, self.start, progress=progress))
+        goal_cfg = replace(cfg, flow=replace(cfg.flow, re=45.0), sim=replace(cfg.sim, steady_max=300.0), forcing=none)
+        goal_job = ("goal", goal_cfg.to_dict(), [], [self.goal], partial(steady_task, goal_cfg, self.goal), "sim")
+        got = self.st.run_group("data_goal_pcontrol_d*", [goal_job, self.pcontrol_job("d*", "d*")], self.pool,
+                                while_running=self.campaigns)
+        self.loops["pcontrol d*"] = got["pcontrol_d*"]
+        self.plaw = Path(got["pcontrol_d*"]["out"]) / "episode.h5"
+        self.forced_files = manifest_files(out / "campaign" / "manifest.json")
+        held_out = manifest_files(out / "campaign_test" / "manifest.json")
+        self.unforced_test = [p for p in held_out if p.stem == "test_unforced"]
+        self.test_files = [p for p in held_out if p.stem != "test_unforced"]
+        if not self.unforced_test or not self.test_files:
+            raise DataFileError(f"{out / 'campaign_test'}: a held-out episode failed (manifest.json says which); "
+                                "run the demo again to retry it")
+        return unforced, got["goal"]
 
-    def figures():
-        for path in (start, forced_files[0]):
-            with open_episode(path) as ep:
-                channels_figure(ep, ep.snapshots.shape[0] - 1, out / f"{path.stem}_channels.png")
-                vorticity_gif(ep, out / f"{path.stem}_vorticity.gif", max_frames=64)  # 4 shedding periods
-        return {}
-    st.run("figures", {}, [start, forced_files[0]], [out / "unforced_vorticity.gif"], figures)
+    def campaigns(self) -> None:
+        """The held-out set (first: its unforced continuation is the longest task), then the training
+        campaign, on the demo's pool."""
+        from taichi_cfd.campaign import run_campaign
 
-    # Training: every budget is a count of epochs, the same on any machine; train.max_minutes only caps
-    kinds = ("koopman", "dmd") + (BASELINES if baselines else ())
-    trained, evaluated, folders_by = {}, {}, {}
-    for name, forced_model, data, test, horizons in (
-            ("unforced", False, [start], unforced_test, learn_cfg.eval.horizons),
-            ("forced", True, [out / "campaign" / "manifest.json", plaw], test_files, forced_h)):
-        folders = folders_by[name] = {}
-        for kind in kinds:
-            tc = learn_cfg.train  # the forced Deep Koopman model: the config's budget
-            if kind == "koopman" and not forced_model:
-                tc = replace(tc, epochs=unforced_epochs)
-            elif kind in BASELINES:  # a fixed number of updates, however large the data set
-                tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=baseline_updates)
-            lc = replace(learn_cfg, model=replace(learn_cfg.model, kind=kind, forced=forced_model), train=tc)
-            folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
-            stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
-            trained[stage.removeprefix("train_")] = st.run(
-                stage, {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
-                lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
-                                    device=device, progress=progress), code="learn")
-        ec = replace(learn_cfg.eval, horizons=horizons)
-        evaluated[name] = st.run(
-            f"eval_{name}", {"eval": ec.__dict__, "models": kinds}, [*folders.values(), *test],
-            [out / f"eval_{name}" / "errors.csv"],
-            lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", ec, device=device),
-            code="learn")
+        base = replace(self.cfg, solver=replace(self.cfg.solver, threads=1))
+        for name, test in (("campaign_test", True), ("campaign", False)):
+            specs = demo_campaign(self.opts.campaign, self.start, test, self.opts.campaign_scale, self.forced_len,
+                                  self.unforced_len)
+            folder = self.out / name
+            self.camp[name] = self.st.run(
+                name, {"specs": [s.changes for s in specs], "base": base.to_dict()}, [self.start],
+                [folder / "manifest.json"],
+                lambda: {"files": [str(p) for p in run_campaign(base, specs, folder, scheduler=self.pool.address,
+                                                                progress=self.opts.progress, log=self.log).files()]})
 
-    # MPC with each model and the P-law at d*/2 and 2 d*: four loops on the pool at once. Both models
-    # share the config's r (``dmd_r``: another for DMD); with mpc.scale = "field" one r prices the
-    # input alike in any latent coordinates (docs/control.md, "The input weight")
-    mc = replace(control.mpc, steps=control_steps)
-    mc_dmd = mc if dmd_r is None else replace(mc, r=dmd_r)
-    jobs = []
-    for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", mc_dmd)):
-        folder = folders_by["forced"][kind]
-        jobs.append((name, {"mpc": m.__dict__}, [folder, goal, start], [out / name / "summary.json"],
-                     partial(loop_task, "mpc", cfg, mc=m, model_dir=folder, goal=goal, start=start, out_dir=out / name,
-                             cache=out / "reference"), "control"))
-    jobs += [pcontrol_job(p, p) for p in PROBES[1:]]
-    got = st.run_group("closed_loops", jobs, pool)
-    loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"], **{f"pcontrol {p}": got[f"pcontrol_{p}"]
-                                                                   for p in PROBES[1:]}})
-    # the law on the centreline the MPC's inputs follow, and the MPC's exact feedback map
-    analysis = st.run("analysis", {"region": "centreline"}, [out / "mpc" / "episode.h5"], [out / "mpc" / "analysis.json"],
-                      lambda: analyze(out / "mpc", max_lag=min(8, (control_steps - mc.history) // 3), law=True),
-                      code="control")
-    # on the pool at once: the law read off the MPC run, with its lag, in closed loop (does it suppress
-    # by itself?), and the same three controllers from the other start phases, each against its own
-    # reference. Ordered so that no job waits for a reference another job is simulating: the first
-    # run of each phase (it simulates the phase's reference), then the law (the demo's start: its
-    # reference exists), then the other runs of each phase.
-    leads, period, _ = phase_leads(cfg, start, starts)
-    by_phase = []
-    for j, lead in enumerate(leads[1:], 1):
-        pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
-        phase = []
-        for name, kind, m in (("mpc", "koopman", mc), ("mpc_dmd", "dmd", mc_dmd)):
-            folder = folders_by["forced"][kind]
-            phase.append((f"{name}_phase{j}", {"mpc": m.__dict__, "lead": lead}, [folder, goal, start],
-                          [out / f"{name}_phase{j}" / "summary.json"],
-                          partial(loop_task, "mpc", pcfg, mc=m, model_dir=folder, goal=goal, start=start,
-                                  out_dir=out / f"{name}_phase{j}", cache=out / "reference"), "control"))
-        phase.append((f"pcontrol_d*_phase{j}", {"pcontrol": pc.__dict__, "lead": lead}, [start],
-                      [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
-                      partial(loop_task, "pcontrol", pcfg, pc=pc, start=start, out_dir=out / f"pcontrol_dstar_phase{j}",
-                              probe="d*", cache=out / "reference"), "control"))
-        by_phase.append(phase)
-    law_job = pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"], analysis["lag"])
-    jobs = [p[0] for p in by_phase] + [law_job] + [job for round_ in zip(*(p[1:] for p in by_phase)) for job in round_]
-    got = st.run_group("closed_loop_phases_law", jobs, pool)
-    loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
-    spreads = {}
-    for name, first in (("mpc", loops["mpc"]), ("mpc_dmd", loops["mpc_dmd"]), ("pcontrol_d*", loops["pcontrol d*"])):
-        spreads[name] = spread_of([first, *(got[f"{name}_phase{j}"] for j in range(1, len(leads)))])
-    pool.close()
-    pfolders = [Path(loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
-    compare_figure(pfolders, out / "pcontrol_residuals.png",
-                   labels=[*(f"P-law at {p}" for p in PROBES), "the law read off MPC"])
+    def figures(self) -> None:
+        """Channels and vorticity of the unforced and the first forced episode."""
+        out = self.out
 
-    eps = blockage_epsilon(cfg.flow.blockage, unforced["cd_mean"])
-    solver = {"re": cfg.flow.re, "st": unforced["st"], "st_corrected": unforced["st"] / (1 + eps),
-              "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
-    prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
-    steady = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
-    keys = (*steady, "controller_ms_per_step", "solver_ms_per_interval", "qp_failures", "r", "scale")
-    for name in ("mpc", "mpc_dmd"):
-        loops[name]["r"] = loops[name]["policy"]["r"]
-        loops[name]["scale"] = loops[name]["policy"].get("scale", "step")
-    law = loops["pcontrol mpc_law"]
-    budget = {k: {x: r[x] for x in ("epochs", "stopped_by", "budget_cut")} for k, r in trained.items()}
-    summary = {"machine": machine(), "windows": windows, "starts": starts, "leads": leads, "period": period,
-               "spreads": spreads,
-               "budget_cut": any(b["budget_cut"] for b in budget.values()), "budget": budget,
-               "solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
-               "mpc": {k: loops["mpc"].get(k) for k in keys}, "mpc_dmd": {k: loops["mpc_dmd"].get(k) for k in keys},
-               "analysis": {**{k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "y_over_d", "gain", "lag",
-                                                        "score", "correlation", "region", "spectrum", "at_d_star")},
-                            "near_ties": len(analysis["near_ties"]),
-                            "law": {k: analysis["law"][k] for k in ("channel", "peak_x_over_d", "peak_y_over_d",
-                                                                    "channel_share", "max_abs_deviation")},
-                            "validation": {"lift_ratio": law["lift_ratio"], "residual_ratio": law["residual_ratio"],
-                                           "u_mean": law["u_mean"], "cl_mean": law["cl_mean"],
-                                           "suppresses": law["lift_ratio"] <= SUPPRESSED,
-                                           "steady": abs(law["u_mean"]) <= STEADY}},
-               "pcontrol": {p: {k: loops[f"pcontrol {p}"][k] for k in steady} for p in PROBES},
-               "pcontrol_mpc_law": {"probe_xy": law["probe_xy"], "gain": law["gain"], "lag": analysis["lag"],
-                                    **{k: law[k] for k in steady}},
-               "data": {"unforced": unforced, "campaign": camp["campaign"]["files"],
-                        "campaign_test": camp["campaign_test"]["files"]},
-               "training": {k: {x: r[x] for x in ("model", "epochs", "best_epoch", "val_loss", "stopped_by",
-                                                  "budget_cut", "wall_s")} for k, r in trained.items()},
-               "evaluation": {k: {"sequences": r["sequences"], "independent_sequences": r.get("independent_sequences"),
-                                  "horizons": r["horizons"], "mean_field_from": r.get("mean_field_from")}
-                              for k, r in evaluated.items()},
-               "epochs": {"forced_koopman": learn_cfg.train.epochs, "unforced_koopman": unforced_epochs},
-               "baseline_updates": baseline_updates if baselines else 0,
-               "control_steps": control_steps, "campaign_scale": campaign_scale,
-               "config": cfg.to_dict(), "learn_config": learn_cfg.to_dict(), "control_config": control.to_dict()}
-    summary["wall_s"] = {**st.wall, "total": time.perf_counter() - t_all, "all_stages": st.full_wall()}
-    summary["answer"] = answer(summary)
-    text = report(summary, evaluated)
-    write_json_atomic(out / "summary.json", summary)
-    write_text_atomic(out / "report.md", text)
-    write_text_atomic(out / "report.html", report_html(text, out))
-    return summary
+        def draw():
+            for path in (self.start, self.forced_files[0]):
+                with open_episode(path) as ep:
+                    channels_figure(ep, ep.snapshots.shape[0] - 1, out / f"{path.stem}_channels.png")
+                    vorticity_gif(ep, out / f"{path.stem}_vorticity.gif", max_frames=64)  # 4 shedding periods
+            return {}
+        self.st.run("figures", {}, [self.start, self.forced_files[0]], [out / "unforced_vorticity.gif"], draw)
+
+    def train_and_evaluate(self) -> tuple[dict, dict]:
+        """Deep Koopman, DMD (and the baselines) on the unforced and on the forced data, each set then
+        evaluated on its held-out episodes. Every budget is a count of epochs, the same on any machine;
+        train.max_minutes only caps."""
+        cfg, lc0, out, o = self.cfg, self.learn_cfg, self.out, self.opts
+        kinds = ("koopman", "dmd") + (BASELINES if o.baselines else ())
+        trained, evaluated, self.folders = {}, {}, {}
+        for name, forced_model, data, test, horizons in (
+                ("unforced", False, [self.start], self.unforced_test, lc0.eval.horizons),
+                ("forced", True, [out / "campaign" / "manifest.json", self.plaw], self.test_files, self.forced_h)):
+            folders = self.folders[name] = {}
+            for kind in kinds:
+                tc = lc0.train  # the forced Deep Koopman model: the config's budget
+                if kind == "koopman" and not forced_model:
+                    tc = replace(tc, epochs=o.unforced_epochs)
+                elif kind in BASELINES:  # a fixed number of updates, however large the data set
+                    tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=o.baseline_updates)
+                lc = replace(lc0, model=replace(lc0.model, kind=kind, forced=forced_model), train=tc)
+                folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
+                stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
+                trained[stage.removeprefix("train_")] = self.st.run(
+                    stage, {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
+                    lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
+                                        device=o.device, progress=o.progress), code="learn")
+            ec = replace(lc0.eval, horizons=horizons)
+            evaluated[name] = self.st.run(
+                f"eval_{name}", {"eval": ec.__dict__, "models": kinds}, [*folders.values(), *test],
+                [out / f"eval_{name}" / "errors.csv"],
+                lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", ec, device=o.device),
+                code="learn")
+        return trained, evaluated
+
+    def closed_loops(self) -> dict:
+        """MPC with each model and the P-law at d*/2 and 2 d*: four loops on the pool at once; then the
+        law on the centreline the MPC's inputs follow, and the MPC's exact feedback map."""
+        from mpc.law import analyze
+
+        jobs = [self.mpc_job("mpc", "koopman", self.mc), self.mpc_job("mpc_dmd", "dmd", self.mc_dmd)]
+        jobs += [self.pcontrol_job(p, p) for p in PROBES[1:]]
+        got = self.st.run_group("closed_loops", jobs, self.pool)
+        self.loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"],
+                           **{f"pcontrol {p}": got[f"pcontrol_{p}"] for p in PROBES[1:]}})
+        mpc = self.out / "mpc"
+        return self.st.run("analysis", {"region": "centreline"}, [mpc / "episode.h5"], [mpc / "analysis.json"],
+                           lambda: analyze(mpc, max_lag=min(8, (self.opts.control_steps - self.mc.history) // 3),
+                                           law=True), code="control")
+
+    def phases_and_law(self, analysis: dict) -> tuple[list[float], float, dict]:
+        """On the pool at once: the law read off the MPC run, with its lag, in closed loop (does it
+        suppress by itself?), and the same three controllers from the other start phases, each against
+        its own reference; the spreads over the phases, and the P-laws' residuals on one figure.
+        Ordered so that no job waits for a reference another job is simulating: the first run of each
+        phase (it simulates the phase's reference), then the law (the demo's start: its reference
+        exists), then the other runs of each phase."""
+        from mpc.figures import compare_figure
+
+        cfg, out = self.cfg, self.out
+        leads, period, _ = phase_leads(cfg, self.start, self.opts.starts)
+        by_phase = []
+        for j, lead in enumerate(leads[1:], 1):
+            pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(self.start), lead=lead))
+            phase = [self.mpc_job(f"{name}_phase{j}", kind, m, pcfg, {"lead": lead})
+                     for name, kind, m in (("mpc", "koopman", self.mc), ("mpc_dmd", "dmd", self.mc_dmd))]
+            phase.append((f"pcontrol_d*_phase{j}", {"pcontrol": self.pc.__dict__, "lead": lead}, [self.start],
+                          [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
+                          partial(loop_task, "pcontrol", pcfg, pc=self.pc, start=self.start,
+                                  out_dir=out / f"pcontrol_dstar_phase{j}", probe="d*", cache=self.reference),
+                          "control"))
+            by_phase.append(phase)
+        law_job = self.pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"],
+                                    analysis["lag"])
+        jobs = [p[0] for p in by_phase] + [law_job] + [job for round_ in zip(*(p[1:] for p in by_phase)) for job in round_]
+        got = self.st.run_group("closed_loop_phases_law", jobs, self.pool)
+        self.loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
+        spreads = {name: spread_of([first, *(got[f"{name}_phase{j}"] for j in range(1, len(leads)))])
+                   for name, first in (("mpc", self.loops["mpc"]), ("mpc_dmd", self.loops["mpc_dmd"]),
+                                       ("pcontrol_d*", self.loops["pcontrol d*"]))}
+        self.pool.close()
+        pfolders = [Path(self.loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
+        compare_figure(pfolders, out / "pcontrol_residuals.png",
+                       labels=[*(f"P-law at {p}" for p in PROBES), "the law read off MPC"])
+        return leads, period, spreads
+
+    def summary(self, validation: dict, unforced: dict, goal_info: dict, trained: dict, evaluated: dict,
+                analysis: dict, leads: list[float], period: float, spreads: dict) -> dict:
+        """summary.json (without the wall times and the answer): every number the report quotes."""
+        cfg, o, loops = self.cfg, self.opts, self.loops
+        eps = blockage_epsilon(cfg.flow.blockage, unforced["cd_mean"])
+        solver = {"re": cfg.flow.re, "st": unforced["st"], "st_corrected": unforced["st"] / (1 + eps),
+                  "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
+        prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
+        steady = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
+        keys = (*steady, "controller_ms_per_step", "solver_ms_per_interval", "qp_failures", "r", "scale")
+        for name in ("mpc", "mpc_dmd"):
+            loops[name]["r"] = loops[name]["policy"]["r"]
+            loops[name]["scale"] = loops[name]["policy"].get("scale", "step")
+        law = loops["pcontrol mpc_law"]
+        budget = {k: {x: r[x] for x in ("epochs", "stopped_by", "budget_cut")} for k, r in trained.items()}
+        return {"machine": machine(), "windows": o.windows, "starts": o.starts, "leads": leads, "period": period,
+                "spreads": spreads,
+                "budget_cut": any(b["budget_cut"] for b in budget.values()), "budget": budget,
+                "solver": solver, "validation": validation, "goal": goal_info, "prediction": prediction,
+                "mpc": {k: loops["mpc"].get(k) for k in keys}, "mpc_dmd": {k: loops["mpc_dmd"].get(k) for k in keys},
+                "analysis": {**{k: analysis[k] for k in ("d_star_behind_rear", "x_over_d", "y_over_d", "gain", "lag",
+                                                         "score", "correlation", "region", "spectrum", "at_d_star")},
+                             "near_ties": len(analysis["near_ties"]),
+                             "law": {k: analysis["law"][k] for k in ("channel", "peak_x_over_d", "peak_y_over_d",
+                                                                     "channel_share", "max_abs_deviation")},
+                             "validation": {"lift_ratio": law["lift_ratio"], "residual_ratio": law["residual_ratio"],
+                                            "u_mean": law["u_mean"], "cl_mean": law["cl_mean"],
+                                            "suppresses": law["lift_ratio"] <= SUPPRESSED,
+                                            "steady": abs(law["u_mean"]) <= STEADY}},
+                "pcontrol": {p: {k: loops[f"pcontrol {p}"][k] for k in steady} for p in PROBES},
+                "pcontrol_mpc_law": {"probe_xy": law["probe_xy"], "gain": law["gain"], "lag": analysis["lag"],
+                                     **{k: law[k] for k in steady}},
+                "data": {"unforced": unforced, "campaign": self.camp["campaign"]["files"],
+                         "campaign_test": self.camp["campaign_test"]["files"]},
+                "training": {k: {x: r[x] for x in ("model", "epochs", "best_epoch", "val_loss", "stopped_by",
+                                                   "budget_cut", "wall_s")} for k, r in trained.items()},
+                "evaluation": {k: {"sequences": r["sequences"], "independent_sequences": r.get("independent_sequences"),
+                                   "horizons": r["horizons"], "mean_field_from": r.get("mean_field_from")}
+                               for k, r in evaluated.items()},
+                "epochs": {"forced_koopman": self.learn_cfg.train.epochs, "unforced_koopman": o.unforced_epochs},
+                "baseline_updates": o.baseline_updates if o.baselines else 0,
+                "control_steps": o.control_steps, "campaign_scale": o.campaign_scale,
+                "config": cfg.to_dict(), "learn_config": self.learn_cfg.to_dict(), "control_config": o.control.to_dict()}
 
 
 def _pct(x: float | None) -> str:

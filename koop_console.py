@@ -95,9 +95,11 @@ def finite(x):
     return x
 
 
-def done(r: dict, json_: bool) -> None:
-    """With ``--json``: the result (keys without a leading ``_``) as the last stdout line."""
+def done(r, json_: bool) -> None:
+    """With ``--json``: the result (a dict, or a typed result's ``to_dict()``; keys without a leading
+    ``_``) as the last stdout line."""
     if json_:
+        r = r.to_dict() if hasattr(r, "to_dict") else r
         clean = {k: v for k, v in r.items() if not k.startswith("_")}
         print(json.dumps(finite(json.loads(json.dumps(clean, default=float))), allow_nan=False))
 

@@ -36,7 +36,7 @@ def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads:
             t0 = time.perf_counter()
             m = run_campaign(base, specs, Path(tmp) / "c", workers=workers_, progress=False, log=lambda *_: None)
             wall = time.perf_counter() - t0
-        bad = [k for k, e in m["episodes"].items() if e.get("status") != "done"]
+        bad = m.unfinished()
         if bad:
             raise RuntimeError(f"campaign episodes {bad} did not finish")
         return wall

@@ -47,6 +47,7 @@ from learn.config import EvalConfig
 from learn.data import EpisodeArrays
 from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, check_data
 from learn.linear import pod
+from taichi_cfd.config import ConfigError
 from taichi_cfd.datafile import atomic_path, save_figure
 from taichi_cfd.observation import velocity
 from taichi_cfd.show import vorticity_of
@@ -110,20 +111,22 @@ def model_history(model: DynamicsModel, default: int) -> int:
     return getattr(model, "history", None) or default
 
 
-def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int, steps: int) -> torch.Tensor:
-    """frames (S, >= history + 1, C, H, W), u (S, >= steps) -> predictions (S, steps, C, H, W), physical."""
+def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int, steps: int,
+            max_radius: float | None = None) -> torch.Tensor:
+    """frames (S, >= history + 1, C, H, W), u (S, >= steps) -> predictions (S, steps, C, H, W), physical;
+    A's eigenvalues clipped to ``max_radius`` (None: the model's own ``max_radius``)."""
     c = model.encode(frames[:, : history + 1])
-    dyn = model.fit_dynamics(c, u[:, :history])
+    dyn = model.fit_dynamics(c, u[:, :history], max_radius=max_radius)
     return model.decode(model.rollout(dyn, u, steps))
 
 
 def control_predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int,
-                    horizon: int) -> torch.Tensor | None:
+                    horizon: int, max_radius: float | None = None) -> torch.Tensor | None:
     """The MPC's prediction: A from the history's n transitions, then from the newest encoded frame
     c_n under the recorded inputs u_n..u_{n+T-1}. frames (S, >= n + 1, C, H, W), u (S, >= n + T)
     -> (S, T + 1, C, H, W) physical, steps n..n+T; None for a model without linear latent dynamics."""
     c = model.encode(frames[:, : history + 1])
-    dyn = model.fit_dynamics(c, u[:, :history])
+    dyn = model.fit_dynamics(c, u[:, :history], max_radius=max_radius)
     if not isinstance(dyn, LinearDynamics):
         return None
     dyn = LinearDynamics(dyn.a, dyn.b, c[:, history])
@@ -247,14 +250,17 @@ def truth_statistics(episodes: list[EpisodeArrays], ranges: list[tuple[int, int]
     return TruthStatistics(mean_field, samplers, probe_scale)
 
 
-def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | None, pr: Protocol) -> tuple[dict, dict]:
+def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | None, pr: Protocol,
+               max_radius: float | None = None) -> tuple[dict, dict]:
     """name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction (S, L, C, H, W): the models, the
     reference predictors and the oracles; and the MPC's view (steps n..n+T from the newest frame,
-    (S, T + 1, C, H, W)): the linear latent models and the references."""
+    (S, T + 1, C, H, W)): the linear latent models and the references. ``max_radius``: every
+    model's eigenvalue clip (None: each model's own)."""
     taken = (set(refs) | set(oracles or {})) & set(models)
     if taken or set(refs) & set(oracles or {}):
         raise ModelError(f"model names {sorted(taken)} are taken by the reference predictors or oracles")
-    full = {name: (lambda x, uu, m=m, n=pr.history[name]: predict(m, torch.from_numpy(x), uu, n, pr.length).cpu().numpy())
+    full = {name: (lambda x, uu, m=m, n=pr.history[name]:
+                   predict(m, torch.from_numpy(x), uu, n, pr.length, max_radius).cpu().numpy())
             for name, m in models.items()}
     full.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})
     full.update({name: (lambda x, uu, f=f: f(x, uu.numpy())) for name, f in (oracles or {}).items()})
@@ -262,7 +268,7 @@ def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | Non
     if pr.control:
         n_c, t_c = pr.n_c, pr.t_c
         for name, m in models.items():
-            view[name] = (lambda x, uu, m=m: _numpy(control_predict(m, torch.from_numpy(x), uu, n_c, t_c)))
+            view[name] = (lambda x, uu, m=m: _numpy(control_predict(m, torch.from_numpy(x), uu, n_c, t_c, max_radius)))
         if refs:  # the mean field, and the newest frame held
             view["mean_field"] = lambda x, uu: refs["mean_field"](x[:, n_c: n_c + t_c + 1])
             view["persistence"] = lambda x, uu: np.repeat(x[:, n_c: n_c + 1], t_c + 1, axis=1)
@@ -311,8 +317,51 @@ def score(episodes: list[EpisodeArrays], pr: Protocol, ts: TruthStatistics, full
     return errs, cerrs, sample
 
 
+def check_max_radius(max_radius: float | None) -> None:
+    """Refuse an eigenvalue clip that is not a finite number >= 0 (None: each model's own)."""
+    if max_radius is not None and not (np.isfinite(max_radius) and max_radius >= 0):
+        raise ConfigError(f"max_radius = {max_radius} must be a finite number >= 0 (0: no eigenvalue clip, 1: clip to "
+                          "the unit circle)")
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What ``evaluate`` returns: per-step errors of every predictor and their summaries.
+
+    Summaries are keyed by predictor, then by horizon h as a string (steps 1..h): rel_err_mean,
+    rel_err_max, fluct_err_mean, fluct_err_max, fluct_err_ci90, probe_err_mean, independent.
+    ``to_dict()`` is the JSON part (summary.json of ``koop evaluate``); the arrays stay here."""
+
+    errors: dict  # name -> {rel, fluct, probe: (S, L)} per sequence and step
+    summary: dict  # name -> horizon -> statistics, over all sequences
+    table: dict  # name -> table step -> {rel_err, fluct_err}
+    horizons: list[int]  # the eval.horizons the data are long enough for
+    sequences: int
+    length: int  # frames per sequence: the longest horizon + 1
+    history: dict[str, int]  # name -> steps each predictor fits on (0: none)
+    sample: dict | None  # the first sequence: truth, inputs and the models' predictions (animation)
+    starts: list[tuple[int, int]]  # (episode, first frame) per sequence
+    kinds: list[str]  # per sequence: the episode's signal kind
+    by_kind: dict  # kind -> {summary, table, sequences, independent_sequences, control}
+    control: dict  # the MPC's view: name -> {probe_err_mean, lift_err_mean}
+    control_errors: dict  # name -> {probe, lift: (S, T)}
+    control_protocol: dict | None  # its settings (None: sequences too short for it)
+    independent_sequences: dict[str, int]  # horizon -> frame-disjoint blocks
+    mean_field_from: str | None  # where the mean-field predictor's field came from
+    max_radius: dict[str, float | None]  # name -> the eigenvalue clip it predicted with (None: not a model)
+
+    def to_dict(self) -> dict:
+        return {"models": self.summary, "table": self.table, "sequences": self.sequences, "history": self.history,
+                "independent_sequences": self.independent_sequences, "mean_field_from": self.mean_field_from,
+                "horizons": self.horizons, "max_radius": self.max_radius,
+                "by_kind": {k: {kk: v[kk] for kk in ("summary", "sequences", "independent_sequences", "control")}
+                            for k, v in self.by_kind.items()},
+                "control": self.control, "control_protocol": self.control_protocol}
+
+
 def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cfg: EvalConfig,
-             chunk: int = 4, references: bool = True, oracles: dict | None = None) -> dict:
+             chunk: int = 4, references: bool = True, oracles: dict | None = None,
+             max_radius: float | None = None) -> Evaluation:
     """Errors of every model on the same test sequences; returns per-step arrays and the summaries.
 
     The steps: ``protocol`` (the sequences), ``truth_statistics`` (mean field, probe scales),
@@ -320,12 +369,14 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     (all sequences, per signal kind, and the count of frame-disjoint ones).
     ``oracles``: name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction, scored beside the
     models; they may read the whole sequence (bounds of what a model could reach, ``learn.limits``).
+    ``max_radius``: the eigenvalue clip of every model's A (None: each model's own).
     """
+    check_max_radius(max_radius)
     pr = protocol(models, episodes, cfg)
     ts = truth_statistics(episodes, pr.ranges)
     readout = lift_readout(episodes, pr.ranges) if pr.control else None
     refs, mean_source = reference_predictors(models, ts.mean_field[0], cfg.history) if references else ({}, None)
-    full, view = predictors(models, refs, oracles, pr)
+    full, view = predictors(models, refs, oracles, pr, max_radius)
     errs, cerrs, sample = score(episodes, pr, ts, full, view, readout, set(models), chunk)
     starts, horizons, length = pr.starts, pr.horizons, pr.length
     kinds = [episodes[e].signal or "unknown" for e, _ in starts]
@@ -340,15 +391,18 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
                       "control": _control_summary(cerrs, mask)}
     # sequences whose frames do not overlap: an honest count of independent samples per horizon
     independent = {str(h): _disjoint(starts, h + 1) for h in horizons}
-    return {"errors": errs, "summary": summary, "table": table, "horizons": horizons, "sequences": len(starts),
-            "length": length, "history": {**pr.history, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
-                                          **{n: length - 1 for n in (oracles or {})}},
-            "sample": sample, "starts": starts, "kinds": kinds, "by_kind": by_kind,
-            "control": _control_summary(cerrs, np.ones(len(starts), bool)), "control_errors": cerrs,
-            "control_protocol": {"history": pr.n_c, "horizon": pr.t_c, "probe": "decoded, then sampled bilinearly",
-                                 "lift": "linear read-out of C_L from the decoded frame (learn.evaluate.LiftReadout)",
-                                 "lift_readout_r2": None if readout is None else readout.r2} if pr.control else None,
-            "independent_sequences": independent, "mean_field_from": mean_source}
+    clip = {name: (None if not hasattr(m, "max_radius") else m.max_radius if max_radius is None else max_radius)
+            for name, m in models.items()}
+    return Evaluation(
+        errors=errs, summary=summary, table=table, horizons=horizons, sequences=len(starts), length=length,
+        history={**pr.history, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
+                 **{n: length - 1 for n in (oracles or {})}},
+        sample=sample, starts=starts, kinds=kinds, by_kind=by_kind,
+        control=_control_summary(cerrs, np.ones(len(starts), bool)), control_errors=cerrs,
+        control_protocol={"history": pr.n_c, "horizon": pr.t_c, "probe": "decoded, then sampled bilinearly",
+                          "lift": "linear read-out of C_L from the decoded frame (learn.evaluate.LiftReadout)",
+                          "lift_readout_r2": None if readout is None else readout.r2} if pr.control else None,
+        independent_sequences=independent, mean_field_from=mean_source, max_radius=clip)
 
 
 def _numpy(x: torch.Tensor | None) -> np.ndarray | None:
@@ -452,17 +506,17 @@ def clip_text(clip: dict) -> str:
     return ", ".join(f"{k} {'|lambda| <= %g' % v if v else 'off'}" for k, v in clip.items() if v is not None)
 
 
-def table_markdown(result: dict, clip: dict | None = None) -> str:
+def table_markdown(result: Evaluation) -> str:
     """The results as markdown: the headline (fluctuation error, mean over steps 1..h) beside the
     paper's relative error, for all sequences and per signal kind, then the MPC's view."""
     def block(summary: dict, table: dict) -> list[str]:
-        hs = result["horizons"]
+        hs = result.horizons
         steps = list(next(iter(table.values())))
         head = (["model", "history"] + [f"fluct 1..{h} [90 % CI] (n)" for h in hs] + [f"probe v 1..{h}" for h in hs]
                 + [f"paper rel. {t}" for t in steps])
         rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for name in summary:
-            cells = [name, str(result["history"][name])]
+            cells = [name, str(result.history[name])]
             cells += [ci_text(summary[name][str(h)]) for h in hs]
             cells += [f"{summary[name][str(h)]['probe_err_mean']:.3f}" for h in hs]
             cells += [f"{100 * table[name][t]['rel_err']:.3g}" for t in steps]
@@ -473,19 +527,19 @@ def table_markdown(result: dict, clip: dict | None = None) -> str:
     out = ["Errors in % (fluct: L1(x^ - x) / L1(x - x_mean), mean over steps 1..h - the headline; probe v: "
            "mean |v^ - v| / rms(v') at the probes, same steps; paper rel.: L1(x^ - x) / L1(x) at single steps, "
            "the paper's metric, which the constant mean field already scores ~0.2 % on)."]
-    if clip is not None:
-        out.append(f"Eigenvalue clip at prediction: {clip_text(clip)}.")
-    out += ["", f"## All test sequences: {result['sequences']} (frame-disjoint per horizon: "
-            f"{ind(result['independent_sequences'])})", ""]
-    out += block(result["summary"], result["table"])
-    for kind, r in result.get("by_kind", {}).items():
-        if len(result["by_kind"]) < 2:
+    if any(v is not None for v in result.max_radius.values()):
+        out.append(f"Eigenvalue clip at prediction: {clip_text(result.max_radius)}.")
+    out += ["", f"## All test sequences: {result.sequences} (frame-disjoint per horizon: "
+            f"{ind(result.independent_sequences)})", ""]
+    out += block(result.summary, result.table)
+    for kind, r in result.by_kind.items():
+        if len(result.by_kind) < 2:
             break
         out += ["", f"## {kind}: {r['sequences']} sequences (frame-disjoint: {ind(r['independent_sequences'])})", ""]
         out += block(r["summary"], r["table"])
-    proto = result.get("control_protocol")
+    proto = result.control_protocol
     if proto:
-        kinds = [k for k in result.get("by_kind", {}) if len(result["by_kind"]) > 1]
+        kinds = [k for k in result.by_kind if len(result.by_kind) > 1]
         head = ["model"] + [f"{q} ({k})" for k in ["all", *kinds] for q in ("probe v", "lift")]
         out += ["", f"## The MPC's view: A from {proto['history']} steps, then {proto['horizon']} steps from the "
                 "newest frame under the recorded inputs", "",
@@ -494,19 +548,19 @@ def table_markdown(result: dict, clip: dict | None = None) -> str:
                    "frames)." if proto["lift_readout_r2"] is not None else "(no C_L in the data)."), "",
                 "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         fmt = lambda v: "-" if v is None else f"{v:.3f}"
-        for name in result["control"]:
+        for name in result.control:
             cells = [name]
             for k in ["all", *kinds]:
-                c = (result["control"] if k == "all" else result["by_kind"][k]["control"]).get(name, {})
+                c = (result.control if k == "all" else result.by_kind[k]["control"]).get(name, {})
                 cells += [fmt(c.get("probe_err_mean")), fmt(c.get("lift_err_mean"))]
             out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
 
-def write_csv(result: dict, path: Path) -> Path:
+def write_csv(result: Evaluation, path: Path) -> Path:
     """errors.csv: t, error_<m>_mean, error_<m>_std, fluct_<m>_mean, fluct_<m>_std, probe_<m>_mean, probe_<m>_std."""
-    cols, data = ["t"], [np.arange(result["length"])]
-    for name, e in result["errors"].items():
+    cols, data = ["t"], [np.arange(result.length)]
+    for name, e in result.errors.items():
         for key, label in (("rel", "error"), ("fluct", "fluct"), ("probe", "probe")):
             cols += [f"{label}_{name}_mean", f"{label}_{name}_std"]
             data += [e[key].mean(0), e[key].std(0)]
@@ -518,7 +572,7 @@ def write_csv(result: dict, path: Path) -> Path:
     return path
 
 
-def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
+def error_figures(result: Evaluation, folder: Path, title: str = "") -> list[Path]:
     """The paper's figures: mean relative error with shaded std per horizon, plus the fluctuation error."""
     import matplotlib
 
@@ -526,10 +580,10 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    for h in result["horizons"]:
+    for h in result.horizons:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.3), dpi=150)
         t = np.arange(h + 1)
-        for k, (name, e) in enumerate(result["errors"].items()):
+        for k, (name, e) in enumerate(result.errors.items()):
             for ax, key, scale in ((axes[0], "rel", 100), (axes[1], "fluct", 100)):
                 m, s = e[key].mean(0)[: h + 1] * scale, e[key].std(0)[: h + 1] * scale
                 ax.plot(t, m, color=f"C{k}", label=name)
@@ -539,15 +593,15 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
         axes[1].set_ylabel("fluctuation error [%]")
         axes[1].set_title("$L_1(\\hat x-x)\\,/\\,L_1(x-\\bar x)$", fontsize=10)
         for ax in axes:
-            for n in sorted(set(result["history"].values())):  # where each model's fitted steps end
+            for n in sorted(set(result.history.values())):  # where each model's fitted steps end
                 ax.axvline(n, color="0.5", ls=":", lw=0.8)
             ax.set_xlabel("time step")
             ax.set_xlim(0, h)
             ax.set_ylim(bottom=0)
             ax.grid(alpha=0.3)
         axes[0].legend()
-        fits = ", ".join(f"{k} {n}" for k, n in result["history"].items())
-        fig.suptitle(f"{title} {h}-step prediction, {result['sequences']} sequences "
+        fits = ", ".join(f"{k} {n}" for k, n in result.history.items())
+        fig.suptitle(f"{title} {h}-step prediction, {result.sequences} sequences "
                      f"(steps fitted: {fits})".strip(), fontsize=10)
         fig.tight_layout()
         p = folder / f"error_{h}.png"
@@ -555,15 +609,15 @@ def error_figures(result: dict, folder: Path, title: str = "") -> list[Path]:
     return paths
 
 
-def prediction_gif(result: dict, path: Path, fps: int = 10) -> Path:
+def prediction_gif(result: Evaluation, path: Path, fps: int = 10) -> Path:
     """Predicted (each model) beside true vorticity for the first test sequence."""
     from taichi_cfd.show import field_gif
 
-    smp = result["sample"]
+    smp = result.sample
     ch, ext = smp["channels"], smp["extent"]
     panels = [("truth", vorticity_of(smp["truth"], ch, ext))]
     panels += [(name, vorticity_of(p, ch, ext)) for name, p in smp["pred"].items()]
-    fit = min(result["history"].values())
+    fit = min(result.history.values())
     captions = [f"step {i} ({'fit' if i <= fit else 'prediction'}), u = {smp['u'][i]:+.2f}"
                 for i in range(len(panels[0][1]))]
     return field_gif(panels, ext, captions, path, fps=fps, scale=2)

@@ -93,17 +93,19 @@ def global_a(model: DynamicsModel, episodes: list[EpisodeArrays], ridge: float =
     return ridge_fit(x, y, ridge).float()
 
 
-def oracles(name: str, model: DynamicsModel, ridge: float = 1.0) -> dict:
-    """name:hindsight and name:recon, as ``evaluate(oracles=...)`` predictors f(truth, u)."""
+def oracles(name: str, model: DynamicsModel, ridge: float = 1.0, max_radius: float | None = None) -> dict:
+    """name:hindsight and name:recon, as ``evaluate(oracles=...)`` predictors f(truth, u); the
+    hindsight A clipped to ``max_radius`` (None: the model's own)."""
     b = model.input_matrix()
+    radius = model.max_radius if max_radius is None else max_radius
 
     @torch.no_grad()
     def hindsight(x: np.ndarray, u: np.ndarray) -> np.ndarray:
         c = model.encode(torch.from_numpy(x))  # (S, L, k)
         uu = torch.from_numpy(u)[..., None].to(c) if b is not None else None
         a = fit_a(c, uu, b, ridge=ridge)
-        if model.max_radius > 0:
-            a = clip_spectral_radius(a, model.max_radius)
+        if radius > 0:
+            a = clip_spectral_radius(a, radius)
         return model.decode(rollout(a, c[:, 0], c.shape[1], uu, b)).cpu().numpy()
 
     @torch.no_grad()
@@ -113,8 +115,10 @@ def oracles(name: str, model: DynamicsModel, ridge: float = 1.0) -> dict:
     return {f"{name}:hindsight": hindsight, f"{name}:recon": recon}
 
 
-def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None = None) -> tuple[dict, dict]:
-    """The +globalA predictors (for models that refit A on the history) and the oracles of every linear model."""
+def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None = None,
+                 max_radius: float | None = None) -> tuple[dict, dict]:
+    """The +globalA predictors (for models that refit A on the history) and the oracles of every
+    linear model (the hindsight A clipped to ``max_radius``; None: each model's own)."""
     extra, orc = {}, {}
     for name, m in models.items():
         if not m.linear_dynamics:
@@ -122,5 +126,5 @@ def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None
         ridge = float(getattr(getattr(m, "config", None), "train", None).ridge) if hasattr(m, "config") else 1.0
         if m.name != "dmd" and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
             extra[f"{name}+globalA"] = GlobalA(m, global_a(m, training_frames(m, train_data), ridge))
-        orc.update(oracles(name, m, ridge))
+        orc.update(oracles(name, m, ridge, max_radius))
     return extra, orc

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import math
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +14,7 @@ from learn.config import EvalConfig, LearnConfig
 from learn.data import Normaliser, load_episodes, split_windows, truncation_warnings
 from learn.dynamics import ModelError, check_data
 from learn.registry import load_model, model_classes
-from learn.evaluate import error_figures, evaluate, prediction_gif, table_markdown, write_csv
+from learn.evaluate import Evaluation, check_max_radius, error_figures, evaluate, prediction_gif, table_markdown, write_csv
 from learn.train import loss_figure
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
@@ -104,9 +104,25 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
             "figure": str(fig), "warnings": warnings}
 
 
+@dataclass(frozen=True)
+class EvaluationRun:
+    """``koop evaluate``'s result: the evaluation, the data it ran on and the files it wrote
+    (``to_dict()``: summary.json)."""
+
+    evaluation: Evaluation
+    data: list[str]
+    files: dict  # csv, table, figures, animation
+    warnings: list[str]
+    wall_s: float
+
+    def to_dict(self) -> dict:
+        return {**self.evaluation.to_dict(), "data": self.data, "files": self.files, "warnings": self.warnings,
+                "wall_s": self.wall_s}
+
+
 def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg: EvalConfig | None = None,
                    device: str = "cpu", animation: bool = True, max_radius: float | None = None,
-                   limits: bool = False, train_data: list[Path] | None = None) -> dict:
+                   limits: bool = False, train_data: list[Path] | None = None) -> EvaluationRun:
     """Evaluate saved models on the episode files; writes errors.csv, figures, summary.json.
 
     ``max_radius`` overrides the models' eigenvalue clip (0: the fitted A as it is). ``limits``
@@ -114,14 +130,10 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     data - ``train_data``, default the files in its model.json - and two oracles).
     """
     check_output_folder(out_dir)
-    if max_radius is not None and not (math.isfinite(max_radius) and max_radius >= 0):
-        raise ConfigError(f"max_radius = {max_radius} must be a finite number >= 0 (0: no eigenvalue clip, 1: clip to "
-                          "the unit circle)")
+    check_max_radius(max_radius)
     models = {}
     for d in model_dirs:
         m = load_model(d, device)
-        if max_radius is not None:
-            m.max_radius = max_radius
         name = m.name if m.name not in models else f"{m.name}_{len(models)}"
         models[name] = m
     first = next(iter(models.values()))
@@ -132,27 +144,19 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     if limits:
         from learn.limits import limit_models
 
-        extra, orc = limit_models(models, train_data)
+        extra, orc = limit_models(models, train_data, max_radius)
         models = {**models, **extra}
-    r = evaluate(models, episodes, cfg, oracles=orc)
-    clip = {k: getattr(m, "max_radius", None) for k, m in models.items()}
+    r = evaluate(models, episodes, cfg, oracles=orc, max_radius=max_radius)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = {"csv": str(write_csv(r, out_dir / "errors.csv")),
-             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(r, clip))),
+             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(r))),
              "figures": [str(p) for p in error_figures(r, out_dir)]}
     if animation:
         files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
-    summary = {"models": r["summary"], "table": r["table"], "sequences": r["sequences"], "history": r["history"],
-               "independent_sequences": r["independent_sequences"], "mean_field_from": r["mean_field_from"],
-               "horizons": r["horizons"], "max_radius": clip,
-               "by_kind": {k: {kk: v[kk] for kk in ("summary", "sequences", "independent_sequences", "control")}
-                           for k, v in r["by_kind"].items()},
-               "control": r["control"], "control_protocol": r["control_protocol"],
-               "data": [str(p) for p in data], "files": files, "warnings": truncation_warnings(episodes),
-               "wall_s": time.perf_counter() - t0}
-    write_json_atomic(out_dir / "summary.json", summary)
-    return summary
+    run = EvaluationRun(r, [str(p) for p in data], files, truncation_warnings(episodes), time.perf_counter() - t0)
+    write_json_atomic(out_dir / "summary.json", run.to_dict())
+    return run
 
 
 MODELS_DIR = Path("runs/models")  # koop train's default parent folder: runs/models/<kind>
@@ -178,27 +182,28 @@ def train_rows(r: dict) -> list[tuple]:
             ("loss curve", r["figure"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
 
 
-def evaluate_tables(r: dict) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
+def evaluate_tables(run: EvaluationRun) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
     """(title, columns, rows) of an ``evaluate_files`` result: errors per horizon, per single
     step, and (for forced models) the MPC's view."""
     from learn.evaluate import ci_text, clip_text
 
-    fits = ", ".join(f"{k} {n}" for k, n in r["history"].items())
+    r = run.evaluation
+    fits = ", ".join(f"{k} {n}" for k, n in r.history.items())
     errors = [(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}", ci_text(e),
                f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
-              for name, hs in r["models"].items() for h, e in hs.items()]
-    steps = list(next(iter(r["table"].values())))
+              for name, hs in r.summary.items() for h, e in hs.items()]
+    steps = list(next(iter(r.table.values())))
     single = [(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
-              for name, row in r["table"].items()]
-    tables = [(f"koop evaluate: {r['sequences']} sequences, steps fitted: {fits}; eigenvalue clip: "
-               f"{clip_text(r['max_radius'])}",
+              for name, row in r.table.items()]
+    tables = [(f"koop evaluate: {r.sequences} sequences, steps fitted: {fits}; eigenvalue clip: "
+               f"{clip_text(r.max_radius)}",
                ("model", "horizon", "rel. error mean [%]", "rel. error max [%]",
                 "fluct. error mean [90 % CI] (independent) [%]", "fluct. error max [%]", "probe v error mean"), errors),
               ("mean error at single steps [%]: relative / fluctuation", ("model", *(f"step {k}" for k in steps)), single)]
-    if r["control"]:
-        proto = r["control_protocol"]
+    if r.control:
+        proto = r.control_protocol
         fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         tables.append((f"the MPC's view: {proto['horizon']} steps from the newest frame after {proto['history']} "
                        "fitted (error / rms of the truth)", ("model", "probe v error", "lift proxy error"),
-                       [(name, fmt(c["probe_err_mean"]), fmt(c["lift_err_mean"])) for name, c in r["control"].items()]))
+                       [(name, fmt(c["probe_err_mean"]), fmt(c["lift_err_mean"])) for name, c in r.control.items()]))
     return tables

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mpc.loop import residual_norm  # noqa: E402
+from mpc.loop import ClosedLoopRun, residual_norm  # noqa: E402
 from taichi_cfd.datafile import open_episode, save_figure  # noqa: E402
 
 
@@ -18,12 +18,12 @@ def _save(fig, path: Path) -> Path:
     return save_figure(fig, path, dpi=130, bbox_inches="tight")
 
 
-def loop_figures(run: Path, name: str, summary: dict) -> list[str]:
+def loop_figures(run: Path, name: str, summary: "ClosedLoopRun") -> list[str]:
     """residual (and scaled cost) against t; lift beside the uncontrolled run (``summary``: the
     run's, naming its reference); x-momentum at four times."""
     run = Path(run)
     out = []
-    with open_episode(run / "episode.h5") as ep, open_episode(summary["reference"]) as ref:
+    with open_episode(run / "episode.h5") as ep, open_episode(summary.reference) as ref:
         n = len(ep.t)
         t, tr = ep.t, ref.t[:n]
         fig, ax = plt.subplots(figsize=(6.5, 3.2))
@@ -41,8 +41,8 @@ def loop_figures(run: Path, name: str, summary: dict) -> list[str]:
         fig, ax = plt.subplots(2, 1, figsize=(6.5, 4.2), sharex=True)
         ax[0].plot(tr, ref.cl[:n], color="0.6", lw=0.8, label="uncontrolled")
         ax[0].plot(t, ep.cl, label="controlled")
-        ax[0].set(ylabel="C_L", title=f"{name}: lift, lift ratio {summary['lift_ratio']:.3f} over the last "
-                                      f"{summary['window']} intervals")
+        ax[0].set(ylabel="C_L", title=f"{name}: lift, lift ratio {summary.lift_ratio:.3f} over the last "
+                                      f"{summary.window} intervals")
         ax[0].legend(fontsize=7)
         ax[1].step(t, ep.u, where="post")
         ax[1].set(xlabel="t [D/U]", ylabel="u = Omega D / U")

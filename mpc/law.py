@@ -152,7 +152,7 @@ def validate_law(cfg, pc: PControlConfig, run: Path, analysis: dict, progress: b
     pc = replace(pc, steps=int(s["steps"]), lag=int(analysis["lag"]), every_step=False)
     v = run_pcontrol(cfg, pc, Path(s["start"]), run / "validation", gain=float(analysis["gain"]),
                      probe=(float(analysis["x_over_d"]), float(analysis["y_over_d"])), progress=progress,
-                     cache=Path(s["reference"]).parent)
+                     cache=Path(s["reference"]).parent).to_dict()
     keys = ("lift_ratio", "residual_ratio", "u_mean", "abs_u_mean", "cl_mean", "max_abs_u")
     out = {"probe_xy": v["probe_xy"], "gain": v["gain"], "lag": v["lag"], "steps": v["steps"],
            **{k: v[k] for k in keys}, "mpc": {k: s[k] for k in keys if k in s}, "out": v["out"],

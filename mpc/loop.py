@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-from dataclasses import replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -139,10 +139,57 @@ def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None)
     return path
 
 
+@dataclass(frozen=True)
+class ClosedLoopRun:
+    """One closed loop beside its reference (``to_dict()``: the run folder's summary.json, flat).
+
+    The first fields are ``metrics``' over the last ``window`` intervals; then the run's files and
+    costs; then what the controller adds: ``run_mpc`` the model, QP plug-in, goal, start and failed
+    QPs, ``run_pcontrol`` the probe, gain, update rate and lag (None: not this kind of run)."""
+
+    lift_ratio: float  # amplitude(C_L) / amplitude(C_L of the reference)
+    residual_ratio: float  # mean |momentum residual| / the reference's
+    lift_amplitude: float
+    lift_amplitude_reference: float
+    residual_mean: float
+    residual_mean_reference: float
+    max_abs_u: float  # over the whole run
+    steps: int  # intervals compared (the shorter of the run and its reference)
+    window: int
+    cd_mean: float
+    cd_mean_reference: float
+    u_mean: float  # the steady cost: a controller that holds a steady rotation shows here
+    abs_u_mean: float
+    cl_mean: float
+    cl_mean_reference: float
+    out: str
+    episode: str
+    reference: str
+    solver_ms_per_interval: float
+    wall_s: float
+    policy: dict  # the policy's describe()
+    controller_ms_per_step: float | None = None  # MPC: mean over the intervals a QP ran
+    qp_ms_median: float | None = None
+    qp_failures: int | None = None
+    model: str | None = None
+    plugin: str | None = None
+    goal: str | None = None
+    start: str | None = None
+    qp_failure_log: list | None = None  # [{interval, status}] of the QPs that failed
+    probe_xy: list | None = None
+    gain: float | None = None
+    every_step: bool | None = None
+    lag: int | None = None
+    figures: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
 def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,
-             progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
+             progress: bool = True, cache: Path | None = None, on_snapshot=None) -> ClosedLoopRun:
     """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary
-    (the caller adds its own keys and writes summary.json once)."""
+    (the caller adds its own fields and writes summary.json once)."""
     out_dir = check_output_folder(out_dir)
     episode = out_dir / "episode.h5"
     if resume and not checkpoint_path(episode).is_file():  # before the reference is simulated
@@ -154,16 +201,16 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
     m = metrics(episode, ref)
     with open_episode(episode) as ep:
         ctrl = ep.control or {}
-    summary = {**m, "out": str(out_dir), "episode": str(episode), "reference": str(ref),
-               "solver_ms_per_interval": 1e3 * info["solver_s"] / max(info["intervals_run"], 1),
-               "wall_s": info["wall_s"], "policy": policy.describe()}
+    qp = {}
     if "controller_ms" in ctrl:
         active = ctrl["qp_ms"] > 0
-        summary["controller_ms_per_step"] = float(np.mean(ctrl["controller_ms"][active])) if active.any() else 0.0
-        summary["qp_ms_median"] = float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0
-        summary["qp_failures"] = int(np.sum(ctrl["qp_ok"] == 0))
+        qp = {"controller_ms_per_step": float(np.mean(ctrl["controller_ms"][active])) if active.any() else 0.0,
+              "qp_ms_median": float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0,
+              "qp_failures": int(np.sum(ctrl["qp_ok"] == 0))}
     write_csv(episode, out_dir / f"{name}.csv")
-    return summary
+    return ClosedLoopRun(**m, out=str(out_dir), episode=str(episode), reference=str(ref),
+                         solver_ms_per_interval=1e3 * info.solver_s / max(info.intervals_run, 1),
+                         wall_s=info.wall_s, policy=policy.describe(), **qp)
 
 
 def load_run_json(run: Path, name: str = "summary.json",
@@ -182,20 +229,20 @@ def load_summary(run: Path) -> dict:
     return load_run_json(run)
 
 
-def summary_rows(r: dict) -> list[tuple]:
-    """(quantity, value, reference, note) rows of a closed-loop summary (MPC or P-law)."""
-    rows = [("lift ratio", r["lift_ratio"], None, f"last {r['window']} intervals vs uncontrolled"),
-            ("residual ratio", r["residual_ratio"], None, "mean |momentum residual|, same intervals"),
-            ("lift amplitude", r["lift_amplitude"], None, f"uncontrolled {r['lift_amplitude_reference']:.4f}"),
-            ("max |u|", r["max_abs_u"], None, ""), ("intervals", r["steps"], None, ""),
-            ("solver ms / interval", r["solver_ms_per_interval"], None, "")]
-    if "controller_ms_per_step" in r:
-        rows += [("controller ms / interval", r["controller_ms_per_step"], None,
-                  f"{100 * r['controller_ms_per_step'] / r['solver_ms_per_interval']:.1f} % of the solver's"),
-                 ("QP ms (median)", r["qp_ms_median"], None, r["policy"]["plugin"]),
-                 ("QP failures", r["qp_failures"], None, "u = 0 for those intervals")]
-    if "weight" in r["policy"]:
-        p = r["policy"]
+def summary_rows(r: ClosedLoopRun) -> list[tuple]:
+    """(quantity, value, reference, note) rows of a closed-loop run (MPC or P-law)."""
+    rows = [("lift ratio", r.lift_ratio, None, f"last {r.window} intervals vs uncontrolled"),
+            ("residual ratio", r.residual_ratio, None, "mean |momentum residual|, same intervals"),
+            ("lift amplitude", r.lift_amplitude, None, f"uncontrolled {r.lift_amplitude_reference:.4f}"),
+            ("max |u|", r.max_abs_u, None, ""), ("intervals", r.steps, None, ""),
+            ("solver ms / interval", r.solver_ms_per_interval, None, "")]
+    if r.controller_ms_per_step is not None:
+        rows += [("controller ms / interval", r.controller_ms_per_step, None,
+                  f"{100 * r.controller_ms_per_step / r.solver_ms_per_interval:.1f} % of the solver's"),
+                 ("QP ms (median)", r.qp_ms_median, None, r.policy["plugin"]),
+                 ("QP failures", r.qp_failures, None, "u = 0 for those intervals")]
+    if "weight" in r.policy:
+        p = r.policy
         rows.append(("input weight R", p["weight"], None, f"mpc.scale = {p['scale']}, r = {p['r']:g}; "
                      f"||B||^2 = {p['b_norm2']:.4g}"))
-    return rows + [("run folder", r["out"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
+    return rows + [("run folder", r.out, None, ""), ("wall time [s]", r.wall_s, None, "")]

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 from mpc.config import PControlConfig, parse_probe
 from mpc.controller import ControlError
-from mpc.loop import check_start, ensure_start, loop_config, run_loop, summary_rows
+from mpc.loop import ClosedLoopRun, check_start, ensure_start, loop_config, run_loop, summary_rows
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.policy import PPolicy
 from taichi_cfd.resources import check_output_folder
@@ -42,18 +43,20 @@ def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
 
 def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, gain: float | None = None,
                  probe: str | tuple[float, float] | None = None, resume: bool = False, progress: bool = True,
-                 cache: Path | None = None) -> dict:
+                 cache: Path | None = None) -> ClosedLoopRun:
+    """The P-law u = K v(probe) in closed loop from ``start`` for ``pc.steps`` intervals; the run
+    folder gets episode.h5, pcontrol.csv, figures, summary.json."""
     check_output_folder(out_dir)
     policy, probes = pcontrol_policy(cfg, pc, gain, probe)  # a bad gain or probe: refused before any simulation
     start = ensure_start(cfg, start, progress)
     check_start(cfg, start)
     lc = loop_config(cfg, start, pc.steps, probes)
     s = run_loop(lc, policy, out_dir, "pcontrol", resume=resume, progress=progress, cache=cache)
-    s.update({"probe_xy": list(policy.probe_xy), "gain": policy.gain, "every_step": pc.every_step, "lag": pc.lag})
+    s = replace(s, probe_xy=list(policy.probe_xy), gain=policy.gain, every_step=pc.every_step, lag=pc.lag)
     from mpc.figures import loop_figures
-    s["figures"] = loop_figures(Path(out_dir), "pcontrol", s)
+    s = replace(s, figures=loop_figures(Path(out_dir), "pcontrol", s))
     from taichi_cfd.datafile import write_json_atomic
-    write_json_atomic(Path(out_dir) / "summary.json", s)
+    write_json_atomic(Path(out_dir) / "summary.json", s.to_dict())
     return s
 
 
@@ -79,8 +82,8 @@ def resolve_law(probe: str | None, gain: float | None, lag: int | None,
     return xy, gain, lag
 
 
-def pcontrol_rows(r: dict) -> list[tuple]:
-    """(quantity, value, reference, note) rows of a ``run_pcontrol`` summary."""
-    return [("probe (x, y) [D]", f"{r['probe_xy'][0]:.3f}, {r['probe_xy'][1]:.3f}", None, ""),
-            ("gain K", r["gain"], None, "every step" if r["every_step"] else "once per interval"),
-            ("sensor lag [intervals]", r["lag"], None, ""), *summary_rows(r)]
+def pcontrol_rows(r: ClosedLoopRun) -> list[tuple]:
+    """(quantity, value, reference, note) rows of a ``run_pcontrol`` run."""
+    return [("probe (x, y) [D]", f"{r.probe_xy[0]:.3f}, {r.probe_xy[1]:.3f}", None, ""),
+            ("gain K", r.gain, None, "every step" if r.every_step else "once per interval"),
+            ("sensor lag [intervals]", r.lag, None, ""), *summary_rows(r)]

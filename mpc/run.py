@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 from learn.dynamics import check_data
@@ -9,14 +10,14 @@ from learn.registry import load_model
 from mpc.config import MPCConfig
 from mpc.controller import MPCPolicy
 from mpc.figures import loop_figures
-from mpc.loop import check_start, ensure_start, goal_snapshot, loop_config, run_loop
+from mpc.loop import ClosedLoopRun, check_start, ensure_start, goal_snapshot, loop_config, run_loop
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import write_json_atomic
 from taichi_cfd.resources import check_output_folder
 
 
 def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path, out_dir: Path,
-            resume: bool = False, progress: bool = True, cache: Path | None = None, on_snapshot=None) -> dict:
+            resume: bool = False, progress: bool = True, cache: Path | None = None, on_snapshot=None) -> ClosedLoopRun:
     """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, figures, summary.json."""
     check_output_folder(out_dir)
     model = load_model(model_dir)
@@ -28,8 +29,8 @@ def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path
     policy = MPCPolicy(model, x_goal, mc)
     s = run_loop(loop_config(cfg, start, mc.steps), policy, out_dir, "mpc", resume=resume, progress=progress,
                  cache=cache, on_snapshot=on_snapshot)
-    s.update({"model": str(model_dir), "plugin": mc.plugin, "goal": str(goal), "start": str(start),
-              "qp_failure_log": [{"interval": k, "status": st} for k, st in policy.failures]})
-    s["figures"] = loop_figures(Path(out_dir), "mpc", s)
-    write_json_atomic(Path(out_dir) / "summary.json", s)
+    s = replace(s, model=str(model_dir), plugin=mc.plugin, goal=str(goal), start=str(start),
+                qp_failure_log=[{"interval": k, "status": st} for k, st in policy.failures])
+    s = replace(s, figures=loop_figures(Path(out_dir), "mpc", s))
+    write_json_atomic(Path(out_dir) / "summary.json", s.to_dict())
     return s

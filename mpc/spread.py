@@ -15,12 +15,16 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import open_episode, write_json_atomic
 from taichi_cfd.signals import strouhal, williamson_st
+
+if TYPE_CHECKING:
+    from mpc.loop import ClosedLoopRun
 
 SPREAD_KEYS = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
 
@@ -67,7 +71,7 @@ def spread_of(runs: list[dict], keys: tuple[str, ...] = SPREAD_KEYS) -> dict:
                 "max": float(max(r[k] for r in runs))} for k in keys}
 
 
-def run_one_loop(kind: str, cfg: Config, **kwargs) -> dict:
+def run_one_loop(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
     """``run_mpc`` (kind 'mpc') or ``run_pcontrol`` (kind 'pcontrol') with ``kwargs``."""
     if kind == "mpc":
         from mpc.run import run_mpc
@@ -78,7 +82,7 @@ def run_one_loop(kind: str, cfg: Config, **kwargs) -> dict:
     return run_pcontrol(cfg, **kwargs)
 
 
-def loop_task(kind: str, cfg: Config, **kwargs) -> dict:
+def loop_task(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
     """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
     from learn.runtime import configure_torch
     from taichi_cfd.runtime import ensure_taichi
@@ -153,12 +157,12 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
                 bar.advance(task)
     finally:
         pool.close()
-    phases = [{"phase": j, "lead": lead, **{k: r[k] for k in SPREAD_KEYS}, "out": r["out"]}
+    phases = [{"phase": j, "lead": lead, **{k: getattr(r, k) for k in SPREAD_KEYS}, "out": r.out}
               for j, (lead, r) in enumerate(zip(leads, runs))]
     spread = spread_of(phases)
     s = {"kind": kind, "starts": starts, "period": t, "period_from": source, "leads": leads, "phases": phases,
-         "spread": spread, "steps": runs[0]["steps"], "window": runs[0]["window"], "out": str(out),
-         "policy": runs[0]["policy"]}
+         "spread": spread, "steps": runs[0].steps, "window": runs[0].window, "out": str(out),
+         "policy": runs[0].policy}
     s["figure"] = str(compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
                                      labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases]))
     write_json_atomic(out / "spread.json", s)
@@ -183,9 +187,10 @@ def spread_rows(s: dict) -> list[tuple[str, object, None, str]]:
 
 
 def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: int = 1, workers: int | None = None,
-                    scheduler: str | None = None, resume: bool = False, progress: bool = True, **kwargs) -> dict:
+                    scheduler: str | None = None, resume: bool = False, progress: bool = True,
+                    **kwargs) -> "ClosedLoopRun | dict":
     """``koop mpc`` / ``koop pcontrol``: one run (``starts`` 1: run_mpc / run_pcontrol with ``kwargs``)
-    or the spread over ``starts`` phases (run_spread)."""
+    or the spread over ``starts`` phases (run_spread: its spread.json dict)."""
     if kind not in ("mpc", "pcontrol"):
         raise ConfigError(f"kind = {kind!r}: 'mpc' or 'pcontrol'")
     if kind == "mpc" and (kwargs.get("model_dir") is None or kwargs.get("goal") is None):
@@ -199,14 +204,14 @@ def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: 
     return run_one_loop(kind, cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
 
 
-def closed_loop_rows(kind: str, r: dict) -> tuple[str, list[tuple]]:
+def closed_loop_rows(kind: str, r: "ClosedLoopRun | dict") -> tuple[str, list[tuple]]:
     """The title and rows of run_closed_loop's result."""
-    if "phases" in r:
+    if isinstance(r, dict):
         return f"koop {kind} --starts {r['starts']}", spread_rows(r)
     if kind == "mpc":
         from mpc.loop import summary_rows
 
-        p = r["policy"]
+        p = r.policy
         weight = "||B||^2" if p.get("scale", "step") == "step" else "B'QB"
         return f"koop mpc ({p['model']}, R = {p['r']:g} {weight}, u_max {p['u_max']:g})", summary_rows(r)
     from mpc.pcontrol import pcontrol_rows

@@ -64,7 +64,7 @@ def run_sweep(cfg: Config, pc: PControlConfig, start: Path, xs: np.ndarray, gain
     lift = np.full((len(xs), len(gains)), np.nan)
     for i, x in enumerate(xs):
         for j, k in enumerate(gains):
-            e = m["episodes"][f"x{x:g}_K{k:+g}"]
+            e = m.episodes[f"x{x:g}_K{k:+g}"]
             if e["status"] == "done":
                 lift[i, j] = metrics(Path(e["path"]), ref)["lift_ratio"]
     ok = lift <= SUPPRESSED

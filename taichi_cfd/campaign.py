@@ -134,8 +134,36 @@ def run_one(base: Config, spec: EpisodeSpec, out_dir: str) -> dict:
         running.unlink(missing_ok=True)
     with open_episode(path) as ep:
         digest = str(ep.attrs["content_hash"])
-    return _entry(spec, path, content_hash=digest, status="done", snapshots=info["snapshots"], resumed=resume,
+    return _entry(spec, path, content_hash=digest, status="done", snapshots=info.snapshots, resumed=resume,
                   wall_s=time.perf_counter() - t0, worker_pid=os.getpid())
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A campaign folder and its manifest (``to_dict()``: manifest.json): the base config and one
+    entry per episode ({name, key, set, policy, path, status, ...}: pending, done or failed)."""
+
+    folder: Path
+    config: dict
+    episodes: dict[str, dict]
+    wall_s: float | None = None  # of the last run that had episodes to run
+
+    def to_dict(self) -> dict:
+        d = {"config": self.config, "episodes": self.episodes}
+        return d if self.wall_s is None else {**d, "wall_s": self.wall_s}
+
+    def files(self, status: str = "done") -> list[Path]:
+        """The episode files of that status (recorded paths, else beside the manifest)."""
+        return [_episode_path(self.folder, e["path"]) for e in self.episodes.values() if e.get("status") == status]
+
+    def unfinished(self) -> list[str]:
+        """Names of the episodes that are not done (the same command retries them)."""
+        return [e["name"] for e in self.episodes.values() if e["status"] != "done"]
+
+    def rows(self) -> list[tuple[str, ...]]:
+        """One row per episode, under ``COLUMNS``."""
+        return [(e["name"], e["status"], str(e.get("snapshots", "")), f"{e.get('wall_s', 0):.0f}",
+                 str(e.get("resumed", ""))) for e in self.episodes.values()]
 
 
 def read_manifest(out_dir: Path) -> dict:
@@ -166,9 +194,9 @@ def default_workers(threads: int) -> int:
 
 
 def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, scheduler: str | None = None,
-                 workers: int | None = None, progress: bool = True, log=print) -> dict:
-    """Run every unfinished episode (``base`` with the spec's changes) on Dask; returns the manifest
-    (also ``out_dir/manifest.json``)."""
+                 workers: int | None = None, progress: bool = True, log=print) -> Campaign:
+    """Run every unfinished episode (``base`` with the spec's changes) on Dask; returns the campaign
+    (its manifest also ``out_dir/manifest.json``)."""
     from dask.distributed import Client, LocalCluster, as_completed
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -193,7 +221,7 @@ def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, schedule
     if skipped:
         log(f"[campaign] {skipped} of {len(specs)} episodes already finished: skipped")
     if not todo:
-        return manifest
+        return Campaign(out_dir, manifest["config"], entries, manifest.get("wall_s"))
     threads = cfgs[0].solver.threads
     t0 = time.perf_counter()
     if scheduler:
@@ -226,14 +254,14 @@ def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, schedule
             cluster.close()
     manifest["wall_s"] = time.perf_counter() - t0
     write_json_atomic(out_dir / MANIFEST, manifest)
-    return manifest
+    return Campaign(out_dir, manifest["config"], entries, manifest["wall_s"])
 
 
 def manifest_files(path: Path, status: str = "done") -> list[Path]:
     """The episode files of a manifest (for ``koop train --data DIR/manifest.json``)."""
-    m = read_manifest(Path(path).parent) if Path(path).name == MANIFEST else read_manifest(Path(path))
     folder = Path(path).parent if Path(path).name == MANIFEST else Path(path)
-    return [_episode_path(folder, e["path"]) for e in m["episodes"].values() if e.get("status") == status]
+    m = read_manifest(folder)
+    return Campaign(folder, m.get("config", {}), m["episodes"]).files(status)
 
 
 def _episode_path(folder: Path, recorded: str) -> Path:
@@ -244,14 +272,3 @@ def _episode_path(folder: Path, recorded: str) -> Path:
 
 
 COLUMNS = ("episode", "status", "snapshots", "wall s", "resumed")
-
-
-def manifest_rows(m: dict) -> list[tuple[str, ...]]:
-    """One row per episode of a manifest, under ``COLUMNS``."""
-    return [(e["name"], e["status"], str(e.get("snapshots", "")), f"{e.get('wall_s', 0):.0f}", str(e.get("resumed", "")))
-            for e in m["episodes"].values()]
-
-
-def unfinished(m: dict) -> list[str]:
-    """Names of the manifest's episodes that are not done (the same command retries them)."""
-    return [e["name"] for e in m["episodes"].values() if e["status"] != "done"]

@@ -389,10 +389,9 @@ class Config:
         return cls(**{name: build_section(SECTIONS[name], data.get(name, {}), name) for name in SECTIONS})
 
 
-def build_section(cls: type, data: dict[str, Any], name: str):
-    """Construct dataclass ``cls`` from a dict, refusing unknown keys."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"[{name}] must be a table, got {data!r}")
+def check_fields(cls: type, data: dict[str, Any], name: str) -> None:
+    """Refuse keys that are not fields of dataclass ``cls`` (section ``name``) and values of the
+    wrong scalar type, naming the field."""
     names = {f.name for f in fields(cls)}
     unknown = set(data) - names
     if unknown:
@@ -400,6 +399,13 @@ def build_section(cls: type, data: dict[str, Any], name: str):
     for f in fields(cls):
         if f.name in data:
             check_type(f"{name}.{f.name}", str(f.type), data[f.name])
+
+
+def build_section(cls: type, data: dict[str, Any], name: str):
+    """Construct dataclass ``cls`` from a dict, refusing unknown keys."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"[{name}] must be a table, got {data!r}")
+    check_fields(cls, data, name)
     try:
         return cls(**data)
     except (TypeError, ValueError) as e:  # values of the wrong shape reaching the checks
@@ -457,11 +463,9 @@ def replace_fields(cfg: Config, changes: dict[str, Any]) -> Config:
         section, dot, name = key.partition(".")
         if section not in SECTIONS or not dot:
             raise ConfigError(f"{key!r}: expected section.field with section one of {', '.join(SECTIONS)}")
-        known = {f.name: f for f in fields(SECTIONS[section])}
-        if name not in known:
-            raise ConfigError(f"unknown field {name!r} in [{section}]; known: {sorted(known)}")
-        check_type(key, str(known[name].type), value)
         by_section.setdefault(section, {})[name] = value
+    for section, kw in by_section.items():  # the checks of a file's section
+        check_fields(SECTIONS[section], kw, section)
     try:
         return dataclasses.replace(cfg, **{s: dataclasses.replace(getattr(cfg, s), **kw) for s, kw in by_section.items()})
     except (TypeError, ValueError) as e:  # values of the wrong shape reaching the checks

@@ -17,6 +17,7 @@ import threading
 from collections import deque
 import time
 from contextlib import contextmanager
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -71,6 +72,57 @@ def deferred_interrupt():
         signal.signal(signal.SIGINT, previous)
         if caught:
             raise KeyboardInterrupt
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    """What ``run_episode`` recorded (``to_dict()``: the JSON of the file's ``summary`` attribute and
+    of the CLI's ``--json``). The timings are None in the summary of an interrupted file."""
+
+    path: str
+    snapshots: int
+    st: float  # Strouhal number of the recorded C_L (NaN: fewer than 3 rows)
+    cd_mean: float
+    cl_amplitude: float
+    residual_last: list[float]  # (x, y) momentum residual of the last row
+    t_recorded: float  # D/U recorded: snapshots x sim.snapshot_interval
+    u_min: float
+    u_max: float
+    warmup_t: float  # D/U of warm-up (0: started from a file)
+    developed: bool
+    warmup_cl_amplitude: float
+    initial: str | None = None  # the start file (None: warmed up from a uniform stream)
+    lead: float | None = None  # D/U of unforced flow after the start file's final state
+    wall_s: float | None = None
+    solver_s: float | None = None  # advancing the flow only (this process's intervals)
+    intervals_run: int | None = None  # recorded by this process (fewer than snapshots after a resume)
+    mlups: float | None = None
+    file_mb: float | None = None
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class SteadySummary:
+    """What ``run_steady`` found (``to_dict()``: the JSON of the file's ``summary`` attribute)."""
+
+    path: str
+    kind: str  # "steady" or "base_flow" (SFD)
+    converged: bool  # both residuals below sim.steady_tol before sim.steady_max
+    t: float
+    residual_last: list[float]
+    residual_min: float
+    cd: float
+    cl: float
+    asymmetry: float  # max |u(y) - u(-y)|, |v(y) + v(-y)| / U of the final field
+    lift_amplitude_last: float
+    snapshots: int = 1
+    wall_s: float | None = None
+    file_mb: float | None = None
+
+    def to_dict(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if v is not None}
 
 
 def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
@@ -169,7 +221,7 @@ class FlowRunner:
 
 def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bool = True,
                 on_snapshot: Callable[[int], None] | None = None, policy: Policy | None = None,
-                label: str = "recording") -> dict:
+                label: str = "recording") -> EpisodeSummary:
     """Record one episode to ``out`` (HDF5); returns the run summary.
 
     ``policy`` chooses the input after each snapshot (default: the config's forcing signal,
@@ -258,17 +310,17 @@ def _begin(cfg: Config, run: "FlowRunner", progress: bool) -> dict:
             "lead": sim.lead}
 
 
-def _summary(writer: EpisodeWriter, out: Path, cfg: Config, warm: dict, rows: int) -> dict:
+def _summary(writer: EpisodeWriter, out: Path, cfg: Config, warm: dict, rows: int) -> EpisodeSummary:
     """The run summary of the first ``rows`` rows written (st, mean C_D, C_L amplitude, ...)."""
     f = writer.f
     t, cd, cl, u = f["t"][:rows], f["cd"][:rows], f["cl"][:rows], f["u"][:rows]
     res = f["residual"][rows - 1] if rows else [math.nan, math.nan]
-    return {"path": str(out), "snapshots": rows, "st": strouhal(t, cl) if rows > 2 else math.nan,
-            "cd_mean": float(np.mean(cd)) if rows else math.nan,
-            "cl_amplitude": amplitude(cl) if rows else math.nan,
-            "residual_last": [float(x) for x in res], "t_recorded": float(rows * cfg.sim.snapshot_interval),
-            "u_min": float(np.min(u)) if rows else math.nan,
-            "u_max": float(np.max(u)) if rows else math.nan, **warm}
+    return EpisodeSummary(path=str(out), snapshots=rows, st=strouhal(t, cl) if rows > 2 else math.nan,
+                          cd_mean=float(np.mean(cd)) if rows else math.nan,
+                          cl_amplitude=amplitude(cl) if rows else math.nan,
+                          residual_last=[float(x) for x in res], t_recorded=float(rows * cfg.sim.snapshot_interval),
+                          u_min=float(np.min(u)) if rows else math.nan,
+                          u_max=float(np.max(u)) if rows else math.nan, **warm)
 
 
 def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start: float, progress: bool,
@@ -316,25 +368,23 @@ def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start:
                     on_snapshot(k)
             s.check()  # the final state too: the periodic check may not have seen the last steps
     except KeyboardInterrupt:
-        writer.close(truncated=True, attrs={"summary": json.dumps(_summary(writer, out, cfg, warm, writer.n),
+        writer.close(truncated=True, attrs={"summary": json.dumps(_summary(writer, out, cfg, warm, writer.n).to_dict(),
                                                                    default=float)})
         raise
     except SimulationDiverged:  # nothing to resume from: no partial file, no checkpoint left behind
         writer.discard()
         ckpt.remove()
         raise
-    info = _summary(writer, out, cfg, warm, writer.n)
-    info["wall_s"] = time.perf_counter() - t_start
-    info["solver_s"] = run.step_s  # advancing the flow only (this process's intervals)
-    info["intervals_run"] = sim.snapshots - k0
-    info["mlups"] = (s.it - it0) * s.geometry.cells / (time.perf_counter() - t_rec_wall) / 1e6
-    writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
+    info = replace(_summary(writer, out, cfg, warm, writer.n), wall_s=time.perf_counter() - t_start,
+                   solver_s=run.step_s, intervals_run=sim.snapshots - k0,
+                   mlups=(s.it - it0) * s.geometry.cells / (time.perf_counter() - t_rec_wall) / 1e6)
+    writer.close(truncated=False, attrs={"summary": json.dumps(info.to_dict(), default=float)},
+                 final_state=s.get_state()["f"])
     ckpt.remove()
-    info["file_mb"] = out.stat().st_size / 1e6
-    return info
+    return replace(info, file_mb=out.stat().st_size / 1e6)
 
 
-def resume_or_restart(cfg: Config, out: Path, **kwargs) -> dict:
+def resume_or_restart(cfg: Config, out: Path, **kwargs) -> EpisodeSummary:
     """``run_episode`` that continues from ``out``'s checkpoint when there is one and starts afresh
     when that checkpoint is stale (written with another config or controller, or unreadable):
     the one policy of every run that must finish (references, campaign episodes, the demo's).
@@ -374,7 +424,7 @@ def simulate_once(cfg: Config, path: str | Path, label: str, progress: bool = Tr
 
 
 def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True) -> SteadySummary:
     """Run to a steady state (``sfd``: the unstable base flow by selective frequency damping).
 
     Stops when both momentum residuals fall below ``sim.steady_tol`` (checked every
@@ -390,7 +440,7 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
         return _steady(cfg, out, s, sfd, kick, t_start, progress)
 
 
-def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_start: float, progress: bool) -> dict:
+def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_start: float, progress: bool) -> SteadySummary:
     """run_steady on a solver leased for the call."""
     sim, o = cfg.sim, cfg.observation
     obs = Observer(s.geometry, o, s.units)
@@ -423,31 +473,31 @@ def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_s
     # symmetry of the final field about y = 0 (uy odd, ux even), relative to U
     u = s.units.u_lu
     asym = float(max(np.abs(ux - ux[:, ::-1]).max(), np.abs(uy + uy[:, ::-1]).max()) / u)
-    info = {"path": str(out), "kind": kind, "snapshots": 1, "converged": converged, "t": s.t,
-            "residual_last": [float(hist[-1, 1]), float(hist[-1, 2])], "residual_min": float(hist[:, 1:3].max(1).min()),
-            "cd": cd, "cl": cl, "asymmetry": asym, "lift_amplitude_last": amplitude(hist[-20:, 3])}
     writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)
     writer.append(obs.snapshot(rho, ux, uy), 0.0, 0.0, cd, cl, obs.probes(ux, uy), hist[-1, 1:3])
     writer.f.create_dataset("residual_history", data=hist)  # (M, 4): t, residual x, residual y, C_L
-    info["wall_s"] = time.perf_counter() - t_start
-    writer.close(truncated=False, attrs={"summary": json.dumps(info, default=float)}, final_state=s.get_state()["f"])
-    info["file_mb"] = out.stat().st_size / 1e6
-    return info
+    info = SteadySummary(path=str(out), kind=kind, converged=converged, t=s.t,
+                         residual_last=[float(hist[-1, 1]), float(hist[-1, 2])],
+                         residual_min=float(hist[:, 1:3].max(1).min()), cd=cd, cl=cl, asymmetry=asym,
+                         lift_amplitude_last=amplitude(hist[-20:, 3]), wall_s=time.perf_counter() - t_start)
+    writer.close(truncated=False, attrs={"summary": json.dumps(info.to_dict(), default=float)},
+                 final_state=s.get_state()["f"])
+    return replace(info, file_mb=out.stat().st_size / 1e6)
 
 
-def summary_rows(r: dict, cfg: Config) -> list[tuple]:
+def summary_rows(r: EpisodeSummary | SteadySummary, cfg: Config) -> list[tuple]:
     """(quantity, value, reference or None, note) rows of a ``run_episode`` or ``run_steady`` result."""
-    if r.get("kind") in ("steady", "base_flow"):
-        rows = [("file", r["path"], None, f"{r['file_mb']:.2f} MB"), ("kind", r["kind"], None, ""),
-                ("converged", str(r["converged"]), None, f"tol {cfg.sim.steady_tol:g} at t = {r['t']:.0f} D/U"),
-                ("residual x", r["residual_last"][0], None, ""), ("residual y", r["residual_last"][1], None, ""),
-                ("C_D", r["cd"], None, ""), ("C_L", r["cl"], None, ""),
-                ("asymmetry", r["asymmetry"], None, "max |u(y) - u(-y)|, |v(y) + v(-y)| / U")]
+    if isinstance(r, SteadySummary):
+        rows = [("file", r.path, None, f"{r.file_mb:.2f} MB"), ("kind", r.kind, None, ""),
+                ("converged", str(r.converged), None, f"tol {cfg.sim.steady_tol:g} at t = {r.t:.0f} D/U"),
+                ("residual x", r.residual_last[0], None, ""), ("residual y", r.residual_last[1], None, ""),
+                ("C_D", r.cd, None, ""), ("C_L", r.cl, None, ""),
+                ("asymmetry", r.asymmetry, None, "max |u(y) - u(-y)|, |v(y) + v(-y)| / U")]
     else:
-        rows = [("file", r["path"], None, f"{r['file_mb']:.1f} MB"), ("snapshots", r["snapshots"], None, ""),
-                ("warm-up", r["warmup_t"], None, "developed" if r["developed"] else "NOT developed (warmup_max)"),
-                ("St (recorded)", r["st"], None, f"forcing {cfg.forcing.kind}"),
-                ("C_D mean", r["cd_mean"], None, ""), ("C_L amplitude", r["cl_amplitude"], None, ""),
-                ("input range", f"{r['u_min']:+.2f} .. {r['u_max']:+.2f}", None, f"|u| <= {cfg.forcing.u_max}"),
-                ("residual (last)", max(r["residual_last"]), None, "")]
-    return rows + [("wall time [s]", r["wall_s"], None, "")]
+        rows = [("file", r.path, None, f"{r.file_mb:.1f} MB"), ("snapshots", r.snapshots, None, ""),
+                ("warm-up", r.warmup_t, None, "developed" if r.developed else "NOT developed (warmup_max)"),
+                ("St (recorded)", r.st, None, f"forcing {cfg.forcing.kind}"),
+                ("C_D mean", r.cd_mean, None, ""), ("C_L amplitude", r.cl_amplitude, None, ""),
+                ("input range", f"{r.u_min:+.2f} .. {r.u_max:+.2f}", None, f"|u| <= {cfg.forcing.u_max}"),
+                ("residual (last)", max(r.residual_last), None, "")]
+    return rows + [("wall time [s]", r.wall_s, None, "")]

@@ -113,23 +113,23 @@ def test_every_model_is_evaluated_through_the_same_interface(tmp_path):
     test[0].content_hash = "unseen"
     cfg = EvalConfig(sequences=3, history=4, horizons=(20, 40), table_steps=(4, 8, 16, 32))
     r = evaluate(models, test, cfg)
-    assert r["history"] == {"koopman": 4, "takeishi": 8, "vbf": 8, "dmd": 4, "mean_field": 0, "persistence": 4}
+    assert r.history == {"koopman": 4, "takeishi": 8, "vbf": 8, "dmd": 4, "mean_field": 0, "persistence": 4}
     # the reference rows, by hand: persistence is exact on the history and holds frame 4 after it;
     # the mean field: here the models standardise per channel, so it is the test data's time-mean (and says so)
-    per = r["errors"]["persistence"]["rel"]
+    per = r.errors["persistence"]["rel"]
     assert np.all(per[:, :5] == 0) and np.all(per[:, 6:] > 0)
-    e, s0 = r["starts"][0]
-    truth = test[e].frames[s0: s0 + r["length"]].astype(np.float64)
-    assert models["koopman"].norm.mean.ndim == 1 and r["mean_field_from"].startswith("test data")
+    e, s0 = r.starts[0]
+    truth = test[e].frames[s0: s0 + r.length].astype(np.float64)
+    assert models["koopman"].norm.mean.ndim == 1 and r.mean_field_from.startswith("test data")
     mean = test[0].frames.mean(0).astype(np.float64)
     hand = np.abs(mean - truth).sum(axis=(1, 2, 3)) / np.abs(truth).sum(axis=(1, 2, 3))
-    np.testing.assert_allclose(r["errors"]["mean_field"]["rel"][0], hand, rtol=1e-5)
-    assert set(r["table"]["vbf"]) == {"4", "8", "16", "32"}
+    np.testing.assert_allclose(r.errors["mean_field"]["rel"][0], hand, rtol=1e-5)
+    assert set(r.table["vbf"]) == {"4", "8", "16", "32"}
     with open(write_csv(r, tmp_path / "errors.csv")) as fh:
         cols = next(csv.reader(fh))
     for kind in models:
         assert {f"error_{kind}_mean", f"error_{kind}_std"} <= set(cols)
     renamed = evaluate({"zzz": models["vbf"], "yyy": models["takeishi"]}, test, cfg)
-    np.testing.assert_array_equal(renamed["errors"]["zzz"]["rel"], r["errors"]["vbf"]["rel"])
-    np.testing.assert_array_equal(renamed["errors"]["yyy"]["fluct"], r["errors"]["takeishi"]["fluct"])
+    np.testing.assert_array_equal(renamed.errors["zzz"]["rel"], r.errors["vbf"]["rel"])
+    np.testing.assert_array_equal(renamed.errors["yyy"]["fluct"], r.errors["takeishi"]["fluct"])
     assert isinstance(models["takeishi"], TakeishiModel) and isinstance(models["vbf"], VBFModel)

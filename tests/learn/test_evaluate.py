@@ -49,17 +49,17 @@ def test_relative_error_matches_a_hand_computation(tmp_path):
     m = Persistence(["rho", "my"], (4, 6))
     assert isinstance(m, DynamicsModel)
     r = evaluate({"first_frame": m}, [ep], EvalConfig(sequences=3, history=2, horizons=(4, 8)))
-    starts = [s for _, s in r["starts"]]
-    assert starts == [0, 18, 27] and r["length"] == 9  # three of the four frame-disjoint tiles 0, 9, 18, 27
+    starts = [s for _, s in r.starts]
+    assert starts == [0, 18, 27] and r.length == 9  # three of the four frame-disjoint tiles 0, 9, 18, 27
     for k, s in enumerate(starts):
         x = ep.frames[s: s + 9].astype(np.float64)
         want = np.abs(x - x[0]).sum(axis=(1, 2, 3)) / np.abs(x).sum(axis=(1, 2, 3))
-        np.testing.assert_allclose(r["errors"]["first_frame"]["rel"][k], want, rtol=1e-5)
+        np.testing.assert_allclose(r.errors["first_frame"]["rel"][k], want, rtol=1e-5)
         fl = np.abs(x - ep.frames.mean(0)).sum(axis=(1, 2, 3))
-        np.testing.assert_allclose(r["errors"]["first_frame"]["fluct"][k], want * np.abs(x).sum(axis=(1, 2, 3)) / fl,
+        np.testing.assert_allclose(r.errors["first_frame"]["fluct"][k], want * np.abs(x).sum(axis=(1, 2, 3)) / fl,
                                    rtol=1e-5)
-    mean = r["errors"]["first_frame"]["rel"].mean(0)
-    s4 = r["summary"]["first_frame"]["4"]
+    mean = r.errors["first_frame"]["rel"].mean(0)
+    s4 = r.summary["first_frame"]["4"]
     assert s4["rel_err_mean"] == pytest.approx(mean[1:5].mean()) and s4["rel_err_max"] == pytest.approx(mean[1:5].max())
     path = write_csv(r, tmp_path / "errors.csv")
     rows = list(csv.reader(path.open()))

@@ -77,7 +77,10 @@ def test_mpc_interrupted_then_resumed_equals_an_uninterrupted_run(tiny):
     cfg = load_config("configs/tiny.toml", ["sim.checkpoint_every=5"])
     mc = MPCConfig(horizon=6, history=6, steps=14)
     args = (cfg, mc, tiny / "model", tiny / "goal.h5", tiny / "start.h5")
-    run_mpc(*args, tiny / "whole", progress=False)
+    whole = run_mpc(*args, tiny / "whole", progress=False)
+    # summary.json is the typed result, written once; P-law fields absent, the MPC's present
+    assert json.loads((tiny / "whole" / "summary.json").read_text()) == json.loads(json.dumps(whole.to_dict()))
+    assert whole.gain is None and "gain" not in whole.to_dict() and whole.qp_failures == 0 and whole.steps == 14
 
     def stop(k):
         if k == 11:

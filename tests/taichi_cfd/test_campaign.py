@@ -52,18 +52,18 @@ def test_campaign_kill_a_worker_mid_episode_then_resume_skips_finished(tmp_path)
     m = run_campaign(_base(), SPECS, out, workers=2, progress=False, log=lambda *_: None)
     th.join(timeout=5)
     assert killed, "the worker was not killed mid-episode"
-    assert all(e["status"] == "done" for e in m["episodes"].values()), m
-    assert m["episodes"]["e0"]["resumed"] and m["episodes"]["e0"]["worker_pid"] != killed[0]
-    for e in m["episodes"].values():
+    assert all(e["status"] == "done" for e in m.episodes.values()), m
+    assert m.episodes["e0"]["resumed"] and m.episodes["e0"]["worker_pid"] != killed[0]
+    for e in m.episodes.values():
         with open_episode(e["path"]) as ep:
             assert not ep.truncated and len(ep.u) == 16 and ep.attrs["content_hash"] == e["content_hash"]
     # an uninterrupted run of the same episode gives the same bits
     m2 = run_campaign(_base(), SPECS[:1], tmp_path / "c2", workers=1, progress=False, log=lambda *_: None)
-    assert m2["episodes"]["e0"]["content_hash"] == m["episodes"]["e0"]["content_hash"]
+    assert m2.episodes["e0"]["content_hash"] == m.episodes["e0"]["content_hash"]
     # re-running skips every finished episode
     t0 = time.time()
     again = run_campaign(_base(), SPECS, out, workers=2, progress=False, log=lambda *_: None)
-    assert time.time() - t0 < 10 and again["episodes"]["e1"]["wall_s"] == m["episodes"]["e1"]["wall_s"]
+    assert time.time() - t0 < 10 and again.episodes["e1"]["wall_s"] == m.episodes["e1"]["wall_s"]
     assert read_manifest(out)["episodes"].keys() == {"e0", "e1", "e2"}
 
 
@@ -95,11 +95,11 @@ def test_campaign_on_a_scheduler_and_worker_started_as_separate_processes(tmp_pa
             c.wait_for_workers(1, timeout=120)
             worker_pids = set(c.run(os.getpid).values())
         m = run_campaign(_base(), SPECS[:2], tmp_path / "c", scheduler=address, progress=False, log=lambda *_: None)
-        assert all(e["status"] == "done" for e in m["episodes"].values())
-        assert {e["worker_pid"] for e in m["episodes"].values()} <= worker_pids  # ran in the separate worker
+        assert all(e["status"] == "done" for e in m.episodes.values())
+        assert {e["worker_pid"] for e in m.episodes.values()} <= worker_pids  # ran in the separate worker
         assert os.getpid() not in worker_pids and sys.executable
         local = run_campaign(_base(), SPECS[:1], tmp_path / "local", workers=1, progress=False, log=lambda *_: None)
-        assert local["episodes"]["e0"]["content_hash"] == m["episodes"]["e0"]["content_hash"]  # the same bits
+        assert local.episodes["e0"]["content_hash"] == m.episodes["e0"]["content_hash"]  # the same bits
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -112,7 +112,7 @@ def test_a_diverging_episode_is_recorded_failed_once_and_the_others_finish(tmp_p
     blow = EpisodeSpec("blow", {"sim.snapshots": 16, "forcing.kind": "constant", "forcing.amplitude": 30.0,
                                 "forcing.u_max": 30.0})
     m = run_campaign(_base(), [blow, SPECS[0]], tmp_path / "c", workers=1, progress=False, log=lambda *_: None)
-    e = m["episodes"]["blow"]
+    e = m.episodes["blow"]
     assert e["status"] == "failed" and "diverged" in e["error"] and "worker_pid" in e, e
-    assert m["episodes"]["e0"]["status"] == "done"
+    assert m.episodes["e0"]["status"] == "done"
     assert not (tmp_path / "c" / "blow.h5").exists()  # no NaN data file

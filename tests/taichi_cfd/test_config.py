@@ -87,7 +87,7 @@ def test_replace_fields_equals_the_file_route_and_refuses_like_it(tmp_path):
         via_file = Config.from_dict({k: v for k, v in apply_overrides(raw, sets).items() if k in SECTIONS})
         assert replace_fields(base, changes) == via_file, s.name
     assert replace_fields(base, {}) == base
-    for changes, phrase in (({"flow.nosuch": 1}, "unknown field 'nosuch' in \\[flow\\]"),
+    for changes, phrase in (({"flow.nosuch": 1}, "unknown field\\(s\\) \\['nosuch'\\] in \\[flow\\]"),
                             ({"nosuch.x": 1}, "expected section.field"),
                             ({"sim.snapshots": 5.5}, "sim.snapshots = 5.5 must be a whole number"),
                             ({"flow.re": float("nan")}, "finite"),

@@ -1,6 +1,8 @@
 """koop sim: episode files, interruption, bit-exact resume, goal states."""
 
 import h5py
+import json
+
 import numpy as np
 import pytest
 
@@ -28,7 +30,11 @@ def test_episode_file_round_trip(taichi, tmp_path):
         assert ep.config["flow"]["re"] == 50 and ep.attrs["content_hash"]
         assert np.abs(ep.u).max() <= cfg.forcing.u_max
         assert ep.final_state().shape == (9, 131, 80)
-    assert info["snapshots"] == 30 and not checkpoint_path(tmp_path / "a.h5").exists()
+        recorded = json.loads(ep.attrs["summary"])
+    assert info.snapshots == 30 and not checkpoint_path(tmp_path / "a.h5").exists()
+    # the typed summary is what the file records (all but the file's own size, known after it is closed)
+    assert recorded == {k: v for k, v in json.loads(json.dumps(info.to_dict())).items() if k != "file_mb"}
+    assert info.file_mb > 0 and info.intervals_run == 30 and info.initial is None and "initial" not in recorded
 
 
 def test_interrupt_keeps_a_truncated_file_and_resume_equals_uninterrupted(taichi, tmp_path):
@@ -86,7 +92,7 @@ def test_crash_leaves_no_file_at_the_final_path(taichi, tmp_path):
 def test_initial_state_from_another_episode(taichi, tmp_path):
     run_episode(_cfg("sim.snapshots=4"), tmp_path / "a.h5", progress=False)
     info = run_episode(_cfg("sim.snapshots=4", f"sim.initial='{tmp_path / 'a.h5'}'"), tmp_path / "b.h5", progress=False)
-    assert info["warmup_t"] == 0.0
+    assert info.warmup_t == 0.0
     with pytest.raises(DataFileError, match="final_state"):
         run_episode(load_config(None, ["sim.snapshots=2", f"sim.initial='{tmp_path / 'a.h5'}'"]), tmp_path / "c.h5",
                     progress=False)
@@ -98,7 +104,7 @@ def test_lead_starts_recording_at_a_later_phase_of_the_same_start(taichi, tmp_pa
     start = [f"sim.initial='{tmp_path / 'a.h5'}'", "forcing.kind='none'"]
     run_episode(_cfg("sim.snapshots=12", *start), tmp_path / "full.h5", progress=False)
     info = run_episode(_cfg("sim.snapshots=6", "sim.lead=2.0", *start), tmp_path / "lead.h5", progress=False)
-    assert info["lead"] == 2.0
+    assert info.lead == 2.0
     with open_episode(tmp_path / "full.h5") as a, open_episode(tmp_path / "lead.h5") as b:
         np.testing.assert_allclose(b.snapshots[...], a.snapshots[5:11], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(b.cl, a.cl[5:11], rtol=1e-4, atol=1e-7)
@@ -114,8 +120,8 @@ def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, 
     # kicked wake already sheds at Re 45 (lift amplitude 0.06 at t = 600 - measured), the onset is lower.
     cfg = load_config("configs/tiny.toml", ["flow.re=35", "sim.steady_tol=2e-3", "sim.steady_max=400"])
     info = run_steady(cfg, tmp_path / "steady.h5", kick=True, progress=False)
-    assert info["converged"]
-    assert abs(info["cl"]) < 1e-3 and info["lift_amplitude_last"] < 1e-4 and info["asymmetry"] < 1e-3
+    assert info.converged
+    assert abs(info.cl) < 1e-3 and info.lift_amplitude_last < 1e-4 and info.asymmetry < 1e-3
     with open_episode(tmp_path / "steady.h5") as ep:
         assert ep.attrs["kind"] == "steady" and ep.snapshots.shape[0] == 1
     # a steady state starts an episode (a campaign's near-steady start): no lift at first
@@ -128,9 +134,9 @@ def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, 
 def test_sfd_base_flow_at_re50_is_steady_while_plain_run_sheds(taichi, tmp_path):
     cfg = load_config("configs/tiny.toml", ["flow.re=50", "sim.steady_tol=2e-3", "sim.steady_max=400"])
     base = run_steady(cfg, tmp_path / "base.h5", sfd=True, progress=False)
-    assert base["converged"] and base["asymmetry"] < 1e-3 and abs(base["cl"]) < 1e-3
+    assert base.converged and base.asymmetry < 1e-3 and abs(base.cl) < 1e-3
     plain = run_steady(cfg, tmp_path / "plain.h5", sfd=False, kick=True, progress=False)  # same kick, no SFD
-    assert not plain["converged"] and plain["lift_amplitude_last"] > 0.02
+    assert not plain.converged and plain.lift_amplitude_last > 0.02
 
 
 def test_ctrl_c_inside_a_row_write_is_held_until_the_row_is_complete():

@@ -13,7 +13,7 @@ the median, min and max of each ratio over the phases.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -63,6 +63,28 @@ class Pool:
             if self.cluster is not None:
                 self.cluster.close()
             self.client = self.cluster = None
+
+
+@dataclass(frozen=True)
+class Spread:
+    """One controller from N start phases (``to_dict()``: spread.json): each phase's ratios and
+    steady cost, and their median / min / max."""
+
+    kind: str  # "mpc" or "pcontrol"
+    starts: int
+    period: float  # T in D/U
+    period_from: str  # the start file's lift, or Williamson's fit
+    leads: list[float]  # D/U after the start file's final state, per phase
+    phases: list[dict]  # {phase, lead, SPREAD_KEYS..., out}
+    spread: dict  # key -> {median, min, max}
+    steps: int
+    window: int
+    out: str
+    policy: dict
+    figure: str  # the phases' residuals on one figure
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 def spread_of(runs: list[dict], keys: tuple[str, ...] = SPREAD_KEYS) -> dict:
@@ -116,7 +138,7 @@ def phase_leads(cfg: Config, start: Path, starts: int, period: float | None = No
 
 def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, workers: int | None = None,
                scheduler: str | None = None, period: float | None = None, progress: bool = True,
-               resume: bool = False, **kwargs) -> dict:
+               resume: bool = False, **kwargs) -> Spread:
     """``kind`` ('mpc' or 'pcontrol', with its ``kwargs`` for run_mpc / run_pcontrol) from ``starts``
     phases: OUT/phase_j run folders, OUT/reference, OUT/spread.json, OUT/spread_residuals.png."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -159,13 +181,11 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
         pool.close()
     phases = [{"phase": j, "lead": lead, **{k: getattr(r, k) for k in SPREAD_KEYS}, "out": r.out}
               for j, (lead, r) in enumerate(zip(leads, runs))]
-    spread = spread_of(phases)
-    s = {"kind": kind, "starts": starts, "period": t, "period_from": source, "leads": leads, "phases": phases,
-         "spread": spread, "steps": runs[0].steps, "window": runs[0].window, "out": str(out),
-         "policy": runs[0].policy}
-    s["figure"] = str(compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
-                                     labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases]))
-    write_json_atomic(out / "spread.json", s)
+    figure = compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
+                            labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases])
+    s = Spread(kind, starts, t, source, leads, phases, spread_of(phases), runs[0].steps, runs[0].window, str(out),
+               runs[0].policy, str(figure))
+    write_json_atomic(out / "spread.json", s.to_dict())
     return s
 
 
@@ -175,22 +195,22 @@ def _phase_task(kind: str, cfg: Config, start: Path, out_dir: Path, cache: Path,
     return partial(loop_task, kind, cfg, start=start, out_dir=out_dir, cache=cache, **kwargs)
 
 
-def spread_rows(s: dict) -> list[tuple[str, object, None, str]]:
+def spread_rows(s: Spread) -> list[tuple[str, object, None, str]]:
     """(quantity, value, reference, source) rows of a spread for the CLI's table."""
-    rows = [("start phases", s["starts"], None, f"leads {', '.join(f'{x:.2f}' for x in s['leads'])} D/U; "
-                                                  f"T = {s['period']:.2f} D/U from {s['period_from']}")]
+    rows = [("start phases", s.starts, None, f"leads {', '.join(f'{x:.2f}' for x in s.leads)} D/U; "
+                                             f"T = {s.period:.2f} D/U from {s.period_from}")]
     for k in SPREAD_KEYS:
-        v = s["spread"][k]
+        v = s.spread[k]
         rows.append((f"{k.replace('_', ' ')}: median", v["median"], None, f"min {v['min']:.4g}, max {v['max']:.4g}"))
-    return rows + [("intervals", s["steps"], None, f"ratios over the last {s['window']}"),
-                   ("run folder", s["out"], None, ""), ("figure", s["figure"], None, "")]
+    return rows + [("intervals", s.steps, None, f"ratios over the last {s.window}"),
+                   ("run folder", s.out, None, ""), ("figure", s.figure, None, "")]
 
 
 def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: int = 1, workers: int | None = None,
                     scheduler: str | None = None, resume: bool = False, progress: bool = True,
-                    **kwargs) -> "ClosedLoopRun | dict":
+                    **kwargs) -> "ClosedLoopRun | Spread":
     """``koop mpc`` / ``koop pcontrol``: one run (``starts`` 1: run_mpc / run_pcontrol with ``kwargs``)
-    or the spread over ``starts`` phases (run_spread: its spread.json dict)."""
+    or the spread over ``starts`` phases (run_spread)."""
     if kind not in ("mpc", "pcontrol"):
         raise ConfigError(f"kind = {kind!r}: 'mpc' or 'pcontrol'")
     if kind == "mpc" and (kwargs.get("model_dir") is None or kwargs.get("goal") is None):
@@ -204,10 +224,10 @@ def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: 
     return run_one_loop(kind, cfg, start=start, out_dir=out_dir, resume=resume, progress=progress, **kwargs)
 
 
-def closed_loop_rows(kind: str, r: "ClosedLoopRun | dict") -> tuple[str, list[tuple]]:
+def closed_loop_rows(kind: str, r: "ClosedLoopRun | Spread") -> tuple[str, list[tuple]]:
     """The title and rows of run_closed_loop's result."""
-    if isinstance(r, dict):
-        return f"koop {kind} --starts {r['starts']}", spread_rows(r)
+    if isinstance(r, Spread):
+        return f"koop {kind} --starts {r.starts}", spread_rows(r)
     if kind == "mpc":
         from mpc.loop import summary_rows
 

@@ -154,7 +154,7 @@ def train(
     r = train_files(k.sim, k.learn, list(data), out_dir or MODELS_DIR / model.value, resume=resume, device=device,
                     progress=not quiet, init=init)
     rows(f"koop train ({k.learn.model.kind})", train_rows(r))
-    warn(r["warnings"])
+    warn(r.warnings)
     done(r, json_)
 
 

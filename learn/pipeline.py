@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +32,29 @@ def expand_manifests(data: list[Path]) -> list[Path]:
     return out
 
 
+@dataclass(frozen=True)
+class TrainingRun:
+    """``koop train``'s result (``to_dict()``: its ``--json``): the model folder and the budget used."""
+
+    model: str  # model.kind
+    out: str  # the model folder
+    epochs: int  # epochs run
+    best_epoch: int  # the epoch of the lowest validation loss (the weights kept)
+    val_loss: float
+    train_loss: float  # of the last epoch
+    windows: dict  # train / val / test window counts
+    wall_s: float
+    stopped_by: str  # epochs, plateau, max_updates, the time cap, closed form
+    budget_cut: bool  # train.max_minutes stopped it: the model depends on the machine's speed
+    figure: str  # loss.png
+    warnings: list[str]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
-                device: str = "cpu", progress: bool = True, init: Path | None = None) -> dict:
+                device: str = "cpu", progress: bool = True, init: Path | None = None) -> TrainingRun:
     """Train ``cfg.model.kind`` on the episode files; the model folder is ``out_dir``.
 
     ``init``: a model folder of the same architecture to start from (its weights and its
@@ -95,13 +116,13 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
                         "speed; raise the cap or lower train.epochs")
     fig = loss_figure(hist, Path(out_dir) / "loss.png")
     best = int(np.argmin(hist["val"])) if hist["val"] else -1
-    return {"model": cfg.model.kind, "out": str(out_dir), "epochs": len(hist["epoch"]),
-            "best_epoch": hist["epoch"][best] if hist["val"] else 0,
-            "val_loss": hist["val"][best] if hist["val"] else float("nan"),
-            "train_loss": hist["train"][-1] if hist["train"] else float("nan"),
-            "windows": meta["data"]["windows"], "wall_s": hist["wall_s"][-1] if hist["wall_s"] else wall,
-            "stopped_by": budget["stopped_by"], "budget_cut": budget["budget_cut"],
-            "figure": str(fig), "warnings": warnings}
+    return TrainingRun(model=cfg.model.kind, out=str(out_dir), epochs=len(hist["epoch"]),
+                       best_epoch=hist["epoch"][best] if hist["val"] else 0,
+                       val_loss=hist["val"][best] if hist["val"] else float("nan"),
+                       train_loss=hist["train"][-1] if hist["train"] else float("nan"),
+                       windows=meta["data"]["windows"], wall_s=hist["wall_s"][-1] if hist["wall_s"] else wall,
+                       stopped_by=budget["stopped_by"], budget_cut=budget["budget_cut"], figure=str(fig),
+                       warnings=warnings)
 
 
 @dataclass(frozen=True)
@@ -173,13 +194,13 @@ def model_folders(names: str | None = None, folders: list[Path] | None = None) -
     return out
 
 
-def train_rows(r: dict) -> list[tuple]:
+def train_rows(r: TrainingRun) -> list[tuple]:
     """(quantity, value, reference, note) rows of a ``train_files`` result."""
-    w = r["windows"]
-    return [("model", r["model"], None, r["out"]), ("epochs", r["epochs"], None, f"best {r['best_epoch']}"),
+    w = r.windows
+    return [("model", r.model, None, r.out), ("epochs", r.epochs, None, f"best {r.best_epoch}"),
             ("windows train / val / test", f"{w['train']} / {w['val']} / {w['test']}", None, ""),
-            ("training loss", r["train_loss"], None, "last epoch"), ("validation loss", r["val_loss"], None, "best"),
-            ("loss curve", r["figure"], None, ""), ("wall time [s]", r["wall_s"], None, "")]
+            ("training loss", r.train_loss, None, "last epoch"), ("validation loss", r.val_loss, None, "best"),
+            ("loss curve", r.figure, None, ""), ("wall time [s]", r.wall_s, None, "")]
 
 
 def evaluate_tables(run: EvaluationRun) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:

@@ -291,8 +291,7 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, log: Callable[[
     ``summary.json``). ``options``: ``DemoOptions``' fields (windows, baselines, epochs, control
     steps, ...). The campaigns and closed loops run on a Dask pool of ``solver.threads`` workers."""
     opts = check_options(**options)
-    check_output_folder(out_dir)
-    pool = Pool(cfg.solver.threads)
+    pool = Pool(cfg.solver.threads)  # starts on first use: Demo refuses a bad run folder before that
     try:
         return Demo(cfg, learn_cfg, Path(out_dir), opts, pool, log).run()
     finally:

@@ -15,13 +15,13 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from taichi_cfd.config import Config, ObservationConfig
-from taichi_cfd.datafile import DataFileError, atomic_path, open_episode
+from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, set_fields
 from taichi_cfd.episode import checkpoint_path, run_episode, simulate_once
 from taichi_cfd.policy import Policy
 from taichi_cfd.resources import check_output_folder
@@ -183,7 +183,7 @@ class ClosedLoopRun:
     figures: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if v is not None}
+        return set_fields(self)
 
 
 def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,

@@ -28,7 +28,7 @@ import hashlib
 import json
 import os
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import h5py
@@ -96,6 +96,11 @@ def save_figure(fig, path: Path | str, **savefig) -> Path:
         fig.savefig(tmp, **savefig)
     plt.close(fig)
     return Path(path)
+
+
+def set_fields(result) -> dict:
+    """A typed result's JSON record: its dataclass fields, less those left None (not this kind of run)."""
+    return {k: v for k, v in asdict(result).items() if v is not None}
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:

@@ -17,14 +17,14 @@ import threading
 from collections import deque
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, EpisodeWriter, atomic_path, open_episode, partial_path
+from taichi_cfd.datafile import DataFileError, EpisodeWriter, atomic_path, open_episode, partial_path, set_fields
 from taichi_cfd.policy import Observation, Policy, policy_for
 from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
@@ -100,7 +100,7 @@ class EpisodeSummary:
     file_mb: float | None = None
 
     def to_dict(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if v is not None}
+        return set_fields(self)
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ class SteadySummary:
     file_mb: float | None = None
 
     def to_dict(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if v is not None}
+        return set_fields(self)
 
 
 def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:

@@ -2,8 +2,8 @@
 
 Every check on a value lives in the library (or in Typer's own ``min=`` where it is purely an
 argument's range), so Python callers get the same refusals; each package builds the rows of its
-own results (``summary_rows`` and friends) and ``koop_console`` only draws them. ``koop mpc`` and
-``koop pcontrol`` live in ``mpc/cli.py``, ``koop bench`` in ``benchmarks/cli.py``.
+own results (``summary_rows`` and friends) and ``koop.console`` only draws them. ``koop mpc`` and
+``koop pcontrol`` live in ``koop/control_cli.py``, ``koop bench`` in ``koop/benchmarks/cli.py``.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from benchmarks.cli import bench_app
-from mpc.cli import mpc_app, pcontrol_app
-from koop_console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, ResumeOpt, SchedulerOpt,
+from koop.benchmarks.cli import bench_app
+from koop.control_cli import mpc_app, pcontrol_app
+from koop.console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, ResumeOpt, SchedulerOpt,
                           SetOpt, WorkersOpt, done, err, grid, init, init_torch, load, log, out, rows, warn)
 
 app = typer.Typer(cls=KoopGroup, add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
@@ -225,7 +225,8 @@ def demo(
     Each stage is skipped when its inputs and code are unchanged; an interrupted demo resumes.
     report.md, report.html and summary.json in the run folder; the report opens with the answer.
     """
-    from demo import run_demo, summary_rows
+    from koop.demo import run_demo
+    from koop.report import summary_rows
 
     k = load(config, set_)
     init(k, device)
@@ -276,7 +277,7 @@ def study(
 ) -> None:
     """Control past the paper: the demo at each config's Reynolds number, the best P-law of a sensor x gain
     map, extra training seeds, one table and a figure of residual ratio against Re (study.md, summary.json)."""
-    from study import run_study, summary_rows
+    from koop.study import run_study, summary_rows
 
     named = [(p.strip(), load(Path(p.strip()), set_)) for p in configs.split(",") if p.strip()]
     if named:

@@ -399,7 +399,7 @@ def test_the_library_api_refuses_what_the_cli_refuses(tmp_path):
     with pytest.raises(ConfigError, match="is an existing folder"):
         run_episode(load_config(Path(TINY), []), tmp_path, progress=False)
     assert list(tmp_path.iterdir()) == []
-    from demo import run_demo
+    from koop.demo import run_demo
     from learn.config import LearnConfig
     from learn.runtime import configure_torch
 
@@ -412,7 +412,7 @@ def test_the_library_api_refuses_what_the_cli_refuses(tmp_path):
 
 def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, tmp_path):
     """The control and data cases of the table, called from Python."""
-    from benchmarks.mpc import bench_mpc
+    from koop.benchmarks.mpc import bench_mpc
     from learn.pipeline import evaluate_files
     from mpc.analyze import analyze_run, load_analysis
     from mpc.config import MPCConfig, PControlConfig
@@ -455,10 +455,10 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
 def test_the_library_api_refuses_what_the_cli_refuses_arguments(assets, tmp_path):
     """The argument cases of the table whose library function has the same check, called from Python:
     each refuses before any work (no solver, no file, no Dask cluster)."""
-    from benchmarks.campaign import bench_campaign
-    from benchmarks.solver import bench_solver
-    from benchmarks.train import bench_train
-    from demo import check_options
+    from koop.benchmarks.campaign import bench_campaign
+    from koop.benchmarks.solver import bench_solver
+    from koop.benchmarks.train import bench_train
+    from koop.demo import check_options
     from learn.config import LearnConfig
     from learn.pipeline import model_folders
     from mpc.config import PControlConfig

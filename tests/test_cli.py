@@ -7,7 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from demo import comparable, differences
+from koop.demo import comparable, differences
 
 runner = CliRunner()
 
@@ -50,7 +50,7 @@ def test_bench_solver_json():
 
 
 def test_bench_solver_without_numba_says_so(monkeypatch):
-    import benchmarks.solver as bench
+    import koop.benchmarks.solver as bench
 
     monkeypatch.setattr(bench, "numba_available", lambda: "numba is not installed (test)")
     r = runner.invoke(app, [*BENCH[:-7], "--threads", "1", "--scale", "1", "--no-reference", "--json"])
@@ -140,13 +140,14 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
 
 
 def test_demo_stage_reruns_when_a_source_file_it_runs_changes(tmp_path):
-    from demo import Stages
+    from koop.demo import Stages
 
     root = tmp_path / "src"
     for pkg in ("taichi_cfd", "learn", "mpc"):
         (root / pkg).mkdir(parents=True)
         (root / pkg / "a.py").write_text("x = 1\n")
-    (root / "demo.py").write_text("")
+    (root / "koop").mkdir()
+    (root / "koop" / "demo.py").write_text("")
     calls = []
     def run(st, name, code):
         return st.run(name, {}, [], [], lambda: calls.append(name) or {}, code=code)

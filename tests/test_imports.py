@@ -6,13 +6,13 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("taichi_cfd", "learn", "mpc", "benchmarks")
+PACKAGES = ("taichi_cfd", "learn", "mpc", "koop")
 
 CHECK = """
 import importlib, sys
 ours = {packages!r}
 def forget():
-    for k in [k for k in sys.modules if k.split(".")[0] in ours or k in ("cli", "demo", "koop_config", "koop_console")]:
+    for k in [k for k in sys.modules if k.split(".")[0] in ours or k == "cli"]:
         del sys.modules[k]
 failed = []
 for name in {modules!r}:
@@ -32,8 +32,8 @@ print("\\n".join("IMPORT FAILED " + f for f in failed))
 
 
 def test_every_module_imports_alone_and_learn_dynamics_does_not_import_learn_train():
-    modules = sorted(f"{p.parent.name}.{p.stem}" if p.stem != "__init__" else p.parent.name
-                     for pkg in PACKAGES for p in (ROOT / pkg).glob("*.py")) + ["cli", "demo", "koop_config", "koop_console"]
+    modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+                     for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py")) + ["cli"]
     assert len(modules) > 40
     r = subprocess.run([sys.executable, "-c", CHECK.format(packages=PACKAGES, modules=modules)], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from koop_config import KNOWN, load
+from koop.config import KNOWN, load
 from learn.config import LearnConfig
 from mpc.config import ControlConfig
 from taichi_cfd.config import Config, ConfigError

@@ -7,7 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from study import CONTROLLERS, EXTRA, StudyOptions
+from koop.study import CONTROLLERS, EXTRA, StudyOptions
 from taichi_cfd.config import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from benchmarks.numpy_lbm import NumpyLBM
+from koop.benchmarks.numpy_lbm import NumpyLBM
 from taichi_cfd.lattice import W
 from taichi_cfd.solver import SimulationDiverged, Solver
 from tests.helpers import small_dfg, small_unconfined
@@ -160,7 +160,7 @@ def test_state_moves_between_kernels_and_padding_stays_at_rest(taichi):
 def test_numba_reference_is_the_same_bulk_update(sets):
     """koop bench solver's compiled reference does the numpy oracle's update on every fluid node."""
     pytest.importorskip("numba")
-    from benchmarks.numba_lbm import NumbaBulk
+    from koop.benchmarks.numba_lbm import NumbaBulk
     from taichi_cfd.geometry import CellKind
 
     cfg = small_unconfined(*sets)

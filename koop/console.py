@@ -2,7 +2,7 @@
 the printers that draw a library function's rows as a table and its result as one JSON line.
 
 Nothing here computes: each package builds the rows of its own results (``summary_rows`` and
-friends); ``cli.py`` and ``benchmarks/cli.py`` only choose the command and hand the rows here.
+friends); ``cli.py``, ``koop/control_cli.py`` and ``koop/benchmarks/cli.py`` only choose the command and hand the rows here.
 """
 
 from __future__ import annotations
@@ -59,9 +59,9 @@ DEFAULT_START = Path("runs/start/shedding.h5")
 
 
 def load(path: Optional[Path], sets: Optional[list[str]], **fields):
-    """The project config (koop_config.KoopConfig): the file, ``--set`` and the options given as
+    """The project config (koop.config.KoopConfig): the file, ``--set`` and the options given as
     ``section_field=value`` (None: not given)."""
-    from koop_config import load as load_config
+    from koop.config import load as load_config
 
     extra = tuple(f"{k.replace('_', '.', 1)}={json.dumps(v) if isinstance(v, str) else str(v).lower() if isinstance(v, bool) else v}"
                   for k, v in fields.items() if v is not None)

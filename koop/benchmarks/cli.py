@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from koop_console import QUICK, ConfigOpt, DeviceOpt, JsonOpt, SetOpt, done, grid, init_torch, load
+from koop.console import QUICK, ConfigOpt, DeviceOpt, JsonOpt, SetOpt, done, grid, init_torch, load
 
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput measurements.")
 
@@ -26,7 +26,7 @@ def bench_solver(
     json_: JsonOpt = False,
 ) -> None:
     """Time the full cylinder step beside the earlier kernel, a numba loop nest, numpy and a memory copy."""
-    from benchmarks import solver as b
+    from koop.benchmarks import solver as b
 
     r = b.bench_solver(load(config, set_).sim, threads=tuple(threads or (1, 2)), scales=tuple(scale or (1, 4)),
                        steps=steps, numpy_steps=numpy_steps, repeats=repeats, reference=reference)
@@ -42,7 +42,7 @@ def bench_train_cmd(
     json_: JsonOpt = False,
 ) -> None:
     """Training throughput (frames/s, windows/s) for the quick and paper configs, fp32 vs bf16."""
-    from benchmarks.train import bench_train, table
+    from koop.benchmarks.train import bench_train, table
 
     init_torch(device, 2)
     results = {}
@@ -64,7 +64,7 @@ def bench_mpc_cmd(
     json_: JsonOpt = False,
 ) -> None:
     """Every QP plugin on the same recorded sequence of QPs: ms per solve, iterations, deviation."""
-    from benchmarks.mpc import bench_mpc, table
+    from koop.benchmarks.mpc import bench_mpc, table
 
     k = load(config, set_)
     init_torch("cpu", 1)
@@ -85,7 +85,7 @@ def bench_campaign_cmd(
     json_: JsonOpt = False,
 ) -> None:
     """Wall time of N episodes as one Dask campaign (serial and parallel) against N x one episode."""
-    from benchmarks.campaign import bench_campaign, table
+    from koop.benchmarks.campaign import bench_campaign, table
 
     k = load(config, set_)
     r = bench_campaign(str(config), episodes, snapshots, k.sim.solver.threads, workers,
@@ -106,7 +106,7 @@ def bench_env_cmd(
     from taichi_cfd.config import ConfigError
 
     try:
-        from benchmarks.env import bench_env, table
+        from koop.benchmarks.env import bench_env, table
     except ImportError:
         raise ConfigError('the environment needs gymnasium: pip install -e ".[rl]"') from None
     r = bench_env(str(config), steps=steps, obs=obs)

@@ -27,8 +27,8 @@ from typing import Callable
 
 import numpy as np
 
-from demo import Stages, machine, run_demo
-from koop_config import KoopConfig
+from koop.demo import Stages, machine, run_demo
+from koop.config import KoopConfig
 from learn.pipeline import train_files
 from mpc.config import CRITERION, margin, verdict
 from mpc.loop import load_run_json

@@ -8,7 +8,7 @@ repeats interleaved (a slow phase of the machine falls on every implementation a
 - ``taichi_reference``: the same with the earlier scalar-layout kernel (``"reference"``);
 - ``numba``: the bulk update alone (interior nodes, no boundary pass) as a plain numba loop
   nest, the compiled-code reference (skipped, with the reason, when numba is absent);
-- ``numpy``: the numpy oracle of the whole step (``benchmarks/numpy_lbm.py``);
+- ``numpy``: the numpy oracle of the whole step (``koop/benchmarks/numpy_lbm.py``);
 - ``copy``: a Taichi kernel that copies one population buffer into the other, the memory
   bandwidth line: an update reads and writes Q values per cell (72 B in fp32), so
   ``MLUPS x 72 B`` against the copy's GB/s is the fraction of the bandwidth a kernel uses.
@@ -24,8 +24,8 @@ import time
 import numpy as np
 import taichi as ti
 
-from benchmarks.numba_lbm import NumbaBulk, numba_available
-from benchmarks.numpy_lbm import NumpyLBM
+from koop.benchmarks.numba_lbm import NumbaBulk, numba_available
+from koop.benchmarks.numpy_lbm import NumpyLBM
 from taichi_cfd.config import Config
 from taichi_cfd.errors import ConfigError
 from taichi_cfd.lattice import Q

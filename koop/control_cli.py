@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from koop_console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
+from koop.console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
                           StartOpt, StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
 
 mpc_app = typer.Typer(invoke_without_command=True, help="Model predictive control with a learned model; "

@@ -19,6 +19,9 @@ from koop.control_cli import mpc_app, pcontrol_app
 from koop.console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, ResumeOpt, SchedulerOpt,
                           SetOpt, WorkersOpt, done, err, grid, init, init_torch, load, log, out, rows, warn)
 
+# Each command imports its library inside its body: `koop --help` and a refused option start
+# without Taichi, torch or matplotlib.
+
 app = typer.Typer(cls=KoopGroup, add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Simulate, learn and control unsteady cylinder flow (Morton et al. 2018).")
 app.add_typer(bench_app, name="bench")
@@ -47,10 +50,10 @@ def validate(
     from taichi_cfd import validate as v
     from taichi_cfd.resources import check_output_folder
 
-    k = load(config, set_)
+    project = load(config, set_)
     check_output_folder(out_dir)
-    init(k)
-    r = v.run_case(case.value, cells_per_d, u_lattice, k.sim, tuple(set_ or ()), progress=not quiet)
+    init(project)
+    r = v.run_case(case.value, cells_per_d, u_lattice, project.sim, tuple(set_ or ()), progress=not quiet)
     r["figure"] = str(v.plot(r, out_dir / f"{case.value}.png"))
     rows(f"koop validate {case.value} ({r['cells_per_d']} cells per D)", v.summary_rows(r))
     err.print(f"figure: {r['figure']}")
@@ -73,13 +76,13 @@ def sim(
     """Simulate one episode (or a goal state) and write it as an HDF5 data file."""
     from taichi_cfd.episode import run_episode, run_steady, summary_rows
 
-    k = load(config, set_, flow_re=re, sim_snapshots=snapshots)
-    init(k)
+    project = load(config, set_, flow_re=re, sim_snapshots=snapshots)
+    init(project)
     if steady or base_flow:
-        r = run_steady(k.sim, out_path, sfd=base_flow, progress=not quiet)
+        r = run_steady(project.sim, out_path, sfd=base_flow, progress=not quiet)
     else:
-        r = run_episode(k.sim, out_path, resume=resume, progress=not quiet)
-    rows(f"koop sim (Re {k.sim.flow.re:g})", summary_rows(r, k.sim))
+        r = run_episode(project.sim, out_path, resume=resume, progress=not quiet)
+    rows(f"koop sim (Re {project.sim.flow.re:g})", summary_rows(r, project.sim))
     done(r, json_)
 
 
@@ -96,8 +99,8 @@ def campaign(
     """Run a campaign of episodes as Dask tasks; one episode file each plus manifest.json (resumable)."""
     from taichi_cfd.campaign import COLUMNS, expand, run_campaign
 
-    k = load(config, set_)
-    m = run_campaign(k.sim, expand(k.campaign), out_dir, scheduler=scheduler, workers=workers, progress=not quiet,
+    project = load(config, set_)
+    m = run_campaign(project.sim, expand(project.campaign), out_dir, scheduler=scheduler, workers=workers, progress=not quiet,
                      log=log)
     grid(f"koop campaign -> {out_dir}", COLUMNS, m.rows())
     done(m, json_)
@@ -149,11 +152,11 @@ def train(
     """Train a dynamics model on episode files; writes the model folder and a loss curve."""
     from learn.pipeline import MODELS_DIR, train_files, train_rows
 
-    k = load(config, set_, model_kind=model.value)
-    init_torch(device, k.learn.train.threads)
-    r = train_files(k.sim, k.learn, list(data), out_dir or MODELS_DIR / model.value, resume=resume, device=device,
+    project = load(config, set_, model_kind=model.value)
+    init_torch(device, project.learn.train.threads)
+    r = train_files(project.sim, project.learn, list(data), out_dir or MODELS_DIR / model.value, resume=resume, device=device,
                     progress=not quiet, init=init)
-    rows(f"koop train ({k.learn.model.kind})", train_rows(r))
+    rows(f"koop train ({project.learn.model.kind})", train_rows(r))
     warn(r.warnings)
     done(r, json_)
 
@@ -182,10 +185,10 @@ def evaluate(
     """The paper's protocol: predict test sequences, errors per step over 32, 64, 128 steps."""
     from learn.pipeline import evaluate_files, evaluate_tables, model_folders
 
-    k = load(config, set_)
+    project = load(config, set_)
     folders = model_folders(models, model_dirs)
-    init_torch(device, k.learn.train.threads)
-    r = evaluate_files(folders, list(data), out_dir, k.learn.eval if (config or set_) else None, device=device,
+    init_torch(device, project.learn.train.threads)
+    r = evaluate_files(folders, list(data), out_dir, project.learn.eval if (config or set_) else None, device=device,
                        animation=animation, max_radius=max_radius, limits=limits, train_data=train_data)
     for title, columns, table in evaluate_tables(r):
         grid(title, columns, table)
@@ -228,9 +231,9 @@ def demo(
     from koop.demo import run_demo
     from koop.report import summary_rows
 
-    k = load(config, set_)
-    init(k, device)
-    s = run_demo(k.sim, k.learn, out_dir, control=k.control, campaign=k.campaign, device=device, progress=not quiet, log=log,
+    project = load(config, set_)
+    init(project, device)
+    s = run_demo(project.sim, project.learn, out_dir, control=project.control, campaign=project.campaign, device=device, progress=not quiet, log=log,
                  validate_cells=validate_cells, windows=windows, baselines=baselines, campaign_scale=campaign_scale,
                  control_steps=control_steps, dmd_r=dmd_r, starts=starts, goal=goal,
                  **{n: v for n, v in (("unforced_epochs", unforced_epochs), ("baseline_updates", baseline_updates))

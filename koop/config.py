@@ -19,6 +19,7 @@ from learn.config import SECTIONS as LEARN_SECTIONS
 from learn.config import LearnConfig
 from mpc.config import SECTIONS as CONTROL_SECTIONS
 from mpc.config import ControlConfig
+from taichi_cfd.campaign import expand
 from taichi_cfd.config import SECTIONS as SIM_SECTIONS
 from taichi_cfd.config import Config, ConfigError, load_raw
 
@@ -42,8 +43,6 @@ def load(path: str | Path | None = None, sets: list[str] | tuple[str, ...] | Non
     if unknown:
         raise ConfigError(f"unknown config section(s) {unknown}; known: {sorted(KNOWN)}")
     if "campaign" in raw:
-        from taichi_cfd.campaign import expand
-
         expand(raw["campaign"])
     return KoopConfig(Config.from_dict({k: v for k, v in raw.items() if k in SIM_SECTIONS}),
                       LearnConfig.from_dict({k: v for k, v in raw.items() if k in LEARN_SECTIONS}),

@@ -18,6 +18,10 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from taichi_cfd.errors import ConfigError, KoopError
+
+# imported where used: koop.config (numpy), taichi_cfd.runtime (Taichi), learn.runtime (torch); `koop --help` skips them
+
 err = Console(stderr=True)  # messages: err.print(..., soft_wrap=True) keeps paths on one line
 out = Console()
 
@@ -28,8 +32,6 @@ class KoopGroup(typer.core.TyperGroup):
     Ctrl-C says what was kept. Anything else is a bug and keeps its traceback."""
 
     def invoke(self, ctx):
-        from taichi_cfd.errors import ConfigError, KoopError
-
         try:
             return super().invoke(ctx)
         except KoopError as e:

@@ -11,6 +11,8 @@ import typer
 from koop.console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
                           StartOpt, StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
 
+# each command imports its mpc module (Taichi, torch, matplotlib) when it runs: `koop --help` starts without them
+
 mpc_app = typer.Typer(invoke_without_command=True, help="Model predictive control with a learned model; "
                       "`koop mpc analyze RUN` finds the wake point the inputs follow.")
 pcontrol_app = typer.Typer(invoke_without_command=True, help="Proportional control u = K v(probe) / U; "
@@ -39,11 +41,11 @@ def mpc(
         return
     from mpc.spread import closed_loop_rows, run_closed_loop
 
-    k = load(config, set_, mpc_steps=steps)
-    init(k)
+    project = load(config, set_, mpc_steps=steps)
+    init(project)
     init_torch("cpu", 1)
-    r = run_closed_loop("mpc", k.sim, start, out_dir, starts, workers=workers, scheduler=scheduler, resume=resume,
-                        progress=not quiet, mc=k.control.mpc, model_dir=model, goal=goal)
+    r = run_closed_loop("mpc", project.sim, start, out_dir, starts, workers=workers, scheduler=scheduler, resume=resume,
+                        progress=not quiet, mc=project.control.mpc, model_dir=model, goal=goal)
     rows(*closed_loop_rows("mpc", r))
     done(r, json_)
 
@@ -65,14 +67,14 @@ def mpc_analyze(
     from mpc.analyze import summary_rows
     from mpc.law import analyze
 
-    k = None
+    project = None
     if validate:
-        k = load(config, set_)
-        init(k)
+        project = load(config, set_)
+        init(project)
     if law:
         init_torch("cpu", 1)
-    r = analyze(run, max_lag=max_lag, region=region, tie=tie, law=law, validate=validate, cfg=k and k.sim,
-                pc=k and k.control.pcontrol, progress=not quiet)
+    r = analyze(run, max_lag=max_lag, region=region, tie=tie, law=law, validate=validate, cfg=project and project.sim,
+                pc=project and project.control.pcontrol, progress=not quiet)
     rows(f"koop mpc analyze {run}", summary_rows(r))
     done(r, json_)
 
@@ -105,10 +107,10 @@ def pcontrol(
     from mpc.spread import closed_loop_rows, run_closed_loop
 
     xy, gain, lag = resolve_law(probe, gain, lag, from_mpc)
-    k = load(config, set_, pcontrol_steps=steps, pcontrol_every_step=every_step or None, pcontrol_lag=lag)
-    init(k)
-    r = run_closed_loop("pcontrol", k.sim, start, out_dir, starts, workers=workers, scheduler=scheduler,
-                        resume=resume, progress=not quiet, pc=k.control.pcontrol, gain=gain, probe=xy)
+    project = load(config, set_, pcontrol_steps=steps, pcontrol_every_step=every_step or None, pcontrol_lag=lag)
+    init(project)
+    r = run_closed_loop("pcontrol", project.sim, start, out_dir, starts, workers=workers, scheduler=scheduler,
+                        resume=resume, progress=not quiet, pc=project.control.pcontrol, gain=gain, probe=xy)
     rows(*closed_loop_rows("pcontrol", r))
     done(r, json_)
 
@@ -142,9 +144,9 @@ def pcontrol_sweep(
     """Every (sensor x, gain) pair as an episode on Dask; a heatmap of the lift ratio (resumable)."""
     from mpc.sweep import parse_range, run_sweep, summary_rows
 
-    k = load(config, set_, flow_re=re, pcontrol_steps=steps)
-    init(k)
-    r = run_sweep(k.sim, k.control.pcontrol, start, parse_range(x, "x"), parse_range(gain, "gain"), out_dir,
+    project = load(config, set_, flow_re=re, pcontrol_steps=steps)
+    init(project)
+    r = run_sweep(project.sim, project.control.pcontrol, start, parse_range(x, "x"), parse_range(gain, "gain"), out_dir,
                   scheduler=scheduler, workers=workers, progress=not quiet, log=log)
     rows("koop pcontrol sweep", summary_rows(r))
     done(r, json_)

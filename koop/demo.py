@@ -36,6 +36,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import os
+import platform
 import time
 from dataclasses import dataclass, field, replace
 from functools import partial
@@ -45,13 +48,16 @@ from typing import Callable
 from learn.config import LearnConfig
 from learn.pipeline import evaluate_files, train_files
 from mpc.config import STEADY, ControlConfig, MPCConfig, suppresses, verdict
+from mpc.figures import compare_figure
+from mpc.law import analyze
 from mpc.spread import Pool, loop_task, phase_leads, spread_of
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
-from taichi_cfd.campaign import manifest_files
+from taichi_cfd.campaign import EpisodeSpec, expand, manifest_files, run_campaign
 from taichi_cfd.episode import resume_or_restart, run_steady
 from taichi_cfd.resources import check_output_folder
+from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
 
@@ -114,7 +120,7 @@ class Stages:
             return result
         self.log(f"[demo] {name} ...")
         t0 = time.perf_counter()
-        result = plain(fn())
+        result = stage_record(fn())
         self.wall[name] = time.perf_counter() - t0
         self.done[name] = {"key": key, "result": result, "wall_s": self.wall[name]}
         write_json_atomic(self.path, self.done)
@@ -157,20 +163,18 @@ class Stages:
         return sum(d["wall_s"] for d in self.done.values() if not d.get("pool"))
 
 
-def plain(result) -> dict:
+def stage_record(result) -> dict:
     """A stage's record in ``stages.json``: a typed result's ``to_dict()``, or the dict itself."""
     return result.to_dict() if hasattr(result, "to_dict") else result
 
 
 def _timed(fn: Callable[[], dict]) -> tuple[dict, float]:
     t0 = time.perf_counter()
-    return plain(fn()), time.perf_counter() - t0
+    return stage_record(fn()), time.perf_counter() - t0
 
 
 def steady_task(cfg: Config, path: Path, sfd: bool = False) -> dict:
     """``run_steady`` on a worker, one solver thread (``sfd``: the base flow by selective frequency damping)."""
-    from taichi_cfd.runtime import ensure_taichi
-
     cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
     ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
     return run_steady(cfg, path, sfd=sfd, progress=False)
@@ -193,8 +197,6 @@ def demo_campaign(campaign: dict, start: Path, test: bool, scale: float, test_sn
     scaled by ``scale`` (training), or the held-out set (``test``): the unforced continuation
     (``unforced_snapshots``, first: the longest task), then random steps and switched feedback, one
     episode of each (``test_snapshots`` each) with other seeds and gains than any training episode."""
-    from taichi_cfd.campaign import EpisodeSpec, expand
-
     specs = expand(campaign or {"episodes": [{"name": "steps", "set": {"forcing.kind": "steps"}}]})
     init = {"sim.initial": str(start)}
     n = int((campaign or {}).get("snapshots", 300))
@@ -224,9 +226,6 @@ def held_out_lengths(eval_cfg, windows: int, forced_max: int = FORCED_HORIZON) -
 
 def machine() -> str:
     """'2 cores, Intel(R) Xeon(R) ... ' from /proc/cpuinfo where there is one."""
-    import os
-    import platform
-
     name = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -259,14 +258,13 @@ class DemoOptions:
     progress: bool = True
 
     def __post_init__(self):
-        import math
-
-        if (min(self.windows, self.unforced_epochs, self.baseline_updates, self.control_steps, self.starts) < 1
-                or not 0 < self.campaign_scale <= 10):
-            raise ConfigError(f"demo: windows = {self.windows}, unforced_epochs = {self.unforced_epochs}, "
-                              f"baseline_updates = {self.baseline_updates}, control_steps = {self.control_steps} and "
-                              f"starts = {self.starts} must all be >= 1 and 0 < campaign_scale = {self.campaign_scale} "
-                              "<= 10")
+        for name in ("windows", "unforced_epochs", "baseline_updates", "control_steps", "starts"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"demo: {name} = {value!r} must be an integer >= 1 (--{name.replace('_', '-')})")
+        if not 0 < self.campaign_scale <= 10:
+            raise ConfigError(f"demo: campaign_scale = {self.campaign_scale} must be in (0, 10] (--campaign-scale: "
+                              "the share of the config's campaign snapshots used for training)")
         if self.validate_cells < 10 or self.validate_cells % 10:
             raise ConfigError(f"demo: validate_cells = {self.validate_cells} must be a multiple of 10 (the DFG "
                               "channel), >= 10")
@@ -285,11 +283,13 @@ def check_options(**options) -> DemoOptions:
 
 
 def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, log: Callable[[str], None] = print,
-             **options) -> dict:
+             pool: Pool | None = None, **options) -> dict:
     """Every stage in order (module docstring) on one config; returns the summary (also
     ``summary.json``). ``options``: ``DemoOptions``' fields (windows, baselines, epochs, control
     steps, ...). The campaigns and closed loops run on a Dask pool of ``solver.threads`` workers."""
     opts = check_options(**options)
+    if pool is not None:  # a caller's pool (koop study: one for every Re), left running
+        return Demo(cfg, learn_cfg, Path(out_dir), opts, pool, log, owns_pool=False).run()
     pool = Pool(cfg.solver.threads)  # starts on first use: Demo refuses a bad run folder before that
     try:
         return Demo(cfg, learn_cfg, Path(out_dir), opts, pool, log).run()
@@ -303,11 +303,12 @@ class Demo:
     Every stage goes through ``Stages`` (skipped when unchanged); the pool runs the independent ones."""
 
     def __init__(self, cfg: Config, learn_cfg: LearnConfig, out: Path, opts: DemoOptions, pool: Pool,
-                 log: Callable[[str], None] = print):
+                 log: Callable[[str], None] = print, owns_pool: bool = True):
         out = check_output_folder(out)
         out.mkdir(parents=True, exist_ok=True)
         self.cfg, self.learn_cfg, self.out, self.opts, self.pool, self.log = cfg, learn_cfg, out, opts, pool, log
-        self.st = Stages(out, log)
+        self.owns_pool = owns_pool  # close it once the last closed loops are done
+        self.stages = Stages(out, log)
         self.unforced_len, self.forced_len, self.forced_h = held_out_lengths(learn_cfg.eval, opts.windows)
         self.start = out / "unforced.h5"  # its final state starts every later episode and closed loop
         # MPC's target: the Re 45 steady state (the paper's) or the unstable base flow at the run's Re (SFD)
@@ -336,7 +337,7 @@ class Demo:
         analysis = self.closed_loops()
         leads, period, spreads = self.phases_and_law(analysis)
         summary = self.summary(validation, unforced, goal_info, trained, evaluated, analysis, leads, period, spreads)
-        summary["wall_s"] = {**self.st.wall, "total": time.perf_counter() - t_all, "all_stages": self.st.full_wall()}
+        summary["wall_s"] = {**self.stages.wall, "total": time.perf_counter() - t_all, "all_stages": self.stages.full_wall()}
         summary["answer"] = answer(summary)
         text = report(summary, evaluated)
         write_json_atomic(self.out / "summary.json", summary)
@@ -352,7 +353,7 @@ class Demo:
             r = v.dfg1(cells, 0.05, t_max=150.0, tol=5e-4, progress=self.opts.progress)
             v.plot(r, out / "dfg1.png")
             return {k: x for k, x in r.items() if not k.startswith("_")}
-        return self.st.run("validation", {"cells": cells}, [], [out / "dfg1.png"], val)
+        return self.stages.run("validation", {"cells": cells}, [], [out / "dfg1.png"], val)
 
     def pcontrol_job(self, name: str, probe, gain: float | None = None, lag: int = 0) -> tuple:
         """The stage of the P-law at ``probe`` (a name or (x, y)) from the demo's start."""
@@ -379,7 +380,7 @@ class Demo:
         cfg, out, progress = self.cfg, self.out, self.opts.progress
         none = replace(cfg.forcing, kind="none")
         c = replace(cfg, forcing=none)
-        unforced = self.st.run("sim_unforced", c.to_dict(), [], [self.start],
+        unforced = self.stages.run("sim_unforced", c.to_dict(), [], [self.start],
                                lambda: resume_or_restart(c, self.start, progress=progress))
         if self.opts.goal == "re45":
             goal_cfg = replace(cfg, flow=replace(cfg.flow, re=45.0), sim=replace(cfg.sim, steady_max=300.0), forcing=none)
@@ -388,7 +389,7 @@ class Demo:
         sfd = self.opts.goal == "base"
         goal_job = ("goal", {**goal_cfg.to_dict(), **({"sfd": True} if sfd else {})}, [], [self.goal],
                     partial(steady_task, goal_cfg, self.goal, sfd), "sim")
-        got = self.st.run_group("data_goal_pcontrol_d*", [goal_job, self.pcontrol_job("d*", "d*")], self.pool,
+        got = self.stages.run_group("data_goal_pcontrol_d*", [goal_job, self.pcontrol_job("d*", "d*")], self.pool,
                                 while_running=self.campaigns)
         self.loops["pcontrol d*"] = got["pcontrol_d*"]
         self.plaw = Path(got["pcontrol_d*"]["out"]) / "episode.h5"
@@ -404,14 +405,12 @@ class Demo:
     def campaigns(self) -> None:
         """The held-out set (first: its unforced continuation is the longest task), then the training
         campaign, on the demo's pool."""
-        from taichi_cfd.campaign import run_campaign
-
         base = replace(self.cfg, solver=replace(self.cfg.solver, threads=1))
         for name, test in (("campaign_test", True), ("campaign", False)):
             specs = demo_campaign(self.opts.campaign, self.start, test, self.opts.campaign_scale, self.forced_len,
                                   self.unforced_len)
             folder = self.out / name
-            self.camp[name] = self.st.run(
+            self.camp[name] = self.stages.run(
                 name, {"specs": [s.changes for s in specs], "base": base.to_dict()}, [self.start],
                 [folder / "manifest.json"],
                 lambda: {"files": [str(p) for p in run_campaign(base, specs, folder, scheduler=self.pool.address,
@@ -427,34 +426,34 @@ class Demo:
                     channels_figure(ep, ep.snapshots.shape[0] - 1, out / f"{path.stem}_channels.png")
                     vorticity_gif(ep, out / f"{path.stem}_vorticity.gif", max_frames=64)  # 4 shedding periods
             return {}
-        self.st.run("figures", {}, [self.start, self.forced_files[0]], [out / "unforced_vorticity.gif"], draw)
+        self.stages.run("figures", {}, [self.start, self.forced_files[0]], [out / "unforced_vorticity.gif"], draw)
 
     def train_and_evaluate(self) -> tuple[dict, dict]:
         """Deep Koopman, DMD (and the baselines) on the unforced and on the forced data, each set then
         evaluated on its held-out episodes. Every budget is a count of epochs, the same on any machine;
         train.max_minutes only caps."""
-        cfg, lc0, out, o = self.cfg, self.learn_cfg, self.out, self.opts
+        cfg, base_learn, out, o = self.cfg, self.learn_cfg, self.out, self.opts
         kinds = ("koopman", "dmd") + (BASELINES if o.baselines else ())
         trained, evaluated, self.folders = {}, {}, {}
         for name, forced_model, data, test, horizons in (
-                ("unforced", False, [self.start], self.unforced_test, lc0.eval.horizons),
+                ("unforced", False, [self.start], self.unforced_test, base_learn.eval.horizons),
                 ("forced", True, [out / "campaign" / "manifest.json", self.plaw], self.test_files, self.forced_h)):
             folders = self.folders[name] = {}
             for kind in kinds:
-                tc = lc0.train  # the forced Deep Koopman model: the config's budget
+                tc = base_learn.train  # the forced Deep Koopman model: the config's budget
                 if kind == "koopman" and not forced_model:
                     tc = replace(tc, epochs=o.unforced_epochs)
                 elif kind in BASELINES:  # a fixed number of updates, however large the data set
                     tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=o.baseline_updates)
-                lc = replace(lc0, model=replace(lc0.model, kind=kind, forced=forced_model), train=tc)
+                lc = replace(base_learn, model=replace(base_learn.model, kind=kind, forced=forced_model), train=tc)
                 folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
                 stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
-                trained[stage.removeprefix("train_")] = self.st.run(
+                trained[stage.removeprefix("train_")] = self.stages.run(
                     stage, {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
                     lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
                                         device=o.device, progress=o.progress), code="learn")
-            ec = replace(lc0.eval, horizons=horizons)
-            evaluated[name] = self.st.run(
+            ec = replace(base_learn.eval, horizons=horizons)
+            evaluated[name] = self.stages.run(
                 f"eval_{name}", {"eval": ec.__dict__, "models": kinds}, [*folders.values(), *test],
                 [out / f"eval_{name}" / "errors.csv"],
                 lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", ec, device=o.device),
@@ -464,15 +463,13 @@ class Demo:
     def closed_loops(self) -> dict:
         """MPC with each model and the P-law at d*/2 and 2 d*: four loops on the pool at once; then the
         law on the centreline the MPC's inputs follow, and the MPC's exact feedback map."""
-        from mpc.law import analyze
-
         jobs = [self.mpc_job("mpc", "koopman", self.mc), self.mpc_job("mpc_dmd", "dmd", self.mc_dmd)]
         jobs += [self.pcontrol_job(p, p) for p in PROBES[1:]]
-        got = self.st.run_group("closed_loops", jobs, self.pool)
+        got = self.stages.run_group("closed_loops", jobs, self.pool)
         self.loops.update({"mpc": got["mpc"], "mpc_dmd": got["mpc_dmd"],
                            **{f"pcontrol {p}": got[f"pcontrol_{p}"] for p in PROBES[1:]}})
         mpc = self.out / "mpc"
-        return self.st.run("analysis", {"region": "centreline"}, [mpc / "episode.h5"], [mpc / "analysis.json"],
+        return self.stages.run("analysis", {"region": "centreline"}, [mpc / "episode.h5"], [mpc / "analysis.json"],
                            lambda: analyze(mpc, max_lag=min(8, (self.opts.control_steps - self.mc.history) // 3),
                                            law=True), code="control")
 
@@ -483,8 +480,6 @@ class Demo:
         Ordered so that no job waits for a reference another job is simulating: the first run of each
         phase (it simulates the phase's reference), then the law (the demo's start: its reference
         exists), then the other runs of each phase."""
-        from mpc.figures import compare_figure
-
         cfg, out = self.cfg, self.out
         leads, period, _ = phase_leads(cfg, self.start, self.opts.starts)
         by_phase = []
@@ -501,14 +496,15 @@ class Demo:
         law_job = self.pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"],
                                     analysis["lag"])
         jobs = [p[0] for p in by_phase] + [law_job] + [job for round_ in zip(*(p[1:] for p in by_phase)) for job in round_]
-        got = self.st.run_group("closed_loop_phases_law", jobs, self.pool)
+        got = self.stages.run_group("closed_loop_phases_law", jobs, self.pool)
         self.loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
         spreads = {name: spread_of([first, *(got[f"{name}_phase{j}"] for j in range(1, len(leads)))])
                    for name, first in (("mpc", self.loops["mpc"]), ("mpc_dmd", self.loops["mpc_dmd"]),
                                        ("pcontrol_d*", self.loops["pcontrol d*"]))}
         for sp in spreads.values():  # the worst phase's verdict beside the numbers
             sp["verdict"] = spread_verdict(sp)
-        self.pool.close()
+        if self.owns_pool:
+            self.pool.close()
         pfolders = [Path(self.loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
         compare_figure(pfolders, out / "pcontrol_residuals.png",
                        labels=[*(f"P-law at {p}" for p in PROBES), "the law read off MPC"])

@@ -31,7 +31,7 @@ PAPER = {"cd_mean": "1.40-1.45 (unconfined, approx.)",  # at Re 50; the St refer
 GOAL_TEXT = {"re45": "the Re 45 steady state (the paper's)",
              "base": "the unstable base flow at the run's Re (selective frequency damping)"}
 
-def _f(x, fmt=".3f") -> str:
+def _num(x, fmt=".3f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
@@ -39,7 +39,7 @@ LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "takeishi": "Takeishi", "vbf"
           "mean_field": "mean field", "persistence": "persistence"}
 
 
-def _ci(e: dict) -> str:
+def _error_ci(e: dict) -> str:
     """'36.6 % [33.0, 40.1]': the fluctuation error, mean over steps 1..h, and its 90 % interval."""
     return ci_text(e, unit=" %", count=False)
 
@@ -54,8 +54,8 @@ def _prediction_line(s: dict, name: str, label: str) -> str:
     h = str(max(s["evaluation"][name]["horizons"]))
     rows = {k.removesuffix(f"_{name}"): v[h] for k, v in s["prediction"].items() if k.endswith(f"_{name}")}
     n = min(e.get("independent", 0) for e in rows.values())
-    models = ", ".join(f"{LABELS.get(k, k)} {_ci(e)}" for k, e in rows.items() if k not in ("mean_field", "persistence"))
-    trivial = ", ".join(f"{LABELS[k]} {_ci(rows[k])}" for k in ("mean_field", "persistence") if k in rows)
+    models = ", ".join(f"{LABELS.get(k, k)} {_error_ci(e)}" for k, e in rows.items() if k not in ("mean_field", "persistence"))
+    trivial = ", ".join(f"{LABELS[k]} {_error_ci(rows[k])}" for k in ("mean_field", "persistence") if k in rows)
     return (f"**Prediction, {label}, {h} steps** (fluctuation error, mean over steps 1..{h}, 90 % interval over "
             f"{n} independent windows): {models}; against {trivial}.")
 
@@ -146,7 +146,7 @@ def _prediction_section(s: dict, evaluated: dict) -> list[str]:
              "|---|---|---|" + "---|" * width]
     for name, label in (("unforced", "unforced continuation"), ("forced", "held-out steps + feedback")):
         for model, hs in evaluated[name]["models"].items():
-            cells = [f"{_ci(e)} (n {e.get('independent', '-')}) ({100 * e['rel_err_mean']:.3f} %)" for e in hs.values()]
+            cells = [f"{_error_ci(e)} (n {e.get('independent', '-')}) ({100 * e['rel_err_mean']:.3f} %)" for e in hs.values()]
             paper = {("unforced", "koopman"): PAPER["unforced_128"], ("forced", "koopman"): PAPER["forced_64"]}
             cells += [""] * (width - len(cells))
             lines.append(f"| {label} | {LABELS.get(model, model)} | {paper.get((name, model), '')} | "
@@ -154,13 +154,13 @@ def _prediction_section(s: dict, evaluated: dict) -> list[str]:
         by_kind = evaluated[name].get("by_kind", {})
         for kind, r in (by_kind.items() if len(by_kind) > 1 else ()):
             for model, hs in r["summary"].items():
-                cells = [f"{_ci(e)} (n {e.get('independent', '-')})" for e in hs.values()] + [""] * (width - len(hs))
+                cells = [f"{_error_ci(e)} (n {e.get('independent', '-')})" for e in hs.values()] + [""] * (width - len(hs))
                 lines.append(f"| {kind} episodes only | {LABELS.get(model, model)} | | " + " | ".join(cells) + " |")
     proto = evaluated["forced"].get("control_protocol")
     if proto:
         lines += ["", f"The MPC's view (A from {proto['history']} steps, then {proto['horizon']} steps from the newest "
                   "frame under the recorded inputs, held-out data): probe v / lift proxy error over the rms of the truth: "
-                  + "; ".join(f"{LABELS.get(k, k)} {_f(e['probe_err_mean'])} / {_f(e['lift_err_mean'])}"
+                  + "; ".join(f"{LABELS.get(k, k)} {_num(e['probe_err_mean'])} / {_num(e['lift_err_mean'])}"
                               for k, e in evaluated["forced"].get("control", {}).items()) + "."]
     return lines
 
@@ -182,8 +182,8 @@ def _control_section(s: dict) -> list[str]:
     rows.append((f"the law read off MPC: {law['gain']:.3f} v at ({law['probe_xy'][0]:.2f}, {law['probe_xy'][1]:.2f}) D",
                  PAPER["analysis"], law))
     for label, paper, m in rows:
-        lines.append(f"| {label} | {paper} | {_f(m['lift_ratio'])} | {_f(m['residual_ratio'])} | {_f(m['max_abs_u'])} | "
-                     f"{_f(m.get('u_mean'), '+.4f')} | {_f(m.get('abs_u_mean'), '.4f')} | {_f(m.get('cl_mean'), '+.4f')} |")
+        lines.append(f"| {label} | {paper} | {_num(m['lift_ratio'])} | {_num(m['residual_ratio'])} | {_num(m['max_abs_u'])} | "
+                     f"{_num(m.get('u_mean'), '+.4f')} | {_num(m.get('abs_u_mean'), '.4f')} | {_num(m.get('cl_mean'), '+.4f')} |")
     if s["starts"] <= 1:
         return lines
     lines += ["", f"From {s['starts']} phases of the shedding cycle (leads "
@@ -213,9 +213,9 @@ def _analysis_section(s: dict) -> list[str]:
             f"{a['at_d_star']['gain']:.3f}, R^2 {a['at_d_star']['score']:.2f}. The MPC's exact law u_0 = k'c + k_0 "
             f"reproduces its inputs to {lw['max_abs_deviation']:.1e}; its sensitivity to v peaks at "
             f"({lw['peak_x_over_d']:.2f}, {lw['peak_y_over_d']:.2f}) D (mpc/mpc_law.png). Controller / solver ms per "
-            f"interval: Deep Koopman {_f(s['mpc']['controller_ms_per_step'], '.2f')} / "
-            f"{_f(s['mpc']['solver_ms_per_interval'], '.1f')}, DMD {_f(s['mpc_dmd']['controller_ms_per_step'], '.2f')} / "
-            f"{_f(s['mpc_dmd']['solver_ms_per_interval'], '.1f')}.", ""]
+            f"interval: Deep Koopman {_num(s['mpc']['controller_ms_per_step'], '.2f')} / "
+            f"{_num(s['mpc']['solver_ms_per_interval'], '.1f')}, DMD {_num(s['mpc_dmd']['controller_ms_per_step'], '.2f')} / "
+            f"{_num(s['mpc_dmd']['solver_ms_per_interval'], '.1f')}.", ""]
 
 
 def _figures_section(evaluated: dict) -> list[str]:
@@ -281,7 +281,7 @@ def summary_rows(s: dict) -> list[tuple]:
             ("solver MLUPS", sol["mlups"], None, "while recording")]
     for name, hs in s["prediction"].items():  # the longest horizon of each test set
         h = str(max(int(k) for k in hs))
-        rows.append((f"{name} {h} steps: fluct. error [%] (90 % CI, n)", f"{_ci(hs[h])} (n {hs[h].get('independent')})",
+        rows.append((f"{name} {h} steps: fluct. error [%] (90 % CI, n)", f"{_error_ci(hs[h])} (n {hs[h].get('independent')})",
                      None, ""))
     for name in ("mpc", "mpc_dmd"):
         m = s[name]

@@ -27,15 +27,20 @@ from typing import Callable
 
 import numpy as np
 
+# matplotlib is imported where the figure is drawn (residual_figure): the study's stages run without it.
+
 from koop.demo import Stages, machine, run_demo
 from koop.config import KoopConfig
 from learn.pipeline import train_files
 from mpc.config import CRITERION, margin, verdict
 from mpc.loop import load_run_json
-from mpc.spread import SPREAD_KEYS, run_spread, spread_of
+from mpc.run import run_mpc
+from mpc.spread import SPREAD_KEYS, Pool, run_spread, spread_of
 from mpc.sweep import run_sweep
+from taichi_cfd import validate as v
 from taichi_cfd.config import ConfigError
-from taichi_cfd.datafile import save_figure, write_json_atomic, write_text_atomic
+from taichi_cfd.datafile import write_json_atomic, write_text_atomic
+from taichi_cfd.figures import save_figure
 from taichi_cfd.signals import blockage_epsilon, williamson_st
 
 CONTROLLERS = {"uncontrolled": "uncontrolled", "plaw_paper": "P-law K = 0.4 at d* (the paper's)",
@@ -119,7 +124,13 @@ class Study:
         self.st = Stages(self.out, log)
 
     def run(self) -> dict:
-        per_re = {f"{k.sim.flow.re:g}": self.one_re(name, k) for name, k in self.configs}
+        # one Dask pool for every Re: each demo's campaigns and closed loops, the maps, every spread
+        # (its workers keep their compiled kernels from one stage to the next)
+        self.pool = Pool(self.configs[0][1].sim.solver.threads)
+        try:
+            per_re = {f"{k.sim.flow.re:g}": self.one_re(name, k) for name, k in self.configs}
+        finally:
+            self.pool.close()
         summary = {"machine": machine(), "criterion": CRITERION, "re": per_re, "resolution": self.resolution(),
                    "options": {k: v for k, v in self.opts.__dict__.items()}, "controllers": CONTROLLERS}
         summary["figure"] = str(residual_figure(summary, self.out / "residual_vs_re.png"))
@@ -131,21 +142,22 @@ class Study:
         cfg, o, re = k.sim, self.opts, k.sim.flow.re
         folder = self.out / f"re{re:g}"
         self.log(f"[study] Re {re:g} ({name}): the demo -> {folder}")
-        d = run_demo(cfg, k.learn, folder, log=self.log, control=k.control, campaign=k.campaign,
+        d = run_demo(cfg, k.learn, folder, log=self.log, pool=self.pool, control=k.control, campaign=k.campaign,
                      progress=self.progress, **{"baselines": False, **o.demo})
         start, starts, steps = folder / "unforced.h5", d["starts"], d["control_steps"]
         pc = replace(k.control.pcontrol, steps=steps)
         sweep = self.st.run(f"re{re:g}_sweep", {"x": o.sweep_x, "gain": o.sweep_gain, "steps": o.sweep_steps,
                                                  "pcontrol": pc.__dict__}, [start], [folder / "sweep" / "sweep.json"],
                             lambda: run_sweep(cfg, replace(pc, steps=o.sweep_steps), start, np.array(o.sweep_x),
-                                              np.array(o.sweep_gain), folder / "sweep", workers=cfg.solver.threads,
+                                              np.array(o.sweep_gain), folder / "sweep", scheduler=self.pool.address,
                                               progress=self.progress, log=self.log), code="control")
         b = sweep["best_case"]
         best = self.st.run(f"re{re:g}_best_plaw", {"best": b, "pcontrol": pc.__dict__, "starts": starts}, [start],
                            [folder / "best_plaw" / "spread.json"],
                            lambda: run_spread("pcontrol", cfg, starts, start, folder / "best_plaw", pc=pc, gain=b["gain"],
                                               probe=(b["x"], sweep["y"]), progress=self.progress,
-                                              cache=folder / "reference").to_dict(), code="control")
+                                              scheduler=self.pool.address, cache=folder / "reference").to_dict(),
+                           code="control")
         refs = [p["cl_mean_reference"] for p in demo_phases(folder, starts)]  # each phase's uncontrolled run
         rows = {"uncontrolled": {"verdict": "does not suppress", "cl_mean": _median_range(refs),
                                  **{x: _median_range([v]) for x, v in (("lift_ratio", 1.0), ("residual_ratio", 1.0),
@@ -234,15 +246,14 @@ class Study:
         return self.st.run(stage, {"mpc": mc.__dict__, "starts": starts, **(settings or {})}, [model, goal, start],
                            [out / "spread.json"],
                            lambda: run_spread("mpc", cfg, starts, start, out, mc=mc, model_dir=model, goal=goal,
-                                              progress=self.progress, cache=folder / "reference").to_dict(),
+                                              progress=self.progress, scheduler=self.pool.address,
+                                              cache=folder / "reference").to_dict(),
                            code="control")
 
     def resolution(self) -> dict | None:
         """St and C_D of the developed shedding at the highest Re at 20 cells per D and at ``resolution``."""
         if not self.opts.resolution:
             return None
-        from taichi_cfd import validate as v
-
         name, k = max(self.configs, key=lambda c: c[1].sim.flow.re)
         cells = sorted({k.sim.flow.cells_per_d, *self.opts.resolution})
         t_end = self.opts.resolution_t
@@ -283,8 +294,6 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     states its own controller drives the flow into. Folders OUT/round{j}/mpc and OUT/round{j}/model;
     every step a cached stage (``stages``, named ``name``_round{j}_*; ``cache``: the uncontrolled references).
     Returns the rounds (round ``rounds`` is the final model's run)."""
-    from mpc.run import run_mpc
-
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(epochs, int) or epochs < 1:
         raise ConfigError(f"aggregation: rounds = {rounds!r} and epochs = {epochs!r} must be integers >= 1")
     st = stages or Stages(Path(out))

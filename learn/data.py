@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from taichi_cfd.campaign import MANIFEST
 from taichi_cfd.datafile import DataFileError, open_episode
 
 
@@ -57,21 +58,37 @@ def truncation_warnings(episodes: list[EpisodeArrays]) -> list[str]:
             "with koop sim --resume" for ep in episodes if ep.truncated]
 
 
+class ObservationMismatch(DataFileError):
+    """A readable episode whose channels or observation grid differ from the expected ones (given, or
+    the first file's): the one refusal of ``load_episodes`` that is about the observation settings."""
+
+
+def folder_refusal(folder: Path) -> str:
+    """What to say of a folder given as an episode file: a campaign's manifest, or its episode files."""
+    if (folder / MANIFEST).is_file():
+        return (f"{folder}: is a campaign folder, not an episode file; give {folder / MANIFEST} "
+                "(its finished episodes)")
+    return f"{folder}: is a folder, not an episode file; give the episode files (.h5) in it"
+
+
 def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
                   grid_shape: tuple[int, int] | None = None) -> list[EpisodeArrays]:
-    """Read episode files; refuse (naming the file) ones whose channels or grid differ."""
+    """Read episode files; refuse (naming the file) a folder, a file that is not a readable episode
+    (``open_episode``), one holding NaN or inf, and (``ObservationMismatch``) one whose channels or grid differ."""
     out = []
     for p in paths:
+        if Path(p).is_dir():
+            raise DataFileError(folder_refusal(Path(p)))
         with open_episode(p) as ep:
             ch = ep.channels
             shape = tuple(ep.snapshots.shape[2:])
             want_ch = channels if channels is not None else (out[0].channels if out else ch)
             want_shape = grid_shape if grid_shape is not None else (out[0].frames.shape[2:] if out else shape)
             if list(ch) != list(want_ch):
-                raise DataFileError(f"{p}: channels {ch} differ from the expected {list(want_ch)}")
+                raise ObservationMismatch(f"{p}: channels {ch} differ from the expected {list(want_ch)}")
             if tuple(shape) != tuple(want_shape):
-                raise DataFileError(f"{p}: grid {shape[0]} x {shape[1]} differs from the expected "
-                                    f"{want_shape[0]} x {want_shape[1]}")
+                raise ObservationMismatch(f"{p}: grid {shape[0]} x {shape[1]} differs from the expected "
+                                          f"{want_shape[0]} x {want_shape[1]}")
             frames = ep.snapshots[...].astype(np.float32)
             bad = ~np.isfinite(frames).reshape(len(frames), -1).all(axis=1) | ~np.isfinite(ep.u)
             if bad.any():

@@ -59,9 +59,10 @@ class DMDModel:
         return cls(modes.float(), a.float(), None if b is None else b.float(), norm, config, meta)
 
     @classmethod
-    def train_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
-                  resume: bool = False, device: str = "cpu", progress: bool = False, init=None) -> tuple["DMDModel", dict]:
-        """Closed-form fit on the training frames; the one-step error on train and validation frames as history."""
+    def fit_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
+                init=None) -> tuple["DMDModel", dict]:
+        """Closed-form fit on the training frames, saved as the model folder ``out_dir`` (no training run:
+        nothing to resume, CPU only); the one-step error on train and validation frames as history."""
         if init is not None:
             raise ModelError("--init applies to trained networks, not to DMD")
         t0 = time.perf_counter()

@@ -112,11 +112,11 @@ class NetworkModel:
         return cls(net, norm, config, meta)
 
     @classmethod
-    def train_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
-                  resume: bool = False, device: str = "cpu", progress: bool = False,
-                  init: "NetworkModel | None" = None) -> tuple["NetworkModel", dict]:
-        """Build (optionally from ``init``'s weights, its B included; an input matrix B it lacks starts at
-        zero) and train."""
+    def for_training(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict,
+                     init: "NetworkModel | None" = None) -> "NetworkModel":
+        """The model a training run starts from (``learn.train.train`` then trains it): built for the
+        config and ``meta['observation']``, with ``init``'s weights (its B included; an input matrix B it
+        lacks starts at zero), else set up from the training data (``prepare``)."""
         grid = (meta["observation"]["ny"], meta["observation"]["nx"])
         model = cls.build(config, list(meta["observation"]["channels"]), grid, meta, norm)
         if init is not None:
@@ -135,10 +135,7 @@ class NetworkModel:
                                  "than the config's")
         if init is None:
             model.prepare(episodes, split)
-        from learn.train import train  # here, not at the top: learn.train sits above the models, never below
-
-        hist = train(model, episodes, split, config.train, out_dir, resume=resume, device=device, progress=progress)
-        return model, hist
+        return model
 
     def input_matrix(self) -> torch.Tensor | None:
         """B (k, m) of the network (None: trained without inputs, or no linear dynamics)."""

@@ -48,9 +48,12 @@ from learn.data import EpisodeArrays
 from learn.dynamics import DynamicsModel, LinearDynamics, ModelError, check_data
 from learn.linear import pod
 from taichi_cfd.config import ConfigError
-from taichi_cfd.datafile import atomic_path, save_figure
+from taichi_cfd.datafile import atomic_path
+from taichi_cfd.figures import save_figure
 from taichi_cfd.observation import velocity
-from taichi_cfd.show import vorticity_of
+from taichi_cfd.show import field_gif, vorticity_of
+
+# matplotlib is imported in error_figures, the one place that draws: koop.report imports this module without it
 
 
 def unseen_range(ep: EpisodeArrays, models: list[DynamicsModel]) -> tuple[int, int]:
@@ -179,8 +182,9 @@ def lift_readout(episodes: list[EpisodeArrays], ranges: list[tuple[int, int]], m
     return LiftReadout(mean.astype(np.float32), scale, weights, std, float(1 - resid.var() / std**2))
 
 
-def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarray, n: int) -> dict:
-    """name -> f(truth (S, L, C, H, W)) -> prediction of the same shape."""
+def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarray, n: int) -> tuple[dict, str]:
+    """name -> f(truth (S, L, C, H, W)) -> prediction of the same shape; and where the mean field came from
+    (the training data: the first model's field normaliser; else the test data's ``mean_field``)."""
     train_mean = next((m.norm.mean for m in models.values()
                        if getattr(getattr(m, "norm", None), "mean", np.zeros(1)).ndim == 3), None)
     mean = train_mean if train_mean is not None else mean_field
@@ -250,7 +254,7 @@ def truth_statistics(episodes: list[EpisodeArrays], ranges: list[tuple[int, int]
     return TruthStatistics(mean_field, samplers, probe_scale)
 
 
-def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | None, pr: Protocol,
+def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | None, proto: Protocol,
                max_radius: float | None = None) -> tuple[dict, dict]:
     """name -> f(truth (S, L, C, H, W), u (S, L)) -> prediction (S, L, C, H, W): the models, the
     reference predictors and the oracles; and the MPC's view (steps n..n+T from the newest frame,
@@ -259,14 +263,14 @@ def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | Non
     taken = (set(refs) | set(oracles or {})) & set(models)
     if taken or set(refs) & set(oracles or {}):
         raise ModelError(f"model names {sorted(taken)} are taken by the reference predictors or oracles")
-    full = {name: (lambda x, uu, m=m, n=pr.history[name]:
-                   predict(m, torch.from_numpy(x), uu, n, pr.length, max_radius).cpu().numpy())
+    full = {name: (lambda x, uu, m=m, n=proto.history[name]:
+                   predict(m, torch.from_numpy(x), uu, n, proto.length, max_radius).cpu().numpy())
             for name, m in models.items()}
     full.update({name: (lambda x, uu, f=f: f(x)) for name, f in refs.items()})
     full.update({name: (lambda x, uu, f=f: f(x, uu.numpy())) for name, f in (oracles or {}).items()})
     view = {}
-    if pr.control:
-        n_c, t_c = pr.n_c, pr.t_c
+    if proto.control:
+        n_c, t_c = proto.n_c, proto.t_c
         for name, m in models.items():
             view[name] = (lambda x, uu, m=m: _numpy(control_predict(m, torch.from_numpy(x), uu, n_c, t_c, max_radius)))
         if refs:  # the mean field, and the newest frame held
@@ -275,15 +279,15 @@ def predictors(models: dict[str, DynamicsModel], refs: dict, oracles: dict | Non
     return full, view
 
 
-def score(episodes: list[EpisodeArrays], pr: Protocol, ts: TruthStatistics, full: dict, view: dict,
+def score(episodes: list[EpisodeArrays], proto: Protocol, truth_stats: TruthStatistics, full: dict, view: dict,
           readout: "LiftReadout | None", sample_from: set[str], chunk: int = 4) -> tuple[dict, dict, dict | None]:
     """Every predictor on every sequence, ``chunk`` sequences at a time: per-step errors
     {name: {rel, fluct, probe: (S, L)}}, the MPC's view {name: {probe, lift: (S, T)}}, and the
     first sequence with the predictions of ``sample_from`` (for the animation)."""
     ch = episodes[0].channels
-    n_c, t_c, length, starts = pr.n_c, pr.t_c, pr.length, pr.starts
+    n_c, t_c, length, starts = proto.n_c, proto.t_c, proto.length, proto.starts
     errs = {name: {k: np.zeros((len(starts), length)) for k in ("rel", "fluct", "probe")} for name in full}
-    cerrs = {name: {k: np.full((len(starts), t_c), np.nan) for k in ("probe", "lift")} for name in view}
+    control_errors = {name: {k: np.full((len(starts), t_c), np.nan) for k in ("probe", "lift")} for name in view}
     sample = None
     for s0 in range(0, len(starts), chunk):
         part = starts[s0: s0 + chunk]
@@ -292,29 +296,33 @@ def score(episodes: list[EpisodeArrays], pr: Protocol, ts: TruthStatistics, full
         u = torch.from_numpy(np.stack([episodes[e].u[s: s + length] for e, s in part]))
         # the truth side of every error, once per chunk: L1(x), L1(x - x_mean), probe v
         l1 = np.abs(truth).sum(axis=(2, 3, 4))  # (S, L)
-        fl = np.stack([np.abs(truth[j] - ts.mean_field[e]).sum(axis=(1, 2, 3)) for j, (e, _) in enumerate(part)])
-        vt = [ts.samplers[e](y_velocity(truth[j], ch)) if e in ts.probe_scale else None for j, (e, _) in enumerate(part)]
+        l1_fluct = np.stack([np.abs(truth[j] - truth_stats.mean_field[e]).sum(axis=(1, 2, 3))
+                             for j, (e, _) in enumerate(part)])  # (S, L)
+        v_truth = [truth_stats.samplers[e](y_velocity(truth[j], ch)) if e in truth_stats.probe_scale else None
+                   for j, (e, _) in enumerate(part)]  # per sequence: probe v (L, P), or None
         for name, f in full.items():
             pred = f(truth, u)
-            d = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
-            errs[name]["rel"][rows] = d / l1
-            errs[name]["fluct"][rows] = d / fl
-            errs[name]["probe"][rows] = _probe_errors(pred, vt, part, ts.samplers, ts.probe_scale, ch)
+            l1_err = np.abs(pred - truth).sum(axis=(2, 3, 4))  # (S, L)
+            errs[name]["rel"][rows] = l1_err / l1
+            errs[name]["fluct"][rows] = l1_err / l1_fluct
+            errs[name]["probe"][rows] = _probe_errors(pred, v_truth, part, truth_stats.samplers,
+                                                      truth_stats.probe_scale, ch)
             if s0 == 0 and name in sample_from:  # the first sequence, for the animation
                 sample = sample or {"truth": truth[0], "u": u[0].numpy(), "pred": {}, "channels": ch,
                                     "extent": episodes[part[0][0]].extent, "start": part[0]}
                 sample["pred"][name] = pred[0]
-        tc = truth[:, n_c + 1: n_c + t_c + 1]  # (S, T, C, H, W): the steps the MPC predicts
+        truth_view = truth[:, n_c + 1: n_c + t_c + 1]  # (S, T, C, H, W): the steps the MPC predicts
         for name, f in view.items():
             pred = f(truth, u)
             if pred is None:
                 continue
             pred = pred[:, 1:]
-            cerrs[name]["probe"][rows] = _probe_errors(pred, [None if v is None else v[n_c + 1: n_c + t_c + 1] for v in vt],
-                                                       part, ts.samplers, ts.probe_scale, ch)
+            v_view = [None if v is None else v[n_c + 1: n_c + t_c + 1] for v in v_truth]
+            control_errors[name]["probe"][rows] = _probe_errors(pred, v_view, part, truth_stats.samplers,
+                                                                truth_stats.probe_scale, ch)
             if readout is not None:
-                cerrs[name]["lift"][rows] = readout.error(pred, tc)
-    return errs, cerrs, sample
+                control_errors[name]["lift"][rows] = readout.error(pred, truth_view)
+    return errs, control_errors, sample
 
 
 def check_max_radius(max_radius: float | None) -> None:
@@ -372,36 +380,37 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     ``max_radius``: the eigenvalue clip of every model's A (None: each model's own).
     """
     check_max_radius(max_radius)
-    pr = protocol(models, episodes, cfg)
-    ts = truth_statistics(episodes, pr.ranges)
-    readout = lift_readout(episodes, pr.ranges) if pr.control else None
-    refs, mean_source = reference_predictors(models, ts.mean_field[0], cfg.history) if references else ({}, None)
-    full, view = predictors(models, refs, oracles, pr, max_radius)
-    errs, cerrs, sample = score(episodes, pr, ts, full, view, readout, set(models), chunk)
-    starts, horizons, length = pr.starts, pr.horizons, pr.length
+    proto = protocol(models, episodes, cfg)
+    truth_stats = truth_statistics(episodes, proto.ranges)
+    readout = lift_readout(episodes, proto.ranges) if proto.control else None
+    refs, mean_source = (reference_predictors(models, truth_stats.mean_field[0], cfg.history) if references
+                         else ({}, None))
+    full, view = predictors(models, refs, oracles, proto, max_radius)
+    errs, control_errors, sample = score(episodes, proto, truth_stats, full, view, readout, set(models), chunk)
+    starts, horizons, length = proto.starts, proto.horizons, proto.length
     kinds = [episodes[e].signal or "unknown" for e, _ in starts]
     summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length, starts)
     by_kind = {}
     for k in sorted(set(kinds)):
         mask = np.array([kk == k for kk in kinds])
+        kind_starts = [st for st, kk in zip(starts, kinds) if kk == k]
         s_k, t_k = _summarise(errs, mask, horizons, cfg.table_steps, length, starts)
         by_kind[k] = {"summary": s_k, "table": t_k, "sequences": int(mask.sum()),
-                      "independent_sequences": {str(h): _disjoint([st for st, kk in zip(starts, kinds) if kk == k], h + 1)
-                                                for h in horizons},
-                      "control": _control_summary(cerrs, mask)}
+                      "independent_sequences": {str(h): n_blocks(blocks(kind_starts, h + 1)) for h in horizons},
+                      "control": _control_summary(control_errors, mask)}
     # sequences whose frames do not overlap: an honest count of independent samples per horizon
-    independent = {str(h): _disjoint(starts, h + 1) for h in horizons}
+    independent = {str(h): n_blocks(blocks(starts, h + 1)) for h in horizons}
     clip = {name: (None if not hasattr(m, "max_radius") else m.max_radius if max_radius is None else max_radius)
             for name, m in models.items()}
     return Evaluation(
         errors=errs, summary=summary, table=table, horizons=horizons, sequences=len(starts), length=length,
-        history={**pr.history, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
+        history={**proto.history, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
                  **{n: length - 1 for n in (oracles or {})}},
         sample=sample, starts=starts, kinds=kinds, by_kind=by_kind,
-        control=_control_summary(cerrs, np.ones(len(starts), bool)), control_errors=cerrs,
-        control_protocol={"history": pr.n_c, "horizon": pr.t_c, "probe": "decoded, then sampled bilinearly",
+        control=_control_summary(control_errors, np.ones(len(starts), bool)), control_errors=control_errors,
+        control_protocol={"history": proto.n_c, "horizon": proto.t_c, "probe": "decoded, then sampled bilinearly",
                           "lift": "linear read-out of C_L from the decoded frame (learn.evaluate.LiftReadout)",
-                          "lift_readout_r2": None if readout is None else readout.r2} if pr.control else None,
+                          "lift_readout_r2": None if readout is None else readout.r2} if proto.control else None,
         independent_sequences=independent, mean_field_from=mean_source, max_radius=clip)
 
 
@@ -421,7 +430,7 @@ def _probe_errors(pred, vt, part, samplers, probe_scale, ch) -> np.ndarray:
 def blocks(starts: list[tuple[int, int]], length: int) -> np.ndarray:
     """Block label per sequence (in the order of ``starts``): sequences of ``length`` frames taken
     by start within each episode, a new block wherever one shares no frame with the block before;
-    the number of blocks is the greedy count of frame-disjoint sequences (``_disjoint``)."""
+    the number of blocks (``n_blocks``) is the greedy count of frame-disjoint sequences."""
     labels = np.zeros(len(starts), int)
     block, last = -1, {}
     for j in sorted(range(len(starts)), key=lambda j: starts[j]):
@@ -430,6 +439,11 @@ def blocks(starts: list[tuple[int, int]], length: int) -> np.ndarray:
             block, last[e] = block + 1, s + length
         labels[j] = block
     return labels
+
+
+def n_blocks(labels: np.ndarray) -> int:
+    """The number of blocks of ``blocks`` labels (0 for no sequence): the count of independent samples."""
+    return int(labels.max() + 1) if len(labels) else 0
 
 
 def bootstrap_ci(values: np.ndarray, labels: np.ndarray, level: float = 0.9, draws: int = 2000,
@@ -461,35 +475,26 @@ def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, l
                        for t in steps}
         summary[name] = {}
         for h in horizons:
-            rel, fl, pr = (mean[k][1: h + 1] for k in ("rel", "fluct", "probe"))
+            rel, fluct, probe = (mean[k][1: h + 1] for k in ("rel", "fluct", "probe"))
             per_seq = {k: e[k][mask][:, 1: h + 1].mean(1) for k in ("rel", "fluct")}  # (S,) the sequence's mean
             summary[name][str(h)] = {"rel_err_mean": float(rel.mean()), "rel_err_max": float(rel.max()),
-                                     "fluct_err_mean": float(fl.mean()), "fluct_err_max": float(fl.max()),
-                                     "probe_err_mean": float(np.mean(pr)), "probe_err_max": float(np.max(pr)),
+                                     "fluct_err_mean": float(fluct.mean()), "fluct_err_max": float(fluct.max()),
+                                     "probe_err_mean": float(np.mean(probe)), "probe_err_max": float(np.max(probe)),
                                      "rel_err_ci90": bootstrap_ci(per_seq["rel"], labels[h]),
                                      "fluct_err_ci90": bootstrap_ci(per_seq["fluct"], labels[h]),
-                                     "independent": int(labels[h].max() + 1) if len(picked) else 0}
+                                     "independent": n_blocks(labels[h])}
     return summary, table
 
 
-def _control_summary(cerrs: dict, mask: np.ndarray) -> dict:
+def _control_summary(control_errors: dict, mask: np.ndarray) -> dict:
     """Per predictor: mean over the MPC horizon's steps and the sequences of the probe and lift errors."""
     out = {}
-    for name, e in cerrs.items():
+    for name, e in control_errors.items():
         if np.isnan(e["probe"][mask]).all() and np.isnan(e["lift"][mask]).all():
             continue
         out[name] = {f"{k}_err_mean": float(np.nanmean(v[mask])) if not np.isnan(v[mask]).all() else None
                      for k, v in e.items()}
     return out
-
-
-def _disjoint(starts: list[tuple[int, int]], length: int) -> int:
-    """Most sequences of ``length`` frames among ``starts`` that share no frame (greedy by start)."""
-    count, last = 0, {}
-    for e, s in sorted(starts):
-        if s >= last.get(e, -10**9):
-            count, last[e] = count + 1, s + length
-    return count
 
 
 def ci_text(e: dict, key: str = "fluct_err", unit: str = "", count: bool = True) -> str:
@@ -551,13 +556,13 @@ def table_markdown(result: Evaluation) -> str:
         for name in result.control:
             cells = [name]
             for k in ["all", *kinds]:
-                c = (result.control if k == "all" else result.by_kind[k]["control"]).get(name, {})
-                cells += [fmt(c.get("probe_err_mean")), fmt(c.get("lift_err_mean"))]
+                view = (result.control if k == "all" else result.by_kind[k]["control"]).get(name, {})
+                cells += [fmt(view.get("probe_err_mean")), fmt(view.get("lift_err_mean"))]
             out.append("| " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
 
-def write_csv(result: Evaluation, path: Path) -> Path:
+def write_errors_csv(result: Evaluation, path: Path) -> Path:
     """errors.csv: t, error_<m>_mean, error_<m>_std, fluct_<m>_mean, fluct_<m>_std, probe_<m>_mean, probe_<m>_std."""
     cols, data = ["t"], [np.arange(result.length)]
     for name, e in result.errors.items():
@@ -611,13 +616,11 @@ def error_figures(result: Evaluation, folder: Path, title: str = "") -> list[Pat
 
 def prediction_gif(result: Evaluation, path: Path, fps: int = 10) -> Path:
     """Predicted (each model) beside true vorticity for the first test sequence."""
-    from taichi_cfd.show import field_gif
-
-    smp = result.sample
-    ch, ext = smp["channels"], smp["extent"]
-    panels = [("truth", vorticity_of(smp["truth"], ch, ext))]
-    panels += [(name, vorticity_of(p, ch, ext)) for name, p in smp["pred"].items()]
+    sample = result.sample
+    ch, ext = sample["channels"], sample["extent"]
+    panels = [("truth", vorticity_of(sample["truth"], ch, ext))]
+    panels += [(name, vorticity_of(p, ch, ext)) for name, p in sample["pred"].items()]
     fit = min(result.history.values())
-    captions = [f"step {i} ({'fit' if i <= fit else 'prediction'}), u = {smp['u'][i]:+.2f}"
+    captions = [f"step {i} ({'fit' if i <= fit else 'prediction'}), u = {sample['u'][i]:+.2f}"
                 for i in range(len(panels[0][1]))]
     return field_gif(panels, ext, captions, path, fps=fps, scale=2)

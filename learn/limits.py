@@ -119,12 +119,12 @@ def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None
                  max_radius: float | None = None) -> tuple[dict, dict]:
     """The +globalA predictors (for models that refit A on the history) and the oracles of every
     linear model (the hindsight A clipped to ``max_radius``; None: each model's own)."""
-    extra, orc = {}, {}
+    extra, oracle_fns = {}, {}
     for name, m in models.items():
         if not m.linear_dynamics:
             continue
         ridge = float(getattr(getattr(m, "config", None), "train", None).ridge) if hasattr(m, "config") else 1.0
         if m.name != "dmd" and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
             extra[f"{name}+globalA"] = GlobalA(m, global_a(m, training_frames(m, train_data), ridge))
-        orc.update(oracles(name, m, ridge, max_radius))
-    return extra, orc
+        oracle_fns.update(oracles(name, m, ridge, max_radius))
+    return extra, oracle_fns

@@ -10,13 +10,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from learn.config import EvalConfig, LearnConfig
-from learn.data import Normaliser, load_episodes, split_windows, truncation_warnings
-from learn.dynamics import ModelError, check_data
+from learn.config import EvalConfig, LearnConfig, TrainConfig
+from learn.data import EpisodeArrays, Normaliser, ObservationMismatch, load_episodes, split_windows, truncation_warnings
+from learn.dynamics import DynamicsModel, ModelError, NetworkModel, check_data
 from learn.registry import load_model, model_classes
-from learn.evaluate import Evaluation, check_max_radius, error_figures, evaluate, prediction_gif, table_markdown, write_csv
-from learn.train import loss_figure
-from taichi_cfd.config import Config
+from learn.evaluate import (Evaluation, check_max_radius, ci_text, clip_text, error_figures, evaluate, prediction_gif,
+                            table_markdown, write_errors_csv)
+from learn.limits import limit_models
+from learn.train import loss_figure, train
+from taichi_cfd.campaign import MANIFEST, manifest_files
+from taichi_cfd.config import Config, ObservationConfig
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
 from taichi_cfd.errors import ConfigError
 from taichi_cfd.resources import check_output_folder
@@ -24,8 +27,6 @@ from taichi_cfd.resources import check_output_folder
 
 def expand_manifests(data: list[Path]) -> list[Path]:
     """Episode files, with each ``manifest.json`` of a campaign replaced by its finished episodes."""
-    from taichi_cfd.campaign import MANIFEST, manifest_files
-
     out = []
     for p in data:
         out.extend(manifest_files(Path(p)) if Path(p).name == MANIFEST else [Path(p)])
@@ -62,15 +63,34 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     unforced one.
     """
     check_output_folder(out_dir)
-    obs = sim_cfg.observation
     data = expand_manifests(data)
     if resume and not (Path(out_dir) / "checkpoint.pt").exists():
         raise ModelError(f"{Path(out_dir) / 'checkpoint.pt'}: nothing to resume; train without --resume")
+    episodes = load_training_episodes(data, sim_cfg.observation)
+    split, warnings = training_split(episodes, data, cfg.train)
+    start, norm = starting_point(init, episodes, split, sim_cfg.observation, cfg.train)
+    meta = training_meta(sim_cfg, cfg.train, data, episodes, split)
+    torch.manual_seed(cfg.train.seed)  # the network's initial weights
+    if start is not None:
+        meta["init"] = {"from": str(init), "data": start.meta.get("data", {}).get("hashes", [])}
+    t0 = time.perf_counter()
+    model, hist = train_into_folder(cfg, episodes, split, norm, meta, Path(out_dir), resume, device, progress, start)
+    return training_result(cfg, out_dir, model, hist, meta, time.perf_counter() - t0, warnings)
+
+
+def load_training_episodes(data: list[Path], obs: ObservationConfig) -> list[EpisodeArrays]:
+    """The episode files with the config's channels and grid. Every refusal names the file; only a
+    channel or grid mismatch (``ObservationMismatch``) adds the hint about the config's [observation]
+    section, the others (not an episode, cut short, a folder, NaN) are about the file itself."""
     try:
-        episodes = load_episodes(data, channels=list(obs.channels), grid_shape=(obs.ny, obs.nx))
-    except DataFileError as e:
-        raise DataFileError(f"{e} (the config's [observation] section; simulate with it or change it)") from None
-    tc = cfg.train
+        return load_episodes(data, channels=list(obs.channels), grid_shape=(obs.ny, obs.nx))
+    except ObservationMismatch as e:
+        raise ObservationMismatch(f"{e} (the config's [observation] section; simulate with it or change it)") from None
+
+
+def training_split(episodes: list[EpisodeArrays], data: list[Path], tc: TrainConfig) -> tuple[dict, list[str]]:
+    """The windows of each split (``split_windows``; no training window is refused) and the warnings:
+    interrupted episodes, no validation window."""
     lengths = [len(ep.frames) for ep in episodes]
     split = split_windows(lengths, tc.window, tc.stride, tc.fractions, by=tc.split)
     if not split["train"]:
@@ -80,13 +100,26 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if not split["val"]:
         warnings.append(f"no validation window of {tc.window} frames fits the validation block(s); the plateau "
                         "and early stop use the training loss (raise train.fractions[1] or record more)")
-    start = load_model(init) if init is not None else None
-    if start is not None:
-        check_data(start, list(obs.channels), (obs.ny, obs.nx), str(init))
-        norm = start.norm
-    else:
-        norm = Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
-    meta = {"data": {"files": [str(p) for p in data], "hashes": [ep.content_hash for ep in episodes],
+    return split, warnings
+
+
+def starting_point(init: Path | None, episodes: list[EpisodeArrays], split: dict, obs: ObservationConfig,
+                   tc: TrainConfig) -> tuple[DynamicsModel | None, Normaliser]:
+    """(the ``init`` model or None, the normaliser): ``init``'s (checked against the observation), else
+    fitted on the training frames."""
+    if init is None:
+        return None, Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
+    start = load_model(init)
+    check_data(start, list(obs.channels), (obs.ny, obs.nx), str(init))
+    return start, start.norm
+
+
+def training_meta(sim_cfg: Config, tc: TrainConfig, data: list[Path], episodes: list[EpisodeArrays],
+                  split: dict) -> dict:
+    """What model.json records of the data and the observation (``resume_key`` compares it)."""
+    obs = sim_cfg.observation
+    lengths = [len(ep.frames) for ep in episodes]
+    return {"data": {"files": [str(p) for p in data], "hashes": [ep.content_hash for ep in episodes],
                      "snapshots": lengths, "split": tc.split, "fractions": list(tc.fractions),
                      "windows": {k: len(v) for k, v in split.items()},
                      # the episodes each split draws windows from (split 'episode': disjoint, so a test
@@ -94,20 +127,40 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
                      "episodes": {k: sorted({str(data[e]) for e, _ in v}) for k, v in split.items()}},
             "observation": obs.__dict__ | {"channels": list(obs.channels)}, "re": sim_cfg.flow.re,
             "version": package_version(), "torch": torch.__version__}
-    torch.manual_seed(tc.seed)
-    if start is not None:
-        meta["init"] = {"from": str(init), "data": start.meta.get("data", {}).get("hashes", [])}
-    t0 = time.perf_counter()
-    made = not Path(out_dir).exists()
+
+
+def train_model(cfg: LearnConfig, episodes: list[EpisodeArrays], split: dict, norm: Normaliser, meta: dict,
+                out_dir: Path, resume: bool = False, device: str = "cpu", progress: bool = False,
+                init: DynamicsModel | None = None) -> tuple[DynamicsModel, dict]:
+    """A new model of ``cfg.model.kind`` and its history, saved as the folder ``out_dir``: a network
+    trained by ``learn.train.train`` (from ``init``'s weights, else set up on the training data); DMD
+    fitted in closed form (``DMDModel.fit_new``)."""
+    cls = model_classes()[cfg.model.kind]
+    if not issubclass(cls, NetworkModel):
+        return cls.fit_new(cfg, episodes, split, norm, meta, out_dir, init=init)
+    model = cls.for_training(cfg, episodes, split, norm, meta, init)
+    return model, train(model, episodes, split, cfg.train, out_dir, resume=resume, device=device, progress=progress)
+
+
+def train_into_folder(cfg: LearnConfig, episodes: list[EpisodeArrays], split: dict, norm: Normaliser, meta: dict,
+                      out_dir: Path, resume: bool, device: str, progress: bool,
+                      start: DynamicsModel | None) -> tuple[DynamicsModel, dict]:
+    """``train_model``; a run that fails before its first model was saved (e.g. a non-finite loss in the
+    first epoch) leaves no empty model folder behind."""
+    made = not out_dir.exists()
     try:
-        model, hist = model_classes()[cfg.model.kind].train_new(
-            cfg, episodes, split, norm, meta, Path(out_dir), resume=resume, device=device, progress=progress,
-            init=start)
-    except ModelError:  # e.g. a non-finite loss in the first epoch: no empty model folder left behind
-        if made and not (Path(out_dir) / "model.pt").exists():
+        return train_model(cfg, episodes, split, norm, meta, out_dir, resume=resume, device=device,
+                           progress=progress, init=start)
+    except ModelError:
+        if made and not (out_dir / "model.pt").exists():
             shutil.rmtree(out_dir, ignore_errors=True)
         raise
-    wall = time.perf_counter() - t0
+
+
+def training_result(cfg: LearnConfig, out_dir: Path, model: DynamicsModel, hist: dict, meta: dict, wall: float,
+                    warnings: list[str]) -> TrainingRun:
+    """The ``TrainingRun``: the budget used (a warning where the safety cap cut it), the loss figure, the
+    best epoch (the lowest validation loss: the weights kept)."""
     budget = model.meta.get("budget", {"epochs_run": len(hist["epoch"]), "stopped_by": "closed form",
                                        "budget_cut": False})
     if budget["budget_cut"]:
@@ -161,21 +214,19 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     cfg = cfg or LearnConfig.from_dict(first.meta["learn_config"]).eval
     episodes = load_episodes(data)  # a bad data file raises its own DataFileError
     t0 = time.perf_counter()
-    orc = None
+    oracles = None
     if limits:
-        from learn.limits import limit_models
-
-        extra, orc = limit_models(models, train_data, max_radius)
+        extra, oracles = limit_models(models, train_data, max_radius)
         models = {**models, **extra}
-    r = evaluate(models, episodes, cfg, oracles=orc, max_radius=max_radius)
+    result = evaluate(models, episodes, cfg, oracles=oracles, max_radius=max_radius)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    files = {"csv": str(write_csv(r, out_dir / "errors.csv")),
-             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(r))),
-             "figures": [str(p) for p in error_figures(r, out_dir)]}
+    files = {"csv": str(write_errors_csv(result, out_dir / "errors.csv")),
+             "table": str(write_text_atomic(out_dir / "table.md", table_markdown(result))),
+             "figures": [str(p) for p in error_figures(result, out_dir)]}
     if animation:
-        files["animation"] = str(prediction_gif(r, out_dir / "prediction.gif"))
-    run = EvaluationRun(r, [str(p) for p in data], files, truncation_warnings(episodes), time.perf_counter() - t0)
+        files["animation"] = str(prediction_gif(result, out_dir / "prediction.gif"))
+    run = EvaluationRun(result, [str(p) for p in data], files, truncation_warnings(episodes), time.perf_counter() - t0)
     write_json_atomic(out_dir / "summary.json", run.to_dict())
     return run
 
@@ -206,25 +257,24 @@ def train_rows(r: TrainingRun) -> list[tuple]:
 def evaluate_tables(run: EvaluationRun) -> list[tuple[str, tuple[str, ...], list[tuple[str, ...]]]]:
     """(title, columns, rows) of an ``evaluate_files`` result: errors per horizon, per single
     step, and (for forced models) the MPC's view."""
-    from learn.evaluate import ci_text, clip_text
-
-    r = run.evaluation
-    fits = ", ".join(f"{k} {n}" for k, n in r.history.items())
+    result = run.evaluation
+    fits = ", ".join(f"{k} {n}" for k, n in result.history.items())
     errors = [(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}", ci_text(e),
                f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
-              for name, hs in r.summary.items() for h, e in hs.items()]
-    steps = list(next(iter(r.table.values())))
+              for name, hs in result.summary.items() for h, e in hs.items()]
+    steps = list(next(iter(result.table.values())))
     single = [(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
-              for name, row in r.table.items()]
-    tables = [(f"koop evaluate: {r.sequences} sequences, steps fitted: {fits}; eigenvalue clip: "
-               f"{clip_text(r.max_radius)}",
+              for name, row in result.table.items()]
+    tables = [(f"koop evaluate: {result.sequences} sequences, steps fitted: {fits}; eigenvalue clip: "
+               f"{clip_text(result.max_radius)}",
                ("model", "horizon", "rel. error mean [%]", "rel. error max [%]",
                 "fluct. error mean [90 % CI] (independent) [%]", "fluct. error max [%]", "probe v error mean"), errors),
               ("mean error at single steps [%]: relative / fluctuation", ("model", *(f"step {k}" for k in steps)), single)]
-    if r.control:
-        proto = r.control_protocol
+    if result.control:
+        proto = result.control_protocol
         fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         tables.append((f"the MPC's view: {proto['horizon']} steps from the newest frame after {proto['history']} "
                        "fitted (error / rms of the truth)", ("model", "probe v error", "lift proxy error"),
-                       [(name, fmt(c["probe_err_mean"]), fmt(c["lift_err_mean"])) for name, c in r.control.items()]))
+                       [(name, fmt(view["probe_err_mean"]), fmt(view["lift_err_mean"]))
+                        for name, view in result.control.items()]))
     return tables

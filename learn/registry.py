@@ -17,7 +17,8 @@ from learn.vbf import VBFModel
 
 
 def model_classes() -> dict[str, type]:
-    """The registry: model.kind -> class (each has train_new, from_blob and the interface)."""
+    """The registry: model.kind -> class (each has from_blob and the interface; a new one comes from
+    ``learn.pipeline.train_model``: ``for_training`` and ``learn.train`` for networks, ``fit_new`` for DMD)."""
     return {"koopman": KoopmanModel, "takeishi": TakeishiModel, "vbf": VBFModel, "dmd": DMDModel}
 
 

@@ -11,6 +11,11 @@ same config trains the same model on any machine); ``max_minutes`` is only a saf
 it stops a run the model says so (``meta["budget"]["budget_cut"]``, in model.json). Every epoch writes
 ``checkpoint.pt`` atomically (loaded with ``weights_only=True`` by ``resume``); the best
 validation weights are saved as the model folder (``model.pt``, ``model.json``).
+
+The steps of ``train``: ``start_run`` (seeds, optimiser, schedule), ``resume_run`` (from the
+checkpoint), then per epoch ``train_epoch`` (the updates) and ``end_epoch`` (validation, best
+weights, checkpoint), and ``finish`` (best weights back, ``stop_reason``, the model folder).
+The models never import this module: ``learn.pipeline.train_model`` brings the two together.
 """
 
 from __future__ import annotations
@@ -18,19 +23,23 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from rich.console import Console
-from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import (BarColumn, Progress, TaskID, TaskProgressColumn, TextColumn, TimeElapsedColumn,
+                           TimeRemainingColumn)
 
 from learn.config import TrainConfig
 from learn.data import EpisodeArrays, Normaliser
 from learn.files import load_torch, save_atomic
-from taichi_cfd.datafile import save_figure
+from taichi_cfd.figures import save_figure
 from taichi_cfd.errors import ModelError
+
+# matplotlib is imported in loss_figure, the one place that draws: importing the trainer does not start it
 
 if TYPE_CHECKING:  # the trainer knows the model's interface, not its module (imports run one way)
     from learn.dynamics import NetworkModel
@@ -84,112 +93,249 @@ def evaluate_loss(model: NetworkModel, episodes, windows, cfg: TrainConfig, devi
     return float(sum(v * n for v, n in vals) / max(1, sum(n for _, n in vals)))
 
 
-def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
-          cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
-          progress: bool = False, on_epoch=None) -> dict:
-    """Train ``model`` in place (ending with its best validation weights); returns the history."""
+# per epoch: its number, mean batch loss, validation loss, the learning rate it ran with, wall s since the run began
+HISTORY = ("epoch", "train", "val", "lr", "wall_s")
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = out_dir / "checkpoint.pt"
-    net, norm = model.net, model.norm
+
+@dataclass(frozen=True)
+class Budget:
+    """The work a run may do, counted in optimiser updates (batches), so that it is the same on any machine."""
+
+    per_epoch: int  # batches per epoch
+    total: int  # epochs x per_epoch, or train.max_updates where that is fewer
+    epochs: int  # the epochs it allows: ceil(total / per_epoch)
+    by_updates: bool  # train.max_updates is the tighter limit
+
+    @classmethod
+    def of(cls, cfg: TrainConfig, per_epoch: int) -> "Budget":
+        full = cfg.epochs * per_epoch
+        total = full if cfg.max_updates <= 0 else min(full, cfg.max_updates)
+        return cls(per_epoch, total, -(-total // per_epoch), total < full)
+
+
+@dataclass
+class RunState:
+    """A run between updates (mutable): the optimiser, the plateau schedule, the batch shuffle and what
+    ``checkpoint.pt`` carries beside the weights; the wall clock and the two budget flags."""
+
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.ReduceLROnPlateau
+    gen: torch.Generator  # the shuffle of the training batches
+    hist: dict[str, list]  # HISTORY -> one value per epoch done
+    epoch: int = 0  # epochs done
+    best: float = float("inf")  # the lowest validation loss so far
+    decays: int = 0  # halvings of the learning rate so far
+    best_state: dict | None = None  # the weights that scored ``best``
+    t0: float = 0.0  # perf_counter() at which the run (earlier sessions included) began
+    cut: bool = False  # the safety cap train.max_minutes stopped the run
+    capped: bool = False  # the update budget is spent
+
+    @property
+    def lr(self) -> float:
+        return self.opt.param_groups[0]["lr"]
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def plateau(self, cfg: TrainConfig) -> bool:
+        return self.decays >= cfg.max_decays  # the early stop after train.max_decays halvings
+
+    def stopped(self, cfg: TrainConfig) -> bool:
+        return self.cut or self.plateau(cfg) or self.capped
+
+
+def stop_reason(cut: bool, plateau: bool, capped: bool, by_updates: bool) -> str:
+    """Why a run ended (``stopped_by`` in model.json): the first of these that holds, else 'epochs'."""
+    reasons = (("time cap", cut),  # the safety cap train.max_minutes
+               ("plateau", plateau),  # train.max_decays halvings of the learning rate
+               ("updates", capped and by_updates))  # train.max_updates, where tighter than train.epochs
+    return next((reason for reason, holds in reasons if holds), "epochs")
+
+
+@dataclass(frozen=True)
+class TrainingSetup:
+    """What a run trains on and within, fixed for the whole run."""
+
+    model: NetworkModel
+    episodes: list[EpisodeArrays]
+    train: list[tuple[int, int]]  # training windows (episode, start)
+    val: list[tuple[int, int]]  # validation windows; the training ones where there are none
+    cfg: TrainConfig
+    device: str
+    budget: Budget
+
+
+def start_run(model: NetworkModel, cfg: TrainConfig, device) -> RunState:
+    """Seed torch and the batch shuffle, place the network, make Adam (L2 weight decay) and the schedule
+    that halves the learning rate after ``cfg.patience`` epochs without a better validation loss."""
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    net.to(device).to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    model.net.to(device).to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(model.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=cfg.patience)
-    meta = resume_key(model.meta)
-    hist = {"epoch": [], "train": [], "val": [], "lr": [], "wall_s": []}
-    start, best, decays, best_state, wall0 = 0, float("inf"), 0, None, 0.0
-    if resume and ckpt_path.exists():
-        ck = load_torch(ckpt_path, "delete it and train afresh (without --resume)", device)
-        if ck.get("meta") != meta:
-            raise ModelError(f"{ckpt_path}: written for another config or data set; train afresh "
-                             "(a new --out) or use the same config and data")
-        try:
-            net.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["opt"])
-            sched.load_state_dict(ck["sched"])
-            gen.set_state(ck["gen"])
-            torch.set_rng_state(ck["rng"])
-            hist, start, best, decays, best_state = ck["hist"], ck["epoch"], ck["best"], ck["decays"], ck["best_model"]
-        except (KeyError, RuntimeError, ValueError, TypeError) as e:
-            raise ModelError(f"{ckpt_path}: damaged or of another koop version ({type(e).__name__}: "
-                             f"{str(e).splitlines()[0][:120] if str(e) else ''}); delete it and train afresh") from None
-        wall0 = hist["wall_s"][-1] if hist["wall_s"] else 0.0
-    val_windows = split["val"] or split["train"]
-    n_batches = len(list(batches(split["train"], cfg, None)))
-    t0 = time.perf_counter() - wall0
-    cut = cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes  # the safety cap, not the budget
-    total = cfg.epochs * n_batches if cfg.max_updates <= 0 else min(cfg.epochs * n_batches, cfg.max_updates)
-    capped = start * n_batches >= total  # the update budget is spent
-    shown = -(-total // n_batches)  # the epochs the budget allows
-    stopped = decays >= cfg.max_decays or cut or capped
-    with _progress(progress) as bar:
-        task = bar.add_task("training", total=total, completed=min(start * n_batches, total),
-                            info=f"epoch {start}/{shown}")
-        for epoch in range(start, cfg.epochs):
-            if stopped:
-                break
-            net.train()
-            losses = []
-            for k, wins in enumerate(batches(split["train"], cfg, gen)):
-                loss = model.loss(*batch_frames(episodes, wins, cfg.window, norm, device), cfg,
-                                  progress=epoch + k / n_batches)
-                if not torch.isfinite(loss):
-                    raise ModelError(
-                        f"training stopped at epoch {epoch + 1}, batch {k + 1}: the loss is {loss.item()} "
-                        f"(lr {opt.param_groups[0]['lr']:.3g}); lower train.lr, or check the data files "
-                        "(koop show) for blown-up snapshots; the best finite model so far is kept")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.clip)
-                opt.step()
-                losses.append(loss.item())
-                v_last = f"{hist['val'][-1]:.4f}" if hist["val"] else "-"
-                bar.update(task, advance=1, info=f"epoch {epoch + 1}/{shown}  loss {np.mean(losses):.4f}  "
-                                                 f"val {v_last}  lr {opt.param_groups[0]['lr']:.2g}")
-                if cfg.max_minutes > 0 and time.perf_counter() - t0 > 60 * cfg.max_minutes:
-                    stopped = cut = True
-                    break
-                if epoch * n_batches + k + 1 >= total:  # the update budget: validate, save, stop
-                    stopped = capped = True
-                    break
-            v = evaluate_loss(model, episodes, val_windows, cfg, device)
-            lr = opt.param_groups[0]["lr"]
-            sched.step(v)
-            if opt.param_groups[0]["lr"] < lr:
-                decays += 1
-            if v < best:
-                best = v
-                best_state = {k: t.detach().clone() for k, t in net.state_dict().items()}
-                model.save(out_dir)  # the best model so far is always on disk
-            for k, x in zip(hist, (epoch + 1, float(np.mean(losses)), v, lr, time.perf_counter() - t0)):
-                hist[k].append(x)
-            save_atomic({"model": net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                         "gen": gen.get_state(), "rng": torch.get_rng_state(), "hist": hist, "epoch": epoch + 1,
-                         "best": best, "decays": decays, "best_model": best_state, "meta": meta,
-                         "norm_mean": torch.from_numpy(norm.mean), "norm_std": torch.from_numpy(norm.std)}, ckpt_path)
-            if progress:  # one line per epoch, also in logs where the bar is not drawn
-                bar.console.print(f"epoch {epoch + 1}: loss {hist['train'][-1]:.5f}  val {v:.5f}  lr {lr:.2g}  "
-                                  f"{hist['wall_s'][-1]:.0f} s")
-            if on_epoch is not None:
-                on_epoch(epoch + 1, hist)
-            stopped = stopped or decays >= cfg.max_decays
-    if best_state is not None:
-        net.load_state_dict(best_state)
-    done = hist["epoch"][-1] if hist["epoch"] else 0
-    reason = "time cap" if cut else "plateau" if decays >= cfg.max_decays else \
-        "updates" if capped and total < cfg.epochs * n_batches else "epochs"
-    model.meta["budget"] = {"epochs": cfg.epochs, "max_updates": cfg.max_updates, "epochs_run": done, "stopped_by": reason, "budget_cut": bool(cut),
-                      "max_minutes": cfg.max_minutes}
-    if cut:
+    return RunState(opt, sched, gen, {k: [] for k in HISTORY})
+
+
+def resume_run(run: RunState, net: torch.nn.Module, path: Path, key: str, device) -> None:
+    """Continue from ``checkpoint.pt`` where it stopped (weights, optimiser, schedule, both random states,
+    history, best weights); refuse one of another config or data set (``key``: ``resume_key``), or damaged."""
+    checkpoint = load_torch(path, "delete it and train afresh (without --resume)", device)
+    if checkpoint.get("meta") != key:
+        raise ModelError(f"{path}: written for another config or data set; train afresh "
+                         "(a new --out) or use the same config and data")
+    try:
+        net.load_state_dict(checkpoint["model"])
+        run.opt.load_state_dict(checkpoint["opt"])
+        run.sched.load_state_dict(checkpoint["sched"])
+        run.gen.set_state(checkpoint["gen"])
+        torch.set_rng_state(checkpoint["rng"])
+        run.hist, run.epoch, run.best, run.decays, run.best_state = (
+            checkpoint["hist"], checkpoint["epoch"], checkpoint["best"], checkpoint["decays"], checkpoint["best_model"])
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise ModelError(f"{path}: damaged or of another koop version ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:120] if str(e) else ''}); delete it and train afresh") from None
+
+
+def start_clock(run: RunState, cfg: TrainConfig, budget: Budget) -> None:
+    """The wall clock goes on from the history's last entry; a resumed run may be over a budget already."""
+    wall0 = run.hist["wall_s"][-1] if run.hist["wall_s"] else 0.0
+    run.t0 = time.perf_counter() - wall0
+    run.cut = cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes  # the safety cap, not the budget
+    run.capped = run.epoch * budget.per_epoch >= budget.total  # the update budget is spent
+
+
+def save_checkpoint(run: RunState, model: NetworkModel, key: str, path: Path) -> None:
+    """``checkpoint.pt``, written atomically: all that ``resume_run`` needs to continue the run bit for bit."""
+    save_atomic({"model": model.net.state_dict(), "opt": run.opt.state_dict(), "sched": run.sched.state_dict(),
+                 "gen": run.gen.get_state(), "rng": torch.get_rng_state(), "hist": run.hist, "epoch": run.epoch,
+                 "best": run.best, "decays": run.decays, "best_model": run.best_state, "meta": key,
+                 "norm_mean": torch.from_numpy(model.norm.mean), "norm_std": torch.from_numpy(model.norm.std)}, path)
+
+
+@dataclass(frozen=True)
+class ProgressDisplay:
+    """The bar (updated after every batch and, with the epoch's validation loss, after every epoch) and,
+    with ``lines``, one line per epoch, also in logs where the bar is not drawn."""
+
+    bar: Progress
+    task: TaskID
+    epochs: int  # the epochs the budget allows
+    lines: bool
+
+    @classmethod
+    def start(cls, bar: Progress, run: RunState, budget: Budget, lines: bool) -> "ProgressDisplay":
+        task = bar.add_task("training", total=budget.total, completed=min(run.epoch * budget.per_epoch, budget.total),
+                            info=f"epoch {run.epoch}/{budget.epochs}")
+        return cls(bar, task, budget.epochs, lines)
+
+    def batch(self, epoch: int, losses: list[float], run: RunState) -> None:
+        """During epoch ``epoch`` (0-based): its mean batch loss so far, the previous epoch's validation loss."""
+        v_last = f"{run.hist['val'][-1]:.4f}" if run.hist["val"] else "-"
+        self.bar.update(self.task, advance=1, info=f"epoch {epoch + 1}/{self.epochs}  loss {np.mean(losses):.4f}  "
+                                                   f"val {v_last}  lr {run.lr:.2g}")
+
+    def epoch_done(self, hist: dict) -> None:
+        """After an epoch's validation: the bar and the line both show that epoch's numbers."""
+        self.bar.update(self.task, info=f"epoch {hist['epoch'][-1]}/{self.epochs}  loss {hist['train'][-1]:.4f}  "
+                                        f"val {hist['val'][-1]:.4f}  lr {hist['lr'][-1]:.2g}")
+        if self.lines:
+            self.bar.console.print(f"epoch {hist['epoch'][-1]}: loss {hist['train'][-1]:.5f}  "
+                                   f"val {hist['val'][-1]:.5f}  lr {hist['lr'][-1]:.2g}  {hist['wall_s'][-1]:.0f} s")
+
+
+def train_epoch(setup: TrainingSetup, run: RunState, epoch: int, show: ProgressDisplay) -> list[float]:
+    """One pass over the shuffled training batches: loss, clipped gradient, Adam step. Ends after the batch
+    that passes the safety cap (``run.cut``) or spends the update budget (``run.capped``); the batch losses."""
+    model, cfg, budget = setup.model, setup.cfg, setup.budget
+    model.net.train()
+    losses = []
+    for k, wins in enumerate(batches(setup.train, cfg, run.gen)):
+        loss = model.loss(*batch_frames(setup.episodes, wins, cfg.window, model.norm, setup.device), cfg,
+                          progress=epoch + k / budget.per_epoch)
+        if not torch.isfinite(loss):
+            raise ModelError(
+                f"training stopped at epoch {epoch + 1}, batch {k + 1}: the loss is {loss.item()} "
+                f"(lr {run.lr:.3g}); lower train.lr, or check the data files "
+                "(koop show) for blown-up snapshots; the best finite model so far is kept")
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.net.parameters(), cfg.clip)
+        run.opt.step()
+        losses.append(loss.item())
+        show.batch(epoch, losses, run)
+        if cfg.max_minutes > 0 and run.wall() > 60 * cfg.max_minutes:
+            run.cut = True
+            break
+        if epoch * budget.per_epoch + k + 1 >= budget.total:  # the update budget: validate, save, stop
+            run.capped = True
+            break
+    return losses
+
+
+def end_epoch(setup: TrainingSetup, run: RunState, epoch: int, losses: list[float], out_dir: Path, key: str) -> None:
+    """Validate; step the plateau schedule (counting halvings); keep the best weights and save them as the
+    model folder; append the epoch to the history; write ``checkpoint.pt``."""
+    model = setup.model
+    val_loss = evaluate_loss(model, setup.episodes, setup.val, setup.cfg, setup.device)
+    lr = run.lr
+    run.sched.step(val_loss)
+    if run.lr < lr:
+        run.decays += 1
+    if val_loss < run.best:
+        run.best = val_loss
+        run.best_state = {k: t.detach().clone() for k, t in model.net.state_dict().items()}
+        model.save(out_dir)  # the best model so far is always on disk
+    for k, x in zip(run.hist, (epoch + 1, float(np.mean(losses)), val_loss, lr, run.wall())):
+        run.hist[k].append(x)
+    run.epoch = epoch + 1
+    save_checkpoint(run, model, key, out_dir / "checkpoint.pt")
+
+
+def finish(model: NetworkModel, run: RunState, cfg: TrainConfig, budget: Budget, out_dir: Path) -> dict:
+    """Load the best weights; record the budget and why the run stopped (``meta['budget']``) and the
+    history; say so when the safety cap cut the run; save the model folder. Returns the history."""
+    if run.best_state is not None:
+        model.net.load_state_dict(run.best_state)
+    done = run.hist["epoch"][-1] if run.hist["epoch"] else 0
+    reason = stop_reason(run.cut, run.plateau(cfg), run.capped, budget.by_updates)
+    model.meta["budget"] = {"epochs": cfg.epochs, "max_updates": cfg.max_updates, "epochs_run": done,
+                            "stopped_by": reason, "budget_cut": bool(run.cut), "max_minutes": cfg.max_minutes}
+    if run.cut:
         Console(file=sys.stderr).print(
             f"training stopped by the safety cap train.max_minutes = {cfg.max_minutes:g} after {done} of "
             f"{cfg.epochs} epochs: this model depends on the machine's speed (raise the cap or lower train.epochs)")
-    model.meta["history"] = hist
+    model.meta["history"] = run.hist
     model.save(out_dir)
-    return hist
+    return run.hist
+
+
+def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
+          cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
+          progress: bool = False, on_epoch=None) -> dict:
+    """Train ``model`` in place (ending with its best validation weights); returns the history.
+
+    ``resume``: continue from ``out_dir/checkpoint.pt`` where there is one; ``on_epoch(epochs done,
+    history)`` after every epoch."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    run = start_run(model, cfg, device)
+    key = resume_key(model.meta)
+    if resume and (out_dir / "checkpoint.pt").exists():
+        resume_run(run, model.net, out_dir / "checkpoint.pt", key, device)
+    budget = Budget.of(cfg, len(list(batches(split["train"], cfg, None))))
+    setup = TrainingSetup(model, episodes, split["train"], split["val"] or split["train"], cfg, device, budget)
+    start_clock(run, cfg, budget)
+    with _progress(progress) as bar:
+        show = ProgressDisplay.start(bar, run, budget, progress)
+        for epoch in range(run.epoch, cfg.epochs):
+            if run.stopped(cfg):
+                break
+            losses = train_epoch(setup, run, epoch, show)
+            end_epoch(setup, run, epoch, losses, out_dir, key)
+            show.epoch_done(run.hist)
+            if on_epoch is not None:
+                on_epoch(epoch + 1, run.hist)
+    return finish(model, run, cfg, budget, out_dir)
 
 
 def loss_figure(hist: dict, path: Path) -> Path:

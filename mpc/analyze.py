@@ -28,8 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from mpc.config import CRITERION, D_STAR, REAR, STEADY
+from mpc.loop import load_run_json
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
 from taichi_cfd.observation import velocity
+
+# mpc.figures (matplotlib) is imported in analyze_run: load_analysis and the scores start without it
 
 REGIONS = ("centreline", "wake")
 TIE = 0.02  # near-ties: local maxima of the score within this of the best
@@ -122,9 +125,8 @@ def analyze_run(run: Path, max_lag: int = 8, region: str = "centreline", tie: fl
     run = Path(run)
     path = run / "episode.h5"
     from mpc.figures import inputs_figure
-    from mpc.loop import load_summary
 
-    policy = load_summary(run)["policy"]
+    policy = load_run_json(run)["policy"]
     if policy.get("kind") not in ("mpc", "pcontrol"):
         raise DataFileError(f"{run}: not a closed-loop run (policy {policy.get('kind')!r}); give a koop mpc run folder")
     skip = int(policy.get("history" if policy["kind"] == "mpc" else "lag", 0))  # intervals before the law acts
@@ -175,8 +177,6 @@ KEYS = ("x_over_d", "y_over_d", "gain", "lag")
 
 def load_analysis(run: Path) -> dict:
     """analysis.json of a run folder, checked for the law's keys."""
-    from mpc.loop import load_run_json
-
     a = load_run_json(run, "analysis.json", "run `koop mpc analyze {run}` first")
     missing = [k for k in KEYS if not isinstance(a, dict) or k not in a]
     if missing:

@@ -10,8 +10,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mpc.loop import ClosedLoopRun, residual_norm  # noqa: E402
-from taichi_cfd.datafile import open_episode, save_figure  # noqa: E402
+from mpc.config import D_STAR  # noqa: E402
+from mpc.loop import ClosedLoopRun, load_run_json, residual_norm  # noqa: E402
+from taichi_cfd.datafile import open_episode  # noqa: E402
+from taichi_cfd.figures import save_figure  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:
@@ -27,8 +29,8 @@ def loop_figures(run: Path, name: str, summary: "ClosedLoopRun") -> list[str]:
         n = len(ep.t)
         t, tr = ep.t, ref.t[:n]
         fig, ax = plt.subplots(figsize=(6.5, 3.2))
-        for c, label in ((0, "x-momentum"), (1, "y-momentum")):
-            ax.plot(t, ep.residual[:, c] / ref.residual[:n, c].max(), label=f"{label} residual")
+        for axis, label in ((0, "x-momentum"), (1, "y-momentum")):
+            ax.plot(t, ep.residual[:, axis] / ref.residual[:n, axis].max(), label=f"{label} residual")
         if ep.control and "cost" in ep.control:
             cost = ep.control["cost"]
             ax.plot(t, cost / cost.max(), "k--", lw=1, label="cost ||g(x) - g(x_goal)|| (scaled)")
@@ -48,17 +50,17 @@ def loop_figures(run: Path, name: str, summary: "ClosedLoopRun") -> list[str]:
         ax[1].set(xlabel="t [D/U]", ylabel="u = Omega D / U")
         out.append(str(_save(fig, run / f"{name}_lift.png")))
 
-        ch = ep.channels
-        c = ch.index("mx") if "mx" in ch else ch.index("ux") if "ux" in ch else 0
+        channels = ep.channels
+        shown = channels.index("mx") if "mx" in channels else channels.index("ux") if "ux" in channels else 0
         ext = [float(v) for v in ep.attrs["grid_extent"]]
-        idx = np.linspace(0, n - 1, 4).round().astype(int)
+        times = np.linspace(0, n - 1, 4).round().astype(int)
         fig, axs = plt.subplots(4, 1, figsize=(6, 7.5), sharex=True)
-        for a, i in zip(axs, idx):
-            a.imshow(ep.snapshots[i, c], origin="lower", extent=ext, cmap="RdBu_r", vmin=0.0, vmax=1.5)
-            a.set_title(f"t = {t[i]:.0f} D/U", fontsize=8)
-            a.set_ylabel("y/D")
+        for panel, i in zip(axs, times):
+            panel.imshow(ep.snapshots[i, shown], origin="lower", extent=ext, cmap="RdBu_r", vmin=0.0, vmax=1.5)
+            panel.set_title(f"t = {t[i]:.0f} D/U", fontsize=8)
+            panel.set_ylabel("y/D")
         axs[-1].set_xlabel("x/D")
-        fig.suptitle(f"{name}: {ch[c]} snapshots")
+        fig.suptitle(f"{name}: {channels[shown]} snapshots")
         out.append(str(_save(fig, run / f"{name}_snapshots.png")))
     return out
 
@@ -70,9 +72,9 @@ def inputs_figure(run: Path, v: np.ndarray, gain: float, xy: tuple[float, float]
         t, u = ep.t, ep.u
     fig, ax = plt.subplots(figsize=(6.5, 3))
     ax.step(t, u, where="post", label="MPC input u")
-    vv = np.full_like(u, np.nan)
-    vv[lag:] = gain * v[: len(u) - lag]
-    ax.plot(t, vv, "--", label=f"{gain:.2f} v({xy[0]:.2f}, {xy[1]:.2f}) / U, lag {lag}")
+    law_u = np.full_like(u, np.nan)  # K v_{k-lag}
+    law_u[lag:] = gain * v[: len(u) - lag]
+    ax.plot(t, law_u, "--", label=f"{gain:.2f} v({xy[0]:.2f}, {xy[1]:.2f}) / U, lag {lag}")
     ax.set(xlabel="t [D/U]", ylabel="u", title="MPC inputs and the proportional law")
     ax.legend(fontsize=7)
     return str(_save(fig, run / "mpc_inputs.png"))
@@ -82,8 +84,6 @@ def law_figure(path: Path, xs: np.ndarray, ys: np.ndarray, score: np.ndarray, gr
                analysis: dict) -> str:
     """The score of the P-law u = K v(x) at the analysis' lag (top) beside the MPC's sensitivity
     du_0 / d channel (bottom), d* (star) and the analysis' point (circle) marked on both."""
-    from mpc.config import D_STAR
-
     ext = [xs[0], xs[-1], ys[0], ys[-1]]
     fig, axs = plt.subplots(2, 1, figsize=(6.5, 5.6), sharex=True)
     im = axs[0].imshow(np.clip(score, 0, 1), origin="lower", extent=ext, cmap="viridis", vmin=0, vmax=1)
@@ -107,18 +107,17 @@ def law_figure(path: Path, xs: np.ndarray, ys: np.ndarray, score: np.ndarray, gr
 def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
     """Residuals against t for several runs on one plot (the paper's figure 6, right); a folder that
     is not a finished run is refused before anything is drawn."""
-    from mpc.loop import load_summary
-
-    summaries = [load_summary(run) for run in runs]
+    summaries = [load_run_json(run) for run in runs]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
     ref_drawn = False
-    for k, (run, s) in enumerate(zip(runs, summaries)):
+    for k, (run, summary) in enumerate(zip(runs, summaries)):
         with open_episode(Path(run) / "episode.h5") as ep:
-            label = labels[k] if labels else f"probe x = {s.get('probe_xy', ['?'])[0]:.2f} D, K = {s.get('gain', '?')}"
-            ax.plot(ep.t, residual_norm(ep.residual), label=f"{label} (lift ratio {s['lift_ratio']:.2f})")
+            label = labels[k] if labels else (f"probe x = {summary.get('probe_xy', ['?'])[0]:.2f} D, "
+                                              f"K = {summary.get('gain', '?')}")
+            ax.plot(ep.t, residual_norm(ep.residual), label=f"{label} (lift ratio {summary['lift_ratio']:.2f})")
             if not ref_drawn:
-                with open_episode(s["reference"]) as ref:
+                with open_episode(summary["reference"]) as ref:
                     n = len(ep.t)
                     ax.plot(ref.t[:n], residual_norm(ref.residual[:n]), color="0.6", lw=0.8, label="uncontrolled")
                 ref_drawn = True

@@ -24,9 +24,10 @@ import numpy as np
 
 from mpc.config import CRITERION, verdict
 from taichi_cfd.config import Config, ObservationConfig
-from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, set_fields
+from taichi_cfd.datafile import DataFileError, atomic_path, open_episode
 from taichi_cfd.episode import checkpoint_path, run_episode, simulate_once
 from taichi_cfd.policy import Policy
+from taichi_cfd.records import set_fields
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.signals import amplitude
 
@@ -53,25 +54,25 @@ def ensure_start(cfg: Config, path: Path, progress: bool = True) -> Path:
     if path.resolve() != DEFAULT_START.resolve():
         raise DataFileError(f"start file {path} not found: give an existing file (koop sim --out {path} writes one), "
                             f"or leave --start out to simulate the default {DEFAULT_START} once")
-    c = replace(cfg, sim=replace(cfg.sim, snapshots=16, initial=""), forcing=replace(cfg.forcing, kind="none"))
-    return simulate_once(c, path, "start state", progress)
+    start_cfg = replace(cfg, sim=replace(cfg.sim, snapshots=16, initial=""), forcing=replace(cfg.forcing, kind="none"))
+    return simulate_once(start_cfg, path, "start state", progress)
 
 
 def check_start(cfg: Config, path: str | Path, what: str = "start") -> None:
     """Refuse a start or goal file of another grid, extent or channel set, naming the field."""
     with open_episode(path) as ep:
-        o = cfg.observation
+        obs = cfg.observation
         grid = tuple(int(v) for v in ep.attrs["grid_shape"])
-        if grid != (o.ny, o.nx):
+        if grid != (obs.ny, obs.nx):
             raise DataFileError(f"{path} ({what}): attribute 'grid_shape' is {grid[0]} x {grid[1]}, the config's "
-                                f"observation grid is {o.ny} x {o.nx}")
+                                f"observation grid is {obs.ny} x {obs.nx}")
         ext = [float(v) for v in ep.attrs["grid_extent"]]
-        if not np.allclose(ext, [o.x_min, o.x_max, o.y_min, o.y_max]):
+        if not np.allclose(ext, [obs.x_min, obs.x_max, obs.y_min, obs.y_max]):
             raise DataFileError(f"{path} ({what}): attribute 'grid_extent' is {ext}, the config's is "
-                                f"{[o.x_min, o.x_max, o.y_min, o.y_max]}")
-        if list(ep.channels) != list(o.channels):
+                                f"{[obs.x_min, obs.x_max, obs.y_min, obs.y_max]}")
+        if list(ep.channels) != list(obs.channels):
             raise DataFileError(f"{path} ({what}): attribute 'channels' is {ep.channels}, the config's is "
-                                f"{list(o.channels)}")
+                                f"{list(obs.channels)}")
         if what == "start":
             ep.final_state()  # raises if missing
             flow = ep.config.get("flow", {})
@@ -80,6 +81,15 @@ def check_start(cfg: Config, path: str | Path, what: str = "start") -> None:
                 if k in flow and flow[k] != mine[k]:
                     raise DataFileError(f"{path} ({what}): its flow.{k} = {flow[k]!r} differs from the config's "
                                         f"{mine[k]!r}: simulate the start with this config")
+
+
+def checked_start(cfg: Config, start: Path, progress: bool = True) -> Path:
+    """The start file of closed loops from ``start`` (``--start``): the default one simulated once
+    where it is missing (``ensure_start``), then refused unless its grid, extent, channels
+    and flow fit ``cfg`` (``check_start``)."""
+    start = ensure_start(cfg, start, progress)
+    check_start(cfg, start)
+    return start
 
 
 def goal_snapshot(cfg: Config, path: str | Path) -> np.ndarray:
@@ -113,7 +123,7 @@ def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
     with open_episode(run) as ep, open_episode(reference) as ref:
         n = min(len(ep.cl), len(ref.cl))
         w = min(window, n)
-        sl = slice(n - w, n)
+        sl = slice(n - w, n)  # the last w intervals of both
         lift, lift_ref = amplitude(ep.cl[sl]), amplitude(ref.cl[sl])
         res, res_ref = residual_norm(ep.residual[sl]).mean(), residual_norm(ref.residual[sl]).mean()
         return {"lift_ratio": float(lift / lift_ref), "residual_ratio": float(res / res_ref),
@@ -126,21 +136,46 @@ def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
                 "verdict": verdict(float(lift / lift_ref), float(res / res_ref))}
 
 
-def write_csv(run: Path, path: Path, extra: dict[str, np.ndarray] | None = None) -> Path:
-    """One row per interval: t, u, residual_x, residual_y, cd, cl, v at every probe, the controller's columns."""
-    with open_episode(run) as ep:
+def write_loop_csv(episode: Path, path: Path, extra: dict[str, np.ndarray] | None = None) -> Path:
+    """The closed loop's time series, one row per interval: t, u, residual_x, residual_y, cd, cl,
+    v at every probe, the controller's columns (``episode``: its episode file), then ``extra``."""
+    with open_episode(episode) as ep:
         cols = {"t": ep.t, "u": ep.u, "residual_x": ep.residual[:, 0], "residual_y": ep.residual[:, 1],
                 "cd": ep.cd, "cl": ep.cl}
-        for p, (x, y) in enumerate(ep.probe_xy):
-            cols[f"v_{x:.2f}_{y:.2f}"] = ep.probes[:, p, 1]
+        for probe, (x, y) in enumerate(ep.probe_xy):
+            cols[f"v_{x:.2f}_{y:.2f}"] = ep.probes[:, probe, 1]
         cols.update(ep.control or {})
     cols.update(extra or {})
     with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(list(cols))
+        writer = csv.writer(fh)
+        writer.writerow(list(cols))
         for row in zip(*cols.values()):
-            w.writerow([f"{float(v):.8g}" for v in row])
+            writer.writerow([f"{float(v):.8g}" for v in row])
     return path
+
+
+@dataclass(frozen=True)
+class MPCPart:
+    """What ``run_mpc`` adds to a closed loop: the QPs' costs, the model, plug-in, goal and start."""
+
+    controller_ms_per_step: float  # mean over the intervals a QP ran
+    qp_ms_median: float
+    qp_failures: int
+    model: str
+    plugin: str
+    goal: str
+    start: str
+    qp_failure_log: list  # [{interval, status}] of the QPs that failed
+
+
+@dataclass(frozen=True)
+class PLawPart:
+    """What ``run_pcontrol`` adds to a closed loop: the sensor point, gain, update rate and lag."""
+
+    probe_xy: list  # [x, y] in D
+    gain: float
+    every_step: bool
+    lag: int  # intervals
 
 
 @dataclass(frozen=True)
@@ -148,8 +183,8 @@ class ClosedLoopRun:
     """One closed loop beside its reference (``to_dict()``: the run folder's summary.json, flat).
 
     The first fields are ``metrics``' over the last ``window`` intervals; then the run's files and
-    costs; then what the controller adds: ``run_mpc`` the model, QP plug-in, goal, start and failed
-    QPs, ``run_pcontrol`` the probe, gain, update rate and lag (None: not this kind of run)."""
+    costs; then ``controller``, what the controller adds (``MPCPart``, ``PLawPart``; None: neither,
+    as ``run_loop`` returns it), and the figures."""
 
     lift_ratio: float  # amplitude(C_L) / amplitude(C_L of the reference)
     residual_ratio: float  # mean |momentum residual| / the reference's
@@ -173,28 +208,31 @@ class ClosedLoopRun:
     solver_ms_per_interval: float
     wall_s: float
     policy: dict  # the policy's describe()
-    controller_ms_per_step: float | None = None  # MPC: mean over the intervals a QP ran
-    qp_ms_median: float | None = None
-    qp_failures: int | None = None
-    model: str | None = None
-    plugin: str | None = None
-    goal: str | None = None
-    start: str | None = None
-    qp_failure_log: list | None = None  # [{interval, status}] of the QPs that failed
-    probe_xy: list | None = None
-    gain: float | None = None
-    every_step: bool | None = None
-    lag: int | None = None
+    controller: MPCPart | PLawPart | None = None
     figures: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return set_fields(self)
+        """The flat record: the run's fields, the controller's in their place, then the figures."""
+        record = set_fields(self)  # the controller's part a nested dict (absent: None)
+        part, figures = record.pop("controller", {}), record.pop("figures")
+        return {**record, **{k: v for k, v in part.items() if v is not None}, "figures": figures}
+
+
+def qp_costs(episode: Path) -> dict:
+    """controller_ms_per_step (mean), qp_ms_median and qp_failures of an MPC episode, from its
+    controller columns over the intervals a QP ran (qp_ms > 0; none: 0.0)."""
+    with open_episode(episode) as ep:
+        ctrl = ep.control  # MPCPolicy.columns
+    active = ctrl["qp_ms"] > 0
+    return {"controller_ms_per_step": float(np.mean(ctrl["controller_ms"][active])) if active.any() else 0.0,
+            "qp_ms_median": float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0,
+            "qp_failures": int(np.sum(ctrl["qp_ok"] == 0))}
 
 
 def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,
              progress: bool = True, cache: Path | None = None, on_snapshot=None) -> ClosedLoopRun:
     """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary
-    (the caller adds its own fields and writes summary.json once)."""
+    (the caller adds its controller's part and writes summary.json once)."""
     out_dir = check_output_folder(out_dir)
     episode = out_dir / "episode.h5"
     if resume and not checkpoint_path(episode).is_file():  # before the reference is simulated
@@ -203,19 +241,11 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
     ref = reference_run(cfg, cache or out_dir.parent / "reference", progress)
     info = run_episode(cfg, episode, resume=resume, progress=progress, policy=policy, label=name,
                        on_snapshot=on_snapshot)
-    m = metrics(episode, ref)
-    with open_episode(episode) as ep:
-        ctrl = ep.control or {}
-    qp = {}
-    if "controller_ms" in ctrl:
-        active = ctrl["qp_ms"] > 0
-        qp = {"controller_ms_per_step": float(np.mean(ctrl["controller_ms"][active])) if active.any() else 0.0,
-              "qp_ms_median": float(np.median(ctrl["qp_ms"][active])) if active.any() else 0.0,
-              "qp_failures": int(np.sum(ctrl["qp_ok"] == 0))}
-    write_csv(episode, out_dir / f"{name}.csv")
-    return ClosedLoopRun(**m, out=str(out_dir), episode=str(episode), reference=str(ref),
+    loop_metrics = metrics(episode, ref)
+    write_loop_csv(episode, out_dir / f"{name}.csv")
+    return ClosedLoopRun(**loop_metrics, out=str(out_dir), episode=str(episode), reference=str(ref),
                          solver_ms_per_interval=1e3 * info.solver_s / max(info.intervals_run, 1),
-                         wall_s=info.wall_s, policy=policy.describe(), **qp)
+                         wall_s=info.wall_s, policy=policy.describe())
 
 
 def load_run_json(run: Path, name: str = "summary.json",
@@ -230,10 +260,6 @@ def load_run_json(run: Path, name: str = "summary.json",
         raise DataFileError(f"{path} is not a JSON file ({e}): was the run interrupted? Rerun it") from None
 
 
-def load_summary(run: Path) -> dict:
-    return load_run_json(run)
-
-
 def summary_rows(r: ClosedLoopRun) -> list[tuple]:
     """(quantity, value, reference, note) rows of a closed-loop run (MPC or P-law)."""
     rows = [("verdict", r.verdict, None, CRITERION),
@@ -242,13 +268,14 @@ def summary_rows(r: ClosedLoopRun) -> list[tuple]:
             ("lift amplitude", r.lift_amplitude, None, f"uncontrolled {r.lift_amplitude_reference:.4f}"),
             ("max |u|", r.max_abs_u, None, ""), ("intervals", r.steps, None, ""),
             ("solver ms / interval", r.solver_ms_per_interval, None, "")]
-    if r.controller_ms_per_step is not None:
-        rows += [("controller ms / interval", r.controller_ms_per_step, None,
-                  f"{100 * r.controller_ms_per_step / r.solver_ms_per_interval:.1f} % of the solver's"),
-                 ("QP ms (median)", r.qp_ms_median, None, r.policy["plugin"]),
-                 ("QP failures", r.qp_failures, None, "u = 0 for those intervals")]
+    if isinstance(r.controller, MPCPart):
+        mpc = r.controller
+        rows += [("controller ms / interval", mpc.controller_ms_per_step, None,
+                  f"{100 * mpc.controller_ms_per_step / r.solver_ms_per_interval:.1f} % of the solver's"),
+                 ("QP ms (median)", mpc.qp_ms_median, None, r.policy["plugin"]),
+                 ("QP failures", mpc.qp_failures, None, "u = 0 for those intervals")]
     if "weight" in r.policy:
-        p = r.policy
-        rows.append(("input weight R", p["weight"], None, f"mpc.scale = {p['scale']}, r = {p['r']:g}; "
-                     f"||B||^2 = {p['b_norm2']:.4g}"))
+        policy = r.policy
+        rows.append(("input weight R", policy["weight"], None, f"mpc.scale = {policy['scale']}, r = {policy['r']:g}; "
+                     f"||B||^2 = {policy['b_norm2']:.4g}"))
     return rows + [("run folder", r.out, None, ""), ("wall time [s]", r.wall_s, None, "")]

@@ -6,21 +6,25 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
+from mpc.analyze import load_analysis
 from mpc.config import PControlConfig, parse_probe
-from mpc.controller import ControlError
-from mpc.loop import ClosedLoopRun, check_start, ensure_start, loop_config, run_loop, summary_rows
+from mpc.loop import ClosedLoopRun, PLawPart, checked_start, loop_config, run_loop, summary_rows
 from taichi_cfd.config import Config, ConfigError
+from taichi_cfd.datafile import write_json_atomic
+from taichi_cfd.errors import ControlError
 from taichi_cfd.policy import PPolicy
 from taichi_cfd.resources import check_output_folder
+
+# mpc.figures (matplotlib) is imported in run_pcontrol: the sweep, the spread and the law's checks start without it
 
 
 def check_probe(cfg: Config, xy: tuple[float, float]) -> None:
     """Refuse a probe outside the observation grid (hence the domain) or inside the cylinder."""
-    o = cfg.observation
+    obs = cfg.observation
     x, y = xy
-    if not (o.x_min <= x <= o.x_max and o.y_min <= y <= o.y_max):
-        raise ControlError(f"probe ({x:g}, {y:g}) D is off the observation grid: x must lie in [{o.x_min:g}, "
-                           f"{o.x_max:g}] and y in [{o.y_min:g}, {o.y_max:g}] D")
+    if not (obs.x_min <= x <= obs.x_max and obs.y_min <= y <= obs.y_max):
+        raise ControlError(f"probe ({x:g}, {y:g}) D is off the observation grid: x must lie in [{obs.x_min:g}, "
+                           f"{obs.x_max:g}] and y in [{obs.y_min:g}, {obs.y_max:g}] D")
     if math.hypot(x, y) <= 0.5:
         raise ControlError(f"probe ({x:g}, {y:g}) D lies inside the cylinder (radius 0.5 D at the origin): "
                            "use a point in the wake, e.g. d* = 2.14,0.02")
@@ -36,8 +40,8 @@ def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
     probes = list(cfg.observation.probes)
     if xy not in probes:
         probes.append(xy)
-    k = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
-    policy = PPolicy(probes.index(xy), xy, pc.gain if gain is None else gain, pc.u_max, substeps=k, lag=pc.lag)
+    substeps = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
+    policy = PPolicy(probes.index(xy), xy, pc.gain if gain is None else gain, pc.u_max, substeps=substeps, lag=pc.lag)
     return policy, tuple(probes)
 
 
@@ -48,22 +52,18 @@ def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, ga
     folder gets episode.h5, pcontrol.csv, figures, summary.json."""
     check_output_folder(out_dir)
     policy, probes = pcontrol_policy(cfg, pc, gain, probe)  # a bad gain or probe: refused before any simulation
-    start = ensure_start(cfg, start, progress)
-    check_start(cfg, start)
-    lc = loop_config(cfg, start, pc.steps, probes)
-    s = run_loop(lc, policy, out_dir, "pcontrol", resume=resume, progress=progress, cache=cache)
-    s = replace(s, probe_xy=list(policy.probe_xy), gain=policy.gain, every_step=pc.every_step, lag=pc.lag)
+    start = checked_start(cfg, start, progress)
+    run = run_loop(loop_config(cfg, start, pc.steps, probes), policy, out_dir, "pcontrol", resume=resume,
+                   progress=progress, cache=cache)
+    run = replace(run, controller=PLawPart(list(policy.probe_xy), policy.gain, pc.every_step, pc.lag))
     from mpc.figures import loop_figures
-    s = replace(s, figures=loop_figures(Path(out_dir), "pcontrol", s))
-    from taichi_cfd.datafile import write_json_atomic
-    write_json_atomic(Path(out_dir) / "summary.json", s.to_dict())
-    return s
+    run = replace(run, figures=loop_figures(Path(out_dir), "pcontrol", run))
+    write_json_atomic(Path(out_dir) / "summary.json", run.to_dict())
+    return run
 
 
 def law_from_mpc(run: Path, gain: float | None = None, lag: int | None = None) -> tuple[tuple[float, float], float, int]:
     """The point, gain and lag ``koop mpc analyze RUN`` derived (``gain`` / ``lag`` given: they win)."""
-    from mpc.analyze import load_analysis
-
     law = load_analysis(run)
     return ((float(law["x_over_d"]), float(law["y_over_d"])), float(law["gain"]) if gain is None else gain,
             int(law["lag"]) if lag is None else lag)
@@ -73,8 +73,6 @@ def resolve_law(probe: str | None, gain: float | None, lag: int | None,
                 from_mpc: Path | None) -> tuple[tuple[float, float] | None, float | None, int | None]:
     """The sensor point, gain and lag of ``koop pcontrol``: those given win over the ones
     ``koop mpc analyze FROM_MPC`` derived; None: the config's."""
-    from mpc.config import parse_probe
-
     xy = parse_probe(probe) if probe is not None else None
     if from_mpc is not None:
         law_xy, gain, lag = law_from_mpc(from_mpc, gain, lag)
@@ -84,6 +82,7 @@ def resolve_law(probe: str | None, gain: float | None, lag: int | None,
 
 def pcontrol_rows(r: ClosedLoopRun) -> list[tuple]:
     """(quantity, value, reference, note) rows of a ``run_pcontrol`` run."""
-    return [("probe (x, y) [D]", f"{r.probe_xy[0]:.3f}, {r.probe_xy[1]:.3f}", None, ""),
-            ("gain K", r.gain, None, "every step" if r.every_step else "once per interval"),
-            ("sensor lag [intervals]", r.lag, None, ""), *summary_rows(r)]
+    law = r.controller
+    return [("probe (x, y) [D]", f"{law.probe_xy[0]:.3f}, {law.probe_xy[1]:.3f}", None, ""),
+            ("gain K", law.gain, None, "every step" if law.every_step else "once per interval"),
+            ("sensor lag [intervals]", law.lag, None, ""), *summary_rows(r)]

@@ -10,7 +10,7 @@ from learn.registry import load_model
 from mpc.config import MPCConfig
 from mpc.controller import MPCPolicy
 from mpc.figures import loop_figures
-from mpc.loop import ClosedLoopRun, check_start, ensure_start, goal_snapshot, loop_config, run_loop
+from mpc.loop import ClosedLoopRun, MPCPart, checked_start, goal_snapshot, loop_config, qp_costs, run_loop
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import write_json_atomic
 from taichi_cfd.resources import check_output_folder
@@ -21,16 +21,16 @@ def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path
     """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, figures, summary.json."""
     check_output_folder(out_dir)
     model = load_model(model_dir)
-    o = cfg.observation
-    check_data(model, list(o.channels), (o.ny, o.nx), str(model_dir))
+    obs = cfg.observation
+    check_data(model, list(obs.channels), (obs.ny, obs.nx), str(model_dir))
     x_goal = goal_snapshot(cfg, goal)
-    start = ensure_start(cfg, start, progress)
-    check_start(cfg, start)
-    policy = MPCPolicy(model, x_goal, mc, extent=(o.x_min, o.x_max))
-    s = run_loop(loop_config(cfg, start, mc.steps), policy, out_dir, "mpc", resume=resume, progress=progress,
-                 cache=cache, on_snapshot=on_snapshot)
-    s = replace(s, model=str(model_dir), plugin=mc.plugin, goal=str(goal), start=str(start),
-                qp_failure_log=[{"interval": k, "status": st} for k, st in policy.failures])
-    s = replace(s, figures=loop_figures(Path(out_dir), "mpc", s))
-    write_json_atomic(Path(out_dir) / "summary.json", s.to_dict())
-    return s
+    start = checked_start(cfg, start, progress)
+    policy = MPCPolicy(model, x_goal, mc, extent=(obs.x_min, obs.x_max))
+    run = run_loop(loop_config(cfg, start, mc.steps), policy, out_dir, "mpc", resume=resume, progress=progress,
+                   cache=cache, on_snapshot=on_snapshot)
+    part = MPCPart(**qp_costs(Path(run.episode)), model=str(model_dir), plugin=mc.plugin, goal=str(goal),
+                   start=str(start), qp_failure_log=[{"interval": k, "status": status} for k, status in policy.failures])
+    run = replace(run, controller=part)
+    run = replace(run, figures=loop_figures(Path(out_dir), "mpc", run))
+    write_json_atomic(Path(out_dir) / "summary.json", run.to_dict())
+    return run

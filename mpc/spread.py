@@ -14,56 +14,25 @@ the median, min and max of each ratio over the phases.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from mpc.config import CRITERION, verdict
+from mpc.config import CRITERION, PControlConfig, verdict
+from mpc.loop import ClosedLoopRun, checked_start, summary_rows
+from mpc.pcontrol import pcontrol_policy, pcontrol_rows, run_pcontrol
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import open_episode, write_json_atomic
+from taichi_cfd.pool import Pool, check_workers
+from taichi_cfd.resources import check_output_folder
+from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.signals import strouhal, williamson_st
 
-if TYPE_CHECKING:
-    from mpc.loop import ClosedLoopRun
+# mpc.run, learn.runtime (torch) and mpc.figures (matplotlib) are imported where used: P-law runs start without torch
 
 SPREAD_KEYS = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
-
-
-class Pool:
-    """A Dask LocalCluster started on first use - ``workers`` processes of one thread each - or a
-    running scheduler (``scheduler``: its address), for campaigns and closed loops (independent
-    runs scale better across processes than one run across threads). Every task runs with one
-    solver and one torch thread, so the numbers do not depend on the pool's size."""
-
-    def __init__(self, workers: int, scheduler: str | None = None):
-        self.workers, self.scheduler, self.cluster, self.client = workers, scheduler, None, None
-
-    def _start(self):
-        if self.client is None:
-            from dask.distributed import Client, LocalCluster
-
-            if self.scheduler:
-                self.client = Client(self.scheduler)
-            else:
-                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                            dashboard_address=":0", silence_logs=40)
-                self.client = Client(self.cluster)
-        return self.client
-
-    @property
-    def address(self) -> str:
-        return self.scheduler or self._start().scheduler.address
-
-    def submit(self, fn, key: str):
-        return self._start().submit(fn, key=key, pure=False)
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.close()
-            if self.cluster is not None:
-                self.cluster.close()
-            self.client = self.cluster = None
 
 
 @dataclass(frozen=True)
@@ -101,15 +70,12 @@ def run_one_loop(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
         from mpc.run import run_mpc
 
         return run_mpc(cfg, **kwargs)
-    from mpc.pcontrol import run_pcontrol
-
     return run_pcontrol(cfg, **kwargs)
 
 
 def loop_task(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
     """One closed loop (``kind`` 'mpc' or 'pcontrol') on a worker: one solver thread, one torch thread."""
     from learn.runtime import configure_torch
-    from taichi_cfd.runtime import ensure_taichi
 
     cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
     ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
@@ -144,25 +110,15 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
     """``kind`` ('mpc' or 'pcontrol', with its ``kwargs`` for run_mpc / run_pcontrol) from ``starts``
     phases: OUT/phase_j run folders, OUT/reference (or ``cache``: a folder of uncontrolled references
     shared with other runs from the same start), OUT/spread.json, OUT/spread_residuals.png."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     from mpc.figures import compare_figure
-    from taichi_cfd.resources import check_output_folder
-
-    from mpc.loop import check_start, ensure_start
 
     if resume:
         raise ConfigError("--resume runs one phase; with --starts N rerun the command (finished references are reused)")
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ConfigError(f"workers = {workers!r} must be an integer >= 1")
+    check_workers(workers)
     out = check_output_folder(out_dir)
     if kind == "pcontrol":  # a bad gain or probe: refused before any simulation
-        from mpc.config import PControlConfig
-        from mpc.pcontrol import pcontrol_policy
-
         pcontrol_policy(cfg, kwargs.get("pc") or PControlConfig(), kwargs.get("gain"), kwargs.get("probe"))
-    start = ensure_start(cfg, start, progress)
-    check_start(cfg, start)
+    start = checked_start(cfg, start, progress)
     leads, t, source = phase_leads(cfg, start, starts, period)
     out.mkdir(parents=True, exist_ok=True)
     pool = Pool(workers or min(starts, max(cfg.solver.threads, 1)), scheduler)
@@ -194,8 +150,6 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
 
 
 def _phase_task(kind: str, cfg: Config, start: Path, out_dir: Path, cache: Path, kwargs: dict):
-    from functools import partial
-
     return partial(loop_task, kind, cfg, start=start, out_dir=out_dir, cache=cache, **kwargs)
 
 
@@ -234,11 +188,7 @@ def closed_loop_rows(kind: str, r: "ClosedLoopRun | Spread") -> tuple[str, list[
     if isinstance(r, Spread):
         return f"koop {kind} --starts {r.starts}", spread_rows(r)
     if kind == "mpc":
-        from mpc.loop import summary_rows
-
         p = r.policy
         weight = "||B||^2" if p.get("scale", "step") == "step" else "B'QB"
         return f"koop mpc ({p['model']}, R = {p['r']:g} {weight}, u_max {p['u_max']:g})", summary_rows(r)
-    from mpc.pcontrol import pcontrol_rows
-
     return "koop pcontrol", pcontrol_rows(r)

@@ -16,12 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from mpc.config import CALMED, CRITERION, D_STAR, SUPPRESSED, PControlConfig, margin
-from mpc.loop import check_start, ensure_start, loop_config, metrics, reference_run
+from mpc.loop import checked_start, loop_config, metrics, reference_run
 from mpc.pcontrol import check_probe
 from taichi_cfd.campaign import EpisodeSpec, run_campaign
 from taichi_cfd.config import Config, ConfigError
-from taichi_cfd.datafile import DataFileError, save_figure, write_json_atomic
+from taichi_cfd.datafile import DataFileError, write_json_atomic
+from taichi_cfd.figures import save_figure
+from taichi_cfd.pool import check_workers
 
+# matplotlib is imported in sweep_figure: the sweep's runs and numbers need no figure
 
 
 def parse_range(text: str, name: str) -> np.ndarray:
@@ -41,12 +44,10 @@ def run_sweep(cfg: Config, pc: PControlConfig, start: Path, xs: np.ndarray, gain
               out_dir: Path, y: float = D_STAR[1], scheduler: str | None = None, workers: int | None = None,
               progress: bool = True, log=print) -> dict:
     out_dir = Path(out_dir)
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ConfigError(f"workers = {workers!r} must be an integer >= 1")
+    check_workers(workers)
     for x in xs:
         check_probe(cfg, (float(x), y))
-    start = ensure_start(cfg, start, progress)
-    check_start(cfg, start)
+    start = checked_start(cfg, start, progress)
     probes = list(cfg.observation.probes)
     substeps = cfg.flow.units.steps(cfg.sim.snapshot_interval) if pc.every_step else 1
     specs = []

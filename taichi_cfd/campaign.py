@@ -17,8 +17,8 @@ from a file), and/or a generator ``kinds x amplitudes x seeds``::
     set = { "forcing.kind" = "feedback", "forcing.seed" = 1 }
 
 Every episode runs through ``run_episode`` (the function ``koop sim`` calls) on a worker of a
-``dask.distributed`` cluster - a ``LocalCluster`` of cores / ``solver.threads`` worker
-processes by default, or the scheduler at ``--scheduler ADDRESS``. Each worker initialises
+``dask.distributed`` cluster (``taichi_cfd.pool.Pool``) - a ``LocalCluster`` of cores /
+``solver.threads`` worker processes by default, or the scheduler at ``--scheduler ADDRESS``. Each worker initialises
 its own Taichi runtime; results come back as files on the shared output folder, never as
 arrays. ``manifest.json`` records each episode's settings, path, content hash and status, and
 is rewritten atomically as episodes finish. Re-running skips finished episodes (file present,
@@ -38,7 +38,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
 from taichi_cfd.config import ConfigError, Config, replace_fields
+from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
+from taichi_cfd.errors import KoopError
+from taichi_cfd.policy import PPolicy
+from taichi_cfd.pool import Pool, check_workers
+from taichi_cfd.resources import check_output_folder
+
+# Taichi (taichi_cfd.episode, .runtime) and dask are imported where used: koop.config imports this at CLI start
 
 MANIFEST = "manifest.json"
 
@@ -105,9 +114,7 @@ def episode_config(base: Config, spec: EpisodeSpec) -> Config:
 
 def run_one(base: Config, spec: EpisodeSpec, out_dir: str) -> dict:
     """Run (or resume) one episode on this process; returns its manifest entry. Runs on a worker."""
-    from taichi_cfd.datafile import open_episode
     from taichi_cfd.episode import checkpoint_path, resume_or_restart
-    from taichi_cfd.errors import KoopError
     from taichi_cfd.runtime import ensure_taichi
 
     cfg = episode_config(base, spec)
@@ -115,8 +122,6 @@ def run_one(base: Config, spec: EpisodeSpec, out_dir: str) -> dict:
     path = Path(out_dir) / f"{spec.name}.h5"
     policy = None
     if spec.policy:
-        from taichi_cfd.policy import PPolicy
-
         xy = tuple(spec.policy["probe"])
         probes = list(cfg.observation.probes)
         policy = PPolicy(probes.index(xy), xy, float(spec.policy["gain"]), float(spec.policy["u_max"]),
@@ -180,8 +185,6 @@ def finished(entry: dict | None, spec: EpisodeSpec) -> bool:
     """A manifest entry that is done, for these settings, with its file present and unchanged."""
     if not entry or entry.get("status") != "done" or entry.get("key") != spec.key:
         return False
-    from taichi_cfd.datafile import DataFileError, open_episode
-
     try:
         with open_episode(entry["path"]) as ep:
             return str(ep.attrs.get("content_hash")) == entry["content_hash"] and not ep.truncated
@@ -197,64 +200,63 @@ def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, schedule
                  workers: int | None = None, progress: bool = True, log=print) -> Campaign:
     """Run every unfinished episode (``base`` with the spec's changes) on Dask; returns the campaign
     (its manifest also ``out_dir/manifest.json``)."""
-    from dask.distributed import Client, LocalCluster, as_completed
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    from taichi_cfd.datafile import write_json_atomic
-
-    from taichi_cfd.resources import check_output_folder
-
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ConfigError(f"workers = {workers!r} must be an integer >= 1 (None: one per {'{'}solver.threads{'}'} cores)")
+    check_workers(workers, "one per {solver.threads} cores")
     out_dir = check_output_folder(out_dir)
     cfgs = [episode_config(base, s) for s in specs]  # every episode validated before any runs
+    manifest, todo = _pending(base, specs, out_dir, log)
+    entries = manifest["episodes"]
+    if not todo:
+        return Campaign(out_dir, manifest["config"], entries, manifest.get("wall_s"))
+    t0 = time.perf_counter()
+    pool = Pool(workers or min(default_workers(cfgs[0].solver.threads), len(todo)), scheduler)
+    try:
+        _run_pending(pool, base, todo, out_dir, manifest, progress, log)
+    finally:
+        pool.close()
+    manifest["wall_s"] = time.perf_counter() - t0
+    write_json_atomic(out_dir / MANIFEST, manifest)
+    return Campaign(out_dir, manifest["config"], entries, manifest["wall_s"])
+
+
+def _pending(base: Config, specs: list[EpisodeSpec], out_dir: Path, log) -> tuple[dict, list[EpisodeSpec]]:
+    """The manifest with ``base`` as its config and every unfinished episode marked pending (written
+    to disk), and those episodes, in the order of ``specs``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest = read_manifest(out_dir)
     manifest["config"] = base.to_dict()
     entries = manifest.setdefault("episodes", {})
     todo = [s for s in specs if not finished(entries.get(s.name), s)]
-    for s in specs:
-        if s in todo:
-            entries[s.name] = _entry(s, out_dir / f"{s.name}.h5", status="pending")
+    for s in todo:
+        entries[s.name] = _entry(s, out_dir / f"{s.name}.h5", status="pending")
     write_json_atomic(out_dir / MANIFEST, manifest)
     skipped = len(specs) - len(todo)
     if skipped:
         log(f"[campaign] {skipped} of {len(specs)} episodes already finished: skipped")
-    if not todo:
-        return Campaign(out_dir, manifest["config"], entries, manifest.get("wall_s"))
-    threads = cfgs[0].solver.threads
-    t0 = time.perf_counter()
-    if scheduler:
-        client, cluster = Client(scheduler), None
-    else:
-        n = workers or min(default_workers(threads), len(todo))
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=40)
-        client = Client(cluster)
-    try:
-        log(f"[campaign] {len(todo)} episodes on {len(client.scheduler_info()['workers'])} Dask workers; "
-            f"dashboard {client.dashboard_link}")
-        owner = {client.submit(run_one, base, s, str(out_dir), key=f"episode-{s.key}", retries=3, pure=False): s
-                 for s in todo}
-        cols = (TextColumn("[bold]campaign"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                TimeRemainingColumn(), TextColumn("{task.fields[last]}"))
-        with Progress(*cols, disable=not progress) as bar:
-            task = bar.add_task("campaign", total=len(todo), last="")
-            for fut in as_completed(list(owner)):
-                name = owner[fut].name
-                try:
-                    entries[name] = fut.result()
-                except Exception as e:  # a failed episode is recorded, the others go on
-                    entries[name] = {**entries[name], "status": "failed", "error": str(e).splitlines()[0]}
-                write_json_atomic(out_dir / MANIFEST, manifest)
-                bar.update(task, advance=1, last=f"{name}: {entries[name]['status']}")
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-    manifest["wall_s"] = time.perf_counter() - t0
-    write_json_atomic(out_dir / MANIFEST, manifest)
-    return Campaign(out_dir, manifest["config"], entries, manifest["wall_s"])
+    return manifest, todo
+
+
+def _run_pending(pool, base: Config, todo: list[EpisodeSpec], out_dir: Path, manifest: dict, progress: bool,
+                 log) -> None:
+    """Every episode of ``todo`` as a task on ``pool`` (retried when its worker dies); each entry of the
+    manifest is replaced by the episode's result, and the manifest rewritten, as it finishes."""
+    from dask.distributed import as_completed
+
+    client, entries = pool.start(), manifest["episodes"]
+    log(f"[campaign] {len(todo)} episodes on {len(client.scheduler_info()['workers'])} Dask workers; "
+        f"dashboard {client.dashboard_link}")
+    owner = {pool.submit(run_one, base, s, str(out_dir), key=f"episode-{s.key}", retries=3): s for s in todo}
+    cols = (TextColumn("[bold]campaign"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TimeRemainingColumn(), TextColumn("{task.fields[last]}"))
+    with Progress(*cols, disable=not progress) as bar:
+        task = bar.add_task("campaign", total=len(todo), last="")
+        for fut in as_completed(list(owner)):
+            name = owner[fut].name
+            try:
+                entries[name] = fut.result()
+            except Exception as e:  # a failed episode is recorded, the others go on
+                entries[name] = {**entries[name], "status": "failed", "error": str(e).splitlines()[0]}
+            write_json_atomic(out_dir / MANIFEST, manifest)
+            bar.update(task, advance=1, last=f"{name}: {entries[name]['status']}")
 
 
 def manifest_files(path: Path, status: str = "done") -> list[Path]:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from taichi_cfd.errors import ConfigError
+from taichi_cfd.errors import ConfigError, folder_given
 from taichi_cfd.units import Units
 
 
@@ -269,6 +269,8 @@ class ForcingConfig:
             raise ConfigError("forcing: sweep must be > 0 and rest >= 0")
         if not 0 < self.hold_min <= self.hold_max:
             raise ConfigError("forcing: need 0 < hold_min <= hold_max")
+        if self.kind == "file" and Path(self.path).is_dir():
+            raise ConfigError(folder_given(f"forcing.path = {self.path!r}", "a CSV file"))
         if self.kind == "file" and not Path(self.path).is_file():
             raise ConfigError(f"forcing.path = {self.path!r}: CSV file not found")
 
@@ -322,6 +324,8 @@ class SimConfig:
             raise ConfigError("sim.checkpoint_every must be >= 1")
         if self.steady_tol <= 0 or self.sfd_chi <= 0 or self.sfd_delta <= 0:
             raise ConfigError("sim: steady_tol, sfd_chi and sfd_delta must be > 0")
+        if self.initial and Path(self.initial).is_dir():
+            raise ConfigError(folder_given(f"sim.initial = {self.initial!r}", "an episode file"))
         if self.initial and not Path(self.initial).is_file():
             raise ConfigError(f"sim.initial = {self.initial!r}: episode file not found")
         if not (math.isfinite(self.lead) and self.lead >= 0):
@@ -483,6 +487,8 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | tuple[str, .
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
+        if p.is_dir():
+            raise ConfigError(folder_given(f"config file {p}", "a TOML file"))
         if not p.is_file():
             raise ConfigError(f"config file {p} not found")
         try:

@@ -28,13 +28,14 @@ import hashlib
 import json
 import os
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from importlib.metadata import version
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from taichi_cfd.errors import DataFileError
+from taichi_cfd.errors import DataFileError, folder_given
 
 FORMAT = "koop-episode"
 FULL_FIELDS = ("u", "v", "p", "vorticity")  # sim.full_fields: fields/<name> (N, ny, nx) on the lattice
@@ -45,8 +46,6 @@ SERIES = ("u", "t", "cd", "cl")
 
 def package_version() -> str:
     try:
-        from importlib.metadata import version
-
         return version("koop")
     except Exception:  # running from a source tree without installation
         return "0+unknown"
@@ -85,22 +84,6 @@ def write_text_atomic(path: Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(path)
-
-
-def save_figure(fig, path: Path | str, **savefig) -> Path:
-    """Write a matplotlib figure through ``atomic_path`` (``savefig``: dpi, bbox_inches, ...) and
-    close it: the one way koop saves a figure."""
-    import matplotlib.pyplot as plt
-
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, **savefig)
-    plt.close(fig)
-    return Path(path)
-
-
-def set_fields(result) -> dict:
-    """A typed result's JSON record: its dataclass fields, less those left None (not this kind of run)."""
-    return {k: v for k, v in asdict(result).items() if v is not None}
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:
@@ -257,6 +240,8 @@ class Episode:
 def open_episode(path: str | Path) -> Episode:
     """Open and check an episode file; every problem names the file and the field."""
     path = Path(path)
+    if path.is_dir():
+        raise DataFileError(folder_given(str(path), "an episode file (.h5, written by koop sim)"))
     if not path.is_file():
         raise DataFileError(f"{path}: no such episode file")
     try:

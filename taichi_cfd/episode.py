@@ -19,15 +19,17 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Protocol
 
 import numpy as np
+from filelock import FileLock, Timeout
 
 from taichi_cfd.config import Config
-from taichi_cfd.datafile import DataFileError, EpisodeWriter, atomic_path, open_episode, partial_path, set_fields
+from taichi_cfd.datafile import DataFileError, EpisodeWriter, atomic_path, open_episode, partial_path
 from taichi_cfd.policy import Observation, Policy, policy_for
 from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
+from taichi_cfd.records import set_fields
 from taichi_cfd.resources import check_disk, check_memory, check_output_file
 from taichi_cfd.signals import amplitude, peaks, strouhal
 from taichi_cfd.solver import SimulationDiverged, Solver, leased_solver
@@ -125,6 +127,14 @@ class SteadySummary:
         return set_fields(self)
 
 
+KICK = (5.0, 7.0)  # D/U: the window [5, 7) in which a warm-up holds u = sim.kick (breaks the mirror symmetry)
+
+
+def kick_input(sim, t: float) -> float:
+    """The warm-up's input at time ``t`` (D/U): ``sim.kick`` inside ``KICK``, else 0."""
+    return sim.kick if KICK[0] <= t < KICK[1] else 0.0
+
+
 def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
     """Run until the lift peaks settle (developed shedding) or ``warmup_max``; says which."""
     sim = cfg.sim
@@ -133,7 +143,7 @@ def warm_up(s: Solver, cfg: Config, progress: bool = True) -> dict:
     developed = False
     with RunProgress("warm-up", sim.warmup_max, s.geometry.cells, s.units.steps_per_tc, progress) as p:
         while s.t < sim.warmup_max - 1e-9:
-            s.set_input(sim.kick if 5.0 <= s.t < 7.0 else 0.0)
+            s.set_input(kick_input(sim, s.t))
             s.step(n)
             t_hist.append(s.t)
             cl_hist.append(s.forces()[1])
@@ -226,7 +236,8 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
 
     ``policy`` chooses the input after each snapshot (default: the config's forcing signal,
     open loop); its ``columns`` are stored per row under ``control/``. ``on_snapshot(k)`` is
-    called after row k is written (tests interrupt through it).
+    called after row k is written and checkpointed (a ``SnapshotHook``, the last ``RowCallback``;
+    tests interrupt through it).
     """
     out = check_output_file(out)
     sim, o = cfg.sim, cfg.observation
@@ -246,6 +257,28 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         return _record(cfg, out, FlowRunner(cfg, solver), policy, c, t_start, progress, on_snapshot, label)
 
 
+@dataclass(frozen=True)
+class Row:
+    """What the recording loop hands its callbacks after row ``k`` is written and the flow is stepped
+    over its interval: the observation, the input u and the controller's columns (``info``), and
+    the writer, runner and policy of the episode."""
+
+    k: int
+    ob: Observation
+    u: float
+    info: dict
+    writer: EpisodeWriter
+    run: FlowRunner
+    policy: Policy
+
+
+class RowCallback(Protocol):
+    """A callback of the recording loop (as lettuce's reporters, HydroGym's callbacks): ``after_row``
+    is called after every recorded row, in the order the callbacks are listed."""
+
+    def after_row(self, row: Row) -> None: ...
+
+
 class Checkpointer:
     """The episode's checkpoint (``out.h5.ckpt.npz``), a callback of the recording loop: after
     every ``sim.checkpoint_every`` rows (but the last) the writer is flushed, then the runner's
@@ -262,12 +295,13 @@ class Checkpointer:
             raise DataFileError(f"{self.path}: the checkpoint was written with another config or controller; "
                                 "resume with the same one")
 
-    def after_row(self, k: int, writer: EpisodeWriter, run: "FlowRunner", policy: Policy) -> None:
+    def after_row(self, row: Row) -> None:
+        k = row.k
         if (k + 1) % self.every == 0 and k + 1 < self.total:
             with deferred_interrupt():
-                writer.flush()
-                extra = {f"policy_{n}": v for n, v in policy.state().items()}
-                _save_npz_atomic(self.path, **run.state(), rows=k + 1, warm=json.dumps(self.warm),
+                row.writer.flush()
+                extra = {f"policy_{n}": v for n, v in row.policy.state().items()}
+                _save_npz_atomic(self.path, **row.run.state(), rows=k + 1, warm=json.dumps(self.warm),
                                  config=self.cfg.to_json(), policy=self.policy_json, **extra)
 
     def remove(self) -> None:
@@ -275,11 +309,13 @@ class Checkpointer:
 
 
 class ProgressNote:
-    """The recording loop's progress line: u, the residual, the lift amplitude over the last 16
-    rows (about one shedding period) and, for MPC, the QP time."""
+    """The recording loop's progress line, a callback: the bar at the end of the row's interval with
+    u, the residual, the lift amplitude over the last 16 rows (about one shedding period) and, for
+    MPC, the QP time."""
 
-    def __init__(self, rows: int):
+    def __init__(self, rows: int, bar: RunProgress, interval: float):
         self.rows, self.recent_cl = rows, deque(maxlen=16)
+        self.bar, self.interval = bar, interval
 
     def line(self, k: int, ob: Observation, u: float, info: dict) -> str:
         self.recent_cl.append(ob.cl)
@@ -287,6 +323,19 @@ class ProgressNote:
         if "qp_ms" in info:
             note += f"  QP {info['qp_ms']:.2f} ms"
         return f"{k + 1}/{self.rows}  {note}"
+
+    def after_row(self, row: Row) -> None:
+        self.bar.update(row.ob.t + self.interval, row.run.solver.it, note=self.line(row.k, row.ob, row.u, row.info))
+
+
+class SnapshotHook:
+    """``run_episode(on_snapshot=fn)`` as a callback: ``fn(k)`` after row k (tests interrupt through it)."""
+
+    def __init__(self, fn: Callable[[int], None]):
+        self.fn = fn
+
+    def after_row(self, row: Row) -> None:
+        self.fn(row.k)
 
 
 def _begin(cfg: Config, run: "FlowRunner", progress: bool) -> dict:
@@ -323,13 +372,9 @@ def _summary(writer: EpisodeWriter, out: Path, cfg: Config, warm: dict, rows: in
                           u_max=float(np.max(u)) if rows else math.nan, **warm)
 
 
-def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start: float, progress: bool,
-            on_snapshot: Callable[[int], None] | None, label: str) -> dict:
-    """run_episode's recording, on a runner whose solver is leased for the call (``c``: the
-    checkpoint resumed from, or None). Each row: observe, act, write, step; then the callbacks
-    (checkpoint, progress line, ``on_snapshot``)."""
+def _episode_attrs(cfg: Config, s: Solver, policy: Policy) -> tuple[dict, tuple[int, int] | None]:
+    """The episode file's attributes and, with ``sim.full_fields``, the lattice's (ny, nx) (else None)."""
     sim, o = cfg.sim, cfg.observation
-    s, obs = run.solver, run.observer
     attrs = {"config": cfg.to_json(), "kind": "episode", "re": cfg.flow.re,
              "grid_extent": [o.x_min, o.x_max, o.y_min, o.y_max], "snapshot_interval": sim.snapshot_interval,
              "policy": json.dumps(policy.describe(), sort_keys=True, default=float)}
@@ -337,45 +382,69 @@ def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start:
     if full:
         g = s.geometry
         attrs["lattice_origin"], attrs["lattice_spacing"] = [g.x0, g.y0 + 0.5 * g.h], g.h  # node (0, 0), in D
-    ckpt = Checkpointer(out, cfg, attrs["policy"])
+    return attrs, full
+
+
+def _first_row(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, ckpt: Checkpointer,
+               progress: bool) -> int:
+    """The row recording starts at: the checkpoint's (``c``: runner, policy and warm-up record
+    restored), or 0 after ``_begin`` (stale checkpoint and partial file removed)."""
     if c is not None:
         ckpt.check(c)
         run.set_state(c)
         policy.set_state({k[7:]: c[k] for k in c.files if k.startswith("policy_")})
-        k0, ckpt.warm = int(c["rows"]), json.loads(str(c["warm"]))
-    else:
-        for stale in (ckpt.path, partial_path(out)):
-            stale.unlink(missing_ok=True)
-        k0, ckpt.warm = 0, _begin(cfg, run, progress)
-    warm = ckpt.warm
-    writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs, columns=policy.columns,
+        ckpt.warm = json.loads(str(c["warm"]))
+        return int(c["rows"])
+    for stale in (ckpt.path, partial_path(out)):
+        stale.unlink(missing_ok=True)
+    ckpt.warm = _begin(cfg, run, progress)
+    return 0
+
+
+def _record_row(k: int, run: FlowRunner, policy: Policy, writer: EpisodeWriter, full: bool) -> Row:
+    """One row: observe, act, write (whole or not at all), step the interval with the input held."""
+    s = run.solver
+    ob = run.observe(k)
+    u, info = policy.act(ob)
+    with deferred_interrupt():  # a row is written whole or not at all
+        writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info,
+                      full=run.observer.full_fields(*s.fields()) if full else None)
+    run.step(u, policy, k)
+    return Row(k, ob, u, info, writer, run, policy)
+
+
+def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start: float, progress: bool,
+            on_snapshot: Callable[[int], None] | None, label: str) -> EpisodeSummary:
+    """run_episode's recording, on a runner whose solver is leased for the call (``c``: the
+    checkpoint resumed from, or None). Each row: observe, act, write, step; then the callbacks
+    (checkpoint, progress line, ``on_snapshot``)."""
+    sim, o, s = cfg.sim, cfg.observation, run.solver
+    attrs, full = _episode_attrs(cfg, s, policy)
+    ckpt = Checkpointer(out, cfg, attrs["policy"])
+    k0 = _first_row(cfg, out, run, policy, c, ckpt, progress)
+    writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), run.observer.probe_xy, attrs, columns=policy.columns,
                            resume_rows=k0 if c is not None else None, full_shape=full)
-    note = ProgressNote(sim.snapshots)
     it0, t_rec_wall = s.it, time.perf_counter()
     try:
         with RunProgress(label, sim.snapshots * sim.snapshot_interval, s.geometry.cells,
                          s.units.steps_per_tc, progress) as p:
+            callbacks: list[RowCallback] = [ckpt, ProgressNote(sim.snapshots, p, sim.snapshot_interval)]
+            if on_snapshot is not None:
+                callbacks.append(SnapshotHook(on_snapshot))
             for k in range(k0, sim.snapshots):
-                ob = run.observe(k)
-                u, info = policy.act(ob)
-                with deferred_interrupt():  # a row is written whole or not at all
-                    writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info,
-                                  full=obs.full_fields(*s.fields()) if full else None)
-                run.step(u, policy, k)
-                ckpt.after_row(k, writer, run, policy)
-                p.update(ob.t + sim.snapshot_interval, s.it, note=note.line(k, ob, u, info))
-                if on_snapshot is not None:
-                    on_snapshot(k)
+                row = _record_row(k, run, policy, writer, full is not None)
+                for callback in callbacks:
+                    callback.after_row(row)
             s.check()  # the final state too: the periodic check may not have seen the last steps
     except KeyboardInterrupt:
-        writer.close(truncated=True, attrs={"summary": json.dumps(_summary(writer, out, cfg, warm, writer.n).to_dict(),
-                                                                   default=float)})
+        writer.close(truncated=True, attrs={"summary": json.dumps(
+            _summary(writer, out, cfg, ckpt.warm, writer.n).to_dict(), default=float)})
         raise
     except SimulationDiverged:  # nothing to resume from: no partial file, no checkpoint left behind
         writer.discard()
         ckpt.remove()
         raise
-    info = replace(_summary(writer, out, cfg, warm, writer.n), wall_s=time.perf_counter() - t_start,
+    info = replace(_summary(writer, out, cfg, ckpt.warm, writer.n), wall_s=time.perf_counter() - t_start,
                    solver_s=run.step_s, intervals_run=sim.snapshots - k0,
                    mlups=(s.it - it0) * s.geometry.cells / (time.perf_counter() - t_rec_wall) / 1e6)
     writer.close(truncated=False, attrs={"summary": json.dumps(info.to_dict(), default=float)},
@@ -402,8 +471,6 @@ def simulate_once(cfg: Config, path: str | Path, label: str, progress: bool = Tr
     exists: the one simulate-and-cache of the developed state (``env``), the default start and the
     uncontrolled references (``mpc.loop``). A lock on the entry (``filelock``) lets one process
     simulate it while others wait and then reuse the finished file; an interrupted entry resumes."""
-    from filelock import FileLock, Timeout
-
     path = Path(path)
     if path.exists():
         return path
@@ -454,7 +521,7 @@ def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_s
     label = "SFD base flow" if sfd else "steady state"
     with RunProgress(label, sim.steady_max, s.geometry.cells, s.units.steps_per_tc, progress) as p:
         while s.t < sim.steady_max - 1e-9:
-            s.set_input(sim.kick if kick and 5.0 <= s.t < 7.0 else 0.0)
+            s.set_input(kick_input(sim, s.t) if kick else 0.0)
             s.step(n)
             r = obs.residual(s.t, *s.fields())
             hist.append((s.t, r[0], r[1], s.forces()[1]))

@@ -32,3 +32,10 @@ class ModelError(KoopError, ValueError):
 
 class ControlError(KoopError, ValueError):
     """A model, goal or probe a controller cannot use; says what to do instead."""
+
+
+def folder_given(name: str, what: str) -> str:
+    """The line for a folder given where a file is expected (``name``: the path or ``field = 'path'``,
+    ``what``: "an episode file"): it says so, not "not found", which would send the user looking
+    for a path that exists."""
+    return f"{name} is a folder; {what} is expected"

@@ -4,6 +4,7 @@ the estimate and what is free, not ended by a MemoryError or a failed rename hou
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import tempfile
@@ -83,6 +84,13 @@ def existing_ancestor(path: Path) -> Path:
     return p
 
 
+# Why a folder takes no new file, by errno, in words; the system's own text ("No such file or
+# directory" for a folder that exists, on /proc) would mislead.
+WRITE_REFUSED = {errno.ENOENT: "no file can be created there (a virtual file system such as /proc or /sys)",
+                 errno.EACCES: "permission denied", errno.EPERM: "permission denied",
+                 errno.EROFS: "a read-only file system", errno.ENOSPC: "no space left on the device"}
+
+
 def _writable(base: Path, what: str, path: Path) -> None:
     """Refuse a folder no file can be created in - tried, not inferred from permission bits (root
     passes those even on /proc)."""
@@ -91,7 +99,8 @@ def _writable(base: Path, what: str, path: Path) -> None:
         os.close(fd)
         os.unlink(tmp)
     except OSError as e:
-        raise ConfigError(f"{what} {path}: cannot write in {base} ({e.strerror or e}); choose a writable folder") from None
+        why = WRITE_REFUSED.get(e.errno, (e.strerror or str(e)).lower())
+        raise ConfigError(f"{what} {path}: cannot write in {base}: {why}; choose a writable folder") from None
 
 
 def _check_parent(path: Path, what: str) -> None:

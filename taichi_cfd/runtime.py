@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import atexit
+import os
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+
 import taichi as ti
+from filelock import FileLock, Timeout
+from taichi.lang import impl
 
 ARCHS = ("cpu", "cuda", "vulkan", "metal")
 
@@ -18,17 +26,59 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     if arch not in ARCHS:
         raise ValueError(f"unknown Taichi arch {arch!r}; choose from {', '.join(ARCHS)}")
     _GENERATION += 1  # every field and kernel made before this call is gone
-    ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
-            default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
+    with cache_lock():  # ti.init writes the previous program's kernels to the cache, then reads its index
+        ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
+                default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
+    _finish_at_exit()
     got = running_arch()
     if arch != "cpu" and got != arch:  # Taichi falls back to the CPU; say so once, in one line
-        import sys
-
         print(f"warning: solver.arch = {arch!r} is not available on this machine; Taichi runs on the {got} "
               f"backend instead (set solver.arch = 'cpu' to silence this)", file=sys.stderr)
 
 
 _GENERATION = 0  # how many times this process has (re)initialised Taichi
+_AT_EXIT = False  # _finish is registered with atexit
+
+CACHE_WAIT_S = 120.0  # longest wait for another process's cache I/O; then Taichi goes ahead unguarded
+
+
+def cache_path() -> Path:
+    """Taichi's offline cache folder (TI_OFFLINE_CACHE_FILE_PATH, else Taichi's default ~/.cache/taichi/ticache)."""
+    return Path(os.environ.get("TI_OFFLINE_CACHE_FILE_PATH") or impl.default_cfg().offline_cache_file_path)
+
+
+@contextmanager
+def cache_lock():
+    """Hold ``<cache>.koop.lock`` (beside Taichi's offline cache) while Taichi reads or writes the
+    cache. Taichi guards the cache with a lock file of its own that it gives up on after 5 x 50 ms,
+    printing "Lock .../ticache.lock failed. You can run 'ti cache clean' ..." and skipping the cache:
+    that happened when two Dask workers started or finished at once. koop's processes take turns
+    here instead (an flock: released when its process dies), so Taichi's lock is always free."""
+    path = cache_path()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(str(path) + ".koop.lock", timeout=CACHE_WAIT_S)
+        lock.acquire()
+    except (OSError, Timeout):  # a read-only home, a stuck holder: no worse than without the lock
+        lock = None
+    try:
+        yield
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _finish() -> None:
+    """At exit: end the Taichi program inside ``cache_lock``; ending it writes its new kernels to the cache."""
+    with cache_lock():
+        ti.reset()
+
+
+def _finish_at_exit() -> None:
+    global _AT_EXIT
+    if not _AT_EXIT:
+        atexit.register(_finish)
+        _AT_EXIT = True
 
 
 def generation() -> int:
@@ -38,16 +88,12 @@ def generation() -> int:
 
 def running_arch() -> str:
     """The backend Taichi actually runs on: 'cpu' for x64 / arm64, else its name."""
-    from taichi.lang import impl
-
     name = impl.current_cfg().arch.name
     return "cpu" if name in ("x64", "arm64") else name
 
 
 def default_precision() -> str:
     """The precision Taichi was initialised with ('fp32' or 'fp64')."""
-    from taichi.lang import impl
-
     return "fp64" if impl.get_runtime().default_fp == ti.f64 else "fp32"
 
 

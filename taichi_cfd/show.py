@@ -7,8 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from taichi_cfd.datafile import DataFileError, Episode, atomic_path, save_figure
+from taichi_cfd.datafile import DataFileError, Episode, atomic_path, open_episode
+from taichi_cfd.errors import ConfigError
+from taichi_cfd.figures import save_figure
 from taichi_cfd.observation import velocity
+from taichi_cfd.resources import check_output_folder
+from taichi_cfd.xdmf import write_xdmf
+
+# matplotlib and PIL are imported where they draw: the readers here (vorticity_of for learn.evaluate) start without them
 
 LABELS = {"rho": "$\\rho/\\rho_0$", "mx": "$\\rho u/\\rho_0 U$", "my": "$\\rho v/\\rho_0 U$",
           "energy": "$E/\\rho_0 U^2$", "ux": "$u/U$", "uy": "$v/U$", "p": "$p/\\rho_0 U^2$",
@@ -32,6 +38,15 @@ def summary_rows(ep: Episode) -> list[tuple[str, str]]:
             v = info[k]
             rows.append((k, f"{v:.5g}" if isinstance(v, float) else str(v)))
     return rows
+
+
+def nonfinite_rows(ep: Episode, block: int = 64) -> np.ndarray:
+    """Indices of the snapshot rows that hold NaN or inf, read ``block`` rows at a time (N, C, H, W)."""
+    snaps, bad = ep.snapshots, []
+    for a in range(0, snaps.shape[0], block):
+        rows = snaps[a:a + block]
+        bad.extend(a + np.flatnonzero(~np.isfinite(rows).reshape(len(rows), -1).all(axis=1)))
+    return np.asarray(bad, dtype=int)
 
 
 def vorticity_of(snaps: np.ndarray, channels: list[str], extent) -> np.ndarray:
@@ -166,10 +181,6 @@ def show_file(path: str | Path, out_dir: str | Path | None = None, index: int = 
     """``koop show``: a data file's summary rows, snapshot ``index``'s channels figure, the residual
     history, the vorticity GIF (``gif``) and an XDMF index for ParaView (``xdmf``), in ``out_dir``
     (default: beside the file)."""
-    from taichi_cfd.datafile import open_episode
-    from taichi_cfd.errors import ConfigError
-    from taichi_cfd.resources import check_output_folder
-
     path = Path(path)
     with open_episode(path) as ep:
         r = {"rows": summary_rows(ep)}
@@ -177,6 +188,10 @@ def show_file(path: str | Path, out_dir: str | Path | None = None, index: int = 
         n = ep.snapshots.shape[0]
         if not 0 <= index < n:
             raise ConfigError(f"--index {index} is outside 0..{n - 1} (the file has {n} snapshots)")
+        bad = nonfinite_rows(ep)
+        if len(bad):  # drawn, they would be blank or one colour without a word
+            raise DataFileError(f"{path}: snapshot row {bad[0]} holds NaN or inf ({len(bad)} rows in all); the run "
+                                "that wrote it blew up: simulate it again")
         folder.mkdir(parents=True, exist_ok=True)
         r["figure"] = str(channels_figure(ep, index, folder / f"{path.stem}_channels.png"))
         res = residual_figure(ep, folder / f"{path.stem}_residual.png")
@@ -184,7 +199,5 @@ def show_file(path: str | Path, out_dir: str | Path | None = None, index: int = 
         if gif and n > 1:
             r["animation"] = str(vorticity_gif(ep, folder / f"{path.stem}_vorticity.gif"))
     if xdmf:
-        from taichi_cfd.xdmf import write_xdmf
-
         r["xdmf"] = str(write_xdmf(path))
     return r

@@ -38,6 +38,7 @@ from taichi_cfd.geometry import CellKind, Geometry, build_geometry
 from taichi_cfd import lattice
 from taichi_cfd.runtime import default_precision, generation
 from taichi_cfd.lattice import CX, CY, MIRROR_Y, OPP, Q, W
+from taichi_cfd.resources import check_memory
 
 
 
@@ -46,21 +47,34 @@ class Solver:
     """Advance the flow; ``set_input(u)`` and ``step(n)`` are all a controller needs."""
 
     def __init__(self, config: Config):
-        from taichi_cfd.resources import check_memory
-
         check_memory(config)  # before the geometry or any field is allocated
         self.config = config
-        flow, sol = config.flow, config.solver
-        self.units = flow.units
-        self.geometry: Geometry = build_geometry(flow)
-        g = self.geometry
-        self.nx, self.ny = g.nx, g.ny
+        self.units = config.flow.units
+        self.geometry: Geometry = build_geometry(config.flow)
+        self.nx, self.ny = self.geometry.nx, self.geometry.ny
+        self._set_precision(config.solver)
+        self._set_rules(config)
+        self._allocate_populations(config.solver)
+        listed = self._listed_nodes()
+        self._allocate_fields(len(listed[0]))
+        inlet = self._upload_boundary(listed)
+        self._allocate_blocks(inlet)
+        self._start_counters(config.solver)
+        self.reset()
+
+    def _set_precision(self, sol) -> None:
+        """The population precision, which must be the one Taichi was initialised with."""
         if default_precision() != sol.precision:
             raise RuntimeError(
                 f"Taichi was initialised for {default_precision()} but solver.precision = "
                 f"{sol.precision!r}: call init_taichi(precision={sol.precision!r}) first")
         self.dtype = ti.f32 if sol.precision == "fp32" else ti.f64
         self.np_dtype = np.float32 if sol.precision == "fp32" else np.float64
+
+    def _set_rules(self, config: Config) -> None:
+        """Relaxation rates (omega = 1 / tau; TRT's pair from the magic number) and the boundary
+        rules, fixed at compile time: collision, equilibrium, lateral walls, outlet."""
+        flow, sol = config.flow, config.solver
         tau = self.units.tau
         self.omega = 1.0 / tau
         self.omega_p, self.omega_m = trt_omegas(tau, sol.trt_magic)
@@ -69,6 +83,9 @@ class Solver:
         self.freeslip = flow.case == "unconfined" and flow.lateral == "freeslip"
         self.convective = flow.outlet == "convective"
         self.u_lu = self.units.u_lu
+
+    def _allocate_populations(self, sol) -> None:
+        """The two population buffers: (Q, nx, nblk) vectors of ``lanes`` (blocked) or (Q, nx, ny)."""
         self.lanes = sol.lanes if sol.arch == "cpu" else 1  # SIMD blocks are a CPU matter
         self.blocked = sol.kernel == "blocked"
         self.nblk = -(-self.ny // self.lanes)  # blocks per column, the last one padded
@@ -76,6 +93,11 @@ class Solver:
             self.f = [ti.Vector.field(self.lanes, self.dtype, shape=(Q, self.nx, self.nblk)) for _ in range(2)]
         else:
             self.f = [ti.field(self.dtype, shape=(Q, self.nx, self.ny)) for _ in range(2)]
+
+    def _listed_nodes(self) -> tuple[np.ndarray, ...]:
+        """(nodes, node_kind, q, q_far, r_wall) of the nodes the boundary kernel handles, at least
+        one row; sets ``nb``, its loop count."""
+        g = self.geometry
         listed = np.ones(len(g.nodes), dtype=bool)
         if self.blocked:
             # the blocked kernels do the inlet and outlet columns and the side rows themselves
@@ -84,12 +106,14 @@ class Solver:
             kind = g.node_kind
             listed = (kind != CellKind.INLET) & (kind != CellKind.OUTLET) & \
                 ~((kind == CellKind.EDGE) & ((j == 0) | (j == self.ny - 1)) & (g.q.max(axis=1) <= 0))
-        nodes, node_kind, q, q_far, r_wall = (a[listed] for a in (g.nodes, g.node_kind, g.q, g.q_far, g.r_wall))
-        self.nb = len(nodes)  # the boundary kernel's loop count
+        arrays = tuple(a[listed] for a in (g.nodes, g.node_kind, g.q, g.q_far, g.r_wall))
+        self.nb = len(arrays[0])  # the boundary kernel's loop count
         if self.nb == 0:  # no cylinder (a channel test): one unused row, Taichi fields are not empty
-            nodes, node_kind, q, q_far, r_wall = (np.zeros((1, *a.shape[1:]), a.dtype)
-                                                  for a in (nodes, node_kind, q, q_far, r_wall))
-        nb = len(nodes)
+            arrays = tuple(np.zeros((1, *a.shape[1:]), a.dtype) for a in arrays)
+        return arrays
+
+    def _allocate_fields(self, nb: int) -> None:
+        """The boundary list's fields (nb rows), the inflow profile, the wall speed and (rho, ux, uy)."""
         self.b_ij = ti.Vector.field(2, ti.i32, shape=nb)
         self.b_kind = ti.field(ti.i32, shape=nb)
         self.b_q = ti.field(self.dtype, shape=(nb, Q))
@@ -101,20 +125,30 @@ class Solver:
         self.rho = ti.field(self.dtype, shape=(self.nx, self.ny))
         self.ux = ti.field(self.dtype, shape=(self.nx, self.ny))
         self.uy = ti.field(self.dtype, shape=(self.nx, self.ny))
+
+    def _upload_boundary(self, listed: tuple[np.ndarray, ...]) -> np.ndarray:
+        """Copy the boundary list and the inflow profile (ny,) to the device; returns the profile."""
+        nodes, node_kind, q, q_far, r_wall = listed
         self.b_ij.from_numpy(nodes)
         self.b_kind.from_numpy(node_kind)
         self.b_q.from_numpy(q.astype(self.np_dtype))
         self.b_far.from_numpy(q_far.astype(np.int32))
         self.b_rw.from_numpy(r_wall.astype(self.np_dtype))
-        inlet = (g.inlet_profile * self.u_lu).astype(self.np_dtype)
+        inlet = (self.geometry.inlet_profile * self.u_lu).astype(self.np_dtype)
         self.inlet.from_numpy(inlet)
-        # block forms of the inflow profile and of (rho, ux, uy), and the divergence check's sums
+        return inlet
+
+    def _allocate_blocks(self, inlet: np.ndarray) -> None:
+        """Block forms of the inflow profile (nblk, L) and of (rho, ux, uy), and the divergence check's sums."""
         L, nbk = self.lanes, self.nblk
         self.inlet_blk = ti.Vector.field(L, self.dtype, shape=nbk)
         self.inlet_blk.from_numpy(np.pad(inlet, (0, nbk * L - self.ny)).reshape(nbk, L))  # padding: no inflow
         self.moments_blk = ti.Vector.field(L, self.dtype, shape=(3, self.nx, nbk)) if self.blocked else None
         self.max_dev = ti.field(self.dtype, shape=())  # max |rho - 1| over the grid
         self.n_bad = ti.field(ti.i32, shape=())  # nodes whose density is NaN or Inf
+
+    def _start_counters(self, sol) -> None:
+        """Buffer index, step count, input, no SFD, the divergence check's period, the Taichi generation."""
         self.cur = 0
         self.it = 0
         self.u = 0.0
@@ -122,7 +156,6 @@ class Solver:
         self._sfd: tuple[float, float] | None = None
         self._check_steps = self.units.steps(sol.check_every)
         self.generation = generation()
-        self.reset()
 
     def renew(self, config: Config) -> None:
         """The state of a new ``Solver(config)`` for a config with the same flow and solver

@@ -18,11 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from taichi_cfd.config import Config, load_config
-from taichi_cfd.datafile import atomic_path, save_figure
+from taichi_cfd.datafile import atomic_path
+from taichi_cfd.figures import save_figure
 from taichi_cfd.errors import ConfigError
 from taichi_cfd.progress import RunProgress
 from taichi_cfd.signals import amplitude, blockage_epsilon, growth_rate, harmonic_fit, strouhal, williamson_st
 from taichi_cfd.solver import Solver
+
+# matplotlib is imported in plot: the validation cases run without it
 
 # Reference bands: (low, high, source)
 DFG1_REF = {"cd": (5.57, 5.59), "cl": (0.0104, 0.0110), "dp": (0.1172, 0.1176)}  # Schafer & Turek 1996, 2D-1

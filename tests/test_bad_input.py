@@ -274,12 +274,12 @@ CASES = [
     (["pcontrol", "sweep", *Q, "--workers", "0"], 2, "Invalid value for '--workers'"),
     # -- demo: every option refused before the first stage -----------------------------------
     (["demo", *Q, "--control-steps", "0"], 2, "control_steps = 0"),
-    (["demo", *Q, "--windows", "0"], 2, "windows = 0"),
+    (["demo", *Q, "--windows", "0"], 2, "demo: windows = 0 must be an integer >= 1 (--windows)"),  # that one alone
     (["demo", *Q, "--starts", "0"], 2, "--starts"),
     (["demo", *Q, "--baseline-updates", "0"], 2, "baseline_updates = 0"),
     (["demo", *Q, "--set", "train.threads=0"], 2, "train.threads = 0 must be >= 1"),
     (["demo", *Q, "--set", "train.max_minutes=-1"], 2, "train.max_minutes = -1"),
-    (["demo", *Q, "--campaign-scale", "0"], 2, "0 < campaign_scale = 0.0 <= 10"),
+    (["demo", *Q, "--campaign-scale", "0"], 2, "campaign_scale = 0.0 must be in (0, 10]"),
     (["demo", *Q, "--validate-cells", "15"], 2, "validate_cells = 15 must be a multiple of 10"),
     (["demo", *Q, "--dmd-r", "nan"], 2, "dmd_r = nan must be a finite number > 0"),
     (["demo", *Q, "--out", "{f:file}"], 2, "is an existing file"),
@@ -416,7 +416,7 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
     from learn.pipeline import evaluate_files
     from mpc.analyze import analyze_run, load_analysis
     from mpc.config import MPCConfig, PControlConfig
-    from mpc.loop import load_summary
+    from mpc.loop import load_run_json
     from mpc.pcontrol import pcontrol_policy
     from taichi_cfd.campaign import EpisodeSpec, run_campaign
     from taichi_cfd.config import ConfigError, load_config
@@ -442,7 +442,7 @@ def test_the_library_api_refuses_what_the_cli_refuses_control_and_data(assets, t
     bad = tmp_path / "bad"
     MAKERS["run_badjson"](assets, bad)
     with pytest.raises(DataFileError, match="is not a JSON file"):
-        load_summary(bad)
+        load_run_json(bad)
     with pytest.raises(DataFileError, match="region"):
         analyze_run(bad, region="everywhere")
     keys = tmp_path / "keys"

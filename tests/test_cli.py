@@ -1,13 +1,22 @@
 """Tiny-budget smoke runs of the command line through Typer's CliRunner."""
 
 import json
+from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
 import pytest
-
 from typer.testing import CliRunner
 
 from cli import app
+from koop.config import load
 from koop.demo import comparable, differences
+from taichi_cfd.datafile import open_episode
+from taichi_cfd.episode import resume_or_restart
+from taichi_cfd.runtime import init_taichi
+from taichi_cfd.validate import dfg1
+
+TINY = str(Path(__file__).resolve().parents[1] / "configs" / "tiny.toml")
 
 runner = CliRunner()
 
@@ -128,15 +137,24 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert 'src="unforced_vorticity.gif"' in html and (out / "report.html").stat().st_size < 5e6  # GIFs beside it
     again = runner.invoke(app, [*args, "--out", str(out)])  # unchanged inputs and code: every stage is skipped
     assert again.exit_code == 0, again.output
-    assert all(w == 0.0 for k, w in _last_json(again.stdout)["wall_s"].items() if k not in ("total", "all_stages"))
-    # the same inputs with one solver thread (campaign on one worker): the same numbers, to the bit
-    # (each node's update is independent of the others and the forces are summed in a fixed order)
-    one = runner.invoke(app, [*args, "--out", str(tmp_path / "b"), "--set", "solver.threads=1"])
-    assert one.exit_code == 0, one.output
-    b = json.loads((tmp_path / "b" / "summary.json").read_text())
-    assert comparable(b, str(tmp_path / "b")) == comparable(summary, str(out))
-    assert differences(comparable(b, str(tmp_path / "b")), comparable(summary, str(out))) == []
-    assert b["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
+    skipped = _last_json(again.stdout)
+    assert all(w == 0.0 for k, w in skipped["wall_s"].items() if k not in ("total", "all_stages"))
+    assert differences(comparable(skipped), comparable(summary)) == []  # and the same numbers
+    # One solver thread: every closed loop, campaign episode and goal already runs on one (mpc.spread.loop_task,
+    # demo.steady_task); the stages that run at solver.threads are the developed state and the DFG check. Each
+    # gives the same numbers with one thread, to the bit (each node's update is independent of the others and
+    # the forces are summed in a fixed order); the later stages take those files as they are.
+    init_taichi("cpu", threads=1, precision="fp32")
+    sets = [x for i, x in enumerate(args) if i and args[i - 1] == "--set"]
+    sim = replace(load(TINY, sets).sim, forcing=replace(load(TINY, sets).sim.forcing, kind="none"))
+    resume_or_restart(replace(sim, solver=replace(sim.solver, threads=1)), tmp_path / "one" / "unforced.h5",
+                      progress=False)
+    with open_episode(out / "unforced.h5") as two, open_episode(tmp_path / "one" / "unforced.h5") as one:
+        assert one.attrs["content_hash"] == two.attrs["content_hash"]
+        assert np.array_equal(one.final_state(), two.final_state())
+    dfg = dfg1(10, 0.05, t_max=150.0, tol=5e-4, progress=False)
+    assert (dfg["cd"], dfg["cl"]) == (summary["validation"]["cd"], summary["validation"]["cl"])
+    assert skipped["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
 
 
 def test_demo_stage_reruns_when_a_source_file_it_runs_changes(tmp_path):

@@ -16,12 +16,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from taichi_cfd.campaign import EpisodeSpec, run_campaign
+from taichi_cfd.config import ConfigError, load_config
+
 
 def bench_campaign(config: str, episodes: int = 4, snapshots: int = 40, threads: int = 2, workers: int = 2,
                    initial: str | None = None, overrides: tuple[str, ...] = ()) -> dict:
-    from taichi_cfd.campaign import EpisodeSpec, run_campaign
-    from taichi_cfd.config import ConfigError, load_config
-
     if min(episodes, snapshots, workers) < 1:
         raise ConfigError(f"episodes = {episodes}, snapshots = {snapshots} and workers = {workers} must be >= 1")
     if initial is not None and not Path(initial).is_file():

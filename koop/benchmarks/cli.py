@@ -8,6 +8,9 @@ from typing import Annotated, Optional
 import typer
 
 from koop.console import QUICK, ConfigOpt, DeviceOpt, JsonOpt, SetOpt, done, grid, init_torch, load
+from taichi_cfd.errors import ConfigError
+
+# each command imports its benchmark (Taichi, torch, casadi, numba) when it runs: `koop --help` starts without them
 
 bench_app = typer.Typer(no_args_is_help=True, help="Throughput measurements.")
 
@@ -47,8 +50,8 @@ def bench_train_cmd(
     init_torch(device, 2)
     results = {}
     for path in configs or [QUICK, Path("configs/paper.toml")]:
-        k = load(path, None)
-        results[path.stem] = bench_train(k.sim, k.learn, n_batches=batches, device=device)
+        project = load(path, None)
+        results[path.stem] = bench_train(project.sim, project.learn, n_batches=batches, device=device)
     grid("koop bench train (one training step = encode, fit A, roll out, decode, backward)", *table(results))
     done(results, json_)
 
@@ -66,9 +69,9 @@ def bench_mpc_cmd(
     """Every QP plugin on the same recorded sequence of QPs: ms per solve, iterations, deviation."""
     from koop.benchmarks.mpc import bench_mpc, table
 
-    k = load(config, set_)
+    project = load(config, set_)
     init_torch("cpu", 1)
-    r = bench_mpc(k.control.mpc, model=model, run=run, solves=solves)
+    r = bench_mpc(project.control.mpc, model=model, run=run, solves=solves)
     grid(f"koop bench mpc: {r['solves']} QPs of {r['horizon']} inputs ({r['source']})", *table(r))
     done(r, json_)
 
@@ -87,8 +90,8 @@ def bench_campaign_cmd(
     """Wall time of N episodes as one Dask campaign (serial and parallel) against N x one episode."""
     from koop.benchmarks.campaign import bench_campaign, table
 
-    k = load(config, set_)
-    r = bench_campaign(str(config), episodes, snapshots, k.sim.solver.threads, workers,
+    project = load(config, set_)
+    r = bench_campaign(str(config), episodes, snapshots, project.sim.solver.threads, workers,
                        None if initial is None else str(initial), tuple(set_ or ()))
     grid(f"koop bench campaign: {episodes} episodes of {snapshots} snapshots ({config})",
           *table(r, episodes, snapshots, workers))
@@ -103,8 +106,6 @@ def bench_env_cmd(
     json_: JsonOpt = False,
 ) -> None:
     """Gymnasium environment steps per second, and the fraction of the time spent in the solver."""
-    from taichi_cfd.config import ConfigError
-
     try:
         from koop.benchmarks.env import bench_env, table
     except ImportError:

@@ -6,11 +6,11 @@ import time
 
 import numpy as np
 
+from taichi_cfd.config import ConfigError
+from taichi_cfd.env import CylinderEnv
+
 
 def bench_env(config: str, steps: int = 100, obs: str = "probes", seed: int = 0) -> dict:
-    from taichi_cfd.config import ConfigError
-    from taichi_cfd.env import CylinderEnv
-
     if steps < 1:
         raise ConfigError(f"steps = {steps} must be >= 1")
     env = CylinderEnv(config=config, obs=obs)

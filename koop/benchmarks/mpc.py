@@ -8,6 +8,7 @@ round-off); each plugin is warm-started from its own previous solution shifted b
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,10 @@ import numpy as np
 from mpc.config import PLUGINS, MPCConfig
 from mpc.qp import BoxQP, condense, input_weight
 from taichi_cfd.config import ConfigError
+from taichi_cfd.datafile import open_episode
+from taichi_cfd.policy import Observation
+
+# learn.registry and mpc.controller (torch) are imported in recorded_sequence: the synthetic sequence runs without torch
 
 
 def synthetic_sequence(cfg: MPCConfig, solves: int, k: int = 32, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -40,12 +45,8 @@ def synthetic_sequence(cfg: MPCConfig, solves: int, k: int = 32, seed: int = 0) 
 
 def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -> list[tuple[np.ndarray, np.ndarray]]:
     """(H, g) of the QPs a koop mpc run solved, rebuilt from its episode file and the model."""
-    import json
-
     from learn.registry import load_model
     from mpc.controller import MPCPolicy
-    from taichi_cfd.datafile import open_episode
-    from taichi_cfd.policy import Observation
 
     summary = json.loads((Path(run) / "summary.json").read_text())
     with open_episode(summary["goal"]) as g:

@@ -17,6 +17,8 @@ import numpy as np
 from taichi_cfd.collision import trt_omegas
 from taichi_cfd.config import Config
 
+# numba is imported where it is used: an optional dependency (the [bench] extra), and slow to import
+
 
 def numba_available() -> str | None:
     """None when numba imports, else the reason it does not."""

@@ -30,6 +30,9 @@ from taichi_cfd.config import Config
 from taichi_cfd.errors import ConfigError
 from taichi_cfd.lattice import Q
 from taichi_cfd.runtime import init_taichi
+from taichi_cfd.solver import Solver
+
+# numba is imported in _runs, once numba_available() says it is installed (an optional dependency)
 
 
 def scaled(config: Config, scale: int) -> Config:
@@ -54,56 +57,20 @@ def _timed(fn, n_steps: int, times: list[float]) -> None:
 def _time_grid(config: Config, threads: int, steps: int, numpy_steps: int, repeats: int,
                reference: bool, numba_note: str | None) -> dict:
     """MLUPS of every implementation on one grid with ``threads`` threads (Taichi re-initialised)."""
-    sol = config.solver
-    init_taichi(sol.arch, threads, sol.precision)
-    from taichi_cfd.solver import Solver
-
-    kernels = {"taichi": Solver(config)}
-    if reference:
-        kernels["taichi_reference"] = Solver(dataclasses.replace(config, solver=dataclasses.replace(sol, kernel="reference")))
-    for s in kernels.values():
-        s.set_input(0.5)
-        s.step(2)  # compiles the paired-step kernel, then the single step twice (back to buffer 0)
-        s.step(1)
-        s.step(1)
-        ti.sync()
+    init_taichi(config.solver.arch, threads, config.solver.precision)
+    kernels = _compiled_kernels(config, reference)
     s0 = kernels["taichi"]
-    cells, interior = s0.geometry.cells, (s0.nx - 2) * (s0.ny - 2)
-    f0 = s0.get_state()["f"]
-    runs: dict[str, tuple] = {}  # name -> (advance(n), steps, cells per step)
-    for name, s in kernels.items():
-        runs[name] = (s.step, steps, cells)
-    if numba_note is None:
-        import numba
-
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-        nb = NumbaBulk(config, f0)
-
-        def numba_steps(n: int) -> None:
-            for _ in range(n):
-                nb.step()
-        runs["numba"] = (numba_steps, steps, interior)
-    if numpy_steps:
-        ref = NumpyLBM(config, f0)
-        ref.set_input(0.5)
-
-        def numpy_run(n: int) -> None:
-            for _ in range(n):
-                ref.step()
-        runs["numpy"] = (numpy_run, numpy_steps, cells)
-    a, b = s0.f[0], s0.f[1]
-    itemsize = 4 if sol.precision == "fp32" else 8
-    _copy(a, b)
-    runs["copy"] = (lambda n: [_copy(a, b) for _ in range(n)], steps, cells)
-
+    runs = _runs(config, kernels, threads, steps, numpy_steps, numba_note)
     times: dict[str, list[float]] = {k: [] for k in runs}
     for _ in range(repeats):
         for name, (fn, n, _) in runs.items():
             _timed(fn, n, times[name])
-    out: dict = {"threads": threads, "grid": [s0.nx, s0.ny], "cells": cells}
+    itemsize = 4 if config.solver.precision == "fp32" else 8
+    out: dict = {"threads": threads, "grid": [s0.nx, s0.ny], "cells": s0.geometry.cells}
     for name, (fn, n, c) in runs.items():
         t = min(times[name])
         if name == "copy":
+            a = s0.f[0]
             nbytes = 2 * int(np.prod(a.shape)) * getattr(a, "n", 1) * itemsize  # read one buffer, write the other
             out["copy_gbs"] = nbytes * n / t / 1e9
         else:
@@ -112,6 +79,45 @@ def _time_grid(config: Config, threads: int, steps: int, numpy_steps: int, repea
     if numba_note is not None:
         out["numba"] = None
     return out
+
+
+def _compiled_kernels(config: Config, reference: bool) -> dict:
+    """The blocked solver (and the reference kernel's), every kernel compiled before any timing."""
+    kernels = {"taichi": Solver(config)}
+    if reference:
+        kernels["taichi_reference"] = Solver(dataclasses.replace(
+            config, solver=dataclasses.replace(config.solver, kernel="reference")))
+    for s in kernels.values():
+        s.set_input(0.5)
+        s.step(2)  # compiles the paired-step kernel, then the single step twice (back to buffer 0)
+        s.step(1)
+        s.step(1)
+        ti.sync()
+    return kernels
+
+
+def _runs(config: Config, kernels: dict, threads: int, steps: int, numpy_steps: int,
+          numba_note: str | None) -> dict[str, tuple]:
+    """name -> (advance(n), steps, cells per step): the Taichi kernels, numba's bulk loop nest (when
+    installed), the numpy oracle (``numpy_steps`` > 0) and the copy kernel, all from one state."""
+    s0 = kernels["taichi"]
+    cells, interior = s0.geometry.cells, (s0.nx - 2) * (s0.ny - 2)
+    f0 = s0.get_state()["f"]
+    runs = {name: (s.step, steps, cells) for name, s in kernels.items()}
+    if numba_note is None:
+        import numba
+
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        nb = NumbaBulk(config, f0)
+        runs["numba"] = (lambda n: [nb.step() for _ in range(n)], steps, interior)
+    if numpy_steps:
+        ref = NumpyLBM(config, f0)
+        ref.set_input(0.5)
+        runs["numpy"] = (lambda n: [ref.step() for _ in range(n)], numpy_steps, cells)
+    a, b = s0.f[0], s0.f[1]
+    _copy(a, b)
+    runs["copy"] = (lambda n: [_copy(a, b) for _ in range(n)], steps, cells)
+    return runs
 
 
 def bench_solver(config: Config, threads: tuple[int, ...] = (1, 2), scales: tuple[int, ...] = (1, 4),

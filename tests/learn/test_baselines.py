@@ -10,8 +10,9 @@ from learn.config import EvalConfig, LearnConfig, ModelConfig, TrainConfig
 from learn.data import Normaliser, split_windows
 from learn.dynamics import DynamicsModel
 from learn.registry import model_classes
-from learn.evaluate import evaluate, write_csv
+from learn.evaluate import evaluate, write_errors_csv
 from learn.koopman import TakeishiModel, koopman_loss
+from learn.pipeline import train_model
 from learn.train import batch_frames, batches, train
 from learn.vbf import VBFModel, kl_standard_normal
 from tests.learn.test_train import _episode
@@ -106,7 +107,7 @@ def test_every_model_is_evaluated_through_the_same_interface(tmp_path):
         eps, split, cfg, norm = _data(kind, epochs=1)
         meta = {"data": {"hashes": ["x"], "fractions": [0.7, 0.3, 0.0]},
                 "observation": {"ny": 16, "nx": 32, "channels": ["a", "b"]}}
-        m, _ = model_classes()[kind].train_new(cfg, eps, split, norm, meta, tmp_path / kind)
+        m, _ = train_model(cfg, eps, split, norm, meta, tmp_path / kind)
         assert isinstance(m, DynamicsModel)
         models[kind] = m
     test = [_episode(N, seed=5)]
@@ -125,7 +126,7 @@ def test_every_model_is_evaluated_through_the_same_interface(tmp_path):
     hand = np.abs(mean - truth).sum(axis=(1, 2, 3)) / np.abs(truth).sum(axis=(1, 2, 3))
     np.testing.assert_allclose(r.errors["mean_field"]["rel"][0], hand, rtol=1e-5)
     assert set(r.table["vbf"]) == {"4", "8", "16", "32"}
-    with open(write_csv(r, tmp_path / "errors.csv")) as fh:
+    with open(write_errors_csv(r, tmp_path / "errors.csv")) as fh:
         cols = next(csv.reader(fh))
     for kind in models:
         assert {f"error_{kind}_mean", f"error_{kind}_std"} <= set(cols)

@@ -6,7 +6,7 @@ import pytest
 from learn.config import EvalConfig
 from learn.data import EpisodeArrays
 from learn.dynamics import DynamicsModel, ModelError
-from learn.evaluate import error_figures, evaluate, sequence_starts, unseen_range, write_csv
+from learn.evaluate import error_figures, evaluate, sequence_starts, unseen_range, write_errors_csv
 
 
 class Persistence:
@@ -61,7 +61,7 @@ def test_relative_error_matches_a_hand_computation(tmp_path):
     mean = r.errors["first_frame"]["rel"].mean(0)
     s4 = r.summary["first_frame"]["4"]
     assert s4["rel_err_mean"] == pytest.approx(mean[1:5].mean()) and s4["rel_err_max"] == pytest.approx(mean[1:5].max())
-    path = write_csv(r, tmp_path / "errors.csv")
+    path = write_errors_csv(r, tmp_path / "errors.csv")
     rows = list(csv.reader(path.open()))
     assert rows[0][:3] == ["t", "error_first_frame_mean", "error_first_frame_std"] and len(rows) == 10
     assert "error_mean_field_mean" in rows[0] and "error_persistence_mean" in rows[0]  # the reference rows
@@ -85,12 +85,12 @@ def test_data_of_another_grid_is_refused():
 
 
 def test_sequences_start_with_frame_disjoint_tiles_then_fill_between():
-    from learn.evaluate import _disjoint
+    from learn.evaluate import blocks, n_blocks
 
     starts = sequence_starts([(0, 100), (10, 60)], 20, 12)
     tiles = [(0, 0), (0, 20), (0, 40), (0, 60), (0, 80), (1, 10), (1, 30)]
     assert set(tiles) <= set(starts) and len(starts) == 12  # every tile is in, then 5 between them
-    assert _disjoint(starts, 20) == 7 and all(s + 20 <= (100, 60)[e] for e, s in starts)
+    assert n_blocks(blocks(starts, 20)) == 7 and all(s + 20 <= (100, 60)[e] for e, s in starts)
     assert sequence_starts([(0, 100)], 20, 3) == [(0, 0), (0, 40), (0, 80)]  # fewer than the tiles: spread
 
 

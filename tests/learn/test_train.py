@@ -8,6 +8,7 @@ from learn.config import LearnConfig, ModelConfig, TrainConfig
 from learn.data import EpisodeArrays, Normaliser, gather, split_windows
 from learn.registry import load_model
 from learn.koopman import KoopmanModel
+from learn.pipeline import train_model
 from learn.train import batch_frames, batches, train
 
 
@@ -113,7 +114,7 @@ def test_pod_and_global_a_train_stably_and_ignore_the_history(tmp_path):
     norm = Normaliser.fit(eps, split["train"], 9, "field")
     meta = {"data": {"hashes": ["x"]}, "observation": {"ny": 16, "nx": 32, "channels": ["a", "b"]}}
     torch.manual_seed(0)
-    trained, hist = KoopmanModel.train_new(cfg, eps, split, norm, meta, tmp_path / "m")
+    trained, hist = train_model(cfg, eps, split, norm, meta, tmp_path / "m")
     assert all(np.isfinite(hist["train"])) and hist["train"][-1] < 0.5 and trained.meta["pod_energy"] > 0.99
     assert torch.linalg.eigvals(trained.net.a.detach().double()).abs().max() < 1.2
     # the history gives only the initial state: two histories with the same first latent, same A
@@ -159,19 +160,40 @@ def test_two_trainings_on_the_same_inputs_give_the_same_weights(tmp_path):
 
 
 def test_init_from_a_forced_model_keeps_its_input_matrix(tmp_path):
-    """train_new(init=a forced model): every weight, B included, starts from it (a fine-tune, e.g. data
+    """train_model(init=a forced model): every weight, B included, starts from it (a fine-tune, e.g. data
     aggregation); from an unforced model B starts at zero."""
     eps, split, tc, model = _setup(1)
     cfg = LearnConfig(model=ModelConfig(widths=(8, 8), latent=8, forced=True), train=replace(tc, epochs=1, lr=1e-12))
     with torch.no_grad():
         model.net.b.copy_(torch.arange(8, dtype=torch.float32)[:, None])  # a forced model's B, made recognisable
     meta = {"observation": {"ny": 16, "nx": 32, "channels": ["a", "b"]}, "data": {"hashes": ["x"]}}
-    tuned, _ = KoopmanModel.train_new(cfg, eps, split, model.norm, meta, tmp_path / "tuned", init=model)
+    tuned, _ = train_model(cfg, eps, split, model.norm, meta, tmp_path / "tuned", init=model)
     assert torch.allclose(tuned.net.b, model.net.b, atol=1e-6)  # lr 1e-12: the init's B, to round-off
     mine = dict(model.net.named_parameters())  # the weights (batch-norm statistics move in one epoch)
     assert all(torch.allclose(p, mine[n], atol=1e-6) for n, p in tuned.net.named_parameters())
     unforced = LearnConfig(model=ModelConfig(widths=(8, 8), latent=8, forced=False), train=replace(tc, epochs=1, lr=1e-12))
     torch.manual_seed(0)
     free = KoopmanModel.build(unforced, ["a", "b"], (16, 32), {"data": {"hashes": ["x"]}}, model.norm)
-    started, _ = KoopmanModel.train_new(cfg, eps, split, model.norm, meta, tmp_path / "from_free", init=free)
+    started, _ = train_model(cfg, eps, split, model.norm, meta, tmp_path / "from_free", init=free)
     assert started.net.b.abs().max() < 1e-6  # an unforced init has no B: it starts at zero
+
+
+def test_the_progress_bar_ends_on_the_last_epochs_validation_loss(tmp_path, capsys, monkeypatch):
+    """The bar's last state shows the last epoch's validation loss (it once kept the one before)."""
+    monkeypatch.setenv("COLUMNS", "200")  # the whole info field on one line
+    eps, split, tc, model = _setup(2)
+    hist = train(model, eps, split, tc, tmp_path, progress=True)
+    err = capsys.readouterr().err
+    bar = [line for line in err.splitlines() if line.startswith("training")][-1]
+    assert f"epoch 2/2  loss {hist['train'][-1]:.4f}  val {hist['val'][-1]:.4f}" in bar, err
+    assert f"epoch 2: loss {hist['train'][-1]:.5f}  val {hist['val'][-1]:.5f}" in err
+
+
+def test_the_stop_reason_is_the_first_that_holds():
+    from learn.train import stop_reason
+
+    assert stop_reason(cut=True, plateau=True, capped=True, by_updates=True) == "time cap"
+    assert stop_reason(cut=False, plateau=True, capped=True, by_updates=True) == "plateau"
+    assert stop_reason(cut=False, plateau=False, capped=True, by_updates=True) == "updates"
+    assert stop_reason(cut=False, plateau=False, capped=True, by_updates=False) == "epochs"  # the epochs ran out
+    assert stop_reason(cut=False, plateau=False, capped=False, by_updates=True) == "epochs"

@@ -144,3 +144,33 @@ def test_the_delayed_sensor_acts_on_v_lag_intervals_old_and_resumes():
     assert [q.act(o)[0] for o in obs[3:]] == [p.act(o)[0] for o in obs[3:]] == [pytest.approx(-0.1), pytest.approx(0.15)]
     with pytest.raises(ValueError, match="lag"):
         PPolicy(0, (2.14, 0.0), 0.4, 0.42, substeps=4, lag=1)
+
+
+def test_the_exact_law_is_built_on_the_mpcs_own_condensed_qp():
+    """affine_law takes H, L, l from mpc.qp.qp_matrices (one construction): with Q = I and no rate
+    term they are the module docstring's H = 2 (G'G + R I), L = 2 G'F, l = -2 G'(1 (x) c_goal)."""
+    from mpc.qp import prediction_matrices, qp_matrices
+
+    rng = np.random.default_rng(5)
+    k, horizon, r = 4, 6, 0.7
+    a = 0.8 * np.linalg.qr(rng.standard_normal((k, k)))[0]
+    b, c0, goal = rng.standard_normal(k), rng.standard_normal(k), rng.standard_normal(k)
+    f, g_mat = prediction_matrices(a, b, horizon)
+    h, lin, off = qp_matrices(a, b, goal, horizon, r)
+    assert np.allclose(h, 2 * (g_mat.T @ g_mat + r * np.eye(horizon)), rtol=1e-13, atol=1e-13)
+    assert np.allclose(lin, 2 * g_mat.T @ f, rtol=1e-13, atol=1e-13)
+    assert np.allclose(off, -2 * g_mat.T @ np.tile(goal, horizon), rtol=1e-13, atol=1e-13)
+    h_mpc, g_mpc = condense(a, b, c0, goal, horizon, r)  # what the MPC hands the QP solver
+    assert np.array_equal(h_mpc, h)
+    gain, k0 = affine_law(a, b, goal, horizon, r)
+    assert gain @ c0 + k0 == pytest.approx(-np.linalg.solve(h_mpc, g_mpc)[0], rel=1e-12, abs=1e-14)
+
+
+def test_the_sensitivity_maps_channel_is_the_velocity_one_or_refused():
+    from mpc.law import velocity_channel
+    from taichi_cfd.datafile import DataFileError
+
+    assert velocity_channel(["rho", "mx", "my"]) == 2  # v = my / rho: the map shows d u_0 / d my
+    assert velocity_channel(["rho", "ux", "uy", "my"]) == 2  # uy itself first, as observation.velocity
+    with pytest.raises(DataFileError, match="no y-velocity"):  # was: silently channel 0 (rho)
+        velocity_channel(["rho", "mx", "p"])

@@ -11,6 +11,7 @@ from cli import app
 from learn.registry import load_model
 from mpc.config import NAMED_PROBES, MPCConfig
 from mpc.controller import ControlError, MPCPolicy
+from mpc.loop import MPCPart
 from taichi_cfd.datafile import open_episode
 from taichi_cfd.policy import Observation, PPolicy
 
@@ -93,7 +94,8 @@ def test_mpc_interrupted_then_resumed_equals_an_uninterrupted_run(tiny):
     whole = run_mpc(*args, tiny / "whole", progress=False)
     # summary.json is the typed result, written once; P-law fields absent, the MPC's present
     assert json.loads((tiny / "whole" / "summary.json").read_text()) == json.loads(json.dumps(whole.to_dict()))
-    assert whole.gain is None and "gain" not in whole.to_dict() and whole.qp_failures == 0 and whole.steps == 14
+    assert isinstance(whole.controller, MPCPart) and "gain" not in whole.to_dict()
+    assert whole.controller.qp_failures == 0 and whole.steps == 14
 
     def stop(k):
         if k == 11:

@@ -1,8 +1,9 @@
 """koop sim: episode files, interruption, bit-exact resume, goal states."""
 
-import h5py
 import json
+from dataclasses import replace
 
+import h5py
 import numpy as np
 import pytest
 
@@ -135,7 +136,8 @@ def test_sfd_base_flow_at_re50_is_steady_while_plain_run_sheds(taichi, tmp_path)
     cfg = load_config("configs/tiny.toml", ["flow.re=50", "sim.steady_tol=2e-3", "sim.steady_max=400"])
     base = run_steady(cfg, tmp_path / "base.h5", sfd=True, progress=False)
     assert base.converged and base.asymmetry < 1e-3 and abs(base.cl) < 1e-3
-    plain = run_steady(cfg, tmp_path / "plain.h5", sfd=False, kick=True, progress=False)  # same kick, no SFD
+    shorter = replace(cfg, sim=replace(cfg.sim, steady_max=150.0))  # long enough for the shedding to develop
+    plain = run_steady(shorter, tmp_path / "plain.h5", sfd=False, kick=True, progress=False)  # same kick, no SFD
     assert not plain.converged and plain.lift_amplitude_last > 0.02
 
 
@@ -219,7 +221,8 @@ def test_a_leased_solver_runs_as_a_new_one(taichi, tmp_path):
     run_episode(cfg, tmp_path / "first.h5", progress=False)
     key = solver_module._solver_key(cfg)
     (used,) = solver_module._IDLE[key]
-    run_steady(cfg, tmp_path / "sfd.h5", sfd=True, progress=False)  # leaves SFD on, another state
+    short = replace(cfg, sim=replace(cfg.sim, steady_max=10.0))  # SFD for 10 D/U: enough to leave another state
+    run_steady(short, tmp_path / "sfd.h5", sfd=True, progress=False)  # leaves SFD on, another state
     run_episode(cfg, tmp_path / "again.h5", progress=False)
     assert solver_module._IDLE[key] == [used]  # the same solver, every time
     with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "again.h5") as b:

@@ -57,7 +57,6 @@ StartsOpt = Annotated[int, typer.Option(min=1, help="Run from N phases of the sh
                                         "half a period), each against its own reference; report median / min / max.")]
 WorkersOpt = Annotated[Optional[int], typer.Option(min=1, help="Dask workers (default: cores / solver.threads).")]
 SchedulerOpt = Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler (default: a LocalCluster).")]
-DEFAULT_START = Path("runs/start/shedding.h5")
 
 
 def load(path: Optional[Path], sets: Optional[list[str]], **fields):

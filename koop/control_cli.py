@@ -8,8 +8,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from koop.console import (DEFAULT_START, QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
+from koop.console import (QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
                           StartOpt, StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
+from mpc import DEFAULT_START
 
 # each command imports its mpc module (Taichi, torch, matplotlib) when it runs: `koop --help` starts without them
 

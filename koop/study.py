@@ -121,7 +121,7 @@ class Study:
                               "the table compares Reynolds numbers, so only flow.re and the start file may differ")
         self.configs, self.out, self.opts, self.log, self.progress = configs, Path(out), opts, log, progress
         self.out.mkdir(parents=True, exist_ok=True)
-        self.st = Stages(self.out, log)
+        self.stages = Stages(self.out, log)
 
     def run(self) -> dict:
         # one Dask pool for every Re: each demo's campaigns and closed loops, the maps, every spread
@@ -146,13 +146,13 @@ class Study:
                      progress=self.progress, **{"baselines": False, **o.demo})
         start, starts, steps = folder / "unforced.h5", d["starts"], d["control_steps"]
         pc = replace(k.control.pcontrol, steps=steps)
-        sweep = self.st.run(f"re{re:g}_sweep", {"x": o.sweep_x, "gain": o.sweep_gain, "steps": o.sweep_steps,
+        sweep = self.stages.run(f"re{re:g}_sweep", {"x": o.sweep_x, "gain": o.sweep_gain, "steps": o.sweep_steps,
                                                  "pcontrol": pc.__dict__}, [start], [folder / "sweep" / "sweep.json"],
                             lambda: run_sweep(cfg, replace(pc, steps=o.sweep_steps), start, np.array(o.sweep_x),
                                               np.array(o.sweep_gain), folder / "sweep", scheduler=self.pool.address,
                                               progress=self.progress, log=self.log), code="control")
         b = sweep["best_case"]
-        best = self.st.run(f"re{re:g}_best_plaw", {"best": b, "pcontrol": pc.__dict__, "starts": starts}, [start],
+        best = self.stages.run(f"re{re:g}_best_plaw", {"best": b, "pcontrol": pc.__dict__, "starts": starts}, [start],
                            [folder / "best_plaw" / "spread.json"],
                            lambda: run_spread("pcontrol", cfg, starts, start, folder / "best_plaw", pc=pc, gain=b["gain"],
                                               probe=(b["x"], sweep["y"]), progress=self.progress,
@@ -183,17 +183,17 @@ class Study:
     def seeds(self, k: KoopConfig, folder: Path, d: dict) -> dict:
         """The forced Deep Koopman model with train.seed + s (s = 1..seeds-1, the demo's is s = 0), each with its
         MPC spread; pooled over seeds and phases, and the worst phase's ratios per seed with their median."""
-        cfg, lc0, o = k.sim, k.learn, self.opts
+        cfg, base_learn, o = k.sim, k.learn, self.opts
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"]
         mc = replace(k.control.mpc, steps=d["control_steps"])
         goal = Path(d["goal"]["path"])
         phases = [d["spreads"]["mpc"]]
         runs = [{x: p[x] for x in SPREAD_KEYS} for p in demo_phases(folder, d["starts"])]  # seed 0: the demo's
         for s in range(1, o.seeds):
-            lc = replace(lc0, model=replace(lc0.model, kind="koopman", forced=True),
-                         train=replace(lc0.train, seed=lc0.train.seed + s))
+            lc = replace(base_learn, model=replace(base_learn.model, kind="koopman", forced=True),
+                         train=replace(base_learn.train, seed=base_learn.train.seed + s))
             model = folder / f"seed{s}" / "model_forced"
-            self.st.run(f"re{cfg.flow.re:g}_seed{s}_train", {"learn": lc.to_dict(), "obs": cfg.observation.__dict__},
+            self.stages.run(f"re{cfg.flow.re:g}_seed{s}_train", {"learn": lc.to_dict(), "obs": cfg.observation.__dict__},
                         data, [model / "model.pt"],
                         lambda: train_files(cfg, lc, data, model, resume=(model / "checkpoint.pt").exists(),
                                             progress=self.progress), code="learn")
@@ -213,7 +213,7 @@ class Study:
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5", *episodes]
         lc = replace(k.learn, train=replace(k.learn.train, epochs=o.expert_epochs))
         init, model = folder / "model_forced", folder / "expert" / "model_forced"
-        self.st.run(f"re{re:g}_expert_train", {"learn": lc.to_dict(), "init": str(init)}, [*data, init],
+        self.stages.run(f"re{re:g}_expert_train", {"learn": lc.to_dict(), "init": str(init)}, [*data, init],
                     [model / "model.pt"], lambda: train_files(cfg, lc, data, model, init=init, progress=self.progress),
                     code="learn")
         mc, goal = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"])
@@ -231,7 +231,7 @@ class Study:
         # config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
         rounds = aggregate(cfg, k.learn, replace(mc, disturbance=False), data, folder / "model_forced", goal, start,
                            folder / "aggregate",
-                           self.opts.aggregate_rounds, stages=self.st, progress=self.progress,
+                           self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
                            name=f"re{re:g}_aggregate", cache=folder / "reference")
         pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
         sp = self.mpc_spread(f"re{re:g}_aggregate_mpc", cfg, mc, Path(pick.model), goal, folder,
@@ -243,7 +243,7 @@ class Study:
                    settings: dict | None = None) -> dict:
         """The cached stage of MPC with ``model`` from the demo's ``starts`` phases (its references shared)."""
         start = folder / "unforced.h5"
-        return self.st.run(stage, {"mpc": mc.__dict__, "starts": starts, **(settings or {})}, [model, goal, start],
+        return self.stages.run(stage, {"mpc": mc.__dict__, "starts": starts, **(settings or {})}, [model, goal, start],
                            [out / "spread.json"],
                            lambda: run_spread("mpc", cfg, starts, start, out, mc=mc, model_dir=model, goal=goal,
                                               progress=self.progress, scheduler=self.pool.address,
@@ -262,7 +262,7 @@ class Study:
             cfg = replace(k.sim, flow=replace(k.sim.flow, cells_per_d=c))
             _, _, top = v.saturated_shedding(cfg, t_end=t_end, progress=self.progress)
             return {x: top[x] for x in ("st", "st_corrected", "cd_mean", "cl_amplitude", "mlups", "cells")}
-        runs = {f"{c}": self.st.run(f"resolution_{c}", {"sim": replace(k.sim, flow=replace(k.sim.flow, cells_per_d=c))
+        runs = {f"{c}": self.stages.run(f"resolution_{c}", {"sim": replace(k.sim, flow=replace(k.sim.flow, cells_per_d=c))
                                                          .to_dict(), "t_end": t_end}, [], [], lambda: one(c))
                 for c in cells}
         ref = runs[f"{cells[-1]}"]
@@ -296,21 +296,21 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     Returns the rounds (round ``rounds`` is the final model's run)."""
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(epochs, int) or epochs < 1:
         raise ConfigError(f"aggregation: rounds = {rounds!r} and epochs = {epochs!r} must be integers >= 1")
-    st = stages or Stages(Path(out))
+    stages = stages or Stages(Path(out))
     name = name or Path(out).name
     lc = replace(learn_cfg, train=replace(learn_cfg.train, epochs=epochs))
     episodes: list[Path] = []
     done: list[AggregationRound] = []
     for j in range(rounds + 1):
         folder = Path(out) / f"round{j}"
-        r = st.run(f"{name}_round{j}_mpc", {"mpc": mc.__dict__}, [model, goal, start],
+        r = stages.run(f"{name}_round{j}_mpc", {"mpc": mc.__dict__}, [model, goal, start],
                    [folder / "mpc" / "summary.json"],
                    lambda: run_mpc(cfg, mc, model, goal, start, folder / "mpc", progress=progress,
                                    cache=cache or Path(out) / "reference").to_dict(), code="control")
         episodes.append(folder / "mpc" / "episode.h5")
         nxt = folder / "model"
         if j < rounds:
-            st.run(f"{name}_round{j}_train", {"learn": lc.to_dict(), "init": str(model)},
+            stages.run(f"{name}_round{j}_train", {"learn": lc.to_dict(), "init": str(model)},
                    [*data, *episodes, model], [nxt / "model.pt"],
                    lambda: train_files(cfg, lc, [*data, *episodes], nxt, init=model, progress=progress), code="learn")
         done.append(AggregationRound(j, str(model), str(folder / "mpc"), r["lift_ratio"], r["residual_ratio"],

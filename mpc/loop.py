@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mpc import DEFAULT_START
 from mpc.config import CRITERION, verdict
 from taichi_cfd.config import Config, ObservationConfig
 from taichi_cfd.datafile import DataFileError, atomic_path, open_episode
@@ -41,7 +42,6 @@ def loop_config(cfg: Config, start: str | Path, steps: int, probes: tuple | None
                    forcing=replace(cfg.forcing, kind="none"), observation=obs)
 
 
-DEFAULT_START = Path("runs/start/shedding.h5")
 
 
 def ensure_start(cfg: Config, path: Path, progress: bool = True) -> Path:

@@ -248,13 +248,13 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
     ckpt = checkpoint_path(out)
     if resume and not ckpt.is_file():
         raise DataFileError(f"{ckpt}: no checkpoint to resume from; start the run without --resume")
-    c = load_checkpoint(ckpt) if resume else None
+    resumed = load_checkpoint(ckpt) if resume else None
     if sim.initial:
         with open_episode(sim.initial):  # refused now, not after the solver is built
             pass
     t_start = time.perf_counter()
     with leased_solver(cfg) as solver:
-        return _record(cfg, out, FlowRunner(cfg, solver), policy, c, t_start, progress, on_snapshot, label)
+        return _record(cfg, out, FlowRunner(cfg, solver), policy, resumed, t_start, progress, on_snapshot, label)
 
 
 @dataclass(frozen=True)
@@ -289,9 +289,9 @@ class Checkpointer:
         self.path, self.cfg, self.policy_json, self.warm = checkpoint_path(out), cfg, policy_json, warm
         self.every, self.total = cfg.sim.checkpoint_every, cfg.sim.snapshots
 
-    def check(self, c) -> None:
-        """Refuse a checkpoint ``c`` (the loaded npz) written with another config or controller."""
-        if str(c["config"]) != self.cfg.to_json() or str(c["policy"]) != self.policy_json:
+    def check(self, checkpoint) -> None:
+        """Refuse a checkpoint (the loaded npz) written with another config or controller."""
+        if str(checkpoint["config"]) != self.cfg.to_json() or str(checkpoint["policy"]) != self.policy_json:
             raise DataFileError(f"{self.path}: the checkpoint was written with another config or controller; "
                                 "resume with the same one")
 
@@ -385,16 +385,16 @@ def _episode_attrs(cfg: Config, s: Solver, policy: Policy) -> tuple[dict, tuple[
     return attrs, full
 
 
-def _first_row(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, ckpt: Checkpointer,
+def _first_row(cfg: Config, out: Path, run: FlowRunner, policy: Policy, resumed, ckpt: Checkpointer,
                progress: bool) -> int:
-    """The row recording starts at: the checkpoint's (``c``: runner, policy and warm-up record
+    """The row recording starts at: the checkpoint's (``resumed``: runner, policy and warm-up record
     restored), or 0 after ``_begin`` (stale checkpoint and partial file removed)."""
-    if c is not None:
-        ckpt.check(c)
-        run.set_state(c)
-        policy.set_state({k[7:]: c[k] for k in c.files if k.startswith("policy_")})
-        ckpt.warm = json.loads(str(c["warm"]))
-        return int(c["rows"])
+    if resumed is not None:
+        ckpt.check(resumed)
+        run.set_state(resumed)
+        policy.set_state({k[7:]: resumed[k] for k in resumed.files if k.startswith("policy_")})
+        ckpt.warm = json.loads(str(resumed["warm"]))
+        return int(resumed["rows"])
     for stale in (ckpt.path, partial_path(out)):
         stale.unlink(missing_ok=True)
     ckpt.warm = _begin(cfg, run, progress)
@@ -413,17 +413,17 @@ def _record_row(k: int, run: FlowRunner, policy: Policy, writer: EpisodeWriter, 
     return Row(k, ob, u, info, writer, run, policy)
 
 
-def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, c, t_start: float, progress: bool,
+def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, resumed, t_start: float, progress: bool,
             on_snapshot: Callable[[int], None] | None, label: str) -> EpisodeSummary:
-    """run_episode's recording, on a runner whose solver is leased for the call (``c``: the
+    """run_episode's recording, on a runner whose solver is leased for the call (``resumed``: the
     checkpoint resumed from, or None). Each row: observe, act, write, step; then the callbacks
     (checkpoint, progress line, ``on_snapshot``)."""
     sim, o, s = cfg.sim, cfg.observation, run.solver
     attrs, full = _episode_attrs(cfg, s, policy)
     ckpt = Checkpointer(out, cfg, attrs["policy"])
-    k0 = _first_row(cfg, out, run, policy, c, ckpt, progress)
+    k0 = _first_row(cfg, out, run, policy, resumed, ckpt, progress)
     writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), run.observer.probe_xy, attrs, columns=policy.columns,
-                           resume_rows=k0 if c is not None else None, full_shape=full)
+                           resume_rows=k0 if resumed is not None else None, full_shape=full)
     it0, t_rec_wall = s.it, time.perf_counter()
     try:
         with RunProgress(label, sim.snapshots * sim.snapshot_interval, s.geometry.cells,

@@ -30,6 +30,8 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
         ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
                 default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
     _finish_at_exit()
+    global _CURRENT
+    _CURRENT = None if debug else (arch, threads, precision)  # what ensure_taichi compares with
     got = running_arch()
     if arch != "cpu" and got != arch:  # Taichi falls back to the CPU; say so once, in one line
         print(f"warning: solver.arch = {arch!r} is not available on this machine; Taichi runs on the {got} "

@@ -139,7 +139,8 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert again.exit_code == 0, again.output
     skipped = _last_json(again.stdout)
     assert all(w == 0.0 for k, w in skipped["wall_s"].items() if k not in ("total", "all_stages"))
-    assert differences(comparable(skipped), comparable(summary)) == []  # and the same numbers
+    rewritten = json.loads((out / "summary.json").read_text())
+    assert differences(comparable(rewritten), comparable(summary)) == []  # and the same numbers
     # One solver thread: every closed loop, campaign episode and goal already runs on one (mpc.spread.loop_task,
     # demo.steady_task); the stages that run at solver.threads are the developed state and the DFG check. Each
     # gives the same numbers with one thread, to the bit (each node's update is independent of the others and

@@ -114,6 +114,7 @@ def test_lead_starts_recording_at_a_later_phase_of_the_same_start(taichi, tmp_pa
         _cfg("sim.lead=2.0")
 
 
+@pytest.mark.slow  # physics validation (the onset of shedding; the base flow by SFD): -m slow
 def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, tmp_path):
     # a symmetric, unkicked start has no lift at any Re (mirror symmetry), so the start is kicked: below
     # the onset the kick's lift (Magnus, C_L ~ 1 while it spins) must decay away; the same kick at Re 50
@@ -132,6 +133,7 @@ def test_kicked_wake_below_onset_returns_to_a_steady_state_without_lift(taichi, 
         assert np.abs(ep.cl).max() < 1e-3 and ep.snapshots.shape[0] == 4
 
 
+@pytest.mark.slow  # physics validation (the onset of shedding; the base flow by SFD): -m slow
 def test_sfd_base_flow_at_re50_is_steady_while_plain_run_sheds(taichi, tmp_path):
     cfg = load_config("configs/tiny.toml", ["flow.re=50", "sim.steady_tol=2e-3", "sim.steady_max=400"])
     base = run_steady(cfg, tmp_path / "base.h5", sfd=True, progress=False)

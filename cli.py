@@ -271,10 +271,15 @@ def study(
                                                            "the best P-law's runs in its data (0: no such row).")] = 0,
     aggregate_rounds: Annotated[int, typer.Option(min=0, help="Rounds of data aggregation in closed loop (MPC, add its "
                                                               "episode, fine-tune one epoch); 0: no such row.")] = 0,
+    aggregate_lr: Annotated[str, typer.Option(help="Learning rates of the aggregation's fine-tune, each a branch of "
+                                                   "rounds, the best picked per seed ('' : train.lr).")] = "",
     validate_cells: Annotated[int, typer.Option(help="Resolution of each demo's DFG 2D-1 check.")] = 20,
     windows: Annotated[int, typer.Option(help="Independent test windows of each demo.")] = 10,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 0.5,
     unforced_epochs: Annotated[int, typer.Option(min=1, help="Epochs of each demo's unforced Deep Koopman model.")] = 3,
+    baselines: Annotated[bool, typer.Option(help="Each demo also trains and evaluates the paper's baselines "
+                                                 "(Takeishi, Deep VBF).")] = False,
+    baseline_updates: Annotated[int, typer.Option(min=1, help="Optimizer updates of each baseline.")] = 10,
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
@@ -289,9 +294,11 @@ def study(
                   sweep_gain=_floats(sweep_gain, "sweep-gain"), sweep_steps=sweep_steps, seeds=seeds,
                   seed_re=_floats(seed_re, "seed-re"), resolution_t=resolution_t,
                   expert_epochs=expert_epochs, aggregate_rounds=aggregate_rounds,
+                  aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
-                        "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs})
+                        "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,
+                        "baselines": baselines, "baseline_updates": baseline_updates})
     rows(f"koop study -> {out_dir}", summary_rows(s))
     done(s, json_)
 

@@ -67,6 +67,8 @@ class StudyOptions:
     # phase runs in its data (the calm wake the controller must predict), and its MPC from the same phases
     aggregate_rounds: int = 0  # > 0: data aggregation in closed loop (``aggregate``, one epoch a round); the round
     # nearest to suppressing on its own run (phase 0) is then run from every phase
+    aggregate_lr: tuple[float, ...] = ()  # the fine-tune's learning rates to try (each its own branch of rounds;
+    # empty: train.lr); the pick is over every round of every rate, per training seed
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
 
     def __post_init__(self):
@@ -74,6 +76,8 @@ class StudyOptions:
             raise ConfigError("study: the sensor x gain map needs at least one sensor x and one gain")
         if not all(math.isfinite(v) for v in (*self.sweep_x, *self.sweep_gain)):
             raise ConfigError("study: sensor positions and gains must be finite")
+        if not all(math.isfinite(lr) and 0 < lr < 1 for lr in self.aggregate_lr):
+            raise ConfigError(f"study: aggregate_lr {self.aggregate_lr} must lie in (0, 1) (a fine-tune's learning rate)")
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
             raise ConfigError(f"study: expert_epochs = {self.expert_epochs} and aggregate_rounds = "
                               f"{self.aggregate_rounds} must be >= 0 (0: no such row)")
@@ -201,10 +205,12 @@ class Study:
                                  folder / f"seed{s}" / "mpc", d["starts"])
             phases.append(sp["spread"])
             runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
-        worst = {x: _median_range([sp[x]["max"] for sp in phases]) for x in ("lift_ratio", "residual_ratio")}
-        worst["abs_u_mean"] = _median_range([max(abs(sp["u_mean"]["min"]), abs(sp["u_mean"]["max"])) for sp in phases])
-        return {"seeds": o.seeds, "pooled": spread_of(runs), "per_seed": phases, "worst_phase": worst,
-                "verdict": verdict(worst["lift_ratio"]["median"], worst["residual_ratio"]["median"])}
+        return {"seeds": o.seeds, **over_seeds(phases, runs)}
+
+    def seed_models(self, k: KoopConfig, folder: Path) -> list[Path]:
+        """The forced Deep Koopman models of this Re: the demo's (seed 0), then ``seed{s}`` where the seeds ran."""
+        extra = range(1, self.opts.seeds) if k.sim.flow.re in self.opts.seed_re else ()
+        return [folder / "model_forced", *(folder / f"seed{s}" / "model_forced" for s in extra)]
 
     def expert(self, k: KoopConfig, folder: Path, d: dict, episodes: list[Path]) -> dict:
         """The demo's forced Deep Koopman model fine-tuned ``expert_epochs`` with ``episodes`` (the best
@@ -221,23 +227,34 @@ class Study:
         return {**sp["spread"], "verdict": sp["verdict"]}
 
     def aggregated(self, k: KoopConfig, folder: Path, d: dict) -> dict:
-        """``aggregate_rounds`` rounds of data aggregation from the demo's forced Deep Koopman model (the
-        plain MPC's runs); the round nearest to suppressing on its own run (min max(lift / 0.2, residual /
-        0.3)) from every phase with the config's MPC."""
+        """``aggregate_rounds`` rounds of data aggregation from each training seed's forced Deep Koopman model
+        (the plain MPC's runs), one branch per fine-tune rate of ``aggregate_lr``; per seed the round nearest to
+        suppressing on its own run (min max(lift / 0.2, residual / 0.3)) over every rate, then from every phase
+        with the config's MPC; pooled over seeds as ``seeds`` pools them (the verdict: median of the worst phases)."""
         cfg, re = k.sim, k.sim.flow.re
         mc, goal, start = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"]), folder / "unforced.h5"
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"]
-        # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with the
-        # config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
-        rounds = aggregate(cfg, k.learn, replace(mc, disturbance=False), data, folder / "model_forced", goal, start,
-                           folder / "aggregate",
-                           self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
-                           name=f"re{re:g}_aggregate", cache=folder / "reference")
-        pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
-        sp = self.mpc_spread(f"re{re:g}_aggregate_mpc", cfg, mc, Path(pick.model), goal, folder,
-                             folder / "aggregate" / "mpc", d["starts"], {"round": pick.round})
-        return {"rounds": [r.__dict__ for r in rounds], "picked": pick.round,
-                "row": {**sp["spread"], "verdict": sp["verdict"]}}
+        per_seed, spreads, runs = [], [], []
+        for s, model in enumerate(self.seed_models(k, folder)):
+            out = folder / "aggregate" if s == 0 else folder / f"seed{s}" / "aggregate"
+            tag = f"re{re:g}_aggregate" if s == 0 else f"re{re:g}_seed{s}_aggregate"
+            # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
+            # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
+            rounds = [r for lr in (self.opts.aggregate_lr or (None,))
+                      for r in aggregate(cfg, k.learn, replace(mc, disturbance=False), data, model, goal, start, out,
+                                         self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
+                                         name=tag, cache=folder / "reference", lr=lr)
+                      if r.round > 0 or lr == (self.opts.aggregate_lr or (None,))[0]]  # round 0 once: it is shared
+            pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
+            sp = self.mpc_spread(f"{tag}_mpc", cfg, mc, Path(pick.model), goal, folder, out / "mpc", d["starts"],
+                                 {"round": pick.round, "lr": pick.lr})
+            per_seed.append({"seed": s, "rounds": [r.__dict__ for r in rounds], "picked": pick.round,
+                             "picked_lr": pick.lr, "spread": sp["spread"], "verdict": sp["verdict"]})
+            spreads.append(sp["spread"])
+            runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
+        pooled = over_seeds(spreads, runs)
+        return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
+                "row": {**pooled["pooled"], "verdict": pooled["verdict"]}}
 
     def mpc_spread(self, stage: str, cfg, mc, model: Path, goal: Path, folder: Path, out: Path, starts: int,
                    settings: dict | None = None) -> dict:
@@ -283,40 +300,54 @@ class AggregationRound:
     u_mean: float
     verdict: str
     trained: str  # the model trained after it (on the data and every MPC episode so far)
+    lr: float | None = None  # the fine-tune's learning rate of this branch (None: train.lr)
 
 
 def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, start: Path, out: Path, rounds: int,
               epochs: int = 1, stages: Stages | None = None, progress: bool = True, name: str | None = None,
-              cache: Path | None = None) -> list[AggregationRound]:
+              cache: Path | None = None, lr: float | None = None) -> list[AggregationRound]:
     """Data aggregation in closed loop (DAgger-like): round j runs MPC with model_j from ``start`` for
     ``mc.steps`` intervals, adds its episode to the training data, and fine-tunes model_{j+1} from
-    model_j on ``data`` + every MPC episode so far for ``epochs`` epochs - so that the model learns the
-    states its own controller drives the flow into. Folders OUT/round{j}/mpc and OUT/round{j}/model;
-    every step a cached stage (``stages``, named ``name``_round{j}_*; ``cache``: the uncontrolled references).
-    Returns the rounds (round ``rounds`` is the final model's run)."""
+    model_j on ``data`` + every MPC episode so far for ``epochs`` epochs (at ``lr``, default train.lr) -
+    so that the model learns the states its own controller drives the flow into. Folders OUT/round{j}/mpc
+    and OUT/round{j}/model; with ``lr``, OUT/lr{lr}/round{j}/... except round 0's run, which every rate
+    shares. Every step a cached stage (``stages``, named ``name``[_lr{lr}]_round{j}_*; ``cache``: the
+    uncontrolled references). Returns the rounds (round ``rounds`` is the final model's run)."""
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(epochs, int) or epochs < 1:
         raise ConfigError(f"aggregation: rounds = {rounds!r} and epochs = {epochs!r} must be integers >= 1")
     stages = stages or Stages(Path(out))
     name = name or Path(out).name
-    lc = replace(learn_cfg, train=replace(learn_cfg.train, epochs=epochs))
+    train = replace(learn_cfg.train, epochs=epochs, **({} if lr is None else {"lr": lr}))
+    lc = replace(learn_cfg, train=train)
+    branch, tag = (Path(out), name) if lr is None else (Path(out) / f"lr{lr:g}", f"{name}_lr{lr:g}")
     episodes: list[Path] = []
     done: list[AggregationRound] = []
     for j in range(rounds + 1):
-        folder = Path(out) / f"round{j}"
-        r = stages.run(f"{name}_round{j}_mpc", {"mpc": mc.__dict__}, [model, goal, start],
-                   [folder / "mpc" / "summary.json"],
-                   lambda: run_mpc(cfg, mc, model, goal, start, folder / "mpc", progress=progress,
+        run_dir = (Path(out) / "round0" if j == 0 else branch / f"round{j}") / "mpc"  # round 0: the given model
+        r = stages.run(f"{name if j == 0 else tag}_round{j}_mpc", {"mpc": mc.__dict__}, [model, goal, start],
+                   [run_dir / "summary.json"],
+                   lambda: run_mpc(cfg, mc, model, goal, start, run_dir, progress=progress,
                                    cache=cache or Path(out) / "reference").to_dict(), code="control")
-        episodes.append(folder / "mpc" / "episode.h5")
-        nxt = folder / "model"
+        episodes.append(run_dir / "episode.h5")
+        nxt = branch / f"round{j}" / "model"
         if j < rounds:
-            stages.run(f"{name}_round{j}_train", {"learn": lc.to_dict(), "init": str(model)},
+            stages.run(f"{tag}_round{j}_train", {"learn": lc.to_dict(), "init": str(model)},
                    [*data, *episodes, model], [nxt / "model.pt"],
                    lambda: train_files(cfg, lc, [*data, *episodes], nxt, init=model, progress=progress), code="learn")
-        done.append(AggregationRound(j, str(model), str(folder / "mpc"), r["lift_ratio"], r["residual_ratio"],
-                                     r["u_mean"], r["verdict"], str(nxt) if j < rounds else ""))
+        done.append(AggregationRound(j, str(model), str(run_dir), r["lift_ratio"], r["residual_ratio"],
+                                     r["u_mean"], r["verdict"], str(nxt) if j < rounds else "", lr))
         model = nxt
     return done
+
+
+def over_seeds(spreads: list[dict], runs: list[dict]) -> dict:
+    """Spreads (one per training seed, over its phases) and every phase's run of every seed -> the pooled
+    spread, each seed's worst phase (largest lift and residual ratios, largest |mean u|) with their median
+    over seeds, and the verdict of those medians (the study's rule for a row with several seeds)."""
+    worst = {x: _median_range([sp[x]["max"] for sp in spreads]) for x in ("lift_ratio", "residual_ratio")}
+    worst["abs_u_mean"] = _median_range([max(abs(sp["u_mean"]["min"]), abs(sp["u_mean"]["max"])) for sp in spreads])
+    return {"pooled": spread_of(runs), "per_seed": spreads, "worst_phase": worst,
+            "verdict": verdict(worst["lift_ratio"]["median"], worst["residual_ratio"]["median"])}
 
 
 def run_study(configs: list[tuple[str, KoopConfig]], out_dir: Path, log: Callable[[str], None] = print,

@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
+from tests.helpers import TINY_DEMO, TINY_SETS
 from koop.config import load
 from koop.demo import comparable, differences
 from taichi_cfd.datafile import open_episode
@@ -96,16 +97,19 @@ TINY_LEARN = ["--set", "model.widths=[4, 8]", "--set", "model.latent=6", "--set"
               "--set", "eval.history=4", "--set", "eval.horizons=[8]", "--set", "eval.sequences=3"]
 
 
-def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_again(tmp_path):
-    args = ["demo", "--config", "configs/tiny.toml", "--validate-cells", "10", "--windows", "2",
-            "--campaign-scale", "1", "--control-steps", "20", "--set", "sim.snapshots=24",
-            "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30", "--set", "mpc.horizon=6",
-            "--set", "mpc.history=6", *TINY_LEARN, "--set", "eval.sequences=8", "--unforced-epochs", "2",
-            "--baseline-updates", "2", "--starts", "2",
-            "--json", "--quiet"]
-    r = runner.invoke(app, [*args, "--out", str(tmp_path / "a")])
+def test_demo_on_the_study_s_re50_folder_finds_every_stage_done_and_gives_its_numbers(tiny_study):
+    """``koop demo`` with the study's options on its re50 folder: every stage (run inside the study by
+    ``run_demo``) skipped, the same numbers; then the demo's outputs, checked on what the study wrote."""
+    _, study, _ = tiny_study
+    out = study / "re50"
+    summary = json.loads((out / "summary.json").read_text())  # as the study's demo wrote it
+    args = ["demo", "--config", "configs/tiny.toml", "--out", str(out), *TINY_DEMO, *TINY_SETS, "--json", "--quiet"]
+    r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     d = _last_json(r.stdout)
+    assert all(w == 0.0 for k, w in d["wall_s"].items() if k not in ("total", "all_stages")), d["wall_s"]
+    rewritten = json.loads((out / "summary.json").read_text())
+    assert differences(comparable(rewritten), comparable(summary)) == []  # the same numbers
     assert {"solver", "validation", "prediction", "mpc", "mpc_dmd", "analysis", "pcontrol", "pcontrol_mpc_law",
             "answer", "budget_cut", "machine", "wall_s"} <= set(d)
     assert set(d["prediction"]) == {f"{m}_{k}" for m in ("koopman", "dmd", "takeishi", "vbf", "mean_field",
@@ -124,8 +128,6 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     assert d["starts"] == 2 and set(d["spreads"]) == {"mpc", "mpc_dmd", "pcontrol_d*"}
     lr = d["spreads"]["mpc"]["lift_ratio"]
     assert lr["min"] <= d["mpc"]["lift_ratio"] <= lr["max"] and d["leads"][0] == 0.0 < d["leads"][1]
-    out = tmp_path / "a"
-    summary = json.loads((out / "summary.json").read_text())
     assert len(summary["data"]["campaign"]) == 2 and len(summary["data"]["campaign_test"]) == 3  # unforced, steps, feedback
     for name in ("dfg1.png", "unforced_channels.png", "model_forced/loss.png", "eval_forced/error_8.png",
                  "mpc/mpc_lift.png", "mpc_dmd/mpc_residual.png", "pcontrol_residuals.png", "report.md", "report.html"):
@@ -135,27 +137,25 @@ def test_demo_tiny_runs_every_stage_then_skips_them_and_gives_the_same_numbers_a
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "<table>" in html  # opens offline
     assert 'src="unforced_vorticity.gif"' in html and (out / "report.html").stat().st_size < 5e6  # GIFs beside it
-    again = runner.invoke(app, [*args, "--out", str(out)])  # unchanged inputs and code: every stage is skipped
-    assert again.exit_code == 0, again.output
-    skipped = _last_json(again.stdout)
-    assert all(w == 0.0 for k, w in skipped["wall_s"].items() if k not in ("total", "all_stages"))
-    rewritten = json.loads((out / "summary.json").read_text())
-    assert differences(comparable(rewritten), comparable(summary)) == []  # and the same numbers
-    # One solver thread: every closed loop, campaign episode and goal already runs on one (mpc.spread.loop_task,
-    # demo.steady_task); the stages that run at solver.threads are the developed state and the DFG check. Each
-    # gives the same numbers with one thread, to the bit (each node's update is independent of the others and
-    # the forces are summed in a fixed order); the later stages take those files as they are.
+    assert d["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
+
+
+def test_the_demo_s_solver_thread_stages_give_the_same_bits_on_one_thread(tiny_study, tmp_path):
+    """Every closed loop, campaign episode and goal already runs on one solver thread (mpc.spread.loop_task,
+    demo.steady_task); the stages that run at solver.threads (2 here) are the developed state and the DFG
+    check. Each gives the same numbers with one thread, to the bit (each node's update is independent of the
+    others and the forces are summed in a fixed order); the later stages take those files as they are."""
+    _, study, _ = tiny_study
+    summary = json.loads((study / "re50" / "summary.json").read_text())
     init_taichi("cpu", threads=1, precision="fp32")
-    sets = [x for i, x in enumerate(args) if i and args[i - 1] == "--set"]
+    sets = [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"]
     sim = replace(load(TINY, sets).sim, forcing=replace(load(TINY, sets).sim.forcing, kind="none"))
-    resume_or_restart(replace(sim, solver=replace(sim.solver, threads=1)), tmp_path / "one" / "unforced.h5",
-                      progress=False)
-    with open_episode(out / "unforced.h5") as two, open_episode(tmp_path / "one" / "unforced.h5") as one:
+    resume_or_restart(replace(sim, solver=replace(sim.solver, threads=1)), tmp_path / "unforced.h5", progress=False)
+    with open_episode(study / "re50" / "unforced.h5") as two, open_episode(tmp_path / "unforced.h5") as one:
         assert one.attrs["content_hash"] == two.attrs["content_hash"]
         assert np.array_equal(one.final_state(), two.final_state())
     dfg = dfg1(10, 0.05, t_max=150.0, tol=5e-4, progress=False)
     assert (dfg["cd"], dfg["cl"]) == (summary["validation"]["cd"], summary["validation"]["cl"])
-    assert skipped["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
 
 
 def test_demo_stage_reruns_when_a_source_file_it_runs_changes(tmp_path):

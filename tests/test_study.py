@@ -1,6 +1,7 @@
 """koop study on the tiny config at two Reynolds numbers: every stage, one table, cached on rerun."""
 
 import json
+from statistics import median
 from pathlib import Path
 
 import pytest
@@ -10,25 +11,11 @@ from cli import app
 from koop.study import CONTROLLERS, EXTRA, StudyOptions
 from taichi_cfd.config import ConfigError
 
-ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
-TINY = ["--set", "sim.snapshots=24", "--set", "sim.warmup_min=20", "--set", "sim.warmup_max=30",
-        "--set", "mpc.horizon=6", "--set", "mpc.history=6", "--set", "model.widths=[4, 8]", "--set", "model.latent=6",
-        "--set", "train.window=9", "--set", "train.epochs=2", "--set", "train.batch=4", "--set", "train.group=2",
-        "--set", "eval.history=4", "--set", "eval.horizons=[8]", "--set", "eval.sequences=8"]
 
 
-def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tmp_path):
-    re60 = tmp_path / "tiny_re60.toml"
-    re60.write_text((ROOT / "configs" / "tiny.toml").read_text().replace("re = 50.0", "re = 60.0"))
-    args = ["study", "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}", "--out", str(tmp_path / "s"),
-            "--goal", "re45", "--starts", "2", "--control-steps", "20", "--sweep-x", "2,3", "--sweep-gain", "0.4",
-            "--sweep-steps", "12", "--seeds", "2", "--seed-re", "60", "--expert-epochs", "1", "--aggregate-rounds", "1", "--resolution", "20", "--resolution-t", "60",
-            "--validate-cells", "10", "--windows", "2", "--campaign-scale", "1", "--unforced-epochs", "2",
-            *TINY, "--json", "--quiet"]
-    r = runner.invoke(app, args)
-    assert r.exit_code == 0, r.output
-    d = json.loads(r.stdout.strip().splitlines()[-1])
+def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
+    args, out, d = tiny_study
     assert set(d["re"]) == {"50", "60"}
     for re, row in d["re"].items():
         assert set(row["controllers"]) == {*CONTROLLERS, *EXTRA}
@@ -44,15 +31,21 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tmp_path):
     assert d["re"]["50"]["seeds"] is None and d["re"]["60"]["seeds"]["seeds"] == 2
     assert len(d["re"]["60"]["seeds"]["per_seed"]) == 2  # the demo's model and one retrained with train.seed + 1
     assert set(d["resolution"]["runs"]) == {"10", "20"} and d["resolution"]["re"] == 60
-    out = tmp_path / "s"
     assert (out / "residual_vs_re.png").stat().st_size > 5000 and "| 60 |" in (out / "study.md").read_text()
     assert (out / "re60" / "seed1" / "model_forced" / "model.pt").is_file()
     assert (out / "re60" / "expert" / "model_forced" / "model.pt").is_file()
-    agg = d["re"]["60"]["aggregation"]  # round 0: the demo's model; round 1: fine-tuned on its own MPC episode
-    assert [r["round"] for r in agg["rounds"]] == [0, 1] and agg["picked"] in (0, 1)
-    meta = json.loads((out / "re60" / "aggregate" / "round0" / "model" / "model.json").read_text())
-    assert str(out / "re60" / "aggregate" / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]  # its own run
-    assert meta["init"]["from"] == str(out / "re60" / "model_forced")  # fine-tuned from the demo's model
+    agg = d["re"]["60"]["aggregation"]  # per seed: round 0 (its model), then round 1 at each fine-tune rate
+    assert [a["seed"] for a in agg["per_seed"]] == [0, 1] and len(d["re"]["50"]["aggregation"]["per_seed"]) == 1
+    for a in agg["per_seed"]:
+        assert [(r["round"], r["lr"]) for r in a["rounds"]] == [(0, 0.001), (1, 0.001), (1, 0.0005)]
+        assert (a["picked"], a["picked_lr"]) in [(r["round"], r["lr"]) for r in a["rounds"]]
+    worst = agg["worst_phase"]["residual_ratio"]  # the row's verdict: the median over seeds of each worst phase
+    assert worst["median"] == pytest.approx(median(a["spread"]["residual_ratio"]["max"] for a in agg["per_seed"]))
+    for lr, seed_dir, init in (("0.001", "", "model_forced"), ("0.0005", "seed1/", "seed1/model_forced")):
+        meta = json.loads((out / "re60" / f"{seed_dir}aggregate" / f"lr{lr}" / "round0" / "model" / "model.json").read_text())
+        assert str(out / "re60" / f"{seed_dir}aggregate" / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]
+        assert meta["init"]["from"] == str(out / "re60" / init)  # fine-tuned from that seed's model, on its own run
+        assert meta["learn_config"]["train"]["lr"] == float(lr)
     table = (out / "study.md").read_text()
     again = runner.invoke(app, args)  # unchanged: every stage skipped, the same table
     assert again.exit_code == 0, again.output
@@ -64,6 +57,8 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tmp_path):
 def test_study_options_refuse_what_cannot_run():
     with pytest.raises(ConfigError, match="at least one sensor"):
         StudyOptions(sweep_x=())
+    with pytest.raises(ConfigError, match="aggregate_lr"):
+        StudyOptions(aggregate_lr=(0.0,))
     with pytest.raises(ConfigError, match="resolution"):
         StudyOptions(resolution=(5,))
     r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml,configs/tiny.toml", "--out", "runs/never"])

@@ -19,8 +19,11 @@ and the last layers of E and G start at zero, so training starts from the POD pr
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from learn.linear import pod, ridge_fit
 
@@ -38,6 +41,20 @@ class Bottleneck(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return x + self.f(x)
+
+
+def folded(module: nn.Module) -> nn.Module:
+    """An eval-mode copy of ``module`` with every BatchNorm2d that directly follows a Conv2d in a
+    Sequential folded into that convolution (W' = W gamma / sigma, b' = (b - mu) gamma / sigma + beta,
+    ``torch.nn.utils.fusion.fuse_conv_bn_eval``): the same map to fp32 round-off, one layer fewer for
+    each pair. The bottlenecks' leading BatchNorm (pre-activation, after the residual sum) stays."""
+    out = copy.deepcopy(module).eval()
+    for seq in [m for m in out.modules() if isinstance(m, nn.Sequential)]:
+        layers = list(seq)
+        for i in range(len(layers) - 1):
+            if isinstance(layers[i], nn.Conv2d) and isinstance(layers[i + 1], nn.BatchNorm2d):
+                seq[i], seq[i + 1] = fuse_conv_bn_eval(layers[i], layers[i + 1]), nn.Identity()
+    return out
 
 
 class Encoder(nn.Module):

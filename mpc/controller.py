@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from learn.linear import clip_spectral_radius, fit_a
+from learn.model import folded
 from mpc.config import MPCConfig
 from mpc.qp import BoxQP, condense, input_weight
 from taichi_cfd.errors import ControlError
@@ -53,6 +54,34 @@ def decoder_metric(model, c: np.ndarray, rel_step: float = 1e-3, columns: np.nda
     return jac @ jac.T
 
 
+def frame_encoder(model, frame: np.ndarray, rtol: float = 1e-4):
+    """x (C, H, W) physical -> c (k,) float64, one frame at a time, for the MPC's every interval.
+
+    A network model's encoder runs as ``learn.model.folded`` makes it (each BatchNorm after a
+    convolution folded into it), its normalisation applied first: about a quarter less time a frame
+    than ``model.encode`` (docs/control.md, "The controller's time"). The folded encoder must agree
+    with ``model.encode`` on ``frame`` (the goal) to ``rtol`` of 1 + |c| (fp32 round-off: folding
+    reorders the sums); otherwise, and for models without a network encoder (DMD: one matrix product),
+    ``model.encode`` itself. Returns (encoder, folded: bool)."""
+    def plain(x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return model.encode(torch.from_numpy(np.asarray(x, np.float32))[None])[0].double().numpy()
+
+    net = getattr(model, "net", None)
+    if net is None or not isinstance(getattr(net, "encoder", None), torch.nn.Module):
+        return plain, False
+    encoder, norm = folded(net.encoder), model.norm
+
+    def fast(x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return encoder(norm.apply(torch.from_numpy(np.asarray(x, np.float32))[None]))[0].double().numpy()
+
+    ref = plain(frame)
+    if not np.allclose(fast(frame), ref, rtol=0, atol=rtol * (1 + np.linalg.norm(ref))):
+        return plain, False
+    return fast, True
+
+
 def disturbance_estimate(latents: np.ndarray, inputs: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """d (k,): the mean one-step residual c_{j+1} - A c_j - B u_j over latents (n + 1, k), inputs (n,)."""
     return (latents[1:] - latents[:-1] @ a.T - np.outer(inputs, b)).mean(0)
@@ -81,6 +110,7 @@ class MPCPolicy(Policy):
         self.model, self.cfg, self.warm_start = model, cfg, warm_start
         self.b = model.input_matrix().detach().double().numpy()
         self.b = self.b.reshape(-1)  # (k,)
+        self._encode, self.folded = frame_encoder(model, goal)
         self.c_goal = self._encode(goal)
         cols = None
         if cfg.metric_x_min > -1e9:
@@ -95,10 +125,6 @@ class MPCPolicy(Policy):
         self.inputs = np.zeros(0)  # the inputs after each of them
         self.prev = np.zeros(cfg.horizon)  # the last QP solution, for the warm start
         self.failures: list[tuple[int, str]] = []
-
-    def _encode(self, x: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return self.model.encode(torch.from_numpy(np.asarray(x, np.float32))[None])[0].double().numpy()
 
     def refit(self, latents: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """A (k, k) from latents (n + 1, k) and inputs (n,) by the model's fit with the MPC's ridge."""
@@ -152,4 +178,5 @@ class MPCPolicy(Policy):
 
     def describe(self) -> dict:
         return {"kind": "mpc", "model": self.model.name, **self.cfg.__dict__, "weight": self.weight,
+                "folded_encoder": self.folded,
                 "b_norm2": float(self.b @ self.b)}

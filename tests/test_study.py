@@ -30,7 +30,7 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
         assert row["sweep"]["cases"] == 2
     assert d["re"]["50"]["seeds"] is None and d["re"]["60"]["seeds"]["seeds"] == 2
     assert len(d["re"]["60"]["seeds"]["per_seed"]) == 2  # the demo's model and one retrained with train.seed + 1
-    assert set(d["resolution"]["runs"]) == {"10", "20"} and d["resolution"]["re"] == 60
+    assert set(d["resolution"]["runs"]) == {"10", "12"} and d["resolution"]["re"] == 60
     assert (out / "residual_vs_re.png").stat().st_size > 5000 and "| 60 |" in (out / "study.md").read_text()
     assert (out / "re60" / "seed1" / "model_forced" / "model.pt").is_file()
     assert (out / "re60" / "expert" / "model_forced" / "model.pt").is_file()
@@ -50,7 +50,7 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     again = runner.invoke(app, args)  # unchanged: every stage skipped, the same table
     assert again.exit_code == 0, again.output
     assert "re60_sweep: unchanged, skipped" in again.output and "re60_seed1_mpc: unchanged, skipped" in again.output
-    assert "resolution_20: unchanged, skipped" in again.output and (out / "study.md").read_text() == table
+    assert "resolution_12: unchanged, skipped" in again.output and (out / "study.md").read_text() == table
     assert json.loads(again.stdout.strip().splitlines()[-1])["re"] == d["re"]
 
 

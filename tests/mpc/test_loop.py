@@ -68,6 +68,26 @@ def test_refit_from_the_buffer_equals_fit_dynamics(tiny):
     assert np.allclose(d, np.mean([c[j + 1] - a_model @ c[j] - b * uu[j] for j in range(6)], axis=0), atol=1e-12)
 
 
+def test_the_folded_encoder_equals_the_model_s_encode_to_round_off(tiny, tmp_path):
+    """The MPC encodes each frame with the network's encoder, each BatchNorm after a convolution folded in:
+    the same latents as ``model.encode`` to fp32 round-off; DMD keeps its own (linear) encode."""
+    from mpc.controller import frame_encoder
+
+    model = load_model(tiny / "model")
+    with open_episode(tiny / "start.h5") as ep:
+        frames = ep.snapshots[:12]
+    enc, folded = frame_encoder(model, frames[0])
+    assert folded
+    want = model.encode(torch.from_numpy(frames)).double().numpy()  # (12, k)
+    got = np.stack([enc(f) for f in frames])
+    assert np.abs(got - want).max() <= 1e-5 * (1 + np.abs(want).max())
+    _ok(["train", *TINY, "--data", str(tiny / "start.h5"), "--out", str(tmp_path / "dmd"), "--model", "dmd",
+         *TINY_LEARN, "--quiet"])
+    dmd = load_model(tmp_path / "dmd")
+    enc, folded = frame_encoder(dmd, frames[0])
+    assert not folded and np.array_equal(enc(frames[3]), dmd.encode(torch.from_numpy(frames[3:4]))[0].double().numpy())
+
+
 def test_mpc_cli_runs_writes_its_files_and_respects_the_bound(tiny):
     out = tiny / "mpc"
     d = _ok(["mpc", "--model", str(tiny / "model"), "--goal", str(tiny / "goal.h5"), "--start", str(tiny / "start.h5"),

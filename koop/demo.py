@@ -90,8 +90,8 @@ def code_hash(parts: tuple[str, ...], root: Path = ROOT) -> str:
 class Stages:
     """Runs stages once: ``stages.json`` maps a stage to its key, result and wall time."""
 
-    def __init__(self, folder: Path, log: Callable[[str], None] = print, root: Path = ROOT):
-        self.folder, self.log, self.root = folder, log, root
+    def __init__(self, folder: Path, log: Callable[[str], None] = print, root: Path = ROOT, tag: str = "demo"):
+        self.folder, self.log, self.root, self.tag = folder, log, root, tag  # tag: the log lines' [prefix]
         self.path = folder / "stages.json"
         self.done = json.loads(self.path.read_text()) if self.path.exists() else {}
         self.wall: dict[str, float] = {}
@@ -108,7 +108,7 @@ class Stages:
                                         default=str).encode()).hexdigest()
         prev = self.done.get(name)
         if prev and prev.get("key") == key and all(p.exists() for p in outputs):
-            self.log(f"[demo] {name}: unchanged, skipped ({prev['wall_s']:.0f} s when run)")
+            self.log(f"[{self.tag}] {name}: unchanged, skipped ({prev['wall_s']:.0f} s when run)")
             return key, prev["result"]
         return key, None
 
@@ -118,7 +118,7 @@ class Stages:
         if result is not None:
             self.wall[name] = 0.0
             return result
-        self.log(f"[demo] {name} ...")
+        self.log(f"[{self.tag}] {name} ...")
         t0 = time.perf_counter()
         result = stage_record(fn())
         self.wall[name] = time.perf_counter() - t0
@@ -139,7 +139,7 @@ class Stages:
             if prev is not None:
                 results[name] = prev
             else:
-                self.log(f"[demo] {name} ... (on the Dask pool)")
+                self.log(f"[{self.tag}] {name} ... (on the Dask pool)")
                 todo.append((name, key, pool.submit(partial(_timed, fn), key=f"stage-{name}-{key[:8]}")))
         inner = 0.0
         if while_running is not None:

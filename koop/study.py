@@ -125,7 +125,7 @@ class Study:
                               "the table compares Reynolds numbers, so only flow.re and the start file may differ")
         self.configs, self.out, self.opts, self.log, self.progress = configs, Path(out), opts, log, progress
         self.out.mkdir(parents=True, exist_ok=True)
-        self.stages = Stages(self.out, log)
+        self.stages = Stages(self.out, log, tag="study")
 
     def run(self) -> dict:
         # one Dask pool for every Re: each demo's campaigns and closed loops, the maps, every spread
@@ -315,7 +315,7 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     uncontrolled references). Returns the rounds (round ``rounds`` is the final model's run)."""
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(epochs, int) or epochs < 1:
         raise ConfigError(f"aggregation: rounds = {rounds!r} and epochs = {epochs!r} must be integers >= 1")
-    stages = stages or Stages(Path(out))
+    stages = stages or Stages(Path(out), tag="aggregate")
     name = name or Path(out).name
     train = replace(learn_cfg.train, epochs=epochs, **({} if lr is None else {"lr": lr}))
     lc = replace(learn_cfg, train=train)

@@ -507,7 +507,7 @@ class Demo:
             self.pool.close()
         pfolders = [Path(self.loops[f"pcontrol {p}"]["out"]) for p in (*PROBES, "mpc_law")]
         compare_figure(pfolders, out / "pcontrol_residuals.png",
-                       labels=[*(f"P-law at {p}" for p in PROBES), "the law read off MPC"])
+                       labels=[*(f"P-law at {p}" for p in PROBES), "the law read off MPC"], title="proportional control")
         return leads, period, spreads
 
     def summary(self, validation: dict, unforced: dict, goal_info: dict, trained: dict, evaluated: dict,

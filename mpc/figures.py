@@ -104,7 +104,8 @@ def law_figure(path: Path, xs: np.ndarray, ys: np.ndarray, score: np.ndarray, gr
     return str(_save(fig, Path(path)))
 
 
-def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
+def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None,
+                   title: str = "closed loops against the uncontrolled run") -> Path:
     """Residuals against t for several runs on one plot (the paper's figure 6, right); a folder that
     is not a finished run is refused before anything is drawn."""
     summaries = [load_run_json(run) for run in runs]
@@ -121,6 +122,6 @@ def compare_figure(runs: list[Path], out: Path, labels: list[str] | None = None)
                     n = len(ep.t)
                     ax.plot(ref.t[:n], residual_norm(ref.residual[:n]), color="0.6", lw=0.8, label="uncontrolled")
                 ref_drawn = True
-    ax.set(xlabel="t [D/U]", ylabel="|momentum residual|", yscale="log", title="proportional control")
+    ax.set(xlabel="t [D/U]", ylabel="|momentum residual|", yscale="log", title=title)
     ax.legend(fontsize=7)
     return _save(fig, Path(out))

@@ -141,7 +141,8 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
     phases = [{"phase": j, "lead": lead, **{k: getattr(r, k) for k in SPREAD_KEYS}, "out": r.out}
               for j, (lead, r) in enumerate(zip(leads, runs))]
     figure = compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
-                            labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases])
+                            labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases],
+                            title=f"{'MPC' if kind == 'mpc' else 'P-law'} from {starts} start phases")
     sp = spread_of(phases)
     s = Spread(kind, starts, t, source, leads, phases, sp, runs[0].steps, runs[0].window, str(out),
                runs[0].policy, str(figure), verdict(sp["lift_ratio"]["max"], sp["residual_ratio"]["max"]))

@@ -193,10 +193,9 @@ class Study:
         goal = Path(d["goal"]["path"])
         phases = [d["spreads"]["mpc"]]
         runs = [{x: p[x] for x in SPREAD_KEYS} for p in demo_phases(folder, d["starts"])]  # seed 0: the demo's
-        for s in range(1, o.seeds):
+        for s, model in enumerate(self.seed_models(k, folder)[1:], 1):
             lc = replace(base_learn, model=replace(base_learn.model, kind="koopman", forced=True),
                          train=replace(base_learn.train, seed=base_learn.train.seed + s))
-            model = folder / f"seed{s}" / "model_forced"
             self.stages.run(f"re{cfg.flow.re:g}_seed{s}_train", {"learn": lc.to_dict(), "obs": cfg.observation.__dict__},
                         data, [model / "model.pt"],
                         lambda: train_files(cfg, lc, data, model, resume=(model / "checkpoint.pt").exists(),
@@ -240,11 +239,12 @@ class Study:
             tag = f"re{re:g}_aggregate" if s == 0 else f"re{re:g}_seed{s}_aggregate"
             # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
             # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
-            rounds = [r for lr in (self.opts.aggregate_lr or (None,))
-                      for r in aggregate(cfg, k.learn, replace(mc, disturbance=False), data, model, goal, start, out,
-                                         self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
-                                         name=tag, cache=folder / "reference", lr=lr)
-                      if r.round > 0 or lr == (self.opts.aggregate_lr or (None,))[0]]  # round 0 once: it is shared
+            rounds = []
+            for n, lr in enumerate(self.opts.aggregate_lr or (None,)):
+                branch = aggregate(cfg, k.learn, replace(mc, disturbance=False), data, model, goal, start, out,
+                                   self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
+                                   name=tag, cache=folder / "reference", lr=lr)
+                rounds += branch if n == 0 else branch[1:]  # round 0 (the seed's own model) is shared: once
             pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
             sp = self.mpc_spread(f"{tag}_mpc", cfg, mc, Path(pick.model), goal, folder, out / "mpc", d["starts"],
                                  {"round": pick.round, "lr": pick.lr})

@@ -134,6 +134,7 @@ class ModelKind(str, Enum):
     takeishi = "takeishi"
     vbf = "vbf"
     dmd = "dmd"
+    hdmd = "hdmd"
 
 
 @app.command()
@@ -214,9 +215,9 @@ def demo(
     starts: Annotated[int, typer.Option(min=1, help="Start phases of both MPCs and the P-law at d* (spread over half a period).")] = 3,
     unforced_epochs: Annotated[Optional[int], typer.Option(help="Epochs of the unforced Deep Koopman model (the "
                                                                  "forced one: train.epochs) [default: 3].")] = None,
-    baseline_updates: Annotated[Optional[int], typer.Option(help="Optimizer updates of Takeishi and the Deep VBF, "
-                                                                  "each [default: 10].")] = None,
-    baselines: Annotated[bool, typer.Option(help="Train and evaluate the paper's baselines (Takeishi, Deep VBF).")] = True,
+    baselines: Annotated[bool, typer.Option(help="Also train and evaluate the paper's baselines (Takeishi, Deep VBF), "
+                                                 "each to Deep Koopman's count of optimizer updates on the same data "
+                                                 "(about 15 min more on 2 cores).")] = False,
     goal: Annotated[str, typer.Option(help="The MPC's goal: re45 (the Re 45 steady state, the paper's) or base (the "
                                            "unstable base flow at the config's Re, by selective frequency damping).")] = "re45",
     device: DeviceOpt = "cpu",
@@ -236,8 +237,7 @@ def demo(
     s = run_demo(project.sim, project.learn, out_dir, control=project.control, campaign=project.campaign, device=device, progress=not quiet, log=log,
                  validate_cells=validate_cells, windows=windows, baselines=baselines, campaign_scale=campaign_scale,
                  control_steps=control_steps, dmd_r=dmd_r, starts=starts, goal=goal,
-                 **{n: v for n, v in (("unforced_epochs", unforced_epochs), ("baseline_updates", baseline_updates))
-                    if v is not None})
+                 **({"unforced_epochs": unforced_epochs} if unforced_epochs is not None else {}))
     for line in s["answer"]:
         log(line.replace("**", ""))
     rows(f"koop demo -> {out_dir}", summary_rows(s))
@@ -278,8 +278,7 @@ def study(
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 0.5,
     unforced_epochs: Annotated[int, typer.Option(min=1, help="Epochs of each demo's unforced Deep Koopman model.")] = 3,
     baselines: Annotated[bool, typer.Option(help="Each demo also trains and evaluates the paper's baselines "
-                                                 "(Takeishi, Deep VBF).")] = False,
-    baseline_updates: Annotated[int, typer.Option(min=1, help="Optimizer updates of each baseline.")] = 10,
+                                                 "(Takeishi, Deep VBF), each to Deep Koopman's update count.")] = False,
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
@@ -298,7 +297,7 @@ def study(
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
                         "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,
-                        "baselines": baselines, "baseline_updates": baseline_updates})
+                        "baselines": baselines})
     rows(f"koop study -> {out_dir}", summary_rows(s))
     done(s, json_)
 

@@ -66,7 +66,6 @@ from koop.report import answer, report, report_html, spread_verdict
 BASELINES = ("takeishi", "vbf")
 FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
 UNFORCED_EPOCHS = 3   # the unforced Deep Koopman model (one limit cycle: fewer windows, easier)
-BASELINE_UPDATES = 10  # Takeishi and the Deep VBF, each, on each data set: optimizer updates (batches)
 PROBES = ("d*", "d*/2", "2d*")
 GOALS = ("re45", "base")  # the MPC's goal state: the Re 45 steady state (the paper's), the base flow at the run's Re
 STARTS = 3  # start phases of the MPC (both models) and the P-law at d*: 0, T/6 and T/3 after the start (half a period: the other half mirrors it)
@@ -244,9 +243,8 @@ class DemoOptions:
 
     validate_cells: int = 20  # DFG 2D-1 resolution (cells per D, a multiple of 10)
     windows: int = 10  # independent test windows per horizon and signal kind
-    baselines: bool = True  # train and evaluate Takeishi and the Deep VBF
+    baselines: bool = False  # train and evaluate Takeishi and the Deep VBF, each to Deep Koopman's update count
     unforced_epochs: int = UNFORCED_EPOCHS
-    baseline_updates: int = BASELINE_UPDATES
     control: ControlConfig = field(default_factory=ControlConfig)
     campaign: dict = field(default_factory=dict)  # the config's [campaign] table
     campaign_scale: float = 0.5  # of the campaign's snapshots, for training
@@ -258,7 +256,7 @@ class DemoOptions:
     progress: bool = True
 
     def __post_init__(self):
-        for name in ("windows", "unforced_epochs", "baseline_updates", "control_steps", "starts"):
+        for name in ("windows", "unforced_epochs", "control_steps", "starts"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"demo: {name} = {value!r} must be an integer >= 1 (--{name.replace('_', '-')})")
@@ -430,8 +428,9 @@ class Demo:
 
     def train_and_evaluate(self) -> tuple[dict, dict]:
         """Deep Koopman, DMD (and the baselines) on the unforced and on the forced data, each set then
-        evaluated on its held-out episodes. Every budget is a count of epochs, the same on any machine;
-        train.max_minutes only caps."""
+        evaluated on its held-out episodes. Every budget is a count of work, the same on any machine:
+        Deep Koopman's epochs, and for Takeishi and the VBF the optimiser updates Deep Koopman ran on the
+        same data (a fair comparison: no network gets less training); train.max_minutes only caps."""
         cfg, base_learn, out, o = self.cfg, self.learn_cfg, self.out, self.opts
         kinds = ("koopman", "dmd") + (BASELINES if o.baselines else ())
         trained, evaluated, self.folders = {}, {}, {}
@@ -443,8 +442,8 @@ class Demo:
                 tc = base_learn.train  # the forced Deep Koopman model: the config's budget
                 if kind == "koopman" and not forced_model:
                     tc = replace(tc, epochs=o.unforced_epochs)
-                elif kind in BASELINES:  # a fixed number of updates, however large the data set
-                    tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=o.baseline_updates)
+                elif kind in BASELINES:  # as many updates as Deep Koopman on this data (trained first)
+                    tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=trained[name]["updates"])
                 lc = replace(base_learn, model=replace(base_learn.model, kind=kind, forced=forced_model), train=tc)
                 folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
                 stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
@@ -546,13 +545,13 @@ class Demo:
                                      **{k: law[k] for k in steady}},
                 "data": {"unforced": unforced, "campaign": self.camp["campaign"]["files"],
                          "campaign_test": self.camp["campaign_test"]["files"]},
-                "training": {k: {x: r[x] for x in ("model", "epochs", "best_epoch", "val_loss", "stopped_by",
+                "training": {k: {x: r[x] for x in ("model", "epochs", "updates", "best_epoch", "val_loss", "stopped_by",
                                                    "budget_cut", "wall_s")} for k, r in trained.items()},
                 "evaluation": {k: {"sequences": r["sequences"], "independent_sequences": r.get("independent_sequences"),
                                    "horizons": r["horizons"], "mean_field_from": r.get("mean_field_from")}
                                for k, r in evaluated.items()},
                 "epochs": {"forced_koopman": self.learn_cfg.train.epochs, "unforced_koopman": o.unforced_epochs},
-                "baseline_updates": o.baseline_updates if o.baselines else 0,
+                "baselines": o.baselines,  # each trained to Deep Koopman's updates on its data set (training.*)
                 "control_steps": o.control_steps, "campaign_scale": o.campaign_scale,
                 "config": cfg.to_dict(), "learn_config": self.learn_cfg.to_dict(), "control_config": o.control.to_dict()}
 

@@ -35,7 +35,7 @@ def _num(x, fmt=".3f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
-LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "takeishi": "Takeishi", "vbf": "Deep VBF",
+LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "hdmd": "DMD, time delays", "takeishi": "Takeishi", "vbf": "Deep VBF",
           "mean_field": "mean field", "persistence": "persistence"}
 
 
@@ -49,6 +49,10 @@ def spread_verdict(sp: dict) -> str:
     return verdict(sp["lift_ratio"]["max"], sp["residual_ratio"]["max"])
 
 
+NO_BASELINES = ("trained to Deep Koopman's count of optimizer updates they would add about 15 min on 2 cores; "
+                "koop demo --baselines runs them")
+
+
 def _prediction_line(s: dict, name: str, label: str) -> str:
     """One answer line: every model and the trivial predictors at the longest horizon of ``name``."""
     h = str(max(s["evaluation"][name]["horizons"]))
@@ -56,8 +60,9 @@ def _prediction_line(s: dict, name: str, label: str) -> str:
     n = min(e.get("independent", 0) for e in rows.values())
     models = ", ".join(f"{LABELS.get(k, k)} {_error_ci(e)}" for k, e in rows.items() if k not in ("mean_field", "persistence"))
     trivial = ", ".join(f"{LABELS[k]} {_error_ci(rows[k])}" for k in ("mean_field", "persistence") if k in rows)
+    left = "" if s.get("baselines", True) else f"; Takeishi and Deep VBF not run ({NO_BASELINES})"
     return (f"**Prediction, {label}, {h} steps** (fluctuation error, mean over steps 1..{h}, 90 % interval over "
-            f"{n} independent windows): {models}; against {trivial}.")
+            f"{n} independent windows): {models}; against {trivial}{left}.")
 
 
 def _cost(wall: dict) -> str:
@@ -232,17 +237,20 @@ def _figures_section(evaluated: dict) -> list[str]:
 
 def _budget_sections(s: dict) -> list[str]:
     """What the quick demo gives up against the full runs, the training budgets, the wall times."""
-    ep = s["epochs"]
+    ep, t = s["epochs"], s["training"]
+    base = (f"Takeishi and the VBF each trained as many optimizer updates as Deep Koopman on the same data "
+            f"({t['unforced']['updates']} unforced, {t['forced']['updates']} forced)" if s["baselines"] else
+            f"Takeishi and the VBF not run ({NO_BASELINES})")
     lines = ["## What the quick demo gives up", "",
              f"Against the full runs (docs/control.md): control episodes of {s['control_steps']} intervals instead of "
              f"750, a control campaign of {s['campaign_scale']:g} x the config's snapshots, the forced Deep Koopman "
-             f"model trained {ep['forced_koopman']} epochs, the unforced one {ep['unforced_koopman']}, Takeishi and "
-             f"the VBF {s['baseline_updates']} optimizer updates each (0: not run). The forced models also train on the "
-             "P-law episode at d* (stage pcontrol_d*): the suppressed wake MPC drives the flow into is then in the data.",
-             ""]
-    lines += ["## Training", "", "| model | epochs | stopped by | budget cut | s |", "|---|---|---|---|---|"]
-    lines += [f"| {k} | {t['epochs']} | {t['stopped_by']} | {'yes' if t['budget_cut'] else 'no'} | {t['wall_s']:.0f} |"
-              for k, t in s["training"].items()]
+             f"model trained {ep['forced_koopman']} epochs, the unforced one {ep['unforced_koopman']}; {base}. The "
+             "forced models also train on the P-law episode at d* (stage pcontrol_d*): the suppressed wake MPC drives "
+             "the flow into is then in the data.", ""]
+    lines += ["## Training", "", "| model | epochs | optimizer updates | stopped by | budget cut | s |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {k} | {r['epochs']} | {r['updates'] or 'closed form'} | {r['stopped_by']} | "
+              f"{'yes' if r['budget_cut'] else 'no'} | {r['wall_s']:.0f} |" for k, r in t.items()]
     lines += ["", "## Wall time", "", "| stage | s |", "|---|---|"]
     return lines + [f"| {k} | {w:.0f} |" for k, w in s["wall_s"].items()]
 

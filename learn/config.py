@@ -14,7 +14,7 @@ from typing import Any
 
 from taichi_cfd.config import ConfigError, build_section
 
-MODEL_KINDS = ("koopman", "takeishi", "vbf", "dmd")
+MODEL_KINDS = ("koopman", "takeishi", "vbf", "dmd", "hdmd")
 SPLITS = ("time", "episode")
 
 
@@ -24,7 +24,8 @@ class ModelConfig:
 
     kind: str = "koopman"
     """Which dynamics model: 'koopman' (Morton et al. 2018), 'takeishi' (Takeishi et al. 2017),
-    'vbf' (Deep Variational Bayes Filter, Karl et al. 2017) or 'dmd' (DMDc on POD coefficients)."""
+    'vbf' (Deep Variational Bayes Filter, Karl et al. 2017), 'dmd' (DMDc on POD coefficients) or 'hdmd'
+    (DMDc on time-delay coordinates of the POD coefficients, ``learn.hankel``)."""
     widths: tuple[int, ...] = (16, 32, 64, 64)
     """Filters per stride-2 level; the paper: 256, 128, 64, 32, 16 on 128 x 256 inputs."""
     latent: int = 32
@@ -47,6 +48,8 @@ class ModelConfig:
     """VBF: K, the base matrices A_k, B_k, C_k mixed at every step (Karl et al.: 4)."""
     hidden: int = 128
     """VBF: width of the LSTM and of the one-hidden-layer networks."""
+    delays: int = 2
+    """hdmd: d, the earlier coefficient vectors and inputs in the state (s_t = a_t .. a_{t-d}, u_{t-1} .. u_{t-d})."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -60,6 +63,9 @@ class ModelConfig:
             raise ConfigError("model.noise, model.mixtures and model.hidden must be >= 1")
         if self.max_radius < 0:
             raise ConfigError(f"model.max_radius = {self.max_radius} must be >= 0 (0: no clipping)")
+        if not isinstance(self.delays, int) or not 0 <= self.delays <= 16:
+            raise ConfigError(f"model.delays = {self.delays!r} must be an integer in [0, 16] (the history holds 16 "
+                              "transitions)")
 
 
 @dataclass(frozen=True)

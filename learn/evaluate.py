@@ -132,7 +132,8 @@ def control_predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor,
     dyn = model.fit_dynamics(c, u[:, :history], max_radius=max_radius)
     if not isinstance(dyn, LinearDynamics):
         return None
-    dyn = LinearDynamics(dyn.a, dyn.b, c[:, history])
+    newest = model.state(c, u[:, :history]) if hasattr(model, "state") else c[:, history]  # a delay state
+    dyn = LinearDynamics(dyn.a, dyn.b, newest)
     return model.decode(dyn.rollout(u[:, history:], horizon + 1))
 
 

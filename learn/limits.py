@@ -97,6 +97,8 @@ def oracles(name: str, model: DynamicsModel, ridge: float = 1.0, max_radius: flo
     """name:hindsight and name:recon, as ``evaluate(oracles=...)`` predictors f(truth, u); the
     hindsight A clipped to ``max_radius`` (None: the model's own)."""
     b = model.input_matrix()
+    if b is not None and getattr(model, "delays", 0):  # a delay state's B: its first r rows act on the latent
+        b = b[: model.r]
     radius = model.max_radius if max_radius is None else max_radius
 
     @torch.no_grad()
@@ -124,7 +126,7 @@ def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None
         if not m.linear_dynamics:
             continue
         ridge = float(getattr(getattr(m, "config", None), "train", None).ridge) if hasattr(m, "config") else 1.0
-        if m.name != "dmd" and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
+        if m.name not in ("dmd", "hdmd") and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
             extra[f"{name}+globalA"] = GlobalA(m, global_a(m, training_frames(m, train_data), ridge))
         oracle_fns.update(oracles(name, m, ridge, max_radius))
     return extra, oracle_fns

@@ -40,6 +40,7 @@ class TrainingRun:
     model: str  # model.kind
     out: str  # the model folder
     epochs: int  # epochs run
+    updates: int  # optimiser updates run (0: a closed-form fit)
     best_epoch: int  # the epoch of the lowest validation loss (the weights kept)
     val_loss: float
     train_loss: float  # of the last epoch
@@ -134,7 +135,7 @@ def train_model(cfg: LearnConfig, episodes: list[EpisodeArrays], split: dict, no
                 init: DynamicsModel | None = None) -> tuple[DynamicsModel, dict]:
     """A new model of ``cfg.model.kind`` and its history, saved as the folder ``out_dir``: a network
     trained by ``learn.train.train`` (from ``init``'s weights, else set up on the training data); DMD
-    fitted in closed form (``DMDModel.fit_new``)."""
+    and hdmd fitted in closed form (``fit_new``)."""
     cls = model_classes()[cfg.model.kind]
     if not issubclass(cls, NetworkModel):
         return cls.fit_new(cfg, episodes, split, norm, meta, out_dir, init=init)
@@ -170,6 +171,7 @@ def training_result(cfg: LearnConfig, out_dir: Path, model: DynamicsModel, hist:
     fig = loss_figure(hist, Path(out_dir) / "loss.png")
     best = int(np.argmin(hist["val"])) if hist["val"] else -1
     return TrainingRun(model=cfg.model.kind, out=str(out_dir), epochs=len(hist["epoch"]),
+                       updates=int(budget.get("updates", 0)),
                        best_epoch=hist["epoch"][best] if hist["val"] else 0,
                        val_loss=hist["val"][best] if hist["val"] else float("nan"),
                        train_loss=hist["train"][-1] if hist["train"] else float("nan"),

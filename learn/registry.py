@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 from learn.dmd import DMDModel
+from learn.hankel import HankelDMDModel
 from learn.dynamics import DynamicsModel, ModelError
 from learn.files import load_torch, require_finite
 from learn.koopman import KoopmanModel, TakeishiModel
@@ -19,7 +20,8 @@ from learn.vbf import VBFModel
 def model_classes() -> dict[str, type]:
     """The registry: model.kind -> class (each has from_blob and the interface; a new one comes from
     ``learn.pipeline.train_model``: ``for_training`` and ``learn.train`` for networks, ``fit_new`` for DMD)."""
-    return {"koopman": KoopmanModel, "takeishi": TakeishiModel, "vbf": VBFModel, "dmd": DMDModel}
+    return {"koopman": KoopmanModel, "takeishi": TakeishiModel, "vbf": VBFModel, "dmd": DMDModel,
+            "hdmd": HankelDMDModel}
 
 
 def load_model(folder: str | Path, device: str = "cpu") -> DynamicsModel:

@@ -123,6 +123,7 @@ class RunState:
     gen: torch.Generator  # the shuffle of the training batches
     hist: dict[str, list]  # HISTORY -> one value per epoch done
     epoch: int = 0  # epochs done
+    updates: int = 0  # optimiser updates done (batches), the budget's unit
     best: float = float("inf")  # the lowest validation loss so far
     decays: int = 0  # halvings of the learning rate so far
     best_state: dict | None = None  # the weights that scored ``best``
@@ -191,6 +192,7 @@ def resume_run(run: RunState, net: torch.nn.Module, path: Path, key: str, device
         torch.set_rng_state(checkpoint["rng"])
         run.hist, run.epoch, run.best, run.decays, run.best_state = (
             checkpoint["hist"], checkpoint["epoch"], checkpoint["best"], checkpoint["decays"], checkpoint["best_model"])
+        run.updates = int(checkpoint["updates"])
     except (KeyError, RuntimeError, ValueError, TypeError) as e:
         raise ModelError(f"{path}: damaged or of another koop version ({type(e).__name__}: "
                          f"{str(e).splitlines()[0][:120] if str(e) else ''}); delete it and train afresh") from None
@@ -201,14 +203,14 @@ def start_clock(run: RunState, cfg: TrainConfig, budget: Budget) -> None:
     wall0 = run.hist["wall_s"][-1] if run.hist["wall_s"] else 0.0
     run.t0 = time.perf_counter() - wall0
     run.cut = cfg.max_minutes > 0 and wall0 > 60 * cfg.max_minutes  # the safety cap, not the budget
-    run.capped = run.epoch * budget.per_epoch >= budget.total  # the update budget is spent
+    run.capped = run.updates >= budget.total  # the update budget is spent
 
 
 def save_checkpoint(run: RunState, model: NetworkModel, key: str, path: Path) -> None:
     """``checkpoint.pt``, written atomically: all that ``resume_run`` needs to continue the run bit for bit."""
     save_atomic({"model": model.net.state_dict(), "opt": run.opt.state_dict(), "sched": run.sched.state_dict(),
                  "gen": run.gen.get_state(), "rng": torch.get_rng_state(), "hist": run.hist, "epoch": run.epoch,
-                 "best": run.best, "decays": run.decays, "best_model": run.best_state, "meta": key,
+                 "updates": run.updates, "best": run.best, "decays": run.decays, "best_model": run.best_state, "meta": key,
                  "norm_mean": torch.from_numpy(model.norm.mean), "norm_std": torch.from_numpy(model.norm.std)}, path)
 
 
@@ -224,7 +226,7 @@ class ProgressDisplay:
 
     @classmethod
     def start(cls, bar: Progress, run: RunState, budget: Budget, lines: bool) -> "ProgressDisplay":
-        task = bar.add_task("training", total=budget.total, completed=min(run.epoch * budget.per_epoch, budget.total),
+        task = bar.add_task("training", total=budget.total, completed=min(run.updates, budget.total),
                             info=f"epoch {run.epoch}/{budget.epochs}")
         return cls(bar, task, budget.epochs, lines)
 
@@ -261,12 +263,13 @@ def train_epoch(setup: TrainingSetup, run: RunState, epoch: int, show: ProgressD
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.net.parameters(), cfg.clip)
         run.opt.step()
+        run.updates += 1
         losses.append(loss.item())
         show.batch(epoch, losses, run)
         if cfg.max_minutes > 0 and run.wall() > 60 * cfg.max_minutes:
             run.cut = True
             break
-        if epoch * budget.per_epoch + k + 1 >= budget.total:  # the update budget: validate, save, stop
+        if run.updates >= budget.total:  # the update budget: validate, save, stop
             run.capped = True
             break
     return losses
@@ -299,7 +302,7 @@ def finish(model: NetworkModel, run: RunState, cfg: TrainConfig, budget: Budget,
     done = run.hist["epoch"][-1] if run.hist["epoch"] else 0
     reason = stop_reason(run.cut, run.plateau(cfg), run.capped, budget.by_updates)
     model.meta["budget"] = {"epochs": cfg.epochs, "max_updates": cfg.max_updates, "epochs_run": done,
-                            "stopped_by": reason, "budget_cut": bool(run.cut), "max_minutes": cfg.max_minutes}
+                            "updates": run.updates, "stopped_by": reason, "budget_cut": bool(run.cut), "max_minutes": cfg.max_minutes}
     if run.cut:
         Console(file=sys.stderr).print(
             f"training stopped by the safety cap train.max_minutes = {cfg.max_minutes:g} after {done} of "

@@ -109,18 +109,26 @@ class MPCPolicy(Policy):
         require_linear(model)
         self.model, self.cfg, self.warm_start = model, cfg, warm_start
         self.b = model.input_matrix().detach().double().numpy()
-        self.b = self.b.reshape(-1)  # (k,)
+        self.b = self.b.reshape(-1)  # (n,): n = k, or a delay model's state size (learn.hankel)
         self._encode, self.folded = frame_encoder(model, goal)
-        self.c_goal = self._encode(goal)
+        c_goal = self._encode(goal)  # (k,)
         cols = None
         if cfg.metric_x_min > -1e9:
             if extent is None:
                 raise ControlError("mpc.metric_x_min needs the observation grid's x extent")
             cols = wake_columns(extent[0], extent[1], np.shape(goal)[-1], cfg.metric_x_min)
-        self.q = decoder_metric(model, self.c_goal, columns=cols) if cfg.scale == "field" else None  # (k, k) or I
-        self.weight = input_weight(self.b, cfg.r, cfg.scale, self.q)  # R
+        self.q = decoder_metric(model, c_goal, columns=cols) if cfg.scale == "field" else None  # (k, k) or I
+        k = len(c_goal)
+        self.weight = input_weight(self.b[:k], cfg.r, cfg.scale, self.q)  # R, priced on the latent's B
+        self.delayed = hasattr(model, "goal_state")  # the plan runs on the model's delay state s (n,)
+        if self.delayed:  # goal: c at every delay; Q weighs the newest latent only
+            self.c_goal = model.goal_state(torch.from_numpy(c_goal)).numpy()
+            q = np.zeros((len(self.b), len(self.b)))
+            q[:k, :k] = np.eye(k) if self.q is None else self.q
+            self.q = q
+        else:
+            self.c_goal = c_goal
         self.qp = BoxQP(cfg.horizon, cfg.u_max, cfg.plugin, cfg.tol)
-        k = len(self.c_goal)
         self.latents = np.zeros((0, k))  # the last history + 1 latents
         self.inputs = np.zeros(0)  # the inputs after each of them
         self.prev = np.zeros(cfg.horizon)  # the last QP solution, for the warm start
@@ -141,9 +149,22 @@ class MPCPolicy(Policy):
             dyn = self.model.fit_dynamics(c, u, ridge=self.cfg.ridge, max_radius=self.cfg.max_radius)
         return dyn.a[0].double().numpy()
 
-    def plan(self, c0: np.ndarray, a: np.ndarray):
-        d = disturbance_estimate(self.latents, self.inputs[-(len(self.latents) - 1):], a, self.b) \
-            if self.cfg.disturbance else None
+    def states(self) -> tuple[np.ndarray, np.ndarray]:
+        """The plan's states over the buffer (m + 1, n) and the inputs after each but the last (m,): the
+        latents themselves, or a delay model's states from its d-th latent on (m = history - d)."""
+        inputs = self.inputs[-(len(self.latents) - 1):]
+        if not self.delayed:
+            return self.latents, inputs
+        d = self.model.delays
+        with torch.inference_mode():
+            c, u = torch.from_numpy(self.latents), torch.from_numpy(inputs)
+            s = np.stack([self.model.state(c[: j + 1], u[:j]).numpy() for j in range(d, len(c))])
+        return s, inputs[d:]
+
+    def plan(self, a: np.ndarray):
+        states, inputs = self.states()
+        c0 = states[-1]
+        d = disturbance_estimate(states, inputs, a, self.b) if self.cfg.disturbance else None
         h, g = condense(a, self.b, c0, self.c_goal, self.cfg.horizon, self.weight, self.q, self.cfg.rate,
                         self.cfg.track, d)
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
@@ -154,10 +175,10 @@ class MPCPolicy(Policy):
         c = self._encode(obs.snapshot)
         n = self.cfg.history
         self.latents = np.vstack([self.latents, c])[-(n + 1):]
-        cost = float(np.linalg.norm(c - self.c_goal))
+        cost = float(np.linalg.norm(c - self.c_goal[: len(c)]))
         u, qp_ms, ok, iters = 0.0, 0.0, float("nan"), 0  # qp_ok NaN: no QP ran (the buffer fills)
         if len(self.latents) == n + 1:  # inputs[-n:] are those after latents[:-1]
-            sol = self.plan(c, self.refit(self.latents, self.inputs[-n:]))
+            sol = self.plan(self.refit(self.latents, self.inputs[-n:]))
             qp_ms, iters = sol.ms, sol.iterations
             if sol.ok:
                 ok, u, self.prev = 1.0, float(sol.u[0]), sol.u

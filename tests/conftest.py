@@ -36,7 +36,7 @@ def tiny_study(tmp_path_factory):
     re60.write_text((ROOT / "configs" / "tiny.toml").read_text().replace("re = 50.0", "re = 60.0"))
     out = tmp / "s"
     args = ["study", "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}", "--out", str(out), *TINY_DEMO,
-            "--baselines", "--sweep-x", "2,3", "--sweep-gain", "0.4", "--sweep-steps", "12", "--seeds", "2",
+            "--sweep-x", "2,3", "--sweep-gain", "0.4", "--sweep-steps", "12", "--seeds", "2",
             "--seed-re", "60", "--expert-epochs", "1", "--aggregate-rounds", "1", "--aggregate-lr", "0.001,0.0005",
             "--resolution", "12", "--resolution-t", "60", *TINY_SETS, "--json", "--quiet"]
     r = CliRunner().invoke(app, args)

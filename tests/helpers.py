@@ -23,4 +23,4 @@ TINY_SETS = ["--set", "sim.snapshots=24", "--set", "sim.warmup_min=20", "--set",
 # The demo's options inside the study; `koop demo` with these and TINY_SETS on the study's re50 folder
 # finds every stage done (tests/test_cli.py)
 TINY_DEMO = ["--validate-cells", "10", "--windows", "2", "--campaign-scale", "1", "--control-steps", "20",
-             "--unforced-epochs", "2", "--baseline-updates", "2", "--starts", "2", "--goal", "re45"]
+             "--unforced-epochs", "2", "--baselines", "--starts", "2", "--goal", "re45"]

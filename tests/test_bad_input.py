@@ -276,7 +276,6 @@ CASES = [
     (["demo", *Q, "--control-steps", "0"], 2, "control_steps = 0"),
     (["demo", *Q, "--windows", "0"], 2, "demo: windows = 0 must be an integer >= 1 (--windows)"),  # that one alone
     (["demo", *Q, "--starts", "0"], 2, "--starts"),
-    (["demo", *Q, "--baseline-updates", "0"], 2, "baseline_updates = 0"),
     (["demo", *Q, "--set", "train.threads=0"], 2, "train.threads = 0 must be >= 1"),
     (["demo", *Q, "--set", "train.max_minutes=-1"], 2, "train.max_minutes = -1"),
     (["demo", *Q, "--campaign-scale", "0"], 2, "campaign_scale = 0.0 must be in (0, 10]"),

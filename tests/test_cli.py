@@ -122,6 +122,11 @@ def test_demo_on_the_study_s_re50_folder_finds_every_stage_done_and_gives_its_nu
     assert d["budget_cut"] is False and all(b["stopped_by"] in ("epochs", "updates", "plateau", "closed form")
                                             for b in d["budget"].values())
     assert d["budget"]["forced_vbf"]["stopped_by"] in ("updates", "plateau") and d["training"]["unforced"]["epochs"] <= 2
+    t = d["training"]  # every network of a set trained as many optimizer updates as Deep Koopman on it
+    for name in ("unforced", "forced"):
+        assert t[name]["updates"] > 0 and t[f"{name}_dmd"]["updates"] == 0  # DMD: closed form
+        for kind in ("takeishi", "vbf"):
+            assert t[f"{name}_{kind}"]["updates"] == t[name]["updates"] or t[f"{name}_{kind}"]["stopped_by"] == "plateau"
     assert set(d["pcontrol"]) == {"d*", "d*/2", "2d*"} and d["mpc"]["max_abs_u"] <= 0.42 + 1e-9
     assert {"u_mean", "abs_u_mean", "cl_mean"} <= set(d["mpc"]) and len(d["answer"]) == 5
     assert {"d_star_behind_rear", "x_over_d", "gain", "correlation", "lag", "law", "validation"} <= set(d["analysis"])

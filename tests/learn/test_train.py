@@ -63,6 +63,7 @@ def test_checkpoint_resume_continues_the_same_run(tmp_path):
     np.testing.assert_allclose(resumed["train"], full["train"], rtol=1e-5)
     ck = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
     assert ck["epoch"] == 4 and ck["norm_std"].shape == (2,) and '"hashes": ["x"]' in ck["meta"]
+    assert ck["updates"] == model3.meta["budget"]["updates"] == model.meta["budget"]["updates"]  # counted on across the resume
     eps, split, tc, model4 = _setup(4)
     model4.meta["data"] = {"hashes": ["other"]}
     with pytest.raises(ValueError, match="another config or data set"):
@@ -134,14 +135,16 @@ def test_budgets_are_counts_and_the_time_cap_says_when_it_bites(tmp_path, capsys
     train(model, eps, split, replace(tc, max_updates=n_batches + 1), tmp_path / "u")
     b = model.meta["budget"]  # the update budget ends the second epoch after its first batch
     assert (b["stopped_by"], b["epochs_run"], b["budget_cut"]) == ("updates", 2, False)
+    assert b["updates"] == n_batches + 1  # the count of optimizer updates run, the unit a fair comparison matches
     assert json.loads((tmp_path / "u" / "model.json").read_text())["budget"] == b
     eps, split, tc, model = _setup(5)
     train(model, eps, split, tc, tmp_path / "e")
     assert model.meta["budget"]["stopped_by"] in ("epochs", "plateau") and not model.meta["budget"]["budget_cut"]
+    assert model.meta["budget"]["updates"] == model.meta["budget"]["epochs_run"] * n_batches
     eps, split, tc, model = _setup(5)
     train(model, eps, split, replace(tc, max_minutes=1e-9), tmp_path / "t")  # the cap bites in the first batch
     b = model.meta["budget"]
-    assert (b["stopped_by"], b["epochs_run"], b["budget_cut"]) == ("time cap", 1, True)
+    assert (b["stopped_by"], b["epochs_run"], b["budget_cut"]) == ("time cap", 1, True) and b["updates"] == 1
     assert "safety cap train.max_minutes" in capsys.readouterr().err
 
 

@@ -1,0 +1,173 @@
+"""DMD with control on time-delay (Hankel) coordinates of the POD coefficients (``model.kind = 'hdmd'``).
+
+The POD basis is DMD's (``learn.dmd``): a_t = Phi z_t, r modes. With d = ``model.delays`` the state
+holds the last d + 1 coefficient vectors and the last d inputs,
+
+    s_t = [a_t, a_{t-1}, .., a_{t-d}, u_{t-1}, .., u_{t-d}]          (n_s = r (d + 1) + d,)
+
+and one global linear map is fitted by ridge least squares (``train.ridge``) over every run of
+d + 2 consecutive training frames:
+
+    a_{t+1} = M s_t + b u_t,      [M b] = argmin sum_t ||a_{t+1} - M s_t - b u_t||^2 + lambda ||[M b]||^2.
+
+Written as a linear system in s it is again s_{t+1} = A_s s_t + B_s u_t: the first block row of
+A_s is M, the others shift a_t .. a_{t-d+1} and u_{t-1} .. u_{t-d+1} down by one, and B_s is b in
+the first block and 1 at u_t's new place. So evaluation and MPC use it like any linear model; the
+state at a frame needs the d frames (and inputs) before it, which the history supplies: the
+prediction of a sequence starts at its frame d + 1 (frames 1..d + 1 are the encoded truth), and the
+MPC starts its plan from the state at its newest frame (``state``). d = 0 is plain DMDc.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from learn.config import LearnConfig
+from learn.data import EpisodeArrays, Normaliser
+from learn.dmd import DMDModel
+from learn.dynamics import LinearDynamics, ModelError
+from learn.files import save_folder
+from learn.linear import clip_spectral_radius, pod, ridge_fit
+
+
+def delay_states(c: torch.Tensor, u: torch.Tensor, d: int) -> torch.Tensor:
+    """s_t for t = d..n: c (..., n + 1, r), u (..., >= n) -> (..., n + 1 - d, r (d + 1) + d)."""
+    n = c.shape[-2] - 1
+    blocks = [c[..., d - j: n + 1 - j, :] for j in range(d + 1)]  # a_t, a_{t-1}, .., a_{t-d}
+    blocks += [u[..., d - j: n + 1 - j, None].to(c) for j in range(1, d + 1)]  # u_{t-1}, .., u_{t-d}
+    return torch.cat(blocks, dim=-1)
+
+
+def augmented(m: torch.Tensor, b: torch.Tensor, r: int, d: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A_s (n_s, n_s), B_s (n_s, 1)) of s_{t+1} = A_s s_t + B_s u_t from M (r, n_s) and b (r, 1)."""
+    ns = r * (d + 1) + d
+    a = torch.zeros(ns, ns, dtype=m.dtype)
+    a[:r] = m
+    a[r: r * (d + 1), : r * d] = torch.eye(r * d, dtype=m.dtype)  # a_{t-j+1} -> the a_{t-j} block
+    if d > 1:  # u_{t-j} -> the u_{t-j-1} place
+        a[r * (d + 1) + 1:, r * (d + 1): ns - 1] = torch.eye(d - 1, dtype=m.dtype)
+    bs = torch.zeros(ns, 1, dtype=m.dtype)
+    bs[:r] = b
+    if d > 0:
+        bs[r * (d + 1), 0] = 1.0  # u_t becomes u_{(t+1)-1}
+    return a, bs
+
+
+@dataclass
+class DelayedDynamics(LinearDynamics):
+    """The augmented system from the state at frame d + 1 (``c1``), and the d frames before it."""
+
+    head: torch.Tensor = None  # (B, d, r): the encoded frames 1..d
+
+    def rollout(self, u: torch.Tensor | None, steps: int) -> torch.Tensor:
+        """(B, steps, r): the encoded frames 1..d, then the model's from frame d + 1 on."""
+        d = self.head.shape[1]
+        if steps <= d:
+            return self.head[:, :steps]
+        r = self.head.shape[2]
+        tail = LinearDynamics(self.a, self.b, self.c1).rollout(u[:, d:], steps - d)
+        return torch.cat([self.head, tail[..., :r]], dim=1)
+
+
+class HankelDMDModel(DMDModel):
+    """DMD's basis, fit_new (closed form, saved as a folder) and encode; its own state and dynamics."""
+
+    name = "hdmd"
+    linear_dynamics = True  # MPC can use it (on the delay state)
+    history = None  # A and B are global: the history gives the initial state (its first d + 1 frames)
+
+    def __init__(self, modes: torch.Tensor, m: torch.Tensor, b: torch.Tensor, norm: Normaliser,
+                 config: LearnConfig, meta: dict):
+        super().__init__(modes, m, b, norm, config, meta)
+        self.m, self.delays, self.r = m, config.model.delays, modes.shape[0]
+        self.a_s, self.b_s = augmented(m.double(), b.double(), self.r, self.delays)
+        self.a_s, self.b_s = self.a_s.float(), self.b_s.float()
+
+    @classmethod
+    def fit(cls, config: LearnConfig, episodes: list[EpisodeArrays], frames: list[tuple[int, int]],
+            norm: Normaliser, meta: dict) -> "HankelDMDModel":
+        """POD of the training frames (episode, index), then ridge least squares on every run of
+        d + 2 consecutive ones."""
+        if not config.model.forced:
+            raise ModelError("model.kind = 'hdmd' is a model with inputs: set model.forced = true (or use 'dmd')")
+        r, d = config.model.latent, config.model.delays
+        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
+        modes, energy = pod(z, r)  # (r, D)
+        coef = z @ modes.T  # (N, r)
+        pos = {f: k for k, f in enumerate(frames)}
+        rows = [(e, i) for e, i in frames if all((e, i + j) in pos for j in range(-d, 2))]
+        if not rows:
+            raise ModelError(f"no run of {d + 2} consecutive training frames for model.delays = {d}: lower it")
+        c = torch.stack([coef[[pos[(e, i + j)] for j in range(-d, 1)]] for e, i in rows])  # (P, d + 1, r)
+        u = torch.tensor([[float(episodes[e].u[i + j]) for j in range(-d, 1)] for e, i in rows],
+                         dtype=torch.float64)  # (P, d + 1): u_{t-d} .. u_t
+        s = delay_states(c, u, d)[:, 0]  # (P, n_s)
+        x = torch.cat([s, u[:, -1:]], dim=1)  # (P, n_s + 1)
+        y = coef[[pos[(e, i + 1)] for e, i in rows]]  # (P, r)
+        mb = ridge_fit(x, y, config.train.ridge)  # (r, n_s + 1)
+        meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(), "pod_energy": energy}
+        return cls(modes.float(), mb[:, :-1].float(), mb[:, -1:].float(), norm, config, meta)
+
+    def one_step_error(self, episodes: list[EpisodeArrays], frames: list[tuple[int, int]]) -> float:
+        """Mean squared one-step error on normalised frames, over frames with d predecessors and a successor."""
+        d, pos = self.delays, set(frames)
+        rows = [(e, i) for e, i in frames if all((e, i + j) in pos for j in range(-d, 2))]
+        if not rows:
+            return float("nan")
+        x = torch.from_numpy(np.stack([episodes[e].frames[i - d: i + 1] for e, i in rows]))  # (P, d + 1, C, H, W)
+        u = torch.from_numpy(np.stack([episodes[e].u[i - d: i + 1] for e, i in rows]))  # (P, d + 1)
+        x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in rows]))
+        s = self.state(self.encode(x), u[:, :-1])  # (P, n_s)
+        s1 = s @ self.a_s.T + u[:, -1:] @ self.b_s.T
+        return float(((self.norm.apply(self.decode(s1)) - self.norm.apply(x1)) ** 2).mean())
+
+    def state(self, c: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The delay state at the newest of latents c (..., >= d + 1, r) after inputs u (..., >= d)
+        (u[..., j] follows c[..., j]) -> (..., n_s)."""
+        d = self.delays
+        n = c.shape[-2] - 1
+        return delay_states(c[..., n - d:, :], u[..., n - d: n], d)[..., 0, :]
+
+    def fit_dynamics(self, c: torch.Tensor, u: torch.Tensor | None, ridge: float | None = None,
+                     max_radius: float | None = None) -> DelayedDynamics:
+        """The global A_s, B_s (nothing refitted; ``ridge`` unused), A_s clipped to ``max_radius``, from the
+        state at the history's frame d + 1."""
+        if u is None:
+            raise ModelError("the hdmd model needs the inputs of its history")
+        d = self.delays
+        a = self.a_s.expand(c.shape[0], -1, -1)
+        radius = self.max_radius if max_radius is None else max_radius
+        if radius > 0:
+            a = clip_spectral_radius(a.contiguous(), radius)
+        return DelayedDynamics(a, self.b_s, self.state(c[:, : d + 1], u[:, :d]), head=c[:, :d])
+
+    def rollout(self, dyn: DelayedDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
+        return dyn.rollout(u, steps)
+
+    def input_matrix(self) -> torch.Tensor:
+        """B_s (n_s, 1): the input matrix of the delay state (its first r rows: b on the coefficients)."""
+        return self.b_s
+
+    def goal_state(self, c: torch.Tensor) -> torch.Tensor:
+        """The delay state of a steady goal c (r,): c at every delay, no input."""
+        return torch.cat([c.repeat(self.delays + 1), torch.zeros(self.delays, dtype=c.dtype)])
+
+    def decode(self, c: torch.Tensor) -> torch.Tensor:
+        """(..., r) coefficients, or (..., n_s) delay states (their newest r), -> (..., C, H, W) physical."""
+        z = (c[..., : self.r].float() @ self.modes).reshape(*c.shape[:-1], *self.shape)
+        return self.norm.invert(z)
+
+    def save(self, folder: Path) -> Path:
+        return save_folder(folder, {"modes": self.modes, "m": self.m, "b": self.b,
+                                    "norm_mean": torch.from_numpy(self.norm.mean),
+                                    "norm_std": torch.from_numpy(self.norm.std)}, self.meta)
+
+    @classmethod
+    def from_blob(cls, blob: dict, meta: dict) -> "HankelDMDModel":
+        cfg = LearnConfig.from_dict(meta["learn_config"])
+        norm = Normaliser(blob["norm_mean"].numpy(), blob["norm_std"].numpy())
+        return cls(blob["modes"], blob["m"], blob["b"], norm, cfg, meta)

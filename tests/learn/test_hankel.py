@@ -1,0 +1,113 @@
+"""DMD on time-delay coordinates (``learn.hankel``): the delay state, an exact delayed linear system
+recovered, and the MPC planning on the delay state."""
+
+import numpy as np
+import pytest
+import torch
+
+from learn.config import ConfigError, LearnConfig, ModelConfig, TrainConfig
+from learn.data import EpisodeArrays, Normaliser, split_windows
+from learn.evaluate import control_predict, predict
+from learn.hankel import HankelDMDModel, augmented, delay_states
+from learn.registry import load_model
+from learn.dmd import DMDModel
+
+R, N = 3, 400
+
+
+def _delayed_episode(seed=0):
+    """Frames (N, 2, 4, 8) = mean + sum_i a_i(t) phi_i with a delayed linear system of order 2 in a
+    and u: a_{t+1} = M0 a_t + M1 a_{t-1} + b0 u_t + b1 u_{t-1}, random inputs, orthonormal modes."""
+    rng, fixed = np.random.default_rng(seed), np.random.default_rng(0)  # inputs and start; the system and modes
+    rot = lambda w: np.array([[np.cos(w), -np.sin(w), 0], [np.sin(w), np.cos(w), 0], [0, 0, 1]])
+    m0, m1 = rot(0.3) @ np.diag([1.0, 1.0, 0.5]), -0.5 * np.eye(R)  # a damped oscillator in a_t, a_{t-1}
+    b0, b1 = np.array([0.5, -0.2, 0.3]), np.array([-0.3, 0.4, 0.1])
+    modes = np.linalg.qr(fixed.normal(size=(64, R)))[0].T  # (R, 64) orthonormal
+    u = rng.uniform(-1, 1, N)
+    a = np.zeros((N, R))
+    a[:2] = rng.normal(size=(2, R))
+    for t in range(1, N - 1):
+        a[t + 1] = m0 @ a[t] + m1 @ a[t - 1] + b0 * u[t] + b1 * u[t - 1]
+    frames = (a @ modes).reshape(N, 2, 4, 8) + 1.0
+    return EpisodeArrays(path=None, frames=frames.astype(np.float32), u=u.astype(np.float32), channels=["a", "b"],
+                         content_hash="x")
+
+
+def _fit(kind, delays, eps):
+    tc = TrainConfig(window=33, stride=1, fractions=(0.8, 0.2, 0.0), ridge=1e-9)
+    cfg = LearnConfig(model=ModelConfig(kind=kind, latent=R, delays=delays, max_radius=0.0), train=tc)
+    split = split_windows([N], window=33, stride=1, fractions=tc.fractions)
+    norm = Normaliser(np.zeros((2, 4, 8), np.float32) + 1.0, np.ones(2, np.float32))  # the frames as they are
+    meta = {"observation": {"channels": ["a", "b"], "nx": 8, "ny": 4}, "data": {"hashes": ["x"]}}
+    cls = {"hdmd": HankelDMDModel, "dmd": DMDModel}[kind]
+    return cls, cfg, split, norm, meta
+
+
+def test_the_delay_state_shifts_by_one_under_its_augmented_system():
+    r, d = 4, 3
+    g = torch.Generator().manual_seed(0)
+    m, b = torch.randn(r, r * (d + 1) + d, generator=g, dtype=torch.float64), torch.randn(r, 1, generator=g, dtype=torch.float64)
+    c, u = torch.randn(20, r, generator=g, dtype=torch.float64), torch.randn(20, generator=g, dtype=torch.float64)
+    s = delay_states(c, u, d)  # (20 - d, n_s): s_t for t = d..19
+    assert s.shape == (20 - d, r * (d + 1) + d)
+    torch.testing.assert_close(s[0], torch.cat([c[3], c[2], c[1], c[0], u[2:3], u[1:2], u[0:1]]))
+    a_s, b_s = augmented(m, b, r, d)
+    nxt = s[:-1] @ a_s.T + u[d:-1, None] @ b_s.T  # s_{t+1} from s_t and u_t
+    torch.testing.assert_close(nxt[:, r:], s[1:, r:])  # every block but the newest latent is a shift
+    torch.testing.assert_close(nxt[:, :r], s[:-1] @ m.T + u[d:-1, None] @ b.T)
+
+
+def test_an_exact_delayed_linear_system_is_recovered_where_one_step_dmd_is_not(tmp_path):
+    eps = [_delayed_episode()]
+    test = _delayed_episode(seed=1)
+    frames, u = torch.from_numpy(test.frames[None, 100:165]), torch.from_numpy(test.u[None, 100:165])
+    err, models = {}, {}
+    for kind, d in (("hdmd", 1), ("dmd", 0)):
+        cls, cfg, split, norm, meta = _fit(kind, d, eps)
+        model = models[kind] = cls.fit_new(cfg, eps, split, norm, meta, tmp_path / kind)[0]
+        pred = predict(model, frames, u, history=16, steps=64)  # frames 0..63 of the sequence
+        err[kind] = float((pred - frames[:, :64]).abs().sum() / (frames[:, :64] - 1.0).abs().sum())
+    assert err["hdmd"] < 1e-3 < 0.1 < err["dmd"], err
+    loaded = load_model(tmp_path / "hdmd")  # saved and loaded: the same predictions
+    torch.testing.assert_close(predict(loaded, frames, u, 16, 64), predict(models['hdmd'], frames, u, 16, 64))
+    view = control_predict(loaded, frames, u, history=16, horizon=16)  # from the newest frame's delay state
+    assert float((view - frames[:, 16:33]).abs().max()) < 1e-3
+
+
+def test_the_delays_are_refused_out_of_range_and_the_model_needs_inputs(tmp_path):
+    with pytest.raises(ConfigError, match="model.delays"):
+        ModelConfig(kind="hdmd", delays=-1)
+    eps = [_delayed_episode()]
+    cls, cfg, split, norm, meta = _fit("hdmd", 1, eps)
+    cfg = LearnConfig(model=ModelConfig(kind="hdmd", latent=R, delays=1, forced=False), train=cfg.train)
+    with pytest.raises(ValueError, match="model.forced = true"):
+        cls.fit_new(cfg, eps, split, norm, meta, tmp_path / "u")
+
+
+def test_mpc_plans_on_the_delay_state_and_its_prediction_is_the_model_s(tmp_path):
+    from mpc.config import MPCConfig
+    from mpc.controller import MPCPolicy
+    from mpc.qp import prediction_matrices
+
+    eps = [_delayed_episode()]
+    cls, cfg, split, norm, meta = _fit("hdmd", 1, eps)
+    model, _ = cls.fit_new(cfg, eps, split, norm, meta, tmp_path / "m")
+    goal = np.ones((2, 4, 8), np.float32)  # the mean: latent 0
+    mc = MPCConfig(horizon=8, history=6, r=1.0, scale="step")
+    pol = MPCPolicy(model, goal, mc)
+    assert pol.delayed and pol.c_goal.shape == (2 * R + 1,) and pol.q.shape == (7, 7) and pol.q[R:, R:].sum() == 0
+    test = _delayed_episode(seed=2)
+    with torch.no_grad():
+        c = model.encode(torch.from_numpy(test.frames[5:12])).double()  # the buffer at a plan: 7 latents
+    pol.latents, pol.inputs = c.numpy(), test.u[5:11].astype(np.float64)  # and the 6 inputs after all but the newest
+    s, u_after = pol.states()
+    assert s.shape == (6, 2 * R + 1) and len(u_after) == 5
+    torch.testing.assert_close(torch.from_numpy(s[-1]), model.state(c, torch.from_numpy(pol.inputs)).double())
+    f, g = prediction_matrices(model.a_s.double().numpy(), pol.b, 8)  # the QP's stacked states from s_k
+    uu = np.linspace(-0.3, 0.3, 8)
+    planned = (f @ s[-1] + g @ uu).reshape(8, -1)[:, :R]
+    dyn = model.fit_dynamics(c[None, -2:].float(), torch.from_numpy(pol.inputs[-1:])[None].float())
+    rolled = model.rollout(dyn, torch.from_numpy(np.concatenate([pol.inputs[-1:], uu]))[None].float(), 10)[0, 2:]
+    np.testing.assert_allclose(planned, rolled.double().numpy(), atol=1e-4)
+    sol = pol.plan(pol.refit(pol.latents, pol.inputs))  # the QP on the delay state solves within the bound
+    assert sol.ok and np.abs(sol.u).max() <= mc.u_max + 1e-9

@@ -1,0 +1,73 @@
+"""Scratch comparison of one-step least-squares models on a demo's POD coefficients (docs/learning.md,
+"Past one global linear A"): plain DMDc, time delays, a bilinear term a_t u_t, quadratic terms.
+
+    python docs/scripts/dmd_variants.py RUN_FOLDER [r] [horizon]
+
+RUN_FOLDER is a demo's folder (its model_forced/model.json names the training files; campaign_test
+holds the held-out steps and feedback episodes). Per model: the fluctuation error of the decoded POD
+coefficients in normalised units (field normalisation), mean over steps 1..h from a true start frame,
+over every 8th start of both held-out episodes (after 16 frames of history). Not the evaluator's
+protocol (koop evaluate): a quick screen of the model class, fitted on the first 85 % of each episode.
+"""
+import json
+import sys
+
+import numpy as np
+
+from learn.data import load_episodes
+
+
+def features(a, u, t, d, kind):
+    """[a_t .. a_{t-d}, u_{t-1} .. u_{t-d}, u_t] and, by kind, a_t u_t or the products of a_t's first q entries."""
+    parts = [a[t - j] for j in range(d + 1)] + [u[t - j:t - j + 1] for j in range(1, d + 1)] + [u[t:t + 1]]
+    if kind == "bilinear":
+        parts.append(a[t] * u[t])
+    elif kind.startswith("quad"):
+        q = int(kind[4:])
+        parts.append(np.outer(a[t][:q], a[t][:q])[np.triu_indices(q)])
+    return np.concatenate(parts)
+
+
+def main(root: str, r: int = 32, horizon: int = 64) -> None:
+    files = json.load(open(f"{root}/model_forced/model.json"))["data"]["files"]
+    eps = load_episodes(files)
+    cut = [int(round(0.85 * len(ep.frames))) for ep in eps]
+    train = np.concatenate([ep.frames[:k] for ep, k in zip(eps, cut)])
+    mean = train.mean(0)
+    std = np.sqrt(((train - mean) ** 2).mean(axis=(0, 2, 3)))
+    z = lambda fr: ((fr - mean) / std[:, None, None]).reshape(len(fr), -1).astype(np.float64)
+    _, _, vt = np.linalg.svd(np.concatenate([z(ep.frames[:k]) for ep, k in zip(eps, cut)]), full_matrices=False)
+    phi = vt[:r]
+    seqs = [((phi @ z(ep.frames[:k]).T).T, ep.u[:k].astype(np.float64)) for ep, k in zip(eps, cut)]
+    test = load_episodes([f"{root}/campaign_test/test_steps_s11.h5", f"{root}/campaign_test/test_feedback_s21.h5"])
+
+    def fit(d, kind, ridge):
+        x = [features(a, u, t, d, kind) for a, u in seqs for t in range(d, len(a) - 1)]
+        y = [a[t + 1] for a, u in seqs for t in range(d, len(a) - 1)]
+        x, y = np.array(x), np.array(y)
+        return np.linalg.solve(x.T @ x + ridge * np.eye(x.shape[1]), x.T @ y).T
+
+    def score(m, d, kind):
+        errs = []
+        for ep in test:
+            zt, u = z(ep.frames), ep.u.astype(np.float64)
+            at = (phi @ zt.T).T
+            for s0 in range(16, len(zt) - horizon - 1, 8):
+                a = at.copy()
+                with np.errstate(all="ignore"):
+                    for t in range(s0, s0 + horizon):
+                        a[t + 1] = m @ features(a, u, t, d, kind)
+                pred, truth = a[s0 + 1:s0 + 1 + horizon] @ phi, zt[s0 + 1:s0 + 1 + horizon]
+                errs.append(np.abs(pred - truth).sum() / np.abs(truth).sum())
+        return 100 * float(np.mean(errs)), len(errs)
+
+    print(f"| model | ridge | fluct. error 1..{horizon} | starts |\n|---|---|---|---|")
+    for kind, d, ridge in [("linear", 0, 1.0), ("linear", 1, 1.0), ("linear", 2, 1.0), ("linear", 4, 1.0),
+                           ("linear", 8, 1.0), ("bilinear", 0, 1.0), ("bilinear", 2, 1.0), ("bilinear", 4, 10.0),
+                           ("quad4", 0, 1.0), ("quad4", 2, 100.0), ("quad8", 2, 100.0)]:
+        e, n = score(fit(d, kind, ridge), d, kind)
+        print(f"| {kind}, d = {d} | {ridge:g} | {e:.1f} % | {n} |", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], *(int(v) for v in sys.argv[2:4]))

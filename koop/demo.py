@@ -427,7 +427,8 @@ class Demo:
         self.stages.run("figures", {}, [self.start, self.forced_files[0]], [out / "unforced_vorticity.gif"], draw)
 
     def train_and_evaluate(self) -> tuple[dict, dict]:
-        """Deep Koopman, DMD (and the baselines) on the unforced and on the forced data, each set then
+        """Deep Koopman, DMD (and the baselines) on the unforced and on the forced data, DMD on time delays
+        (``learn.hankel``) on the forced data too, each set then
         evaluated on its held-out episodes. Every budget is a count of work, the same on any machine:
         Deep Koopman's epochs, and for Takeishi and the VBF the optimiser updates Deep Koopman ran on the
         same data (a fair comparison: no network gets less training); train.max_minutes only caps."""
@@ -438,7 +439,8 @@ class Demo:
                 ("unforced", False, [self.start], self.unforced_test, base_learn.eval.horizons),
                 ("forced", True, [out / "campaign" / "manifest.json", self.plaw], self.test_files, self.forced_h)):
             folders = self.folders[name] = {}
-            for kind in kinds:
+            set_kinds = kinds + (("hdmd",) if forced_model else ())  # time delays: a model of the inputs' effect
+            for kind in set_kinds:
                 tc = base_learn.train  # the forced Deep Koopman model: the config's budget
                 if kind == "koopman" and not forced_model:
                     tc = replace(tc, epochs=o.unforced_epochs)
@@ -453,7 +455,7 @@ class Demo:
                                         device=o.device, progress=o.progress), code="learn")
             ec = replace(base_learn.eval, horizons=horizons)
             evaluated[name] = self.stages.run(
-                f"eval_{name}", {"eval": ec.__dict__, "models": kinds}, [*folders.values(), *test],
+                f"eval_{name}", {"eval": ec.__dict__, "models": set_kinds}, [*folders.values(), *test],
                 [out / f"eval_{name}" / "errors.csv"],
                 lambda: evaluate_files(list(folders.values()), test, out / f"eval_{name}", ec, device=o.device),
                 code="learn")

@@ -4,11 +4,12 @@ a sensor x gain map at each, and one table across them (docs/control.md, "Past t
 Per config (one Reynolds number; folder ``re{Re}`` of the study):
 
 1. the demo (``demo.run_demo``, cached and resumable, no baselines): the developed state, the control
-   campaign, Deep Koopman and DMD, MPC with each and the paper's P-law (K = 0.4 at d*) from ``starts``
+   campaign, Deep Koopman, DMD and DMD on time delays, MPC with each and the paper's P-law (K = 0.4 at d*) from ``starts``
    phases, each against the uncontrolled run from the same phase;
 2. ``sweep``: the P-law over ``sweep_x`` x ``sweep_gain`` from the developed state
    (``mpc.sweep.run_sweep``); its best cell (the one nearest to suppressing: min max(lift / 0.2, residual / 0.3));
-3. ``best_plaw``: that cell from the same phases as the MPC (``mpc.spread.run_spread``);
+3. ``best_plaw``: that cell from the same phases as the MPC (``mpc.spread.run_spread``); ``mpc_hdmd``: MPC
+   with the demo's DMD on time delays (``learn.hankel``) from the same phases;
 4. ``seed{s}`` (Reynolds numbers in ``seed_re``): the forced Deep Koopman model trained again with
    ``train.seed = s``, and its MPC from the same phases.
 
@@ -44,7 +45,8 @@ from taichi_cfd.figures import save_figure
 from taichi_cfd.signals import blockage_epsilon, williamson_st
 
 CONTROLLERS = {"uncontrolled": "uncontrolled", "plaw_paper": "P-law K = 0.4 at d* (the paper's)",
-               "plaw_best": "best P-law of the map", "mpc": "MPC, Deep Koopman", "mpc_dmd": "MPC, DMD"}
+               "plaw_best": "best P-law of the map", "mpc": "MPC, Deep Koopman", "mpc_dmd": "MPC, DMD",
+               "mpc_hdmd": "MPC, DMD with time delays"}
 EXPERT = ("mpc_expert", "MPC, Deep Koopman fine-tuned on the best P-law's runs")
 AGGREGATED = ("mpc_aggregated", "MPC, Deep Koopman after data aggregation")
 EXTRA = dict((EXPERT, AGGREGATED))  # rows the options add
@@ -167,7 +169,8 @@ class Study:
                                  **{x: _median_range([v]) for x, v in (("lift_ratio", 1.0), ("residual_ratio", 1.0),
                                     ("max_abs_u", 0.0), ("u_mean", 0.0), ("abs_u_mean", 0.0))}},
                 "plaw_paper": d["spreads"]["pcontrol_d*"], "plaw_best": {**best["spread"], "verdict": best["verdict"]},
-                "mpc": d["spreads"]["mpc"], "mpc_dmd": d["spreads"]["mpc_dmd"]}
+                "mpc": d["spreads"]["mpc"], "mpc_dmd": d["spreads"]["mpc_dmd"],
+                "mpc_hdmd": self.delay_mpc(k, folder, d)}
         seeds = self.seeds(k, folder, d) if re in o.seed_re and o.seeds > 1 else None
         if seeds:
             rows["mpc"] = {**seeds["pooled"], "verdict": seeds["verdict"]}
@@ -255,6 +258,14 @@ class Study:
         pooled = over_seeds(spreads, runs)
         return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
                 "row": {**pooled["pooled"], "verdict": pooled["verdict"]}}
+
+    def delay_mpc(self, k: KoopConfig, folder: Path, d: dict) -> dict:
+        """MPC with the demo's DMD on time delays (``model_forced_hdmd``, ``learn.hankel``) from the demo's
+        phases, with the config's MPC as the demo's DMD MPC runs it."""
+        mc = replace(k.control.mpc, steps=d["control_steps"])
+        sp = self.mpc_spread(f"re{k.sim.flow.re:g}_mpc_hdmd", k.sim, mc, folder / "model_forced_hdmd",
+                             Path(d["goal"]["path"]), folder, folder / "mpc_hdmd", d["starts"])
+        return {**sp["spread"], "verdict": sp["verdict"]}
 
     def mpc_spread(self, stage: str, cfg, mc, model: Path, goal: Path, folder: Path, out: Path, starts: int,
                    settings: dict | None = None) -> dict:

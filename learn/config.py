@@ -48,7 +48,7 @@ class ModelConfig:
     """VBF: K, the base matrices A_k, B_k, C_k mixed at every step (Karl et al.: 4)."""
     hidden: int = 128
     """VBF: width of the LSTM and of the one-hidden-layer networks."""
-    delays: int = 2
+    delays: int = 4
     """hdmd: d, the earlier coefficient vectors and inputs in the state (s_t = a_t .. a_{t-d}, u_{t-1} .. u_{t-d})."""
 
     def __post_init__(self) -> None:

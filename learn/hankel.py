@@ -136,9 +136,12 @@ class HankelDMDModel(DMDModel):
                      max_radius: float | None = None) -> DelayedDynamics:
         """The global A_s, B_s (nothing refitted; ``ridge`` unused), A_s clipped to ``max_radius``, from the
         state at the history's frame d + 1."""
+        d = self.delays
         if u is None:
             raise ModelError("the hdmd model needs the inputs of its history")
-        d = self.delays
+        if c.shape[1] < d + 1:
+            raise ModelError(f"a history of {c.shape[1]} frames is too short for model.delays = {d}: the delay "
+                             f"state needs {d + 1} (raise eval.history / mpc.history, or fit with fewer delays)")
         a = self.a_s.expand(c.shape[0], -1, -1)
         radius = self.max_radius if max_radius is None else max_radius
         if radius > 0:

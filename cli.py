@@ -217,7 +217,7 @@ def demo(
                                                                  "forced one: train.epochs) [default: 3].")] = None,
     baselines: Annotated[bool, typer.Option(help="Also train and evaluate the paper's baselines (Takeishi, Deep VBF), "
                                                  "each to Deep Koopman's count of optimizer updates on the same data "
-                                                 "(about 15 min more on 2 cores).")] = False,
+                                                 "(each about as long as Deep Koopman's own training).")] = False,
     goal: Annotated[str, typer.Option(help="The MPC's goal: re45 (the Re 45 steady state, the paper's) or base (the "
                                            "unstable base flow at the config's Re, by selective frequency damping).")] = "re45",
     device: DeviceOpt = "cpu",

@@ -49,8 +49,8 @@ def spread_verdict(sp: dict) -> str:
     return verdict(sp["lift_ratio"]["max"], sp["residual_ratio"]["max"])
 
 
-NO_BASELINES = ("trained to Deep Koopman's count of optimizer updates they would add about 15 min on 2 cores; "
-                "koop demo --baselines runs them")
+NO_BASELINES = ("trained to Deep Koopman's count of optimizer updates, each takes about as long as Deep Koopman's "
+                "own training; koop demo --baselines runs them")
 
 
 def _prediction_line(s: dict, name: str, label: str) -> str:

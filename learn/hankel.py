@@ -31,7 +31,7 @@ from learn.data import EpisodeArrays, Normaliser
 from learn.dmd import DMDModel
 from learn.dynamics import LinearDynamics, ModelError
 from learn.files import save_folder
-from learn.linear import clip_spectral_radius, pod, ridge_fit
+from learn.linear import pod, ridge_fit
 
 
 def delay_states(c: torch.Tensor, u: torch.Tensor, d: int) -> torch.Tensor:
@@ -40,6 +40,24 @@ def delay_states(c: torch.Tensor, u: torch.Tensor, d: int) -> torch.Tensor:
     blocks = [c[..., d - j: n + 1 - j, :] for j in range(d + 1)]  # a_t, a_{t-1}, .., a_{t-d}
     blocks += [u[..., d - j: n + 1 - j, None].to(c) for j in range(1, d + 1)]  # u_{t-1}, .., u_{t-d}
     return torch.cat(blocks, dim=-1)
+
+
+def clip_growing(a: torch.Tensor, radius: float) -> torch.Tensor:
+    """A (n, n) with each eigenvalue of modulus > ``radius`` scaled onto that circle and the rest of the
+    spectrum left alone: A + sum_i (lambda_i' - lambda_i) v_i w_i' / (w_i' v_i), v_i and w_i the right and left
+    eigenvectors of a growing (simple) eigenvalue. The same matrix as ``learn.linear.clip_spectral_radius``
+    (V diag(lambda') V^-1) wherever V is invertible; a delay state's A_s is defective (its shift blocks are
+    nilpotent Jordan chains), so V^-1 does not exist, while the growing eigenvalues' projectors do."""
+    lam, v = torch.linalg.eig(a.double())
+    grow = (lam.abs() > radius).nonzero().flatten()
+    if not len(grow):
+        return a
+    mu, w = torch.linalg.eig(a.double().T)  # w[:, j]' A = mu_j w[:, j]'
+    delta = torch.zeros_like(v)
+    for i in grow.tolist():
+        wi, vi = w[:, int((mu - lam[i]).abs().argmin())], v[:, i]
+        delta += (lam[i] * (radius / lam[i].abs() - 1.0)) * torch.outer(vi, wi) / (wi @ vi)
+    return (a.double() + delta.real).to(a.dtype)
 
 
 def augmented(m: torch.Tensor, b: torch.Tensor, r: int, d: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,10 +160,8 @@ class HankelDMDModel(DMDModel):
         if c.shape[1] < d + 1:
             raise ModelError(f"a history of {c.shape[1]} frames is too short for model.delays = {d}: the delay "
                              f"state needs {d + 1} (raise eval.history / mpc.history, or fit with fewer delays)")
-        a = self.a_s.expand(c.shape[0], -1, -1)
         radius = self.max_radius if max_radius is None else max_radius
-        if radius > 0:
-            a = clip_spectral_radius(a.contiguous(), radius)
+        a = (clip_growing(self.a_s, radius) if radius > 0 else self.a_s).expand(c.shape[0], -1, -1)
         return DelayedDynamics(a, self.b_s, self.state(c[:, : d + 1], u[:, :d]), head=c[:, :d])
 
     def rollout(self, dyn: DelayedDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:

@@ -8,7 +8,8 @@ import torch
 from learn.config import ConfigError, LearnConfig, ModelConfig, TrainConfig
 from learn.data import EpisodeArrays, Normaliser, split_windows
 from learn.evaluate import control_predict, predict
-from learn.hankel import HankelDMDModel, augmented, delay_states
+from learn.hankel import HankelDMDModel, augmented, clip_growing, delay_states
+from learn.linear import clip_spectral_radius
 from learn.registry import load_model
 from learn.dmd import DMDModel
 
@@ -111,3 +112,18 @@ def test_mpc_plans_on_the_delay_state_and_its_prediction_is_the_model_s(tmp_path
     np.testing.assert_allclose(planned, rolled.double().numpy(), atol=1e-4)
     sol = pol.plan(pol.refit(pol.latents, pol.inputs))  # the QP on the delay state solves within the bound
     assert sol.ok and np.abs(sol.u).max() <= mc.u_max + 1e-9
+
+
+def test_the_clip_scales_only_the_growing_eigenvalues_even_of_a_defective_delay_system():
+    g = torch.Generator().manual_seed(3)
+    a = torch.randn(6, 6, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(clip_growing(a, 1.0), clip_spectral_radius(a[None], 1.0)[0])  # V invertible: the same
+    r, d = 3, 4
+    m = torch.randn(r, r * (d + 1) + d, generator=g, dtype=torch.float64)
+    a_s, _ = augmented(m, torch.zeros(r, 1, dtype=torch.float64), r, d)  # the input chain: a nilpotent Jordan block
+    lam = torch.linalg.eigvals(a_s)
+    assert lam.abs().max() > 1.0
+    clipped = torch.linalg.eigvals(clip_growing(a_s, 1.0))
+    assert clipped.abs().max() <= 1.0 + 1e-6
+    keep = lam[lam.abs() <= 1.0]  # every eigenvalue inside the circle stays where it was
+    assert all((clipped - k).abs().min() < 1e-5 for k in keep if k.abs() > 1e-3)

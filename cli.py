@@ -273,6 +273,8 @@ def study(
                                                               "episode, fine-tune one epoch); 0: no such row.")] = 0,
     aggregate_lr: Annotated[str, typer.Option(help="Learning rates of the aggregation's fine-tune, each a branch of "
                                                    "rounds, the best picked per seed ('' : train.lr).")] = "",
+    aggregate_model: Annotated[str, typer.Option(help="The model the aggregation's rounds start from: koopman (each "
+                                                      "seed's, fine-tuned) or hdmd (DMD on time delays, refitted).")] = "koopman",
     validate_cells: Annotated[int, typer.Option(help="Resolution of each demo's DFG 2D-1 check.")] = 20,
     windows: Annotated[int, typer.Option(help="Independent test windows of each demo.")] = 10,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 0.5,
@@ -294,6 +296,7 @@ def study(
                   seed_re=_floats(seed_re, "seed-re"), resolution_t=resolution_t,
                   expert_epochs=expert_epochs, aggregate_rounds=aggregate_rounds,
                   aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
+                  aggregate_model=aggregate_model,
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
                         "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,

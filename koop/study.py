@@ -49,7 +49,9 @@ CONTROLLERS = {"uncontrolled": "uncontrolled", "plaw_paper": "P-law K = 0.4 at d
                "mpc_hdmd": "MPC, DMD with time delays"}
 EXPERT = ("mpc_expert", "MPC, Deep Koopman fine-tuned on the best P-law's runs")
 AGGREGATED = ("mpc_aggregated", "MPC, Deep Koopman after data aggregation")
-EXTRA = dict((EXPERT, AGGREGATED))  # rows the options add
+AGGREGATED_HDMD = ("mpc_hdmd_aggregated", "MPC, DMD with time delays after data aggregation")
+EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD))  # rows the options add
+CLOSED_FORM = ("dmd", "hdmd")  # model kinds fitted in closed form: a round refits them, no init, no rate
 # Mean drag of the unconfined cylinder, approx. (Henderson 1995, Phys. Fluids 7; large-domain DNS)
 CD_REFERENCE = {100.0: "1.33-1.35 (Henderson 1995, approx.)"}
 
@@ -71,6 +73,8 @@ class StudyOptions:
     # nearest to suppressing on its own run (phase 0) is then run from every phase
     aggregate_lr: tuple[float, ...] = ()  # the fine-tune's learning rates to try (each its own branch of rounds;
     # empty: train.lr); the pick is over every round of every rate, per training seed
+    aggregate_model: str = "koopman"  # the model the rounds start from: the forced Deep Koopman model of each
+    # training seed (fine-tuned a round), or "hdmd", the demo's DMD on time delays (refitted a round)
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
 
     def __post_init__(self):
@@ -80,6 +84,10 @@ class StudyOptions:
             raise ConfigError("study: sensor positions and gains must be finite")
         if not all(math.isfinite(lr) and 0 < lr < 1 for lr in self.aggregate_lr):
             raise ConfigError(f"study: aggregate_lr {self.aggregate_lr} must lie in (0, 1) (a fine-tune's learning rate)")
+        if self.aggregate_model not in ("koopman", "hdmd"):
+            raise ConfigError(f"study: aggregate_model = {self.aggregate_model!r} is not koopman or hdmd")
+        if self.aggregate_model == "hdmd" and self.aggregate_lr:
+            raise ConfigError("study: aggregate_lr is for fine-tuning a network; the hdmd rounds refit in closed form")
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
             raise ConfigError(f"study: expert_epochs = {self.expert_epochs} and aggregate_rounds = "
                               f"{self.aggregate_rounds} must be >= 0 (0: no such row)")
@@ -178,7 +186,7 @@ class Study:
             rows[EXPERT[0]] = self.expert(k, folder, d, [Path(p["out"]) / "episode.h5" for p in best["phases"]])
         aggregation = self.aggregated(k, folder, d) if o.aggregate_rounds else None
         if aggregation:
-            rows[AGGREGATED[0]] = aggregation.pop("row")
+            rows[AGGREGATED_HDMD[0] if o.aggregate_model == "hdmd" else AGGREGATED[0]] = aggregation.pop("row")
         return {"config": name, "folder": str(folder), "flow": flow_check(re, d["solver"], cfg.flow.blockage),
                 "starts": starts, "control_steps": steps, "goal": d["goal"].get("goal_kind", "re45"),
                 "sweep": {"best_case": b, "cases": sweep["cases"], "suppressing_cases": sweep["suppressing_cases"],
@@ -232,19 +240,23 @@ class Study:
         """``aggregate_rounds`` rounds of data aggregation from each training seed's forced Deep Koopman model
         (the plain MPC's runs), one branch per fine-tune rate of ``aggregate_lr``; per seed the round nearest to
         suppressing on its own run (min max(lift / 0.2, residual / 0.3)) over every rate, then from every phase
-        with the config's MPC; pooled over seeds as ``seeds`` pools them (the verdict: median of the worst phases)."""
-        cfg, re = k.sim, k.sim.flow.re
+        with the config's MPC; pooled over seeds as ``seeds`` pools them (the verdict: median of the worst phases).
+        ``aggregate_model = "hdmd"``: the rounds start from the demo's DMD on time delays and refit it (one model)."""
+        cfg, re, hdmd = k.sim, k.sim.flow.re, self.opts.aggregate_model == "hdmd"
+        learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd")) if hdmd else k.learn
+        models = [folder / "model_forced_hdmd"] if hdmd else self.seed_models(k, folder)
         mc, goal, start = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"]), folder / "unforced.h5"
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"]
         per_seed, spreads, runs = [], [], []
-        for s, model in enumerate(self.seed_models(k, folder)):
-            out = folder / "aggregate" if s == 0 else folder / f"seed{s}" / "aggregate"
-            tag = f"re{re:g}_aggregate" if s == 0 else f"re{re:g}_seed{s}_aggregate"
+        for s, model in enumerate(models):
+            out = folder / ("aggregate_hdmd" if hdmd else "aggregate") if s == 0 else folder / f"seed{s}" / "aggregate"
+            tag = (f"re{re:g}_aggregate_hdmd" if hdmd else f"re{re:g}_aggregate") if s == 0 else \
+                f"re{re:g}_seed{s}_aggregate"
             # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
             # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
             rounds = []
             for n, lr in enumerate(self.opts.aggregate_lr or (None,)):
-                branch = aggregate(cfg, k.learn, replace(mc, disturbance=False), data, model, goal, start, out,
+                branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, goal, start, out,
                                    self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
                                    name=tag, cache=folder / "reference", lr=lr)
                 rounds += branch if n == 0 else branch[1:]  # round 0 (the seed's own model) is shared: once
@@ -323,7 +335,8 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     so that the model learns the states its own controller drives the flow into. Folders OUT/round{j}/mpc
     and OUT/round{j}/model; with ``lr``, OUT/lr{lr}/round{j}/... except round 0's run, which every rate
     shares. Every step a cached stage (``stages``, named ``name``[_lr{lr}]_round{j}_*; ``cache``: the
-    uncontrolled references). Returns the rounds (round ``rounds`` is the final model's run)."""
+    uncontrolled references). A model of a closed-form kind (``CLOSED_FORM``, ``learn_cfg.model.kind``) is refitted
+    on the same data instead (no init, no epochs). Returns the rounds (round ``rounds`` is the final model's run)."""
     if not isinstance(rounds, int) or rounds < 1 or not isinstance(epochs, int) or epochs < 1:
         raise ConfigError(f"aggregation: rounds = {rounds!r} and epochs = {epochs!r} must be integers >= 1")
     stages = stages or Stages(Path(out), tag="aggregate")
@@ -342,9 +355,10 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
         episodes.append(run_dir / "episode.h5")
         nxt = branch / f"round{j}" / "model"
         if j < rounds:
-            stages.run(f"{tag}_round{j}_train", {"learn": lc.to_dict(), "init": str(model)},
+            init = None if lc.model.kind in CLOSED_FORM else model  # a refit, or a fine-tune from model_j
+            stages.run(f"{tag}_round{j}_train", {"learn": lc.to_dict(), "init": str(init)},
                    [*data, *episodes, model], [nxt / "model.pt"],
-                   lambda: train_files(cfg, lc, [*data, *episodes], nxt, init=model, progress=progress), code="learn")
+                   lambda: train_files(cfg, lc, [*data, *episodes], nxt, init=init, progress=progress), code="learn")
         done.append(AggregationRound(j, str(model), str(run_dir), r["lift_ratio"], r["residual_ratio"],
                                      r["u_mean"], r["verdict"], str(nxt) if j < rounds else "", lr))
         model = nxt

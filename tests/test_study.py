@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from koop.study import CONTROLLERS, EXTRA, StudyOptions
+from koop.study import AGGREGATED, CONTROLLERS, EXPERT, StudyOptions
 from taichi_cfd.config import ConfigError
 
 runner = CliRunner()
@@ -18,7 +18,7 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     args, out, d = tiny_study
     assert set(d["re"]) == {"50", "60"}
     for re, row in d["re"].items():
-        assert set(row["controllers"]) == {*CONTROLLERS, *EXTRA}
+        assert set(row["controllers"]) == {*CONTROLLERS, EXPERT[0], AGGREGATED[0]}
         for name, m in row["controllers"].items():
             assert m["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress"), name
             for key in ("lift_ratio", "residual_ratio", "u_mean", "abs_u_mean", "max_abs_u", "cl_mean"):
@@ -54,11 +54,40 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     assert json.loads(again.stdout.strip().splitlines()[-1])["re"] == d["re"]
 
 
+def test_the_aggregation_from_the_delay_model_refits_it_on_its_own_runs(tiny_study, tmp_path):
+    """``aggregate`` from the tiny study's Re 60 DMD on time delays (``--aggregate-model hdmd``): round 0 runs MPC
+    with it, round 1's model is a closed-form refit on the data plus that run (no init), then its MPC."""
+    from dataclasses import replace
+
+    from koop.config import load
+    from koop.study import aggregate
+    from tests.helpers import TINY_SETS
+
+    args, out, _ = tiny_study
+    re60 = out / "re60"
+    k = load(args[args.index("--configs") + 1].split(",")[1], [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"])
+    demo = json.loads((re60 / "summary.json").read_text())
+    learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd"))
+    mc = replace(k.control.mpc, steps=demo["control_steps"])
+    data = [re60 / "campaign" / "manifest.json", re60 / "pcontrol_dstar" / "episode.h5"]
+    rounds = aggregate(k.sim, learn, mc, data, re60 / "model_forced_hdmd", Path(demo["goal"]["path"]),
+                       re60 / "unforced.h5", tmp_path / "agg", 1, progress=False, cache=re60 / "reference")
+    assert [r.round for r in rounds] == [0, 1] and rounds[0].model == str(re60 / "model_forced_hdmd")
+    meta = json.loads((tmp_path / "agg" / "round0" / "model" / "model.json").read_text())
+    assert meta["kind"] == "hdmd" and "init" not in meta  # refitted, not fine-tuned
+    assert str(tmp_path / "agg" / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]
+    assert all(r.verdict in ("suppresses", "lift cancelled, wake still sheds", "does not suppress") for r in rounds)
+
+
 def test_study_options_refuse_what_cannot_run():
     with pytest.raises(ConfigError, match="at least one sensor"):
         StudyOptions(sweep_x=())
     with pytest.raises(ConfigError, match="aggregate_lr"):
         StudyOptions(aggregate_lr=(0.0,))
+    with pytest.raises(ConfigError, match="closed form"):
+        StudyOptions(aggregate_model="hdmd", aggregate_lr=(1e-3,))
+    with pytest.raises(ConfigError, match="aggregate_model"):
+        StudyOptions(aggregate_model="vbf")
     with pytest.raises(ConfigError, match="resolution"):
         StudyOptions(resolution=(5,))
     r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml,configs/tiny.toml", "--out", "runs/never"])

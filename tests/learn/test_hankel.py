@@ -110,8 +110,15 @@ def test_mpc_plans_on_the_delay_state_and_its_prediction_is_the_model_s(tmp_path
     dyn = model.fit_dynamics(c[None, -2:].float(), torch.from_numpy(pol.inputs[-1:])[None].float())
     rolled = model.rollout(dyn, torch.from_numpy(np.concatenate([pol.inputs[-1:], uu]))[None].float(), 10)[0, 2:]
     np.testing.assert_allclose(planned, rolled.double().numpy(), atol=1e-4)
-    sol = pol.plan(pol.refit(pol.latents, pol.inputs))  # the QP on the delay state solves within the bound
+    a = pol.refit(pol.latents, pol.inputs)
+    sol = pol.plan(a)  # the QP on the delay state solves within the bound
     assert sol.ok and np.abs(sol.u).max() <= mc.u_max + 1e-9
+    from mpc.qp import condense
+    h, g = condense(a, pol.b, s[-1], pol.c_goal, mc.horizon, pol.weight, pol.q, mc.rate, mc.track)
+    kept, lin, off = pol._qp_of[1]  # the global A's QP, built once and kept: condense's matrices to the bit
+    np.testing.assert_array_equal(kept, h)
+    np.testing.assert_array_equal(lin @ s[-1] + off, g)
+    assert np.array_equal(pol.plan(a).u, sol.u) and pol._qp_of[0] == a.tobytes()
 
 
 def test_the_clip_scales_only_the_growing_eigenvalues_even_of_a_defective_delay_system():

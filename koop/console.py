@@ -71,10 +71,10 @@ def load(path: Optional[Path], sets: Optional[list[str]], **fields):
 
 def init(k, device: str | None = None) -> None:
     """Taichi for the solver sections; torch (``device``) with the config's thread count."""
-    from taichi_cfd.runtime import init_taichi
+    from taichi_cfd.runtime import ensure_taichi
 
     s = k.sim.solver
-    init_taichi(s.arch, s.threads, s.precision)
+    ensure_taichi(s.arch, s.threads, s.precision)  # a command run in a process that has this runtime keeps it
     if device is not None:
         init_torch(device, k.learn.train.threads)
 

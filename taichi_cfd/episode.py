@@ -32,7 +32,7 @@ from taichi_cfd.progress import RunProgress
 from taichi_cfd.records import set_fields
 from taichi_cfd.resources import check_disk, check_memory, check_output_file
 from taichi_cfd.signals import amplitude, peaks, strouhal
-from taichi_cfd.solver import SimulationDiverged, Solver, leased_solver
+from taichi_cfd.solver import SimulationDiverged, Solver
 
 
 def load_checkpoint(path: Path):
@@ -166,9 +166,9 @@ class FlowRunner:
     by the Gymnasium environment (no files), so both step the flow the same way.
     """
 
-    def __init__(self, cfg: Config, solver: Solver | None = None):
+    def __init__(self, cfg: Config):
         self.cfg = cfg
-        self.solver = solver or Solver(cfg)  # ``solver``: one leased for this config (leased_solver)
+        self.solver = Solver(cfg)  # its kernels built once per flow and process (taichi_cfd/kernels.py)
         self.observer = Observer(self.solver.geometry, cfg.observation, self.solver.units)
         self.interval_steps = self.solver.units.steps(cfg.sim.snapshot_interval)
         self.t0 = 0.0
@@ -253,8 +253,7 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
         with open_episode(sim.initial):  # refused now, not after the solver is built
             pass
     t_start = time.perf_counter()
-    with leased_solver(cfg) as solver:
-        return _record(cfg, out, FlowRunner(cfg, solver), policy, resumed, t_start, progress, on_snapshot, label)
+    return _record(cfg, out, FlowRunner(cfg), policy, resumed, t_start, progress, on_snapshot, label)
 
 
 @dataclass(frozen=True)
@@ -415,7 +414,7 @@ def _record_row(k: int, run: FlowRunner, policy: Policy, writer: EpisodeWriter, 
 
 def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, resumed, t_start: float, progress: bool,
             on_snapshot: Callable[[int], None] | None, label: str) -> EpisodeSummary:
-    """run_episode's recording, on a runner whose solver is leased for the call (``resumed``: the
+    """run_episode's recording, on a runner made for the call (``resumed``: the
     checkpoint resumed from, or None). Each row: observe, act, write, step; then the callbacks
     (checkpoint, progress line, ``on_snapshot``)."""
     sim, o, s = cfg.sim, cfg.observation, run.solver
@@ -503,12 +502,11 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
     check_memory(cfg)
     check_disk(cfg, 1, out)
     t_start = time.perf_counter()
-    with leased_solver(cfg) as s:
-        return _steady(cfg, out, s, sfd, kick, t_start, progress)
+    return _steady(cfg, out, Solver(cfg), sfd, kick, t_start, progress)
 
 
 def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_start: float, progress: bool) -> SteadySummary:
-    """run_steady on a solver leased for the call."""
+    """run_steady on a new solver ``s``."""
     sim, o = cfg.sim, cfg.observation
     obs = Observer(s.geometry, o, s.units)
     if sfd:

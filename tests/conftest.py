@@ -3,7 +3,7 @@ from pathlib import Path
 
 import pytest
 
-from taichi_cfd.runtime import init_taichi
+from taichi_cfd.runtime import ensure_taichi
 from tests.helpers import TINY_DEMO, TINY_SETS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -11,15 +11,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def taichi():
-    """A fresh Taichi runtime on the CPU in fp32 (Taichi is never initialised at import)."""
-    init_taichi("cpu", threads=2, precision="fp32")
+    """Taichi on the CPU in fp32 (never initialised at import). The runtime is kept from test to test
+    while the settings stay: a re-initialisation drops every built kernel, which the next solver
+    then rebuilds (seconds of Taichi's front end per kernel, taichi_cfd/kernels.py)."""
+    ensure_taichi("cpu", threads=2, precision="fp32")
     yield
 
 
 @pytest.fixture
 def taichi64():
-    """A fresh Taichi runtime in fp64, for comparisons to round-off."""
-    init_taichi("cpu", threads=2, precision="fp64")
+    """Taichi in fp64, for comparisons to round-off (kept like ``taichi``'s)."""
+    ensure_taichi("cpu", threads=2, precision="fp64")
     yield
 
 

@@ -214,26 +214,31 @@ def test_atomic_path_keeps_the_old_file_when_a_write_fails(tmp_path):
     assert p.read_text() == "new\n" and sorted(x.name for x in tmp_path.iterdir()) == ["a.csv"]
 
 
-def test_a_leased_solver_runs_as_a_new_one(taichi, tmp_path):
-    """Runs one after another in a process share one solver (solver.leased_solver); renewed,
-    it gives the file a new solver gives, bit for bit, whatever ran on it before."""
-    from taichi_cfd import solver as solver_module
+def test_solvers_one_after_another_share_their_flow_s_kernels_and_run_as_new_ones(taichi, tmp_path):
+    """Solvers of one flow made one after another in a process share its ``Kernels`` and take a buffer
+    set a finished solver gave back (taichi_cfd/kernels.py); whatever ran on it before (SFD, another
+    state), a run gives the file a fresh Taichi runtime gives, bit for bit."""
+    from taichi_cfd.kernels import kernels_for
+    from taichi_cfd.runtime import init_taichi
+    from taichi_cfd.solver import Solver
 
     cfg = _cfg("sim.snapshots=12")
     run_episode(cfg, tmp_path / "first.h5", progress=False)
-    key = solver_module._solver_key(cfg)
-    (used,) = solver_module._IDLE[key]
+    k = kernels_for(cfg)
+    pool = {id(b) for b in k._free}
+    assert pool  # the run's solver gave its buffers back
     short = replace(cfg, sim=replace(cfg.sim, steady_max=10.0))  # SFD for 10 D/U: enough to leave another state
     run_steady(short, tmp_path / "sfd.h5", sfd=True, progress=False)  # leaves SFD on, another state
     run_episode(cfg, tmp_path / "again.h5", progress=False)
-    assert solver_module._IDLE[key] == [used]  # the same solver, every time
+    assert kernels_for(cfg) is k and {id(b) for b in k._free} == pool  # the same buffers, every time
     with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "again.h5") as b:
         assert np.array_equal(a.snapshots[...], b.snapshots[...]) and np.array_equal(a.final_state(), b.final_state())
         assert a.attrs["content_hash"] == b.attrs["content_hash"]
-    from taichi_cfd.runtime import init_taichi
-
-    init_taichi("cpu", threads=2, precision="fp32")  # frees every field: no stale solver is handed out
+    one, two = Solver(cfg), Solver(cfg)  # two at once: two buffer sets
+    assert one.buffers is not two.buffers and one.kernels is two.kernels is k
+    del one, two
+    init_taichi("cpu", threads=2, precision="fp32")  # frees every field: no stale buffer is handed out
     run_episode(cfg, tmp_path / "fresh.h5", progress=False)
-    assert solver_module._IDLE[key] != [used]
+    assert kernels_for(cfg) is not k
     with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "fresh.h5") as b:
         assert a.attrs["content_hash"] == b.attrs["content_hash"]

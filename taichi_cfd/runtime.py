@@ -26,6 +26,7 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     if arch not in ARCHS:
         raise ValueError(f"unknown Taichi arch {arch!r}; choose from {', '.join(ARCHS)}")
     _GENERATION += 1  # every field and kernel made before this call is gone
+    _memoize_source_positions()
     with cache_lock():  # ti.init writes the previous program's kernels to the cache, then reads its index
         ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
                 default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
@@ -36,6 +37,35 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     if arch != "cpu" and got != arch:  # Taichi falls back to the CPU; say so once, in one line
         print(f"warning: solver.arch = {arch!r} is not available on this machine; Taichi runs on the {got} "
               f"backend instead (set solver.arch = 'cpu' to silence this)", file=sys.stderr)
+
+
+def _memoize_source_positions() -> None:
+    """Taichi's front end formats a source excerpt (``get_pos_info``: the line, a caret hint,
+    textwrap) for every AST node it transforms, kept for error messages: half the time of building
+    a kernel (cProfile, the tiny grid: 5.1 of 9.8 s). The excerpt depends only on the node's place
+    in its function's source, and the static unrolls (``ti.static(range(Q))``) and inlined
+    functions transform the same nodes many times, so it is formatted once per place: the same
+    strings, the same kernels. (Taichi 1.7's ``ASTTransformerContext.get_pos_info``; left as it
+    is where a Taichi version lacks it.)"""
+    from taichi.lang.ast import ast_transformer_utils as utils
+
+    ctx = getattr(utils, "ASTTransformerContext", None)
+    original = getattr(ctx, "get_pos_info", None)
+    if original is None or getattr(original, "memoized", False):
+        return
+    excerpts: dict[tuple, str] = {}
+
+    def get_pos_info(self, node) -> str:
+        body = getattr(node, "body", None)
+        key = (self.file, self.func.func.__qualname__, self.lineno_offset, self.indent, type(node).__name__,
+               node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
+               body[0].lineno if isinstance(body, list) and body else None)
+        if key not in excerpts:
+            excerpts[key] = original(self, node)
+        return excerpts[key]
+
+    get_pos_info.memoized, get_pos_info.original = True, original
+    ctx.get_pos_info = get_pos_info
 
 
 _GENERATION = 0  # how many times this process has (re)initialised Taichi

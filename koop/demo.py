@@ -362,13 +362,15 @@ class Demo:
         return (f"pcontrol_{name}", {"pcontrol": pc.__dict__, "probe": probe, "gain": gain}, [self.start],
                 [folder / "summary.json"], fn, "control")
 
-    def mpc_job(self, name: str, kind: str, mc: MPCConfig, cfg: Config | None = None, settings: dict | None = None) -> tuple:
-        """The stage of MPC with the forced ``kind`` model (``cfg``: a phase's flow config)."""
+    def mpc_job(self, name: str, kind: str, mc: MPCConfig, cfg: Config | None = None, settings: dict | None = None,
+                figures: bool = True) -> tuple:
+        """The stage of MPC with the forced ``kind`` model (``cfg``: a phase's flow config; ``figures``: the
+        run's own, drawn for the first phase only)."""
         folder = self.folders["forced"][kind]
         return (name, {"mpc": mc.__dict__, **(settings or {})}, [folder, self.goal, self.start],
                 [self.out / name / "summary.json"],
                 partial(loop_task, "mpc", cfg or self.cfg, mc=mc, model_dir=folder, goal=self.goal, start=self.start,
-                        out_dir=self.out / name, cache=self.reference), "control")
+                        out_dir=self.out / name, cache=self.reference, figures=figures), "control")
 
     def data(self) -> tuple[dict, dict]:
         """The unforced episode, then on the Dask pool: the goal and the P-law at d* from the developed
@@ -486,12 +488,13 @@ class Demo:
         by_phase = []
         for j, lead in enumerate(leads[1:], 1):
             pcfg = replace(cfg, sim=replace(cfg.sim, initial=str(self.start), lead=lead))
-            phase = [self.mpc_job(f"{name}_phase{j}", kind, m, pcfg, {"lead": lead})
+            phase = [self.mpc_job(f"{name}_phase{j}", kind, m, pcfg, {"lead": lead}, figures=False)
                      for name, kind, m in (("mpc", "koopman", self.mc), ("mpc_dmd", "dmd", self.mc_dmd))]
             phase.append((f"pcontrol_d*_phase{j}", {"pcontrol": self.pc.__dict__, "lead": lead}, [self.start],
                           [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
                           partial(loop_task, "pcontrol", pcfg, pc=self.pc, start=self.start,
-                                  out_dir=out / f"pcontrol_dstar_phase{j}", probe="d*", cache=self.reference),
+                                  out_dir=out / f"pcontrol_dstar_phase{j}", probe="d*", cache=self.reference,
+                                  figures=False),
                           "control"))
             by_phase.append(phase)
         law_job = self.pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"],

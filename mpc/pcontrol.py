@@ -47,17 +47,19 @@ def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
 
 def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, gain: float | None = None,
                  probe: str | tuple[float, float] | None = None, resume: bool = False, progress: bool = True,
-                 cache: Path | None = None) -> ClosedLoopRun:
+                 cache: Path | None = None, figures: bool = True) -> ClosedLoopRun:
     """The P-law u = K v(probe) in closed loop from ``start`` for ``pc.steps`` intervals; the run
-    folder gets episode.h5, pcontrol.csv, figures, summary.json."""
+    folder gets episode.h5, pcontrol.csv, summary.json and (``figures``) the run's figures."""
     check_output_folder(out_dir)
     policy, probes = pcontrol_policy(cfg, pc, gain, probe)  # a bad gain or probe: refused before any simulation
     start = checked_start(cfg, start, progress)
     run = run_loop(loop_config(cfg, start, pc.steps, probes), policy, out_dir, "pcontrol", resume=resume,
                    progress=progress, cache=cache)
     run = replace(run, controller=PLawPart(list(policy.probe_xy), policy.gain, pc.every_step, pc.lag))
-    from mpc.figures import loop_figures
-    run = replace(run, figures=loop_figures(Path(out_dir), "pcontrol", run))
+    if figures:
+        from mpc.figures import loop_figures
+
+        run = replace(run, figures=loop_figures(Path(out_dir), "pcontrol", run))
     write_json_atomic(Path(out_dir) / "summary.json", run.to_dict())
     return run
 

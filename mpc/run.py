@@ -17,8 +17,10 @@ from taichi_cfd.resources import check_output_folder
 
 
 def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path, out_dir: Path,
-            resume: bool = False, progress: bool = True, cache: Path | None = None, on_snapshot=None) -> ClosedLoopRun:
-    """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, figures, summary.json."""
+            resume: bool = False, progress: bool = True, cache: Path | None = None, on_snapshot=None,
+            figures: bool = True) -> ClosedLoopRun:
+    """Run MPC for ``mc.steps`` intervals; the run folder gets episode.h5, mpc.csv, summary.json and (``figures``)
+    the run's figures (a spread draws them for its first phase only, beside its figure of every phase)."""
     check_output_folder(out_dir)
     model = load_model(model_dir)
     obs = cfg.observation
@@ -31,6 +33,7 @@ def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path
     part = MPCPart(**qp_costs(Path(run.episode)), model=str(model_dir), plugin=mc.plugin, goal=str(goal),
                    start=str(start), qp_failure_log=[{"interval": k, "status": status} for k, status in policy.failures])
     run = replace(run, controller=part)
-    run = replace(run, figures=loop_figures(Path(out_dir), "mpc", run))
+    if figures:
+        run = replace(run, figures=loop_figures(Path(out_dir), "mpc", run))
     write_json_atomic(Path(out_dir) / "summary.json", run.to_dict())
     return run

@@ -108,8 +108,9 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
                scheduler: str | None = None, period: float | None = None, progress: bool = True,
                resume: bool = False, cache: Path | None = None, **kwargs) -> Spread:
     """``kind`` ('mpc' or 'pcontrol', with its ``kwargs`` for run_mpc / run_pcontrol) from ``starts``
-    phases: OUT/phase_j run folders, OUT/reference (or ``cache``: a folder of uncontrolled references
-    shared with other runs from the same start), OUT/spread.json, OUT/spread_residuals.png."""
+    phases: OUT/phase_j run folders (the first with its run figures), OUT/reference (or ``cache``: a
+    folder of uncontrolled references shared with other runs from the same start), OUT/spread.json,
+    OUT/spread_residuals.png (every phase's residuals)."""
     from mpc.figures import compare_figure
 
     if resume:
@@ -126,7 +127,9 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
         futs = []
         for j, lead in enumerate(leads):
             c = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead))
-            futs.append(pool.submit(_phase_task(kind, c, start, out / f"phase_{j}", cache or out / "reference", kwargs),
+            # the first phase's run draws its figures; the spread's figure shows every phase's residuals
+            futs.append(pool.submit(_phase_task(kind, c, start, out / f"phase_{j}", cache or out / "reference",
+                                                {**kwargs, "figures": j == 0}),
                                     key=f"{kind}-phase-{j}-{out.name}"))
         cols = (TextColumn(f"[bold]{kind} x {starts} phases"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                 TimeRemainingColumn())

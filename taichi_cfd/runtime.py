@@ -27,6 +27,7 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
         raise ValueError(f"unknown Taichi arch {arch!r}; choose from {', '.join(ARCHS)}")
     _GENERATION += 1  # every field and kernel made before this call is gone
     _memoize_source_positions()
+    _memoize_source_lookups()
     with cache_lock():  # ti.init writes the previous program's kernels to the cache, then reads its index
         ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
                 default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
@@ -66,6 +67,33 @@ def _memoize_source_positions() -> None:
 
     get_pos_info.memoized, get_pos_info.original = True, original
     ctx.get_pos_info = get_pos_info
+
+
+def _memoize_source_lookups() -> None:
+    """The front end also asks ``inspect`` for a function's source file and lines each time it
+    transforms the function (a tokenize of the file: 0.5 of 3.6 s of the tiny grid's first
+    solver, cProfile), again for every kernel that inlines it. A function's source does not change
+    while the process runs, so each is looked up once (``kernel_impl``'s two names; the same lines)."""
+    from taichi.lang import kernel_impl
+
+    for name in ("getsourcefile", "getsourcelines"):
+        original = getattr(kernel_impl, name, None)
+        if original is None or getattr(original, "memoized", False):
+            continue
+        setattr(kernel_impl, name, _memo(original))
+
+
+def _memo(lookup):
+    found: dict = {}
+
+    def memoized(obj):
+        if obj not in found:
+            found[obj] = lookup(obj)
+        got = found[obj]
+        return (list(got[0]), got[1]) if isinstance(got, tuple) else got  # a fresh list of lines each time
+
+    memoized.memoized, memoized.original = True, lookup
+    return memoized
 
 
 _GENERATION = 0  # how many times this process has (re)initialised Taichi

@@ -9,6 +9,17 @@ from tests.helpers import TINY_DEMO, TINY_SETS
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Torch on one thread in every test (its default is one per core; a CLI command sets the config's
+    train.threads, tiny.toml's 1): the tiny study runs beside the tests, and a 2-thread torch process beside
+    another busy process on 2 cores runs ~3x slower (its threads wait for each other), one thread ~1.2x."""
+    import torch
+
+    torch.set_num_threads(1)
+    yield
+
+
 @pytest.fixture
 def taichi():
     """Taichi on the CPU in fp32 (never initialised at import). The runtime is kept from test to test
@@ -25,22 +36,64 @@ def taichi64():
     yield
 
 
+class TinyStudy:
+    """The tiny ``koop study`` at Re 50 and 60, every stage, as a real ``koop study`` process started
+    once the tests are collected (``pytest_collection_modifyitems``): it runs beside the other tests,
+    on the core they leave idle, and the tests that read it run last."""
+
+    def __init__(self):
+        import subprocess
+        import sys
+        import tempfile
+
+        self.tmp = Path(tempfile.mkdtemp(prefix="koop-tiny-study-"))
+        re60 = self.tmp / "tiny_re60.toml"
+        re60.write_text((ROOT / "configs" / "tiny.toml").read_text().replace("re = 50.0", "re = 60.0"))
+        self.out = self.tmp / "s"
+        self.args = ["study", "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}", "--out", str(self.out),
+                     *TINY_DEMO, "--sweep-x", "2,3", "--sweep-gain", "0.4", "--sweep-steps", "12", "--seeds", "2",
+                     "--seed-re", "60", "--expert-epochs", "1", "--aggregate-rounds", "1", "--aggregate-lr",
+                     "0.001,0.0005", "--resolution", "12", "--resolution-t", "60", *TINY_SETS, "--json", "--quiet"]
+        self.stdout, self.stderr = self.tmp / "stdout.txt", self.tmp / "stderr.txt"
+        with open(self.stdout, "w") as out, open(self.stderr, "w") as err:
+            # its own process group: a session that ends early stops it and its Dask workers together
+            self.proc = subprocess.Popen([sys.executable, "-m", "cli", *self.args], cwd=ROOT, stdout=out, stderr=err,
+                                         start_new_session=True)
+
+    def result(self) -> tuple[list[str], Path, dict]:
+        """(its arguments, its folder, its --json result), once the process has finished."""
+        code = self.proc.wait()
+        assert code == 0, f"koop study exited {code}:\n{self.stderr.read_text()[-4000:]}"
+        return self.args, self.out, json.loads(self.stdout.read_text().strip().splitlines()[-1])
+
+    def stop(self) -> None:
+        import os
+        import shutil
+        import signal
+
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            self.proc.wait(timeout=60)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+_STUDY: list[TinyStudy] = []  # the session's, when a collected test reads it
+
+
+def pytest_collection_modifyitems(session, config, items):
+    readers = [item for item in items if "tiny_study" in getattr(item, "fixturenames", ())]
+    if readers and not config.option.collectonly:
+        items[:] = [item for item in items if item not in readers] + readers
+        _STUDY.append(TinyStudy())
+
+
+def pytest_sessionfinish(session, exitstatus):
+    while _STUDY:
+        _STUDY.pop().stop()
+
+
 @pytest.fixture(scope="session")
-def tiny_study(tmp_path_factory):
-    """The tiny ``koop study`` at Re 50 and 60, every stage, run once a session: (its arguments, its folder,
-    its --json result). Its re50 folder is a whole demo with the baselines (the demo test reads it)."""
-    from typer.testing import CliRunner
-
-    from cli import app
-
-    tmp = tmp_path_factory.mktemp("study")
-    re60 = tmp / "tiny_re60.toml"
-    re60.write_text((ROOT / "configs" / "tiny.toml").read_text().replace("re = 50.0", "re = 60.0"))
-    out = tmp / "s"
-    args = ["study", "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}", "--out", str(out), *TINY_DEMO,
-            "--sweep-x", "2,3", "--sweep-gain", "0.4", "--sweep-steps", "12", "--seeds", "2",
-            "--seed-re", "60", "--expert-epochs", "1", "--aggregate-rounds", "1", "--aggregate-lr", "0.001,0.0005",
-            "--resolution", "12", "--resolution-t", "60", *TINY_SETS, "--json", "--quiet"]
-    r = CliRunner().invoke(app, args)
-    assert r.exit_code == 0, r.output
-    return args, out, json.loads(r.stdout.strip().splitlines()[-1])
+def tiny_study():
+    """The tiny study's (arguments, folder, --json result); its re50 folder is a whole demo with the baselines
+    (the demo test reads it)."""
+    return _STUDY[0].result()

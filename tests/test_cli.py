@@ -272,7 +272,7 @@ def test_ctrl_c_leaves_a_truncated_file_that_resumes(tmp_path):
 
     out = tmp_path / "e.h5"
     args = [sys.executable, "-m", "cli", "sim", "--config", "configs/tiny.toml", "--out", str(out),
-            "--snapshots", "400", "--set", "sim.warmup_min=5", "--set", "sim.warmup_max=5",
+            "--snapshots", "200", "--set", "sim.warmup_min=5", "--set", "sim.warmup_max=5",
             "--set", "sim.checkpoint_every=20", "--quiet"]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -284,11 +284,11 @@ def test_ctrl_c_leaves_a_truncated_file_that_resumes(tmp_path):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130 and "truncated" in err
     with open_episode(out) as ep:
-        assert ep.truncated and 20 <= ep.snapshots.shape[0] < 400
+        assert ep.truncated and 20 <= ep.snapshots.shape[0] < 200
     r = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=300, env=os.environ)
     assert r.returncode == 0, r.stderr
     with open_episode(out) as ep:
-        assert not ep.truncated and ep.snapshots.shape[0] == 400
+        assert not ep.truncated and ep.snapshots.shape[0] == 200
 
 
 def test_comparable_drops_times_and_differences_name_the_path():

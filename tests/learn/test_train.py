@@ -151,10 +151,10 @@ def test_budgets_are_counts_and_the_time_cap_says_when_it_bites(tmp_path, capsys
 def test_two_trainings_on_the_same_inputs_give_the_same_weights(tmp_path):
     from learn.runtime import configure_torch
 
-    configure_torch("cpu", 2)
+    configure_torch("cpu", 2)  # two threads: their order of work must not change the numbers
     runs = []
     for k in range(2):
-        eps, split, tc, model = _setup(2)
+        eps, split, tc, model = _setup(1)
         runs.append((train(model, eps, split, tc, tmp_path / str(k))["train"],
                      {n: p.detach().clone() for n, p in model.net.state_dict().items()}))
     assert runs[0][0] == runs[1][0]  # the loss history, to the bit

@@ -306,6 +306,9 @@ def test_starts_2_runs_two_phases_each_against_its_own_reference(tiny):
             open_episode(tiny / "spread" / "phase_0" / "episode.h5") as b:
         assert not np.array_equal(a.snapshots[0], b.snapshots[0])  # another phase of the cycle
     assert json.loads((tiny / "spread" / "spread.json").read_text())["spread"] == d["spread"]
+    figures = [sorted(p.name for p in (tiny / "spread" / f"phase_{j}").glob("*.png")) for j in (0, 1)]
+    assert figures == [["pcontrol_lift.png", "pcontrol_residual.png", "pcontrol_snapshots.png"], []]  # the first's
+    assert (tiny / "spread" / "spread_residuals.png").stat().st_size > 5000  # every phase's residuals
     r = runner.invoke(app, ["pcontrol", "--starts", "2", "--resume", "--start", str(tiny / "start.h5"), *TINY,
                             "--out", str(tiny / "spread")])
     assert r.exit_code == 2 and "--resume runs one phase" in r.output

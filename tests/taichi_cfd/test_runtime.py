@@ -50,3 +50,17 @@ def test_a_kernel_error_still_points_at_its_line(taichi):
         bad()
     text = str(e.value)
     assert "f[i] = undefined_name" in text and "^" * len("undefined_name") in text
+
+
+def test_the_memoized_source_lookups_give_inspect_s_lines_and_a_fresh_list_each_time(taichi):
+    from taichi.lang import _wrap_inspect, kernel_impl
+
+    from taichi_cfd import kernels
+
+    lines, memo = kernel_impl.getsourcelines, kernel_impl.getsourcefile
+    assert lines.memoized and memo.memoized
+    fn = kernels.Kernels.step_one  # a kernel the solver builds
+    first, second = lines(fn), lines(fn)
+    assert first == _wrap_inspect.getsourcelines(fn) == second and first[0] is not second[0]
+    first[0].append("changed")  # a caller that edits its list leaves the memo as it was
+    assert lines(fn) == second and memo(fn) == _wrap_inspect.getsourcefile(fn)

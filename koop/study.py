@@ -332,8 +332,9 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     """Data aggregation in closed loop (DAgger-like): round j runs MPC with model_j from ``start`` for
     ``mc.steps`` intervals, adds its episode to the training data, and fine-tunes model_{j+1} from
     model_j on ``data`` + every MPC episode so far for ``epochs`` epochs (at ``lr``, default train.lr) -
-    so that the model learns the states its own controller drives the flow into. Folders OUT/round{j}/mpc
-    and OUT/round{j}/model; with ``lr``, OUT/lr{lr}/round{j}/... except round 0's run, which every rate
+    so that the model learns the states its own controller drives the flow into. A round's run is data for
+    the next round and draws no figures (the round a study picks runs again from every phase, with them).
+    Folders OUT/round{j}/mpc and OUT/round{j}/model; with ``lr``, OUT/lr{lr}/round{j}/... except round 0's run, which every rate
     shares. Every step a cached stage (``stages``, named ``name``[_lr{lr}]_round{j}_*; ``cache``: the
     uncontrolled references). A model of a closed-form kind (``CLOSED_FORM``, ``learn_cfg.model.kind``) is refitted
     on the same data instead (no init, no epochs). Returns the rounds (round ``rounds`` is the final model's run)."""
@@ -351,7 +352,7 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
         r = stages.run(f"{name if j == 0 else tag}_round{j}_mpc", {"mpc": mc.__dict__}, [model, goal, start],
                    [run_dir / "summary.json"],
                    lambda: run_mpc(cfg, mc, model, goal, start, run_dir, progress=progress,
-                                   cache=cache or Path(out) / "reference").to_dict(), code="control")
+                                   cache=cache or Path(out) / "reference", figures=False).to_dict(), code="control")
         episodes.append(run_dir / "episode.h5")
         nxt = branch / f"round{j}" / "model"
         if j < rounds:

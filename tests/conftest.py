@@ -81,8 +81,13 @@ _STUDY: list[TinyStudy] = []  # the session's, when a collected test reads it
 
 
 def pytest_collection_modifyitems(session, config, items):
-    readers = [item for item in items if "tiny_study" in getattr(item, "fixturenames", ())]
+    def reads(item) -> bool:
+        return bool({"tiny_study", "tiny_study_process"} & set(getattr(item, "fixturenames", ())))
+
+    readers = [item for item in items if reads(item)]
     if readers and not config.option.collectonly:
+        # last: the readers; first among them those with work of their own before they wait for the study
+        readers.sort(key=lambda item: "tiny_study" in item.fixturenames)
         items[:] = [item for item in items if item not in readers] + readers
         _STUDY.append(TinyStudy())
 
@@ -90,6 +95,12 @@ def pytest_collection_modifyitems(session, config, items):
 def pytest_sessionfinish(session, exitstatus):
     while _STUDY:
         _STUDY.pop().stop()
+
+
+@pytest.fixture(scope="session")
+def tiny_study_process() -> TinyStudy:
+    """The running tiny study, for a test that does its own work first (``.result()`` waits for it)."""
+    return _STUDY[0]
 
 
 @pytest.fixture(scope="session")

@@ -145,21 +145,22 @@ def test_demo_on_the_study_s_re50_folder_finds_every_stage_done_and_gives_its_nu
     assert d["answer"][:4] == summary["answer"][:4]  # the fifth line is the wall time
 
 
-def test_the_demo_s_solver_thread_stages_give_the_same_bits_on_one_thread(tiny_study, tmp_path):
+def test_the_demo_s_solver_thread_stages_give_the_same_bits_on_one_thread(tiny_study_process, tmp_path):
     """Every closed loop, campaign episode and goal already runs on one solver thread (mpc.spread.loop_task,
     demo.steady_task); the stages that run at solver.threads (2 here) are the developed state and the DFG
     check. Each gives the same numbers with one thread, to the bit (each node's update is independent of the
-    others and the forces are summed in a fixed order); the later stages take those files as they are."""
-    _, study, _ = tiny_study
-    summary = json.loads((study / "re50" / "summary.json").read_text())
+    others and the forces are summed in a fixed order); the later stages take those files as they are.
+    The one-thread runs come first, while the study is still running; then its files."""
     init_taichi("cpu", threads=1, precision="fp32")
     sets = [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"]
     sim = replace(load(TINY, sets).sim, forcing=replace(load(TINY, sets).sim.forcing, kind="none"))
     resume_or_restart(replace(sim, solver=replace(sim.solver, threads=1)), tmp_path / "unforced.h5", progress=False)
+    dfg = dfg1(10, 0.05, t_max=150.0, tol=5e-4, progress=False)
+    _, study, _ = tiny_study_process.result()
+    summary = json.loads((study / "re50" / "summary.json").read_text())
     with open_episode(study / "re50" / "unforced.h5") as two, open_episode(tmp_path / "unforced.h5") as one:
         assert one.attrs["content_hash"] == two.attrs["content_hash"]
         assert np.array_equal(one.final_state(), two.final_state())
-    dfg = dfg1(10, 0.05, t_max=150.0, tol=5e-4, progress=False)
     assert (dfg["cd"], dfg["cl"]) == (summary["validation"]["cd"], summary["validation"]["cl"])
 
 

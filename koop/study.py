@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -42,6 +43,7 @@ from taichi_cfd import validate as v
 from taichi_cfd.config import ConfigError
 from taichi_cfd.datafile import write_json_atomic, write_text_atomic
 from taichi_cfd.figures import save_figure
+from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.signals import blockage_epsilon, williamson_st
 
 CONTROLLERS = {"uncontrolled": "uncontrolled", "plaw_paper": "P-law K = 0.4 at d* (the paper's)",
@@ -143,9 +145,10 @@ class Study:
         self.pool = Pool(self.configs[0][1].sim.solver.threads)
         try:
             per_re = {f"{k.sim.flow.re:g}": self.one_re(name, k) for name, k in self.configs}
+            resolution = self.resolution()
         finally:
             self.pool.close()
-        summary = {"machine": machine(), "criterion": CRITERION, "re": per_re, "resolution": self.resolution(),
+        summary = {"machine": machine(), "criterion": CRITERION, "re": per_re, "resolution": resolution,
                    "options": {k: v for k, v in self.opts.__dict__.items()}, "controllers": CONTROLLERS}
         summary["figure"] = str(residual_figure(summary, self.out / "residual_vs_re.png"))
         write_json_atomic(self.out / "summary.json", summary)
@@ -291,24 +294,31 @@ class Study:
                            code="control")
 
     def resolution(self) -> dict | None:
-        """St and C_D of the developed shedding at the highest Re at 20 cells per D and at ``resolution``."""
+        """St and C_D of the developed shedding at the highest Re at 20 cells per D and at ``resolution``,
+        the runs side by side on the pool."""
         if not self.opts.resolution:
             return None
         name, k = max(self.configs, key=lambda c: c[1].sim.flow.re)
         cells = sorted({k.sim.flow.cells_per_d, *self.opts.resolution})
         t_end = self.opts.resolution_t
-
-        def one(c: int) -> dict:
-            cfg = replace(k.sim, flow=replace(k.sim.flow, cells_per_d=c))
-            _, _, top = v.saturated_shedding(cfg, t_end=t_end, progress=self.progress)
-            return {x: top[x] for x in ("st", "st_corrected", "cd_mean", "cl_amplitude", "mlups", "cells")}
-        runs = {f"{c}": self.stages.run(f"resolution_{c}", {"sim": replace(k.sim, flow=replace(k.sim.flow, cells_per_d=c))
-                                                         .to_dict(), "t_end": t_end}, [], [], lambda: one(c))
-                for c in cells}
+        grids = {c: replace(k.sim, flow=replace(k.sim.flow, cells_per_d=c)) for c in cells}
+        got = self.stages.run_group("resolution", [(f"resolution_{c}", {"sim": g.to_dict(), "t_end": t_end}, [], [],
+                                                    partial(resolution_task, g, t_end), "sim")
+                                                   for c, g in grids.items()], self.pool)
+        runs = {f"{c}": got[f"resolution_{c}"] for c in cells}
         ref = runs[f"{cells[-1]}"]
         return {"re": k.sim.flow.re, "t_end": t_end, "runs": runs,
                 "st_change": {c: r["st"] / ref["st"] - 1 for c, r in runs.items()},
                 "cd_change": {c: r["cd_mean"] / ref["cd_mean"] - 1 for c, r in runs.items()}}
+
+
+def resolution_task(cfg, t_end: float) -> dict:
+    """One run of the resolution check on a pool worker (one solver thread, as every task): the developed
+    shedding's St, C_D and lift amplitude after an impulsive start and ``t_end`` D/U."""
+    cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
+    ensure_taichi(cfg.solver.arch, 1, cfg.solver.precision)
+    _, _, top = v.saturated_shedding(cfg, t_end=t_end, progress=False)
+    return {x: top[x] for x in ("st", "st_corrected", "cd_mean", "cl_amplitude", "mlups", "cells")}
 
 
 @dataclass(frozen=True)

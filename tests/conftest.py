@@ -78,6 +78,17 @@ class TinyStudy:
 
 
 _STUDY: list[TinyStudy] = []  # the session's, when a collected test reads it
+READERS = (ROOT / "tests" / "test_study.py", ROOT / "tests" / "test_cli.py")  # the files whose tests read it
+
+
+def pytest_configure(config):
+    """Start the study at once when the session's paths hold a file that reads it (collection takes seconds);
+    ``pytest_collection_modifyitems`` stops it again if no collected test reads it."""
+    if config.option.collectonly:
+        return
+    paths = [Path(config.invocation_params.dir, a.split("::")[0]).resolve() for a in config.args]
+    if any(r == p or p in r.parents for r in READERS for p in paths):
+        _STUDY.append(TinyStudy())
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -89,7 +100,10 @@ def pytest_collection_modifyitems(session, config, items):
         # last: the readers; first among them those with work of their own before they wait for the study
         readers.sort(key=lambda item: "tiny_study" in item.fixturenames)
         items[:] = [item for item in items if item not in readers] + readers
-        _STUDY.append(TinyStudy())
+        if not _STUDY:
+            _STUDY.append(TinyStudy())
+    while _STUDY and not readers:
+        _STUDY.pop().stop()
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -37,6 +37,7 @@ independent samples, not the overlapping ones. Data a model was trained on
 from __future__ import annotations
 
 import csv
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -607,8 +608,9 @@ def error_figures(result: Evaluation, folder: Path, title: str = "") -> list[Pat
             ax.grid(alpha=0.3)
         axes[0].legend()
         fits = ", ".join(f"{k} {n}" for k, n in result.history.items())
-        fig.suptitle(f"{title} {h}-step prediction, {result.sequences} sequences "
-                     f"(steps fitted: {fits})".strip(), fontsize=10)
+        # wrapped: with many models the line is wider than the figure and its ends were cut off
+        fig.suptitle(textwrap.fill(f"{title} {h}-step prediction, {result.sequences} sequences "
+                                   f"(steps fitted: {fits})".strip(), 100), fontsize=10)
         fig.tight_layout()
         p = folder / f"error_{h}.png"
         paths.append(save_figure(fig, p))

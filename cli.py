@@ -265,6 +265,8 @@ def study(
     sweep_steps: Annotated[int, typer.Option(min=1, help="Intervals of each map case.")] = 300,
     seeds: Annotated[int, typer.Option(min=1, help="Training seeds of the forced Deep Koopman model at --seed-re.")] = 1,
     seed_re: Annotated[str, typer.Option(help="Reynolds numbers that get the extra seeds.")] = "60,100",
+    lever_re: Annotated[str, typer.Option(help="Reynolds numbers that get the levers' rows (--expert-epochs, "
+                                               "--aggregate-rounds); '' : every Re.")] = "",
     resolution: Annotated[str, typer.Option(help="Cells per D of the resolution check at the highest Re ('' for none).")] = "30",
     resolution_t: Annotated[float, typer.Option(help="D/U of each resolution run.")] = 200.0,
     expert_epochs: Annotated[int, typer.Option(min=0, help="Epochs of fine-tuning the forced Deep Koopman model with "
@@ -275,12 +277,16 @@ def study(
                                                    "rounds, the best picked per seed ('' : train.lr).")] = "",
     aggregate_model: Annotated[str, typer.Option(help="The model the aggregation's rounds start from: koopman (each "
                                                       "seed's, fine-tuned) or hdmd (DMD on time delays, refitted).")] = "koopman",
+    aggregate_goals: Annotated[str, typer.Option(help="Goals of the aggregation rounds' MPC runs, each a branch of rounds "
+                                                      "(re45, base; '' : --goal); the picked round runs with --goal.")] = "",
     validate_cells: Annotated[int, typer.Option(help="Resolution of each demo's DFG 2D-1 check.")] = 20,
     windows: Annotated[int, typer.Option(help="Independent test windows of each demo.")] = 10,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 0.5,
     unforced_epochs: Annotated[int, typer.Option(min=1, help="Epochs of each demo's unforced Deep Koopman model.")] = 3,
     baselines: Annotated[bool, typer.Option(help="Each demo also trains and evaluates the paper's baselines "
                                                  "(Takeishi, Deep VBF), each to Deep Koopman's update count.")] = False,
+    baselines_re: Annotated[str, typer.Option(help="With --baselines, the Reynolds numbers whose demo trains them; "
+                                                   "'' : every Re.")] = "",
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
@@ -294,9 +300,12 @@ def study(
     s = run_study(named, out_dir, log=log, progress=not quiet, sweep_x=_floats(sweep_x, "sweep-x"),
                   sweep_gain=_floats(sweep_gain, "sweep-gain"), sweep_steps=sweep_steps, seeds=seeds,
                   seed_re=_floats(seed_re, "seed-re"), resolution_t=resolution_t,
+                  lever_re=_floats(lever_re, "lever-re") if lever_re.strip() else (),
+                  baselines_re=_floats(baselines_re, "baselines-re") if baselines_re.strip() else (),
                   expert_epochs=expert_epochs, aggregate_rounds=aggregate_rounds,
                   aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
                   aggregate_model=aggregate_model,
+                  aggregate_goals=tuple(g.strip() for g in aggregate_goals.split(",") if g.strip()),
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
                         "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,

@@ -172,6 +172,21 @@ def _timed(fn: Callable[[], dict]) -> tuple[dict, float]:
     return stage_record(fn()), time.perf_counter() - t0
 
 
+def goal_file(kind: str, re: float) -> str:
+    """The goal state's file name in a demo folder: ``goal_re45.h5`` or ``goal_base_re{Re}.h5``."""
+    return "goal_re45.h5" if kind == "re45" else f"goal_base_re{re:g}.h5"
+
+
+def goal_config(cfg: Config, kind: str) -> tuple[Config, bool]:
+    """The unforced run that makes the MPC's goal of ``kind`` (GOALS) and whether it is selective frequency
+    damping: the Re 45 steady state (300 D/U at most) or the base flow at the run's Re (SFD, 600 D/U)."""
+    none = replace(cfg.forcing, kind="none")
+    if kind == "re45":
+        return replace(cfg, flow=replace(cfg.flow, re=45.0), sim=replace(cfg.sim, steady_max=300.0), forcing=none), False
+    # SFD meets the tolerance at t ~ 330-360 D/U at Re 50-60 on the quick grid (docs/data.md)
+    return replace(cfg, sim=replace(cfg.sim, steady_max=600.0), forcing=none), True
+
+
 def steady_task(cfg: Config, path: Path, sfd: bool = False) -> dict:
     """``run_steady`` on a worker, one solver thread (``sfd``: the base flow by selective frequency damping)."""
     cfg = replace(cfg, solver=replace(cfg.solver, threads=1))
@@ -310,7 +325,7 @@ class Demo:
         self.unforced_len, self.forced_len, self.forced_h = held_out_lengths(learn_cfg.eval, opts.windows)
         self.start = out / "unforced.h5"  # its final state starts every later episode and closed loop
         # MPC's target: the Re 45 steady state (the paper's) or the unstable base flow at the run's Re (SFD)
-        self.goal = out / ("goal_re45.h5" if opts.goal == "re45" else f"goal_base_re{cfg.flow.re:g}.h5")
+        self.goal = out / goal_file(opts.goal, cfg.flow.re)
         self.reference = out / "reference"  # the uncontrolled runs, one per start phase
         self.pc = replace(opts.control.pcontrol, steps=opts.control_steps)
         # both models share the config's r (``dmd_r``: another for DMD); with mpc.scale = "field" one r
@@ -382,11 +397,7 @@ class Demo:
         c = replace(cfg, forcing=none)
         unforced = self.stages.run("sim_unforced", c.to_dict(), [], [self.start],
                                lambda: resume_or_restart(c, self.start, progress=progress))
-        if self.opts.goal == "re45":
-            goal_cfg = replace(cfg, flow=replace(cfg.flow, re=45.0), sim=replace(cfg.sim, steady_max=300.0), forcing=none)
-        else:  # SFD meets the tolerance at t ~ 330-360 D/U at Re 50-60 on the quick grid (docs/data.md)
-            goal_cfg = replace(cfg, sim=replace(cfg.sim, steady_max=600.0), forcing=none)
-        sfd = self.opts.goal == "base"
+        goal_cfg, sfd = goal_config(cfg, self.opts.goal)
         goal_job = ("goal", {**goal_cfg.to_dict(), **({"sfd": True} if sfd else {})}, [], [self.goal],
                     partial(steady_task, goal_cfg, self.goal, sfd), "sim")
         got = self.stages.run_group("data_goal_pcontrol_d*", [goal_job, self.pcontrol_job("d*", "d*")], self.pool,

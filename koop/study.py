@@ -31,7 +31,7 @@ import numpy as np
 
 # matplotlib is imported where the figure is drawn (residual_figure): the study's stages run without it.
 
-from koop.demo import Stages, machine, run_demo
+from koop.demo import GOALS, Stages, goal_config, goal_file, machine, run_demo
 from koop.config import KoopConfig
 from learn.pipeline import train_files
 from mpc.config import CRITERION, margin, verdict
@@ -42,6 +42,7 @@ from mpc.sweep import run_sweep
 from taichi_cfd import validate as v
 from taichi_cfd.config import ConfigError
 from taichi_cfd.datafile import write_json_atomic, write_text_atomic
+from taichi_cfd.episode import run_steady
 from taichi_cfd.figures import save_figure
 from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.signals import blockage_epsilon, williamson_st
@@ -67,6 +68,8 @@ class StudyOptions:
     sweep_steps: int = 300  # intervals of each map case
     seeds: int = 1  # training seeds of the forced Deep Koopman model (the demo's is train.seed; more: +1, +2)
     seed_re: tuple[float, ...] = (60.0, 100.0)  # the Reynolds numbers that get the extra seeds
+    lever_re: tuple[float, ...] = ()  # the Reynolds numbers that get the levers' rows (expert, aggregation); empty: every Re
+    baselines_re: tuple[float, ...] = ()  # with demo["baselines"], the Reynolds numbers whose demo trains them; empty: every Re
     resolution: tuple[int, ...] = (30,)  # cells per D of the resolution check at the highest Re (empty: none)
     resolution_t: float = 200.0  # D/U of each resolution run (impulsive start, kick at 5 D/U)
     expert_epochs: int = 0  # > 0: the forced Deep Koopman model fine-tuned this many epochs with the best P-law's
@@ -77,6 +80,8 @@ class StudyOptions:
     # empty: train.lr); the pick is over every round of every rate, per training seed
     aggregate_model: str = "koopman"  # the model the rounds start from: the forced Deep Koopman model of each
     # training seed (fine-tuned a round), or "hdmd", the demo's DMD on time delays (refitted a round)
+    aggregate_goals: tuple[str, ...] = ()  # the goals of the rounds' plain MPC runs to try (GOALS; each its own
+    # branches, the pick over all of them; empty: the demo's goal). The picked round runs with the demo's goal.
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
 
     def __post_init__(self):
@@ -88,6 +93,9 @@ class StudyOptions:
             raise ConfigError(f"study: aggregate_lr {self.aggregate_lr} must lie in (0, 1) (a fine-tune's learning rate)")
         if self.aggregate_model not in ("koopman", "hdmd"):
             raise ConfigError(f"study: aggregate_model = {self.aggregate_model!r} is not koopman or hdmd")
+        if any(g not in GOALS for g in self.aggregate_goals) or len(set(self.aggregate_goals)) < len(self.aggregate_goals):
+            raise ConfigError(f"study: aggregate_goals {self.aggregate_goals} must be distinct, each one of "
+                              f"{', '.join(GOALS)}")
         if self.aggregate_model == "hdmd" and self.aggregate_lr:
             raise ConfigError("study: aggregate_lr is for fine-tuning a network; the hdmd rounds refit in closed form")
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
@@ -135,6 +143,10 @@ class Study:
                for _, k in configs):
             raise ConfigError("study: the configs differ in more than the Reynolds number (grid or observation); "
                               "the table compares Reynolds numbers, so only flow.re and the start file may differ")
+        for name in ("lever_re", "baselines_re"):
+            if set(getattr(opts, name)) - set(res):
+                raise ConfigError(f"study: {name} {getattr(opts, name)} names a Reynolds number no config has "
+                                  f"(the configs': {res}; --{name.replace('_', '-')})")
         self.configs, self.out, self.opts, self.log, self.progress = configs, Path(out), opts, log, progress
         self.out.mkdir(parents=True, exist_ok=True)
         self.stages = Stages(self.out, log, tag="study")
@@ -159,8 +171,9 @@ class Study:
         cfg, o, re = k.sim, self.opts, k.sim.flow.re
         folder = self.out / f"re{re:g}"
         self.log(f"[study] Re {re:g} ({name}): the demo -> {folder}")
+        baselines = o.demo.get("baselines", False) and (not o.baselines_re or re in o.baselines_re)
         d = run_demo(cfg, k.learn, folder, log=self.log, pool=self.pool, control=k.control, campaign=k.campaign,
-                     progress=self.progress, **{"baselines": False, **o.demo})
+                     progress=self.progress, **{**o.demo, "baselines": baselines})
         start, starts, steps = folder / "unforced.h5", d["starts"], d["control_steps"]
         pc = replace(k.control.pcontrol, steps=steps)
         sweep = self.stages.run(f"re{re:g}_sweep", {"x": o.sweep_x, "gain": o.sweep_gain, "steps": o.sweep_steps,
@@ -185,9 +198,10 @@ class Study:
         seeds = self.seeds(k, folder, d) if re in o.seed_re and o.seeds > 1 else None
         if seeds:
             rows["mpc"] = {**seeds["pooled"], "verdict": seeds["verdict"]}
-        if o.expert_epochs:
+        levers = not o.lever_re or re in o.lever_re
+        if o.expert_epochs and levers:
             rows[EXPERT[0]] = self.expert(k, folder, d, [Path(p["out"]) / "episode.h5" for p in best["phases"]])
-        aggregation = self.aggregated(k, folder, d) if o.aggregate_rounds else None
+        aggregation = self.aggregated(k, folder, d) if o.aggregate_rounds and levers else None
         if aggregation:
             rows[AGGREGATED_HDMD[0] if o.aggregate_model == "hdmd" else AGGREGATED[0]] = aggregation.pop("row")
         return {"config": name, "folder": str(folder), "flow": flow_check(re, d["solver"], cfg.flow.blockage),
@@ -241,14 +255,18 @@ class Study:
 
     def aggregated(self, k: KoopConfig, folder: Path, d: dict) -> dict:
         """``aggregate_rounds`` rounds of data aggregation from each training seed's forced Deep Koopman model
-        (the plain MPC's runs), one branch per fine-tune rate of ``aggregate_lr``; per seed the round nearest to
-        suppressing on its own run (min max(lift / 0.2, residual / 0.3)) over every rate, then from every phase
-        with the config's MPC; pooled over seeds as ``seeds`` pools them (the verdict: median of the worst phases).
-        ``aggregate_model = "hdmd"``: the rounds start from the demo's DMD on time delays and refit it (one model)."""
+        (the plain MPC's runs), one branch per fine-tune rate of ``aggregate_lr`` and goal of ``aggregate_goals``
+        (the goal of the rounds' runs: the data the fine-tune sees); per seed the round nearest to suppressing on
+        its own run (min max(lift / 0.2, residual / 0.3)) over every branch, then from every phase with the
+        config's MPC and the demo's goal; pooled over seeds as ``seeds`` pools them (the verdict: median of the
+        worst phases). ``aggregate_model = "hdmd"``: the rounds start from the demo's DMD on time delays and
+        refit it (one model)."""
         cfg, re, hdmd = k.sim, k.sim.flow.re, self.opts.aggregate_model == "hdmd"
         learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd")) if hdmd else k.learn
         models = [folder / "model_forced_hdmd"] if hdmd else self.seed_models(k, folder)
         mc, goal, start = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"]), folder / "unforced.h5"
+        own = d["goal"].get("goal_kind", "re45")  # the demo's goal: its branches keep the folders they always had
+        goals = {g: goal if g == own else self.goal_state(k, folder, g) for g in self.opts.aggregate_goals or (own,)}
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"]
         per_seed, spreads, runs = [], [], []
         for s, model in enumerate(models):
@@ -258,21 +276,36 @@ class Study:
             # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
             # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
             rounds = []
-            for n, lr in enumerate(self.opts.aggregate_lr or (None,)):
-                branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, goal, start, out,
-                                   self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
-                                   name=tag, cache=folder / "reference", lr=lr)
-                rounds += branch if n == 0 else branch[1:]  # round 0 (the seed's own model) is shared: once
+            for g, g_path in goals.items():
+                g_out, g_tag = (out, tag) if g == own else (out / f"goal_{g}", f"{tag}_goal_{g}")
+                for n, lr in enumerate(self.opts.aggregate_lr or (None,)):
+                    branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, g_path, start, g_out,
+                                       self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
+                                       name=g_tag, cache=folder / "reference", lr=lr)
+                    rounds += branch if n == 0 else branch[1:]  # a goal's round 0 (the seed's own model): once
             pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
+            picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
+            # the round's goal joins the stage's settings only when it is not the demo's (earlier runs stay cached)
             sp = self.mpc_spread(f"{tag}_mpc", cfg, mc, Path(pick.model), goal, folder, out / "mpc", d["starts"],
-                                 {"round": pick.round, "lr": pick.lr})
+                                 {"round": pick.round, "lr": pick.lr, **({} if picked_goal == own else
+                                                                          {"round_goal": picked_goal})})
             per_seed.append({"seed": s, "rounds": [r.__dict__ for r in rounds], "picked": pick.round,
-                             "picked_lr": pick.lr, "spread": sp["spread"], "verdict": sp["verdict"]})
+                             "picked_lr": pick.lr, "picked_goal": picked_goal, "picked_index": rounds.index(pick),
+                             "spread": sp["spread"],
+                             "verdict": sp["verdict"]})
             spreads.append(sp["spread"])
             runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
         pooled = over_seeds(spreads, runs)
         return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
                 "row": {**pooled["pooled"], "verdict": pooled["verdict"]}}
+
+    def goal_state(self, k: KoopConfig, folder: Path, kind: str) -> Path:
+        """A goal state of ``kind`` the demo did not make (``demo.goal_config``), as a stage of the study."""
+        path = folder / goal_file(kind, k.sim.flow.re)
+        g_cfg, sfd = goal_config(k.sim, kind)
+        self.stages.run(f"re{k.sim.flow.re:g}_goal_{kind}", {**g_cfg.to_dict(), "sfd": sfd}, [], [path],
+                        lambda: run_steady(g_cfg, path, sfd=sfd, progress=self.progress))
+        return path
 
     def delay_mpc(self, k: KoopConfig, folder: Path, d: dict) -> dict:
         """MPC with the demo's DMD on time delays (``model_forced_hdmd``, ``learn.hankel``) from the demo's
@@ -334,6 +367,7 @@ class AggregationRound:
     verdict: str
     trained: str  # the model trained after it (on the data and every MPC episode so far)
     lr: float | None = None  # the fine-tune's learning rate of this branch (None: train.lr)
+    goal: str = ""  # the goal state of this round's MPC
 
 
 def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, start: Path, out: Path, rounds: int,
@@ -371,7 +405,7 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
                    [*data, *episodes, model], [nxt / "model.pt"],
                    lambda: train_files(cfg, lc, [*data, *episodes], nxt, init=init, progress=progress), code="learn")
         done.append(AggregationRound(j, str(model), str(run_dir), r["lift_ratio"], r["residual_ratio"],
-                                     r["u_mean"], r["verdict"], str(nxt) if j < rounds else "", lr))
+                                     r["u_mean"], r["verdict"], str(nxt) if j < rounds else "", lr, str(goal)))
         model = nxt
     return done
 
@@ -437,8 +471,28 @@ def report(s: dict) -> str:
         for c, r in res["runs"].items():
             lines.append(f"| {c} | {r['st']:.4f} | {r['cd_mean']:.4f} | {r['cl_amplitude']:.4f} | "
                          f"{100 * res['st_change'][c]:+.2f} % | {100 * res['cd_change'][c]:+.2f} % |")
+    lines += aggregation_lines(s)
     lines += ["", f"![residual ratio against Re]({Path(s['figure']).name})", ""]
     return "\n".join(lines)
+
+
+def aggregation_lines(s: dict) -> list[str]:
+    """Per Re and training seed: each aggregation round's own run (plain MPC, phase 0) and the one picked."""
+    lines = []
+    for re, r in s["re"].items():
+        for a in (r.get("aggregation") or {}).get("per_seed", []):
+            if not lines:
+                lines = ["", "## Data aggregation: each round's own run (plain MPC, phase 0) and the pick", "",
+                         "| Re | seed | round | goal | lr | lift ratio | residual ratio | mean u | picked |",
+                         "|---|---|---|---|---|---|---|---|---|"]
+            for i, x in enumerate(a["rounds"]):
+                goal = Path(x["goal"]).stem.removeprefix("goal_")  # re45 or base_re{Re}
+                picked = i == a["picked_index"]
+                lr = "" if x["lr"] is None else f"{x['lr']:g}"
+                lines.append(f"| {re} | {a['seed']} | {x['round']} | {goal} | {lr} | {x['lift_ratio']:.3f} | "
+                             f"{x['residual_ratio']:.3f} | {x['u_mean']:+.4f} | {'**picked**' if picked else ''} |")
+    return lines
+
 
 
 def residual_figure(s: dict, path: Path) -> Path:

@@ -52,7 +52,7 @@ class TinyStudy:
         self.out = self.tmp / "s"
         self.args = ["study", "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}", "--out", str(self.out),
                      *TINY_DEMO, "--sweep-x", "2,3", "--sweep-gain", "0.4", "--sweep-steps", "12", "--seeds", "2",
-                     "--seed-re", "60", "--expert-epochs", "1", "--aggregate-rounds", "1", "--aggregate-lr",
+                     "--seed-re", "60", "--lever-re", "60", "--baselines-re", "50", "--expert-epochs", "1", "--aggregate-rounds", "1", "--aggregate-lr",
                      "0.001,0.0005", "--resolution", "12", "--resolution-t", "60", *TINY_SETS, "--json", "--quiet"]
         self.stdout, self.stderr = self.tmp / "stdout.txt", self.tmp / "stderr.txt"
         with open(self.stdout, "w") as out, open(self.stderr, "w") as err:

@@ -17,8 +17,8 @@ runner = CliRunner()
 def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     args, out, d = tiny_study
     assert set(d["re"]) == {"50", "60"}
-    for re, row in d["re"].items():
-        assert set(row["controllers"]) == {*CONTROLLERS, EXPERT[0], AGGREGATED[0]}
+    for re, row in d["re"].items():  # the levers' rows at --lever-re 60 only
+        assert set(row["controllers"]) == {*CONTROLLERS, *((EXPERT[0], AGGREGATED[0]) if re == "60" else ())}
         for name, m in row["controllers"].items():
             assert m["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress"), name
             for key in ("lift_ratio", "residual_ratio", "u_mean", "abs_u_mean", "max_abs_u", "cl_mean"):
@@ -33,9 +33,12 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     assert set(d["resolution"]["runs"]) == {"10", "12"} and d["resolution"]["re"] == 60
     assert (out / "residual_vs_re.png").stat().st_size > 5000 and "| 60 |" in (out / "study.md").read_text()
     assert (out / "re60" / "seed1" / "model_forced" / "model.pt").is_file()
-    assert (out / "re60" / "expert" / "model_forced" / "model.pt").is_file()
+    assert (out / "re60" / "expert" / "model_forced" / "model.pt").is_file() and not (out / "re50" / "expert").exists()
+    demos = {re: json.loads((out / f"re{re}" / "summary.json").read_text()) for re in d["re"]}
+    assert demos["50"]["baselines"] and "forced_takeishi" in demos["50"]["training"]  # --baselines-re 50
+    assert not demos["60"]["baselines"] and "forced_takeishi" not in demos["60"]["training"]
     agg = d["re"]["60"]["aggregation"]  # per seed: round 0 (its model), then round 1 at each fine-tune rate
-    assert [a["seed"] for a in agg["per_seed"]] == [0, 1] and len(d["re"]["50"]["aggregation"]["per_seed"]) == 1
+    assert [a["seed"] for a in agg["per_seed"]] == [0, 1] and d["re"]["50"]["aggregation"] is None
     for a in agg["per_seed"]:
         assert [(r["round"], r["lr"]) for r in a["rounds"]] == [(0, 0.001), (1, 0.001), (1, 0.0005)]
         assert (a["picked"], a["picked_lr"]) in [(r["round"], r["lr"]) for r in a["rounds"]]
@@ -54,29 +57,48 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     assert json.loads(again.stdout.strip().splitlines()[-1])["re"] == d["re"]
 
 
-def test_the_aggregation_from_the_delay_model_refits_it_on_its_own_runs(tiny_study, tmp_path):
-    """``aggregate`` from the tiny study's Re 60 DMD on time delays (``--aggregate-model hdmd``): round 0 runs MPC
-    with it, round 1's model is a closed-form refit on the data plus that run (no init), then its MPC."""
-    from dataclasses import replace
+def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_over_all(tiny_study, tmp_path):
+    """``--aggregate-model hdmd --aggregate-goals re45,base`` on a copy of the tiny study's Re 60 folder: per goal
+    of the rounds' runs (the base flow made as a stage of the study) round 0 runs MPC with the demo's DMD on time
+    delays and round 1's model is a closed-form refit on the data plus that run (no init); the round nearest to
+    suppressing over both branches is then run from the phases with the demo's goal."""
+    import shutil
 
     from koop.config import load
-    from koop.study import aggregate
+    from koop.study import Study, StudyOptions
+    from mpc.config import margin
+    from taichi_cfd.pool import Pool
     from tests.helpers import TINY_SETS
 
     args, out, _ = tiny_study
-    re60 = out / "re60"
-    k = load(args[args.index("--configs") + 1].split(",")[1], [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"])
+    re60 = tmp_path / "re60"
+    shutil.copytree(out / "re60", re60, ignore=shutil.ignore_patterns("seed*", "aggregate*", "expert", "sweep",
+                                                                     "best_plaw", "*.gif", "*.png"))
+    sets = [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"]
+    k = load(args[args.index("--configs") + 1].split(",")[1], [*sets, "sim.steady_tol=0.3"])  # a short SFD (30 D/U)
     demo = json.loads((re60 / "summary.json").read_text())
-    learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd"))
-    mc = replace(k.control.mpc, steps=demo["control_steps"])
-    data = [re60 / "campaign" / "manifest.json", re60 / "pcontrol_dstar" / "episode.h5"]
-    rounds = aggregate(k.sim, learn, mc, data, re60 / "model_forced_hdmd", Path(demo["goal"]["path"]),
-                       re60 / "unforced.h5", tmp_path / "agg", 1, progress=False, cache=re60 / "reference")
-    assert [r.round for r in rounds] == [0, 1] and rounds[0].model == str(re60 / "model_forced_hdmd")
-    meta = json.loads((tmp_path / "agg" / "round0" / "model" / "model.json").read_text())
-    assert meta["kind"] == "hdmd" and "init" not in meta  # refitted, not fine-tuned
-    assert str(tmp_path / "agg" / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]
-    assert all(r.verdict in ("suppresses", "lift cancelled, wake still sheds", "does not suppress") for r in rounds)
+    demo["goal"]["path"] = str(re60 / Path(demo["goal"]["path"]).name)
+    study = Study([("re60", k)], tmp_path, StudyOptions(aggregate_rounds=1, aggregate_model="hdmd",
+                                                        aggregate_goals=("re45", "base")), log=lambda _: None,
+                  progress=False)
+    study.pool = Pool(1)
+    try:
+        agg = study.aggregated(k, re60, {**demo, "starts": 1})
+    finally:
+        study.pool.close()
+    (a,) = agg["per_seed"]
+    assert [(r["round"], Path(r["goal"]).name) for r in a["rounds"]] == [
+        (0, "goal_re45.h5"), (1, "goal_re45.h5"), (0, "goal_base_re60.h5"), (1, "goal_base_re60.h5")]
+    marks = [(margin(r["lift_ratio"], r["residual_ratio"]), r["round"]) for r in a["rounds"]]
+    assert a["picked_index"] == marks.index(min(marks)) and a["picked"] == a["rounds"][a["picked_index"]]["round"]
+    assert a["picked_goal"] == ("re45" if a["picked_index"] < 2 else "base")
+    assert "re60_goal_base" in json.loads((tmp_path / "stages.json").read_text())
+    for branch in (re60 / "aggregate_hdmd", re60 / "aggregate_hdmd" / "goal_base"):
+        meta = json.loads((branch / "round0" / "model" / "model.json").read_text())
+        assert meta["kind"] == "hdmd" and "init" not in meta  # refitted, not fine-tuned
+        assert str(branch / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]  # on its own branch's run
+    assert (re60 / "aggregate_hdmd" / "mpc" / "spread.json").is_file()
+    assert a["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress")
 
 
 def test_study_options_refuse_what_cannot_run():
@@ -88,7 +110,13 @@ def test_study_options_refuse_what_cannot_run():
         StudyOptions(aggregate_model="hdmd", aggregate_lr=(1e-3,))
     with pytest.raises(ConfigError, match="aggregate_model"):
         StudyOptions(aggregate_model="vbf")
+    with pytest.raises(ConfigError, match="aggregate_goals"):
+        StudyOptions(aggregate_goals=("re45", "re45"))
+    with pytest.raises(ConfigError, match="aggregate_goals"):
+        StudyOptions(aggregate_goals=("steady",))
     with pytest.raises(ConfigError, match="resolution"):
         StudyOptions(resolution=(5,))
     r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml,configs/tiny.toml", "--out", "runs/never"])
     assert r.exit_code == 2 and "same Reynolds number" in r.output
+    r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml", "--lever-re", "60", "--out", "runs/never"])
+    assert r.exit_code == 2 and "lever_re (60.0,) names a Reynolds number no config has" in r.output

@@ -42,7 +42,6 @@ class TinyStudy:
     on the core they leave idle, and the tests that read it run last."""
 
     def __init__(self):
-        import os
         import subprocess
         import sys
         import tempfile
@@ -60,9 +59,6 @@ class TinyStudy:
             # its own process group: a session that ends early stops it and its Dask workers together
             self.proc = subprocess.Popen([sys.executable, "-m", "cli", *self.args], cwd=ROOT, stdout=out, stderr=err,
                                          start_new_session=True)
-        # the study is the longest chain, and its readers wait for it at the end: the tests beside it yield the
-        # cores to it (nice YIELD for this process and all it starts from now on; the study keeps its own)
-        os.nice(YIELD)
 
     def result(self) -> tuple[list[str], Path, dict]:
         """(its arguments, its folder, its --json result), once the process has finished."""
@@ -81,7 +77,6 @@ class TinyStudy:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-YIELD = 4  # the tests' nice beside the tiny study (CFS weight ~2.4x less than the study's nice 0)
 _STUDY: list[TinyStudy] = []  # the session's, when a collected test reads it
 READERS = (ROOT / "tests" / "test_study.py", ROOT / "tests" / "test_cli.py")  # the files whose tests read it
 

@@ -1,5 +1,6 @@
 """koop sim: episode files, interruption, bit-exact resume, goal states."""
 
+import gc
 import json
 from dataclasses import replace
 
@@ -229,6 +230,10 @@ def test_solvers_one_after_another_share_their_flow_s_kernels_and_run_as_new_one
     assert pool  # the run's solver gave its buffers back
     short = replace(cfg, sim=replace(cfg.sim, steady_max=10.0))  # SFD for 10 D/U: enough to leave another state
     run_steady(short, tmp_path / "sfd.h5", sfd=True, progress=False)  # leaves SFD on, another state
+    # a solver gives its buffers back when it is collected (weakref.finalize); one left in a reference cycle
+    # goes at the next collection, which otherwise comes when it comes (a fresh-clone CI run once took a
+    # second buffer set here)
+    gc.collect()
     run_episode(cfg, tmp_path / "again.h5", progress=False)
     assert kernels_for(cfg) is k and {id(b) for b in k._free} == pool  # the same buffers, every time
     with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "again.h5") as b:

@@ -465,7 +465,7 @@ class Demo:
                 trained[stage.removeprefix("train_")] = self.stages.run(
                     stage, {"learn": lc.to_dict(), "obs": cfg.observation.__dict__}, data, [folder / "model.pt"],
                     lambda: train_files(cfg, lc, data, folder, resume=(folder / "checkpoint.pt").exists(),
-                                        device=o.device, progress=o.progress), code="learn")
+                                        device=o.device, progress=o.progress, restart_stale=True), code="learn")
             ec = replace(base_learn.eval, horizons=horizons)
             evaluated[name] = self.stages.run(
                 f"eval_{name}", {"eval": ec.__dict__, "models": set_kinds}, [*folders.values(), *test],

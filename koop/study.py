@@ -227,7 +227,7 @@ class Study:
             self.stages.run(f"re{cfg.flow.re:g}_seed{s}_train", {"learn": lc.to_dict(), "obs": cfg.observation.__dict__},
                         data, [model / "model.pt"],
                         lambda: train_files(cfg, lc, data, model, resume=(model / "checkpoint.pt").exists(),
-                                            progress=self.progress), code="learn")
+                                            progress=self.progress, restart_stale=True), code="learn")
             sp = self.mpc_spread(f"re{cfg.flow.re:g}_seed{s}_mpc", cfg, mc, model, goal, folder,
                                  folder / f"seed{s}" / "mpc", d["starts"])
             phases.append(sp["spread"])

@@ -33,7 +33,7 @@ class ModelConfig:
     forced: bool = True
     """Learn a global input matrix B (c_{t+1} = A c_t + B u_t); False: unforced, no B."""
     pod: bool = False
-    """Koopman and Takeishi: a linear POD path beside the encoder and decoder, c = Phi x + E(x),
+    """Koopman, Takeishi and the VBF: a linear POD path beside the encoder and decoder, c = Phi x + E(x),
     x^ = Phi^T c + G(c), starting from the POD projection (``learn.model``)."""
     global_a: bool = False
     """Koopman: one learned A for all windows (a parameter like B; with ``pod`` it starts at the DMD
@@ -50,6 +50,12 @@ class ModelConfig:
     """VBF: width of the LSTM and of the one-hidden-layer networks."""
     delays: int = 4
     """hdmd: d, the earlier coefficient vectors and inputs in the state (s_t = a_t .. a_{t-d}, u_{t-1} .. u_{t-d})."""
+    rollout: int = 0
+    """hdmd: after the one-step ridge fit, refine M and b on the error of rollouts this many steps long
+    from every training frame (``learn.hankel.refine``); 0: the one-step fit alone."""
+    rollout_iters: int = 50
+    """hdmd with ``rollout``: L-BFGS iterations of the refinement (the iterate with the lowest rollout
+    error on the validation frames is kept)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -66,6 +72,9 @@ class ModelConfig:
         if not isinstance(self.delays, int) or not 0 <= self.delays <= 16:
             raise ConfigError(f"model.delays = {self.delays!r} must be an integer in [0, 16] (the history holds 16 "
                               "transitions)")
+        if self.rollout < 0 or self.rollout_iters < 1:
+            raise ConfigError(f"model.rollout = {self.rollout} must be >= 0 (0: one-step fit) and model.rollout_iters "
+                              f"= {self.rollout_iters} >= 1")
 
 
 @dataclass(frozen=True)

@@ -39,8 +39,9 @@ class DMDModel:
 
     @classmethod
     def fit(cls, config: LearnConfig, episodes: list[EpisodeArrays], frames: list[tuple[int, int]],
-            norm: Normaliser, meta: dict) -> "DMDModel":
-        """POD of the given training frames (episode, index), then least squares on their consecutive pairs."""
+            norm: Normaliser, meta: dict, val_frames: list[tuple[int, int]] | None = None) -> "DMDModel":
+        """POD of the given training frames (episode, index), then least squares on their consecutive pairs
+        (``val_frames`` unused: nothing is selected)."""
         r, forced = config.model.latent, config.model.forced
         z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
         modes, energy = pod(z, r)  # (r, D)
@@ -70,7 +71,7 @@ class DMDModel:
         obs = meta["observation"]
         meta = {**meta, "channels": list(obs["channels"]), "grid": [obs["ny"], obs["nx"]]}
         frames = {k: sorted({(e, i + j) for e, i in split[k] for j in range(window)}) for k in ("train", "val")}
-        model = cls.fit(config, episodes, frames["train"], norm, meta)
+        model = cls.fit(config, episodes, frames["train"], norm, meta, val_frames=frames["val"])
         errs = [model.one_step_error(episodes, frames[k] or frames["train"]) for k in ("train", "val")]
         hist = {"epoch": [1], "train": [errs[0]], "val": [errs[1]], "lr": [0.0], "wall_s": [time.perf_counter() - t0]}
         model.meta["history"] = hist

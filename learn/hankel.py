@@ -75,6 +75,70 @@ def augmented(m: torch.Tensor, b: torch.Tensor, r: int, d: int) -> tuple[torch.T
     return a, bs
 
 
+def runs(coef: torch.Tensor, episodes: list[EpisodeArrays], frames: list[tuple[int, int]], d: int,
+         k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every run of d + 1 + k consecutive frames among ``frames`` (coefficients ``coef`` (N, r), one row per
+    frame): c (P, d + 1 + k, r), a_{t-d} .. a_{t+k}, and u (P, d + k), u_{t-d} .. u_{t+k-1}."""
+    pos = {f: j for j, f in enumerate(frames)}
+    rows = [(e, i) for e, i in frames if all((e, i + j) in pos for j in range(-d, k + 1))]
+    idx = torch.tensor([[pos[(e, i + j)] for j in range(-d, k + 1)] for e, i in rows], dtype=torch.long)
+    c = coef[idx.reshape(len(rows), d + 1 + k)]
+    u = torch.tensor([[float(episodes[e].u[i + j]) for j in range(-d, k)] for e, i in rows], dtype=torch.float64)
+    return c, u.reshape(len(rows), d + k)
+
+
+def roll(mb: torch.Tensor, c: torch.Tensor, u: torch.Tensor, d: int) -> torch.Tensor:
+    """The k-step prediction of every run from its true delay state: mb = [M b] (r, n_s + 1), c (P, d + 1 + k, r),
+    u (P, d + k) -> (P, k, r), a_{t+1} .. a_{t+k}; each predicted a enters the next state in place of the truth."""
+    k = c.shape[1] - d - 1
+    past = [c[:, d - j] for j in range(d + 1)]  # a_t, a_{t-1}, .., a_{t-d}
+    pred = []
+    for step in range(k):
+        ins = u[:, step: step + d + 1].flip(1)  # u_t, u_{t-1}, .., u_{t-d} of this step
+        s = torch.cat(past + [ins[:, 1:], ins[:, :1]], dim=1)  # [s_t, u_t] (P, n_s + 1)
+        nxt = s @ mb.T
+        pred.append(nxt)
+        past = [nxt] + past[:-1]
+    return torch.stack(pred, dim=1)
+
+
+def refine(mb: torch.Tensor, train: tuple[torch.Tensor, torch.Tensor], val: tuple[torch.Tensor, torch.Tensor] | None,
+           d: int, ridge: float, iters: int) -> tuple[torch.Tensor, dict]:
+    """[M b] (r, n_s + 1) refined by L-BFGS (strong Wolfe line search) on the k-step rollout objective
+
+        J(M, b) = 1/P sum_runs 1/k sum_{j=1..k} ||a^_{t+j} - a_{t+j}||^2 + ridge / P ||[M b]||^2,
+
+    which for k = 1 is the one-step ridge objective the fit starts from (so J only falls from there). The
+    iterate of the lowest validation rollout error (``val``; without it, J) is returned, with the history."""
+    c, u = train
+    p = len(c)
+    x = mb.detach().contiguous().clone().requires_grad_(True)  # L-BFGS flattens the parameter: row-major
+    opt = torch.optim.LBFGS([x], lr=1.0, max_iter=1, max_eval=25, history_size=20,
+                            line_search_fn="strong_wolfe")  # max_eval: the line search's evaluations per step
+
+    def objective() -> torch.Tensor:
+        opt.zero_grad()
+        loss = ((roll(x, c, u, d) - c[:, d + 1:]) ** 2).sum(-1).mean() + ridge / p * (x**2).sum()
+        loss.backward()
+        return loss
+
+    def score(w: torch.Tensor) -> float:
+        with torch.no_grad():
+            if val is None:
+                return float(((roll(w, c, u, d) - c[:, d + 1:]) ** 2).sum(-1).mean())
+            return float(((roll(w, val[0], val[1], d) - val[0][:, d + 1:]) ** 2).sum(-1).mean())
+
+    best, best_score, hist = mb.clone(), score(mb), {"train": [], "val": [], "runs": p}
+    hist["val"].append(best_score)
+    for _ in range(iters):
+        hist["train"].append(float(opt.step(objective).detach()))
+        hist["val"].append(score(x.detach()))
+        if hist["val"][-1] < best_score:
+            best, best_score = x.detach().clone(), hist["val"][-1]
+    hist["best_iter"] = hist["val"].index(best_score)
+    return best, hist
+
+
 @dataclass
 class DelayedDynamics(LinearDynamics):
     """The augmented system from the state at frame d + 1 (``c1``), and the d frames before it."""
@@ -107,27 +171,32 @@ class HankelDMDModel(DMDModel):
 
     @classmethod
     def fit(cls, config: LearnConfig, episodes: list[EpisodeArrays], frames: list[tuple[int, int]],
-            norm: Normaliser, meta: dict) -> "HankelDMDModel":
-        """POD of the training frames (episode, index), then ridge least squares on every run of
-        d + 2 consecutive ones."""
+            norm: Normaliser, meta: dict, val_frames: list[tuple[int, int]] | None = None) -> "HankelDMDModel":
+        """POD of the training frames (episode, index), ridge least squares on every run of d + 2 consecutive
+        ones, then (``model.rollout`` = K > 0) the refinement on K-step rollouts (``refine``; the iterate kept
+        is the one of the lowest rollout error on ``val_frames``, projected on the same modes)."""
         if not config.model.forced:
             raise ModelError("model.kind = 'hdmd' is a model with inputs: set model.forced = true (or use 'dmd')")
-        r, d = config.model.latent, config.model.delays
+        r, d, k = config.model.latent, config.model.delays, config.model.rollout
         z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
         modes, energy = pod(z, r)  # (r, D)
-        coef = z @ modes.T  # (N, r)
-        pos = {f: k for k, f in enumerate(frames)}
-        rows = [(e, i) for e, i in frames if all((e, i + j) in pos for j in range(-d, 2))]
-        if not rows:
+        c, u = runs(z @ modes.T, episodes, frames, d, 1)
+        if not len(c):
             raise ModelError(f"no run of {d + 2} consecutive training frames for model.delays = {d}: lower it")
-        c = torch.stack([coef[[pos[(e, i + j)] for j in range(-d, 1)]] for e, i in rows])  # (P, d + 1, r)
-        u = torch.tensor([[float(episodes[e].u[i + j]) for j in range(-d, 1)] for e, i in rows],
-                         dtype=torch.float64)  # (P, d + 1): u_{t-d} .. u_t
-        s = delay_states(c, u, d)[:, 0]  # (P, n_s)
-        x = torch.cat([s, u[:, -1:]], dim=1)  # (P, n_s + 1)
-        y = coef[[pos[(e, i + 1)] for e, i in rows]]  # (P, r)
-        mb = ridge_fit(x, y, config.train.ridge)  # (r, n_s + 1)
+        s = delay_states(c[:, : d + 1], u, d)[:, 0]  # (P, n_s)
+        mb = ridge_fit(torch.cat([s, u[:, -1:]], dim=1), c[:, -1], config.train.ridge)  # (r, n_s + 1)
         meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(), "pod_energy": energy}
+        if k > 0:
+            train = runs(z @ modes.T, episodes, frames, d, k)
+            if not len(train[0]):
+                raise ModelError(f"no run of {d + k + 1} consecutive training frames for model.delays = {d} and "
+                                 f"model.rollout = {k}: lower them")
+            val = None
+            if val_frames:
+                zv = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in val_frames])))
+                val = runs(zv.flatten(1).double() @ modes.T, episodes, val_frames, d, k)
+            mb, meta["rollout_fit"] = refine(mb, train, val if val and len(val[0]) else None, d,
+                                             config.train.ridge, config.model.rollout_iters)
         return cls(modes.float(), mb[:, :-1].float(), mb[:, -1:].float(), norm, config, meta)
 
     def one_step_error(self, episodes: list[EpisodeArrays], frames: list[tuple[int, int]]) -> float:

@@ -24,7 +24,7 @@ import torch
 from learn.config import LearnConfig, TrainConfig
 from learn.dynamics import LinearDynamics, NetworkModel
 from learn.linear import clip_spectral_radius, fit_a, rollout
-from learn.model import KoopmanAutoencoder
+from learn.model import KoopmanAutoencoder, latent_pairs, pod_frames
 
 
 def koopman_loss(net: KoopmanAutoencoder, frames: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None,
@@ -80,25 +80,11 @@ class KoopmanModel(NetworkModel):
         (consecutive training frames of each episode, ridge ``train.ridge``)."""
         if not self.config.model.pod:
             return
-        net, norm, window = self.net, self.norm, self.config.train.window
-        frames = sorted({(e, i + j) for e, i in split["train"] for j in range(window)})
-        frames = [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(2000, len(frames))).astype(int))]
-        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames])))
-        self.meta["pod_energy"] = net.set_pod(z)
-        if net.a is None:
-            return
-        net.eval()  # the networks' parts are still zero: c = Phi z exactly
-        pairs = []
-        for e in sorted({e for e, _ in frames}):
-            have = sorted(i for ee, i in frames if ee == e)  # each frame encoded once, pairs indexed into it
-            c = torch.cat([net.encoder(norm.apply(torch.from_numpy(episodes[e].frames[have[j: j + 256]])))
-                           for j in range(0, len(have), 256)])
-            row = {i: r for r, i in enumerate(have)}
-            idx = [i for i in have if i + 1 in row]
-            if idx:
-                pairs.append((c[[row[i] for i in idx]], c[[row[i + 1] for i in idx]],
-                              torch.from_numpy(episodes[e].u[idx])[:, None]))
-        net.set_dmd(pairs, self.config.train.ridge)
+        frames = pod_frames(episodes, split, self.config.train.window)
+        self.meta["pod_energy"] = self.net.set_pod(self.norm.apply(torch.from_numpy(
+            np.stack([episodes[e].frames[i] for e, i in frames]))))
+        if self.net.a is not None:  # the networks' parts are still zero: c = Phi z exactly
+            self.net.set_dmd(latent_pairs(self.net.encoder, self.norm, episodes, frames), self.config.train.ridge)
 
     def fit_steps(self, cfg: TrainConfig) -> int:
         """Transitions of a training window A is fitted on."""

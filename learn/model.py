@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
@@ -116,27 +117,15 @@ class KoopmanAutoencoder(nn.Module):
 
     @torch.no_grad()
     def set_dmd(self, pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]], ridge: float = 1.0) -> None:
-        """A (and B) by ridge least squares on consecutive latents: pairs of (c_t (N, k), c_{t+1} (N, k),
-        u_t (N, m) or None), [A B] = C1 Z^T (Z Z^T + lambda I)^-1 with Z = [C0; U0] (with the POD
-        path: DMD on its coefficients). The ridge keeps A small along modes the data hardly excite,
-        where plain least squares leaves a large, non-normal A that the first training step blows up."""
-        x = torch.cat([torch.cat([c0, u], 1) if (u is not None and self.b is not None) else c0
-                       for c0, _, u in pairs]).double()  # (N, k [+ m])
-        y = torch.cat([c1 for _, c1, _ in pairs]).double()
-        ab = ridge_fit(x, y, ridge)  # (k, k [+ m])
-        k = y.shape[1]
-        self.a.copy_(ab[:, :k].float())
-        if self.b is not None and ab.shape[1] > k:
-            self.b.copy_(ab[:, k:].float())
+        """A (and B) from ``dmd_fit`` of consecutive latents (with the POD path: DMD on its coefficients)."""
+        a, b = dmd_fit(pairs, ridge, self.b is not None)
+        self.a.copy_(a.float())
+        if b is not None:
+            self.b.copy_(b.float())
 
     @torch.no_grad()
     def set_pod(self, frames: torch.Tensor) -> float:
-        """Phi from normalised training frames (N, C, H, W): the first ``latent`` right singular
-        vectors; returns the fraction of their energy the modes hold."""
-        vt, energy = pod(frames.flatten(1), self.encoder.pod.shape[0])
-        self.encoder.pod.copy_(vt.float())
-        self.decoder.pod.copy_(vt.float())
-        return energy
+        return set_pod(self.encoder, self.decoder, frames)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """(..., C, H, W) -> (..., latent), frames encoded as one batch."""
@@ -147,3 +136,50 @@ class KoopmanAutoencoder(nn.Module):
         lead = c.shape[:-1]
         x = self.decoder(c.reshape(-1, c.shape[-1]))
         return x.reshape(*lead, *x.shape[-3:])
+
+
+@torch.no_grad()
+def set_pod(encoder: Encoder, decoder: Decoder, frames: torch.Tensor) -> float:
+    """Phi of both POD paths from normalised training frames (N, C, H, W): the first ``latent`` right
+    singular vectors; returns the fraction of their energy the modes hold."""
+    vt, energy = pod(frames.flatten(1), encoder.pod.shape[0])
+    encoder.pod.copy_(vt.float())
+    decoder.pod.copy_(vt.float())
+    return energy
+
+
+def dmd_fit(pairs: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]], ridge: float,
+            forced: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(A (k, k), B (k, m) or None) by ridge least squares on consecutive latents: pairs of (c_t (N, k),
+    c_{t+1} (N, k), u_t (N, m) or None), [A B] = C1 Z^T (Z Z^T + lambda I)^-1 with Z = [C0; U0]. The ridge
+    keeps A small along modes the data hardly excite, where plain least squares leaves a large,
+    non-normal A that the first training step blows up."""
+    x = torch.cat([torch.cat([c0, u], 1) if (u is not None and forced) else c0 for c0, _, u in pairs]).double()
+    y = torch.cat([c1 for _, c1, _ in pairs]).double()
+    ab = ridge_fit(x, y, ridge)  # (k, k [+ m])
+    k = y.shape[1]
+    return ab[:, :k], (ab[:, k:] if forced and ab.shape[1] > k else None)
+
+
+def pod_frames(episodes, split: dict, window: int, cap: int = 2000) -> list[tuple[int, int]]:
+    """Up to ``cap`` evenly spaced (episode, index) frames of the training windows: what Phi is fitted on."""
+    frames = sorted({(e, i + j) for e, i in split["train"] for j in range(window)})
+    return [frames[k] for k in np.unique(np.linspace(0, len(frames) - 1, min(cap, len(frames))).astype(int))]
+
+
+@torch.no_grad()
+def latent_pairs(encoder: nn.Module, norm, episodes, frames: list[tuple[int, int]]) -> list[tuple]:
+    """(c_t, c_{t+1}, u_t (N, 1)) per episode over the consecutive pairs among ``frames``, each frame encoded
+    once (in batches of 256) by ``encoder`` on normalised frames."""
+    encoder.eval()
+    pairs = []
+    for e in sorted({e for e, _ in frames}):
+        have = sorted(i for ee, i in frames if ee == e)
+        c = torch.cat([encoder(norm.apply(torch.from_numpy(episodes[e].frames[have[j: j + 256]])))
+                       for j in range(0, len(have), 256)])
+        row = {i: r for r, i in enumerate(have)}
+        idx = [i for i in have if i + 1 in row]
+        if idx:
+            pairs.append((c[[row[i] for i in idx]], c[[row[i + 1] for i in idx]],
+                          torch.from_numpy(episodes[e].u[idx])[:, None]))
+    return pairs

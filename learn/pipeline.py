@@ -56,8 +56,12 @@ class TrainingRun:
 
 
 def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Path, resume: bool = False,
-                device: str = "cpu", progress: bool = True, init: Path | None = None) -> TrainingRun:
+                device: str = "cpu", progress: bool = True, init: Path | None = None,
+                restart_stale: bool = False) -> TrainingRun:
     """Train ``cfg.model.kind`` on the episode files; the model folder is ``out_dir``.
+
+    ``resume``: continue its ``checkpoint.pt``; ``restart_stale``: train afresh over one of another config or
+    data set instead of refusing it (the demo's and the study's stages, rerun when their inputs change).
 
     ``init``: a model folder of the same architecture to start from (its weights and its
     normaliser; an input matrix B it lacks starts at zero), e.g. a forced model from an
@@ -75,7 +79,8 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if start is not None:
         meta["init"] = {"from": str(init), "data": start.meta.get("data", {}).get("hashes", [])}
     t0 = time.perf_counter()
-    model, hist = train_into_folder(cfg, episodes, split, norm, meta, Path(out_dir), resume, device, progress, start)
+    model, hist = train_into_folder(cfg, episodes, split, norm, meta, Path(out_dir), resume, device, progress, start,
+                                    restart_stale)
     return training_result(cfg, out_dir, model, hist, meta, time.perf_counter() - t0, warnings)
 
 
@@ -132,7 +137,7 @@ def training_meta(sim_cfg: Config, tc: TrainConfig, data: list[Path], episodes: 
 
 def train_model(cfg: LearnConfig, episodes: list[EpisodeArrays], split: dict, norm: Normaliser, meta: dict,
                 out_dir: Path, resume: bool = False, device: str = "cpu", progress: bool = False,
-                init: DynamicsModel | None = None) -> tuple[DynamicsModel, dict]:
+                init: DynamicsModel | None = None, restart_stale: bool = False) -> tuple[DynamicsModel, dict]:
     """A new model of ``cfg.model.kind`` and its history, saved as the folder ``out_dir``: a network
     trained by ``learn.train.train`` (from ``init``'s weights, else set up on the training data); DMD
     and hdmd fitted in closed form (``fit_new``)."""
@@ -140,18 +145,19 @@ def train_model(cfg: LearnConfig, episodes: list[EpisodeArrays], split: dict, no
     if not issubclass(cls, NetworkModel):
         return cls.fit_new(cfg, episodes, split, norm, meta, out_dir, init=init)
     model = cls.for_training(cfg, episodes, split, norm, meta, init)
-    return model, train(model, episodes, split, cfg.train, out_dir, resume=resume, device=device, progress=progress)
+    return model, train(model, episodes, split, cfg.train, out_dir, resume=resume, device=device, progress=progress,
+                        restart_stale=restart_stale)
 
 
 def train_into_folder(cfg: LearnConfig, episodes: list[EpisodeArrays], split: dict, norm: Normaliser, meta: dict,
                       out_dir: Path, resume: bool, device: str, progress: bool,
-                      start: DynamicsModel | None) -> tuple[DynamicsModel, dict]:
+                      start: DynamicsModel | None, restart_stale: bool = False) -> tuple[DynamicsModel, dict]:
     """``train_model``; a run that fails before its first model was saved (e.g. a non-finite loss in the
     first epoch) leaves no empty model folder behind."""
     made = not out_dir.exists()
     try:
         return train_model(cfg, episodes, split, norm, meta, out_dir, resume=resume, device=device,
-                           progress=progress, init=start)
+                           progress=progress, init=start, restart_stale=restart_stale)
     except ModelError:
         if made and not (out_dir / "model.pt").exists():
             shutil.rmtree(out_dir, ignore_errors=True)

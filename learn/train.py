@@ -314,17 +314,22 @@ def finish(model: NetworkModel, run: RunState, cfg: TrainConfig, budget: Budget,
 
 def train(model: NetworkModel, episodes: list[EpisodeArrays], split: dict[str, list[tuple[int, int]]],
           cfg: TrainConfig, out_dir: Path, resume: bool = False, device: str = "cpu",
-          progress: bool = False, on_epoch=None) -> dict:
+          progress: bool = False, on_epoch=None, restart_stale: bool = False) -> dict:
     """Train ``model`` in place (ending with its best validation weights); returns the history.
 
-    ``resume``: continue from ``out_dir/checkpoint.pt`` where there is one; ``on_epoch(epochs done,
-    history)`` after every epoch."""
+    ``resume``: continue from ``out_dir/checkpoint.pt`` where there is one; one of another config or data
+    set is refused, or with ``restart_stale`` (a pipeline stage rerun after its inputs changed) trained over
+    afresh, and said so. ``on_epoch(epochs done, history)`` after every epoch."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     run = start_run(model, cfg, device)
     key = resume_key(model.meta)
-    if resume and (out_dir / "checkpoint.pt").exists():
-        resume_run(run, model.net, out_dir / "checkpoint.pt", key, device)
+    ckpt = out_dir / "checkpoint.pt"
+    if resume and ckpt.exists():
+        if restart_stale and load_torch(ckpt, "delete it", device).get("meta") != key:
+            Console(file=sys.stderr).print(f"{ckpt}: of another config or data set; training afresh")
+        else:
+            resume_run(run, model.net, ckpt, key, device)
     budget = Budget.of(cfg, len(list(batches(split["train"], cfg, None))))
     setup = TrainingSetup(model, episodes, split["train"], split["val"] or split["train"], cfg, device, budget)
     start_clock(run, cfg, budget)

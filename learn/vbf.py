@@ -18,6 +18,13 @@ rising linearly from 0.01 to 1 over the first ``train.kl_anneal`` epochs (1 in v
 The standard deviations are exp(log sigma) + 1e-3 and samples are clipped to [-10, 10], as
 in the paper's code; the posterior heads start at sigma ~ 0.05 (log sigma bias -3).
 
+With ``model.pod`` (as Deep Koopman's and Takeishi's) the encoder and decoder get the same linear POD
+path (``learn.model``), z_1 = f_1 + h(w_1) starts at the first frame's features (h's last layer at
+zero), and every base A_k, B_k starts at the DMD fit of the POD coefficients (``learn.model.dmd_fit``,
+as Deep Koopman's global A), C_k at a hundredth of its random start: training starts from the linear
+filter that predicts like DMD instead of from the mean field. ``model.pod = false`` is Karl et al.'s
+network.
+
 At test time (``history`` = T steps, the paper: 32) the filter reconstructs the steps it saw
 with the posterior means of w, then predicts with w_t = 0, the prior mean (deterministic, so
 that every evaluation of a model gives the same numbers).
@@ -27,12 +34,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
 from learn.config import LearnConfig, TrainConfig
 from learn.dynamics import NetworkModel
-from learn.model import Decoder, Encoder
+from learn.model import Decoder, Encoder, dmd_fit, latent_pairs, pod_frames, set_pod
 
 
 def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,10 +56,11 @@ def kl_standard_normal(mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
 
 class VBFNet(nn.Module):
     def __init__(self, channels: int, height: int, width: int, widths: tuple[int, ...], latent: int,
-                 noise: int, mixtures: int, hidden: int, inputs: int):
+                 noise: int, mixtures: int, hidden: int, inputs: int, pod: bool = False):
         super().__init__()
-        self.encoder = Encoder(channels, height, width, widths, latent)  # x -> f
-        self.decoder = Decoder(channels, height, width, widths, latent)  # z -> x^
+        self.encoder = Encoder(channels, height, width, widths, latent, pod)  # x -> f
+        self.decoder = Decoder(channels, height, width, widths, latent, pod)  # z -> x^
+        self.pod = pod  # z_1 = f_1 + h(w_1)
         self.lstm = nn.LSTM(latent, hidden, batch_first=True, bidirectional=True)
         self.to_w1 = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2 * noise))
         self.to_z1 = nn.Sequential(nn.Linear(noise, hidden), nn.ReLU(), nn.Linear(hidden, latent))
@@ -64,6 +73,16 @@ class VBFNet(nn.Module):
         self.inputs = inputs
         for head in (self.to_w1[-1], self.recognition[-1]):  # start from narrow posteriors, std ~ 0.05:
             nn.init.constant_(head.bias[noise:], -3.0)  # unit-variance samples would drown z_1 at first
+        if pod:  # z_1 starts at f_1
+            nn.init.zeros_(self.to_z1[-1].weight), nn.init.zeros_(self.to_z1[-1].bias)
+
+    @torch.no_grad()
+    def set_linear_start(self, a: torch.Tensor, b: torch.Tensor | None) -> None:
+        """Every base A_k = a (k, k), B_k = b (k, m); C_k scaled by 1/100: the filter starts as the linear model."""
+        self.a.copy_(a.float().expand_as(self.a))
+        if b is not None and self.b is not None:
+            self.b.copy_(b.float().expand_as(self.b))
+        self.c.mul_(0.01)
 
     def initial(self, f: torch.Tensor, sample: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """f (B, T, F) -> z_1 (B, k) and q(w_1) mean, std (B, noise)."""
@@ -71,7 +90,8 @@ class VBFNet(nn.Module):
         h = out.shape[-1] // 2
         mean, std = _gaussian(self.to_w1(torch.cat([out[:, -1, :h], out[:, 0, h:]], dim=-1)))
         w1 = (mean + std * torch.randn_like(std)).clamp(-10, 10) if sample else mean
-        return self.to_z1(w1), mean, std
+        z1 = self.to_z1(w1)
+        return (z1 + f[:, 0] if self.pod else z1), mean, std
 
     def step(self, z: torch.Tensor, u: torch.Tensor | None, w: torch.Tensor) -> torch.Tensor:
         """z_{t+1} = A_t z_t + B_t u_t + C_t w_t; z (B, k), u (B, m) or None, w (B, noise)."""
@@ -114,7 +134,19 @@ class VBFModel(NetworkModel):
     def make_net(cls, config: LearnConfig, channels: int, grid: tuple[int, int]) -> VBFNet:
         m = config.model
         return VBFNet(channels, grid[0], grid[1], m.widths, m.latent, m.noise, m.mixtures, m.hidden,
-                      1 if m.forced else 0)
+                      1 if m.forced else 0, m.pod)
+
+    @torch.no_grad()
+    def prepare(self, episodes, split) -> None:
+        """``model.pod``: Phi from the training frames, then every A_k, B_k at the DMD fit of their POD
+        coefficients (ridge ``train.ridge``), as Deep Koopman's ``prepare``."""
+        if not self.config.model.pod:
+            return
+        frames = pod_frames(episodes, split, self.config.train.window)
+        self.meta["pod_energy"] = set_pod(self.net.encoder, self.net.decoder, self.norm.apply(torch.from_numpy(
+            np.stack([episodes[e].frames[i] for e, i in frames]))))
+        pairs = latent_pairs(self.net.encoder, self.norm, episodes, frames)
+        self.net.set_linear_start(*dmd_fit(pairs, self.config.train.ridge, self.net.inputs > 0))
 
     @property
     def history(self) -> int:

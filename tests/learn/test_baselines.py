@@ -134,3 +134,33 @@ def test_every_model_is_evaluated_through_the_same_interface(tmp_path):
     np.testing.assert_array_equal(renamed.errors["zzz"]["rel"], r.errors["vbf"]["rel"])
     np.testing.assert_array_equal(renamed.errors["yyy"]["fluct"], r.errors["takeishi"]["fluct"])
     assert isinstance(models["takeishi"], TakeishiModel) and isinstance(models["vbf"], VBFModel)
+
+
+def test_the_vbf_with_the_pod_path_starts_as_the_linear_filter_of_dmd_and_predicts_before_training():
+    """``model.pod``: z_1 is the first frame's POD coefficients, every A_k, B_k the DMD fit on them, so that
+    the untrained filter predicts like DMD; Karl et al.'s start (no POD path) predicts the mean field."""
+    import dataclasses
+
+    from learn.model import dmd_fit, latent_pairs, pod_frames
+
+    err = {}
+    for pod in (False, True):
+        eps, split, cfg, norm = _data("vbf")
+        cfg = LearnConfig(model=dataclasses.replace(cfg.model, pod=pod), train=cfg.train)
+        torch.manual_seed(0)
+        model = VBFModel.build(cfg, ["a", "b"], (16, 32), {"data": {"hashes": ["x"]}}, norm)
+        model.prepare(eps, split)
+        x, u = torch.from_numpy(eps[0].frames[None, 60:90]), torch.from_numpy(eps[0].u[None, 60:90])
+        f = model.encode(x)
+        dyn = model.fit_dynamics(f[:, :9], u[:, :8])
+        pred = model.decode(model.rollout(dyn, u, 30))
+        err[pod] = float((pred - x).abs().mean() / (x - x.mean(1, keepdim=True)).abs().mean())
+        if pod:
+            z = norm.apply(x[0]).flatten(1) @ model.net.encoder.pod.T.double().float()
+            torch.testing.assert_close(f[0], z, atol=1e-5, rtol=1e-4)  # the networks' parts start at zero
+            torch.testing.assert_close(dyn.z[:, 0], f[:, 0], atol=1e-5, rtol=1e-4)  # z_1 = f_1
+            a, b = dmd_fit(latent_pairs(model.net.encoder, norm, eps, pod_frames(eps, split, 9)), cfg.train.ridge, True)
+            for k in range(cfg.model.mixtures):
+                torch.testing.assert_close(model.net.a[k], a.float())
+                torch.testing.assert_close(model.net.b[k], b.float())
+    assert err[True] < 0.5 * err[False] and err[False] > 0.8, err

@@ -8,7 +8,8 @@ import torch
 from learn.config import ConfigError, LearnConfig, ModelConfig, TrainConfig
 from learn.data import EpisodeArrays, Normaliser, split_windows
 from learn.evaluate import control_predict, predict
-from learn.hankel import HankelDMDModel, augmented, clip_growing, delay_states
+from learn.dynamics import LinearDynamics
+from learn.hankel import HankelDMDModel, augmented, clip_growing, delay_states, refine, roll, runs
 from learn.linear import clip_spectral_radius
 from learn.registry import load_model
 from learn.dmd import DMDModel
@@ -75,9 +76,51 @@ def test_an_exact_delayed_linear_system_is_recovered_where_one_step_dmd_is_not(t
     assert float((view - frames[:, 16:33]).abs().max()) < 1e-3
 
 
+def test_the_refinement_s_rollout_is_the_augmented_system_s_and_its_runs_are_consecutive_frames():
+    r, d, k = 3, 2, 6
+    g = torch.Generator().manual_seed(1)
+    mb = 0.3 * torch.randn(r, r * (d + 1) + d + 1, generator=g, dtype=torch.float64)
+    c, u = torch.randn(5, d + 1 + k, r, generator=g, dtype=torch.float64), torch.randn(5, d + k, generator=g, dtype=torch.float64)
+    a_s, b_s = augmented(mb[:, :-1], mb[:, -1:], r, d)
+    s0 = delay_states(c[:, : d + 1], u[:, :d], d)[:, 0]  # the true delay state at a_t
+    ref = LinearDynamics(a_s.expand(5, -1, -1), b_s, s0).rollout(u[:, d:], k + 1)[:, 1:, :r]  # a_{t+1} .. a_{t+k}
+    torch.testing.assert_close(roll(mb, c, u, d), ref)
+    ep = _delayed_episode()
+    frames = [(0, i) for i in range(10)] + [(0, i) for i in range(20, 23)]  # a gap: no run crosses it
+    cr, ur = runs(torch.arange(13.0)[:, None].double(), [ep], frames, d=1, k=2)
+    assert cr.shape == (7, 4, 1) and ur.shape == (7, 3)  # runs of 4 frames in 0..9; none in the 3 frames 20..22
+    torch.testing.assert_close(cr[0, :, 0], torch.tensor([0.0, 1, 2, 3], dtype=torch.float64))
+    torch.testing.assert_close(ur[-1], torch.from_numpy(ep.u[6:9]).double())
+
+
+def test_the_rollout_refinement_lowers_the_long_range_error_of_a_fit_to_noisy_frames(tmp_path):
+    """Measurement noise biases the one-step least squares (errors in the regressors); fitting 32-step
+    rollouts instead lowers the 64-step error on clean data, and the objective falls at every L-BFGS step."""
+    import dataclasses
+    clean = _delayed_episode()
+    rng = np.random.default_rng(5)
+    noisy = dataclasses.replace(clean, frames=(clean.frames + 0.3 * rng.normal(size=clean.frames.shape)).astype(np.float32))
+    test = _delayed_episode(seed=1)
+    frames, u = torch.from_numpy(test.frames[None, 100:165]), torch.from_numpy(test.u[None, 100:165])
+    err = {}
+    for k in (0, 32):
+        cls, cfg, split, norm, meta = _fit("hdmd", 1, [noisy])
+        cfg = LearnConfig(model=dataclasses.replace(cfg.model, rollout=k, rollout_iters=8), train=cfg.train)
+        model = cls.fit_new(cfg, [noisy], split, norm, meta, tmp_path / str(k))[0]
+        pred = predict(model, frames, u, history=16, steps=64)
+        err[k] = float((pred - frames[:, :64]).abs().sum() / (frames[:, :64] - 1.0).abs().sum())
+    hist = model.meta["rollout_fit"]
+    assert all(b <= a + 1e-12 for a, b in zip(hist["train"], hist["train"][1:])), hist["train"]
+    assert 0 < hist["best_iter"] <= 8 and hist["runs"] > 200
+    assert err[32] < 0.85 * err[0], err
+    assert load_model(tmp_path / "32").meta["rollout_fit"]["best_iter"] == hist["best_iter"]
+
+
 def test_the_delays_are_refused_out_of_range_and_the_model_needs_inputs(tmp_path):
     with pytest.raises(ConfigError, match="model.delays"):
         ModelConfig(kind="hdmd", delays=-1)
+    with pytest.raises(ConfigError, match="model.rollout"):
+        ModelConfig(kind="hdmd", rollout=-1)
     eps = [_delayed_episode()]
     cls, cfg, split, norm, meta = _fit("hdmd", 1, eps)
     cfg = LearnConfig(model=ModelConfig(kind="hdmd", latent=R, delays=1, forced=False), train=cfg.train)

@@ -54,6 +54,8 @@ def test_tiny_training_lowers_the_loss(tmp_path, bf16):
 
 
 def test_checkpoint_resume_continues_the_same_run(tmp_path):
+    from learn.train import resume_key
+
     eps, split, tc, model = _setup(4)
     full = train(model, eps, split, tc, tmp_path / "a")
     eps, split, tc2, model2 = _setup(2)
@@ -68,6 +70,9 @@ def test_checkpoint_resume_continues_the_same_run(tmp_path):
     model4.meta["data"] = {"hashes": ["other"]}
     with pytest.raises(ValueError, match="another config or data set"):
         train(model4, eps, split, tc, tmp_path / "b", resume=True)
+    fresh = train(model4, eps, split, tc, tmp_path / "b", resume=True, restart_stale=True)  # a stage rerun on new data
+    assert fresh["epoch"] == [1, 2, 3, 4]
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["meta"] == resume_key(model4.meta)
 
 
 def test_saved_model_predicts_the_same_after_loading(tmp_path):

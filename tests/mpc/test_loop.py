@@ -230,7 +230,8 @@ def test_pcontrol_cli_runs_and_refuses_bad_probes(tiny):
 
 
 def test_pcontrol_sweep_2x2_on_a_local_cluster_resumes_after_a_file_is_deleted(tiny):
-    args = ["pcontrol", "sweep", "--x", "2,3", "--gain", "0,0.4", "--steps", "12", "--workers", "2",
+    # one worker: a LocalCluster all the same, and one Taichi compile instead of two (the suite is CPU-bound)
+    args = ["pcontrol", "sweep", "--x", "2,3", "--gain", "0,0.4", "--steps", "12", "--workers", "1",
             "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(tiny / "sweep"),
             "--json", "--quiet"]
     d = _ok(args)
@@ -293,7 +294,7 @@ def test_phase_leads_span_half_a_period_in_whole_solver_steps():
 
 
 def test_starts_2_runs_two_phases_each_against_its_own_reference(tiny):
-    d = _ok(["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "8", "--starts", "2", "--workers", "2",
+    d = _ok(["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "8", "--starts", "2", "--workers", "1",
              "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(tiny / "spread"),
              "--json", "--quiet"])
     assert d["starts"] == 2 and len(d["phases"]) == 2 and d["leads"][0] == 0.0 < d["leads"][1] < d["period"] / 2

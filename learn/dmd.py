@@ -89,6 +89,10 @@ class DMDModel:
         c1 = c @ self.a.T + (u @ self.b.T if self.b is not None else 0.0)
         return float(((self.norm.apply(self.decode(c1)) - self.norm.apply(x1)) ** 2).mean())
 
+    def last_seen(self, history: int) -> int:
+        """The prediction starts from the first frame's coefficients (A and B are global): frame 0."""
+        return 0
+
     def to(self, device: str) -> "DMDModel":
         return self  # a few small matrices: stays on the CPU
 

@@ -24,7 +24,10 @@ the T steps; the references: the mean field and the newest frame held. Every sum
 for all sequences and per signal kind (``EpisodeArrays.signal``: steps, feedback, mpc, ...).
 
 Mean and std over the sequences. A horizon h summarises steps 1..h: ``_mean`` averages the
-across-sequence mean over them, ``_max`` is its largest value; the table gives the
+across-sequence mean over them, ``_max`` is its largest value; ``ahead_fluct_mean`` the fluctuation error
+over the h steps after the last frame whose truth the model's prediction uses (``last_seen``: frame 0 for a
+global linear model, d for the delay model, the history's n for a refitted A or a filter), so that models
+that see different numbers of frames are compared at the same lead times; the table gives the
 across-sequence mean at single steps (``eval.table_steps``). Sequences that share frames are
 not independent samples: for each horizon the sequences are grouped into blocks of overlapping
 ones (a new block wherever a sequence shares no frame of steps 0..h with the previous block),
@@ -38,7 +41,7 @@ from __future__ import annotations
 
 import csv
 import textwrap
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +116,14 @@ def y_velocity(x: np.ndarray, channels: list[str]) -> np.ndarray | None:
 def model_history(model: DynamicsModel, default: int) -> int:
     """Transitions the model fits its dynamics on: its own ``history``, else the evaluation's."""
     return getattr(model, "history", None) or default
+
+
+def last_seen(model: DynamicsModel, history: int) -> int:
+    """The last frame of a sequence whose truth the model's prediction uses, given ``history`` transitions:
+    the model's ``last_seen(history)`` (a global linear model: its initial state's frame), else ``history``
+    (dynamics fitted on it, or a filter run through it)."""
+    own = getattr(model, "last_seen", None)
+    return int(own(history)) if callable(own) else history
 
 
 def predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor, history: int, steps: int,
@@ -359,9 +370,11 @@ class Evaluation:
     independent_sequences: dict[str, int]  # horizon -> frame-disjoint blocks
     mean_field_from: str | None  # where the mean-field predictor's field came from
     max_radius: dict[str, float | None]  # name -> the eigenvalue clip it predicted with (None: not a model)
+    seen: dict[str, int] = field(default_factory=dict)  # name -> the last frame whose truth it uses (``last_seen``)
 
     def to_dict(self) -> dict:
         return {"models": self.summary, "table": self.table, "sequences": self.sequences, "history": self.history,
+                "last_seen": self.seen,
                 "independent_sequences": self.independent_sequences, "mean_field_from": self.mean_field_from,
                 "horizons": self.horizons, "max_radius": self.max_radius,
                 "by_kind": {k: {kk: v[kk] for kk in ("summary", "sequences", "independent_sequences", "control")}
@@ -391,12 +404,14 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     errs, control_errors, sample = score(episodes, proto, truth_stats, full, view, readout, set(models), chunk)
     starts, horizons, length = proto.starts, proto.horizons, proto.length
     kinds = [episodes[e].signal or "unknown" for e, _ in starts]
-    summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length, starts)
+    seen = {**{name: last_seen(m, proto.history[name]) for name, m in models.items()},
+            **{n: (0 if n == "mean_field" else cfg.history) for n in refs}}
+    summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length, starts, seen)
     by_kind = {}
     for k in sorted(set(kinds)):
         mask = np.array([kk == k for kk in kinds])
         kind_starts = [st for st, kk in zip(starts, kinds) if kk == k]
-        s_k, t_k = _summarise(errs, mask, horizons, cfg.table_steps, length, starts)
+        s_k, t_k = _summarise(errs, mask, horizons, cfg.table_steps, length, starts, seen)
         by_kind[k] = {"summary": s_k, "table": t_k, "sequences": int(mask.sum()),
                       "independent_sequences": {str(h): n_blocks(blocks(kind_starts, h + 1)) for h in horizons},
                       "control": _control_summary(control_errors, mask)}
@@ -413,7 +428,7 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
         control_protocol={"history": proto.n_c, "horizon": proto.t_c, "probe": "decoded, then sampled bilinearly",
                           "lift": "linear read-out of C_L from the decoded frame (learn.evaluate.LiftReadout)",
                           "lift_readout_r2": None if readout is None else readout.r2} if proto.control else None,
-        independent_sequences=independent, mean_field_from=mean_source, max_radius=clip)
+        independent_sequences=independent, mean_field_from=mean_source, max_radius=clip, seen=seen)
 
 
 def _numpy(x: torch.Tensor | None) -> np.ndarray | None:
@@ -464,9 +479,13 @@ def bootstrap_ci(values: np.ndarray, labels: np.ndarray, level: float = 0.9, dra
 
 
 def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, length: int,
-               starts: list[tuple[int, int]]) -> tuple[dict, dict]:
+               starts: list[tuple[int, int]], seen: dict[str, int] | None = None) -> tuple[dict, dict]:
     """Per model: horizon summaries over steps 1..h (with the block-bootstrap interval) and the
-    single-step table, over the sequences ``mask``."""
+    single-step table, over the sequences ``mask``. With ``seen`` (name -> s, ``last_seen``) also the
+    fluctuation error over the h steps after the last frame the prediction uses, steps s + 1..s + h
+    (``ahead_fluct_mean``, ``ahead_fluct_ci90``, ``ahead_from`` = s), where the sequence holds them: the
+    horizon counted from each model's own newest frame, so that a filter that sees 32 frames and a
+    global model that sees one are compared at the same lead times."""
     summary, table = {}, {}
     picked = [st for st, m in zip(starts, mask) if m]
     labels = {h: blocks(picked, h + 1) for h in horizons}
@@ -485,6 +504,11 @@ def _summarise(errs: dict, mask: np.ndarray, horizons: list[int], table_steps, l
                                      "rel_err_ci90": bootstrap_ci(per_seq["rel"], labels[h]),
                                      "fluct_err_ci90": bootstrap_ci(per_seq["fluct"], labels[h]),
                                      "independent": n_blocks(labels[h])}
+            s0 = (seen or {}).get(name)
+            if s0 is not None and s0 + h <= length - 1:
+                ahead = e["fluct"][mask][:, s0 + 1: s0 + h + 1]  # (S, h)
+                summary[name][str(h)].update({"ahead_fluct_mean": float(ahead.mean(0).mean()), "ahead_from": s0,
+                                              "ahead_fluct_ci90": bootstrap_ci(ahead.mean(1), labels[h])})
     return summary, table
 
 
@@ -519,12 +543,16 @@ def table_markdown(result: Evaluation) -> str:
     def block(summary: dict, table: dict) -> list[str]:
         hs = result.horizons
         steps = list(next(iter(table.values())))
-        head = (["model", "history"] + [f"fluct 1..{h} [90 % CI] (n)" for h in hs] + [f"probe v 1..{h}" for h in hs]
-                + [f"paper rel. {t}" for t in steps])
+        h0 = hs[0]
+        head = (["model", "history"] + [f"fluct 1..{h} [90 % CI] (n)" for h in hs]
+                + [f"fluct, the {h0} steps after its last seen frame s [90 % CI] (s)"]
+                + [f"probe v 1..{h}" for h in hs] + [f"paper rel. {t}" for t in steps])
         rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
         for name in summary:
             cells = [name, str(result.history[name])]
             cells += [ci_text(summary[name][str(h)]) for h in hs]
+            a = summary[name][str(h0)]
+            cells += [f"{ci_text(a, 'ahead_fluct', count=False)} ({a['ahead_from']})" if "ahead_fluct_mean" in a else "-"]
             cells += [f"{summary[name][str(h)]['probe_err_mean']:.3f}" for h in hs]
             cells += [f"{100 * table[name][t]['rel_err']:.3g}" for t in steps]
             rows.append("| " + " | ".join(cells) + " |")

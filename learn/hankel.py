@@ -212,6 +212,10 @@ class HankelDMDModel(DMDModel):
         s1 = s @ self.a_s.T + u[:, -1:] @ self.b_s.T
         return float(((self.norm.apply(self.decode(s1)) - self.norm.apply(x1)) ** 2).mean())
 
+    def last_seen(self, history: int) -> int:
+        """The delay state of frame d: frames 0..d."""
+        return self.delays
+
     def state(self, c: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The delay state at the newest of latents c (..., >= d + 1, r) after inputs u (..., >= d)
         (u[..., j] follows c[..., j]) -> (..., n_s)."""

@@ -86,6 +86,11 @@ class KoopmanModel(NetworkModel):
         if self.net.a is not None:  # the networks' parts are still zero: c = Phi z exactly
             self.net.set_dmd(latent_pairs(self.net.encoder, self.norm, episodes, frames), self.config.train.ridge)
 
+    def last_seen(self, history: int) -> int:
+        """With the learned global A (``model.global_a``) the history gives the initial state only: frame 0;
+        else A is fitted on the history's transitions: frame ``history``."""
+        return 0 if getattr(self.net, "a", None) is not None else history
+
     def fit_steps(self, cfg: TrainConfig) -> int:
         """Transitions of a training window A is fitted on."""
         return cfg.fit_steps

@@ -70,6 +70,7 @@ def test_an_exact_delayed_linear_system_is_recovered_where_one_step_dmd_is_not(t
         pred = predict(model, frames, u, history=16, steps=64)  # frames 0..63 of the sequence
         err[kind] = float((pred - frames[:, :64]).abs().sum() / (frames[:, :64] - 1.0).abs().sum())
     assert err["hdmd"] < 1e-3 < 0.1 < err["dmd"], err
+    assert models["hdmd"].last_seen(16) == 1 and models["dmd"].last_seen(16) == 0  # their initial states' frames
     loaded = load_model(tmp_path / "hdmd")  # saved and loaded: the same predictions
     torch.testing.assert_close(predict(loaded, frames, u, 16, 64), predict(models['hdmd'], frames, u, 16, 64))
     view = control_predict(loaded, frames, u, history=16, horizon=16)  # from the newest frame's delay state

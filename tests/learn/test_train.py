@@ -129,6 +129,7 @@ def test_pod_and_global_a_train_stably_and_ignore_the_history(tmp_path):
     d2 = trained.fit_dynamics(torch.cat([c[:, :1], torch.randn(2, 16, 8)], 1), torch.randn(2, 16))
     torch.testing.assert_close(d1.a, d2.a)
     torch.testing.assert_close(d1.c1, d2.c1)
+    assert trained.last_seen(16) == 0  # the evaluation counts its lead times from frame 0
 
 
 def test_budgets_are_counts_and_the_time_cap_says_when_it_bites(tmp_path, capsys):

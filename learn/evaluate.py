@@ -615,6 +615,7 @@ def error_figures(result: Evaluation, folder: Path, title: str = "") -> list[Pat
     import matplotlib.pyplot as plt
 
     paths = []
+    seen = result.seen or result.history  # the last frame whose truth each prediction uses (``last_seen``)
     for h in result.horizons:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.3), dpi=150)
         t = np.arange(h + 1)
@@ -628,17 +629,17 @@ def error_figures(result: Evaluation, folder: Path, title: str = "") -> list[Pat
         axes[1].set_ylabel("fluctuation error [%]")
         axes[1].set_title("$L_1(\\hat x-x)\\,/\\,L_1(x-\\bar x)$", fontsize=10)
         for ax in axes:
-            for n in sorted(set(result.history.values())):  # where each model's fitted steps end
+            for n in sorted(set(seen.values())):  # the last frame each prediction uses
                 ax.axvline(n, color="0.5", ls=":", lw=0.8)
             ax.set_xlabel("time step")
             ax.set_xlim(0, h)
             ax.set_ylim(bottom=0)
             ax.grid(alpha=0.3)
         axes[0].legend()
-        fits = ", ".join(f"{k} {n}" for k, n in result.history.items())
+        fits = ", ".join(f"{k} {n}" for k, n in seen.items())
         # wrapped: with many models the line is wider than the figure and its ends were cut off
         fig.suptitle(textwrap.fill(f"{title} {h}-step prediction, {result.sequences} sequences "
-                                   f"(steps fitted: {fits})".strip(), 100), fontsize=10)
+                                   f"(last frame seen: {fits})".strip(), 100), fontsize=10)
         fig.tight_layout()
         p = folder / f"error_{h}.png"
         paths.append(save_figure(fig, p))

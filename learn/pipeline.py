@@ -267,14 +267,15 @@ def evaluate_tables(run: EvaluationRun) -> list[tuple[str, tuple[str, ...], list
     step, and (for forced models) the MPC's view."""
     result = run.evaluation
     fits = ", ".join(f"{k} {n}" for k, n in result.history.items())
+    seen = ", ".join(f"{k} {n}" for k, n in result.seen.items())
     errors = [(name, h, f"{100 * e['rel_err_mean']:.3f}", f"{100 * e['rel_err_max']:.3f}", ci_text(e),
                f"{100 * e['fluct_err_max']:.1f}", f"{e['probe_err_mean']:.3f}")
               for name, hs in result.summary.items() for h, e in hs.items()]
     steps = list(next(iter(result.table.values())))
     single = [(name, *(f"{100 * row[k]['rel_err']:.3f} / {100 * row[k]['fluct_err']:.1f}" for k in steps))
               for name, row in result.table.items()]
-    tables = [(f"koop evaluate: {result.sequences} sequences, steps fitted: {fits}; eigenvalue clip: "
-               f"{clip_text(result.max_radius)}",
+    tables = [(f"koop evaluate: {result.sequences} sequences, history given: {fits}; last frame seen: {seen}; "
+               f"eigenvalue clip: {clip_text(result.max_radius)}",
                ("model", "horizon", "rel. error mean [%]", "rel. error max [%]",
                 "fluct. error mean [90 % CI] (independent) [%]", "fluct. error max [%]", "probe v error mean"), errors),
               ("mean error at single steps [%]: relative / fluctuation", ("model", *(f"step {k}" for k in steps)), single)]

@@ -62,7 +62,8 @@ def test_relative_error_matches_a_hand_computation(tmp_path):
     s4 = r.summary["first_frame"]["4"]
     assert s4["rel_err_mean"] == pytest.approx(mean[1:5].mean()) and s4["rel_err_max"] == pytest.approx(mean[1:5].max())
     fluct = r.errors["first_frame"]["fluct"].mean(0)  # counted from its last seen frame, the history's 2:
-    assert s4["ahead_from"] == r.seen["first_frame"] == 2 and s4["ahead_fluct_mean"] == pytest.approx(fluct[3:7].mean())
+    assert s4["ahead_from"] == r.seen["first_frame"] == 2
+    assert s4["ahead_fluct_mean"] == pytest.approx(fluct[3:7].mean())
     assert "ahead_fluct_mean" not in r.summary["first_frame"]["8"]  # steps 3..10 do not fit a sequence of 9
     assert r.summary["mean_field"]["8"]["ahead_fluct_mean"] == pytest.approx(r.summary["mean_field"]["8"]["fluct_err_mean"])
 
@@ -70,7 +71,8 @@ def test_relative_error_matches_a_hand_computation(tmp_path):
         def last_seen(self, history):  # a global model: only the initial state
             return 0
 
-    g = evaluate({"global": FromFirstFrame(["rho", "my"], (4, 6))}, [ep], EvalConfig(sequences=3, history=2, horizons=(4, 8)))
+    g = evaluate({"global": FromFirstFrame(["rho", "my"], (4, 6))}, [ep],
+                 EvalConfig(sequences=3, history=2, horizons=(4, 8)))
     assert g.seen["global"] == 0 and g.summary["global"]["8"]["ahead_fluct_mean"] == pytest.approx(
         g.summary["global"]["8"]["fluct_err_mean"])
     path = write_errors_csv(r, tmp_path / "errors.csv")

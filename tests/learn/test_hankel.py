@@ -81,7 +81,8 @@ def test_the_refinement_s_rollout_is_the_augmented_system_s_and_its_runs_are_con
     r, d, k = 3, 2, 6
     g = torch.Generator().manual_seed(1)
     mb = 0.3 * torch.randn(r, r * (d + 1) + d + 1, generator=g, dtype=torch.float64)
-    c, u = torch.randn(5, d + 1 + k, r, generator=g, dtype=torch.float64), torch.randn(5, d + k, generator=g, dtype=torch.float64)
+    c = torch.randn(5, d + 1 + k, r, generator=g, dtype=torch.float64)
+    u = torch.randn(5, d + k, generator=g, dtype=torch.float64)
     a_s, b_s = augmented(mb[:, :-1], mb[:, -1:], r, d)
     s0 = delay_states(c[:, : d + 1], u[:, :d], d)[:, 0]  # the true delay state at a_t
     ref = LinearDynamics(a_s.expand(5, -1, -1), b_s, s0).rollout(u[:, d:], k + 1)[:, 1:, :r]  # a_{t+1} .. a_{t+k}
@@ -100,7 +101,8 @@ def test_the_rollout_refinement_lowers_the_long_range_error_of_a_fit_to_noisy_fr
     import dataclasses
     clean = _delayed_episode()
     rng = np.random.default_rng(5)
-    noisy = dataclasses.replace(clean, frames=(clean.frames + 0.3 * rng.normal(size=clean.frames.shape)).astype(np.float32))
+    noise = 0.3 * rng.normal(size=clean.frames.shape)
+    noisy = dataclasses.replace(clean, frames=(clean.frames + noise).astype(np.float32))
     test = _delayed_episode(seed=1)
     frames, u = torch.from_numpy(test.frames[None, 100:165]), torch.from_numpy(test.u[None, 100:165])
     err = {}

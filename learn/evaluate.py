@@ -404,8 +404,8 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
     errs, control_errors, sample = score(episodes, proto, truth_stats, full, view, readout, set(models), chunk)
     starts, horizons, length = proto.starts, proto.horizons, proto.length
     kinds = [episodes[e].signal or "unknown" for e, _ in starts]
-    seen = {**{name: last_seen(m, proto.history[name]) for name, m in models.items()},
-            **{n: (0 if n == "mean_field" else cfg.history) for n in refs}}
+    ref_history = {n: (0 if n == "mean_field" else cfg.history) for n in refs}  # the references' own frames
+    seen = {**{name: last_seen(m, proto.history[name]) for name, m in models.items()}, **ref_history}
     summary, table = _summarise(errs, np.ones(len(starts), bool), horizons, cfg.table_steps, length, starts, seen)
     by_kind = {}
     for k in sorted(set(kinds)):
@@ -421,7 +421,7 @@ def evaluate(models: dict[str, DynamicsModel], episodes: list[EpisodeArrays], cf
             for name, m in models.items()}
     return Evaluation(
         errors=errs, summary=summary, table=table, horizons=horizons, sequences=len(starts), length=length,
-        history={**proto.history, **{n: (0 if n == "mean_field" else cfg.history) for n in refs},
+        history={**proto.history, **ref_history,
                  **{n: length - 1 for n in (oracles or {})}},
         sample=sample, starts=starts, kinds=kinds, by_kind=by_kind,
         control=_control_summary(control_errors, np.ones(len(starts), bool)), control_errors=control_errors,

@@ -180,14 +180,15 @@ class HankelDMDModel(DMDModel):
         r, d, k = config.model.latent, config.model.delays, config.model.rollout
         z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
         modes, energy = pod(z, r)  # (r, D)
-        c, u = runs(z @ modes.T, episodes, frames, d, 1)
+        coef = z @ modes.T  # (N, r)
+        c, u = runs(coef, episodes, frames, d, 1)
         if not len(c):
             raise ModelError(f"no run of {d + 2} consecutive training frames for model.delays = {d}: lower it")
         s = delay_states(c[:, : d + 1], u, d)[:, 0]  # (P, n_s)
         mb = ridge_fit(torch.cat([s, u[:, -1:]], dim=1), c[:, -1], config.train.ridge)  # (r, n_s + 1)
         meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(), "pod_energy": energy}
         if k > 0:
-            train = runs(z @ modes.T, episodes, frames, d, k)
+            train = runs(coef, episodes, frames, d, k)
             if not len(train[0]):
                 raise ModelError(f"no run of {d + k + 1} consecutive training frames for model.delays = {d} and "
                                  f"model.rollout = {k}: lower them")

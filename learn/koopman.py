@@ -18,13 +18,12 @@ Eigenvalues of the fitted A beyond ``model.max_radius`` are scaled back onto it 
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from learn.config import LearnConfig, TrainConfig
 from learn.dynamics import LinearDynamics, NetworkModel
 from learn.linear import clip_spectral_radius, fit_a, rollout
-from learn.model import KoopmanAutoencoder, latent_pairs, pod_frames
+from learn.model import KoopmanAutoencoder, latent_pairs, pod_start
 
 
 def koopman_loss(net: KoopmanAutoencoder, frames: torch.Tensor, idx: torch.Tensor, u: torch.Tensor | None,
@@ -80,9 +79,8 @@ class KoopmanModel(NetworkModel):
         (consecutive training frames of each episode, ridge ``train.ridge``)."""
         if not self.config.model.pod:
             return
-        frames = pod_frames(episodes, split, self.config.train.window)
-        self.meta["pod_energy"] = self.net.set_pod(self.norm.apply(torch.from_numpy(
-            np.stack([episodes[e].frames[i] for e, i in frames]))))
+        self.meta["pod_energy"], frames = pod_start(self.net.encoder, self.net.decoder, self.norm, episodes, split,
+                                                    self.config.train.window)
         if self.net.a is not None:  # the networks' parts are still zero: c = Phi z exactly
             self.net.set_dmd(latent_pairs(self.net.encoder, self.norm, episodes, frames), self.config.train.ridge)
 

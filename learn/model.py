@@ -168,6 +168,16 @@ def pod_frames(episodes, split: dict, window: int, cap: int = 2000) -> list[tupl
 
 
 @torch.no_grad()
+def pod_start(encoder: Encoder, decoder: Decoder, norm, episodes, split: dict,
+              window: int) -> tuple[float, list[tuple[int, int]]]:
+    """Both POD paths set from the normalised ``pod_frames`` of the training windows: (the energy fraction
+    their modes hold, those frames - what a linear start's ``latent_pairs`` are taken over)."""
+    frames = pod_frames(episodes, split, window)
+    z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames])))
+    return set_pod(encoder, decoder, z), frames
+
+
+@torch.no_grad()
 def latent_pairs(encoder: nn.Module, norm, episodes, frames: list[tuple[int, int]]) -> list[tuple]:
     """(c_t, c_{t+1}, u_t (N, 1)) per episode over the consecutive pairs among ``frames``, each frame encoded
     once (in batches of 256) by ``encoder`` on normalised frames."""

@@ -34,13 +34,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 
 from learn.config import LearnConfig, TrainConfig
 from learn.dynamics import NetworkModel
-from learn.model import Decoder, Encoder, dmd_fit, latent_pairs, pod_frames, set_pod
+from learn.model import Decoder, Encoder, dmd_fit, latent_pairs, pod_start
 
 
 def _gaussian(params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -142,9 +141,8 @@ class VBFModel(NetworkModel):
         coefficients (ridge ``train.ridge``), as Deep Koopman's ``prepare``."""
         if not self.config.model.pod:
             return
-        frames = pod_frames(episodes, split, self.config.train.window)
-        self.meta["pod_energy"] = set_pod(self.net.encoder, self.net.decoder, self.norm.apply(torch.from_numpy(
-            np.stack([episodes[e].frames[i] for e, i in frames]))))
+        self.meta["pod_energy"], frames = pod_start(self.net.encoder, self.net.decoder, self.norm, episodes, split,
+                                                    self.config.train.window)
         pairs = latent_pairs(self.net.encoder, self.norm, episodes, frames)
         self.net.set_linear_start(*dmd_fit(pairs, self.config.train.ridge, self.net.inputs > 0))
 

@@ -279,6 +279,11 @@ def study(
                                                       "seed's, fine-tuned) or hdmd (DMD on time delays, refitted).")] = "koopman",
     aggregate_goals: Annotated[str, typer.Option(help="Goals of the aggregation rounds' MPC runs, each a branch of rounds "
                                                       "(re45, base; '' : --goal); the picked round runs with --goal.")] = "",
+    aggregate_expert: Annotated[bool, typer.Option(help="The aggregation rounds' data also hold the best P-law's "
+                                                        "runs (a row of its own).")] = False,
+    bound: Annotated[Optional[float], typer.Option(help="A second, labelled table with every controller within "
+                                                         "|u| <= BOUND (the map again, the MPC rows' models); "
+                                                         "the first keeps the config's bound.")] = None,
     validate_cells: Annotated[int, typer.Option(help="Resolution of each demo's DFG 2D-1 check.")] = 20,
     windows: Annotated[int, typer.Option(help="Independent test windows of each demo.")] = 10,
     campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 0.5,
@@ -305,7 +310,8 @@ def study(
                   expert_epochs=expert_epochs, aggregate_rounds=aggregate_rounds,
                   aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
                   aggregate_model=aggregate_model,
-                  aggregate_goals=tuple(g.strip() for g in aggregate_goals.split(",") if g.strip()),
+                  aggregate_goals=tuple(g.strip() for g in aggregate_goals.split(",") if g.strip()), bound=bound,
+                  aggregate_expert=aggregate_expert,
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
                         "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,

@@ -53,7 +53,11 @@ CONTROLLERS = {"uncontrolled": "uncontrolled", "plaw_paper": "P-law K = 0.4 at d
 EXPERT = ("mpc_expert", "MPC, Deep Koopman fine-tuned on the best P-law's runs")
 AGGREGATED = ("mpc_aggregated", "MPC, Deep Koopman after data aggregation")
 AGGREGATED_HDMD = ("mpc_hdmd_aggregated", "MPC, DMD with time delays after data aggregation")
-EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD))  # rows the options add
+# with aggregate_expert: the rounds' data hold the best P-law's phase runs too
+AGGREGATED_EXPERT = ("mpc_aggregated_expert", "MPC, Deep Koopman after data aggregation with the best P-law's runs")
+AGGREGATED_HDMD_EXPERT = ("mpc_hdmd_aggregated_expert",
+                          "MPC, DMD with time delays after data aggregation with the best P-law's runs")
+EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT))  # rows the options add
 CLOSED_FORM = ("dmd", "hdmd")  # model kinds fitted in closed form: a round refits them, no init, no rate
 # Mean drag of the unconfined cylinder, approx. (Henderson 1995, Phys. Fluids 7; large-domain DNS)
 CD_REFERENCE = {100.0: "1.33-1.35 (Henderson 1995, approx.)"}
@@ -82,7 +86,19 @@ class StudyOptions:
     # training seed (fine-tuned a round), or "hdmd", the demo's DMD on time delays (refitted a round)
     aggregate_goals: tuple[str, ...] = ()  # the goals of the rounds' plain MPC runs to try (GOALS; each its own
     # branches, the pick over all of them; empty: the demo's goal). The picked round runs with the demo's goal.
+    aggregate_expert: bool = False  # the rounds' data also hold the best P-law's phase runs (states of a calmer
+    # wake the model has not seen; its own folders and row, beside the plain aggregation's)
+    bound: float | None = None  # a second, labelled table at |u| <= bound (mpc.u_max and pcontrol.u_max): the map
+    # again and its best cell, MPC with the demo's Deep Koopman and delay models and with the aggregation's pick
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
+
+    @property
+    def aggregation_row(self) -> str:
+        """The row the aggregation fills: by the model its rounds start from, and whether they see the P-law's runs."""
+        hdmd = self.aggregate_model == "hdmd"
+        if self.aggregate_expert:
+            return (AGGREGATED_HDMD_EXPERT if hdmd else AGGREGATED_EXPERT)[0]
+        return (AGGREGATED_HDMD if hdmd else AGGREGATED)[0]
 
     def __post_init__(self):
         if not self.sweep_x or not self.sweep_gain:
@@ -101,6 +117,9 @@ class StudyOptions:
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
             raise ConfigError(f"study: expert_epochs = {self.expert_epochs} and aggregate_rounds = "
                               f"{self.aggregate_rounds} must be >= 0 (0: no such row)")
+        if self.bound is not None and not (math.isfinite(self.bound) and 0 < self.bound <= 3):
+            raise ConfigError(f"study: bound = {self.bound} must lie in (0, 3] (the input bound of the second table; "
+                              "the paper's is 0.42)")
         if min(self.sweep_steps, self.seeds) < 1:
             raise ConfigError(f"study: sweep_steps = {self.sweep_steps} and seeds = {self.seeds} must be >= 1")
         if any(c < 10 or c > 80 for c in self.resolution) or not self.resolution_t > 50:
@@ -108,9 +127,27 @@ class StudyOptions:
                               f"{self.resolution_t} above 50 D/U (shedding must develop)")
 
 
+def demo_runs(folder: Path, name: str, starts: int) -> list[Path]:
+    """A demo's run folders of one controller, one per phase (``name``, then ``name_phase{j}``)."""
+    return [folder / n for n in [name, *(f"{name}_phase{j}" for j in range(1, starts))]]
+
+
 def demo_phases(folder: Path, starts: int) -> list[dict]:
     """The summaries of a demo's Deep Koopman MPC runs, one per phase (``mpc``, then ``mpc_phase{j}``)."""
-    return [load_run_json(folder / n) for n in ["mpc", *(f"mpc_phase{j}" for j in range(1, starts))]]
+    return [load_run_json(r) for r in demo_runs(folder, "mpc", starts)]
+
+
+def phase_dirs(sp: dict) -> list[Path]:
+    """The run folders of a spread's phases (``mpc.spread.run_spread``'s ``phases``)."""
+    return [Path(p["out"]) for p in sp["phases"]]
+
+
+def timing(runs: list[Path]) -> dict:
+    """The controller's cost over closed-loop runs (folders with summary.json): ms per interval and its share of
+    the solver's ms per interval in the same run, each median [min, max] - the ratio, not the ms, compares machines."""
+    s = [load_run_json(r) for r in runs]
+    return {"controller_ms": _median_range([x["controller_ms_per_step"] for x in s]),
+            "controller_share": _median_range([x["controller_ms_per_step"] / x["solver_ms_per_interval"] for x in s])}
 
 
 def _median_range(values: list[float]) -> dict:
@@ -176,41 +213,81 @@ class Study:
                      progress=self.progress, **{**o.demo, "baselines": baselines})
         start, starts, steps = folder / "unforced.h5", d["starts"], d["control_steps"]
         pc = replace(k.control.pcontrol, steps=steps)
-        sweep = self.stages.run(f"re{re:g}_sweep", {"x": o.sweep_x, "gain": o.sweep_gain, "steps": o.sweep_steps,
-                                                 "pcontrol": pc.__dict__}, [start], [folder / "sweep" / "sweep.json"],
-                            lambda: run_sweep(cfg, replace(pc, steps=o.sweep_steps), start, np.array(o.sweep_x),
-                                              np.array(o.sweep_gain), folder / "sweep", scheduler=self.pool.address,
-                                              progress=self.progress, log=self.log), code="control")
+        sweep, best = self.map_and_best(k, folder, pc, starts, folder, f"re{re:g}")
         b = sweep["best_case"]
-        best = self.stages.run(f"re{re:g}_best_plaw", {"best": b, "pcontrol": pc.__dict__, "starts": starts}, [start],
-                           [folder / "best_plaw" / "spread.json"],
-                           lambda: run_spread("pcontrol", cfg, starts, start, folder / "best_plaw", pc=pc, gain=b["gain"],
-                                              probe=(b["x"], sweep["y"]), progress=self.progress,
-                                              scheduler=self.pool.address, cache=folder / "reference").to_dict(),
-                           code="control")
         refs = [p["cl_mean_reference"] for p in demo_phases(folder, starts)]  # each phase's uncontrolled run
         rows = {"uncontrolled": {"verdict": "does not suppress", "cl_mean": _median_range(refs),
                                  **{x: _median_range([v]) for x, v in (("lift_ratio", 1.0), ("residual_ratio", 1.0),
                                     ("max_abs_u", 0.0), ("u_mean", 0.0), ("abs_u_mean", 0.0))}},
                 "plaw_paper": d["spreads"]["pcontrol_d*"], "plaw_best": {**best["spread"], "verdict": best["verdict"]},
-                "mpc": d["spreads"]["mpc"], "mpc_dmd": d["spreads"]["mpc_dmd"],
+                "mpc": {**d["spreads"]["mpc"], **timing(demo_runs(folder, "mpc", starts))},
+                "mpc_dmd": {**d["spreads"]["mpc_dmd"], **timing(demo_runs(folder, "mpc_dmd", starts))},
                 "mpc_hdmd": self.delay_mpc(k, folder, d)}
         seeds = self.seeds(k, folder, d) if re in o.seed_re and o.seeds > 1 else None
         if seeds:
-            rows["mpc"] = {**seeds["pooled"], "verdict": seeds["verdict"]}
+            rows["mpc"] = {**seeds["pooled"], "verdict": seeds["verdict"], **timing(seeds.pop("runs"))}
         levers = not o.lever_re or re in o.lever_re
         if o.expert_epochs and levers:
             rows[EXPERT[0]] = self.expert(k, folder, d, [Path(p["out"]) / "episode.h5" for p in best["phases"]])
-        aggregation = self.aggregated(k, folder, d) if o.aggregate_rounds and levers else None
+        expert = [Path(p["out"]) / "episode.h5" for p in best["phases"]] if o.aggregate_expert else []
+        aggregation = self.aggregated(k, folder, d, expert) if o.aggregate_rounds and levers else None
         if aggregation:
-            rows[AGGREGATED_HDMD[0] if o.aggregate_model == "hdmd" else AGGREGATED[0]] = aggregation.pop("row")
+            rows[o.aggregation_row] = aggregation.pop("row")
+        bound = self.larger_bound(k, folder, d, pc, aggregation) if o.bound is not None else None
         return {"config": name, "folder": str(folder), "flow": flow_check(re, d["solver"], cfg.flow.blockage),
                 "starts": starts, "control_steps": steps, "goal": d["goal"].get("goal_kind", "re45"),
                 "sweep": {"best_case": b, "cases": sweep["cases"], "suppressing_cases": sweep["suppressing_cases"],
                           "figure": sweep["figure"]},
-                "controllers": rows, "seeds": seeds, "aggregation": aggregation,
+                "controllers": rows, "seeds": seeds, "aggregation": aggregation, "bound": bound,
                 "mpc_r": d["mpc"]["r"], "controller_ms_per_step": d["mpc"]["controller_ms_per_step"],
                 "solver_ms_per_interval": d["mpc"]["solver_ms_per_interval"]}
+
+    def map_and_best(self, k: KoopConfig, folder: Path, pc, starts: int, out: Path, tag: str) -> tuple[dict, dict]:
+        """The P-law over sweep_x x sweep_gain from the developed state (``OUT/sweep``) and its best cell - the one
+        nearest to suppressing - from the demo's ``starts`` phases (``OUT/best_plaw``), each a cached stage."""
+        o, cfg, start = self.opts, k.sim, folder / "unforced.h5"
+        sweep = self.stages.run(f"{tag}_sweep", {"x": o.sweep_x, "gain": o.sweep_gain, "steps": o.sweep_steps,
+                                                 "pcontrol": pc.__dict__}, [start], [out / "sweep" / "sweep.json"],
+                                lambda: run_sweep(cfg, replace(pc, steps=o.sweep_steps), start, np.array(o.sweep_x),
+                                                  np.array(o.sweep_gain), out / "sweep", scheduler=self.pool.address,
+                                                  progress=self.progress, log=self.log), code="control")
+        b = sweep["best_case"]
+        best = self.stages.run(f"{tag}_best_plaw", {"best": b, "pcontrol": pc.__dict__, "starts": starts}, [start],
+                               [out / "best_plaw" / "spread.json"],
+                               lambda: run_spread("pcontrol", cfg, starts, start, out / "best_plaw", pc=pc,
+                                                  gain=b["gain"], probe=(b["x"], sweep["y"]), progress=self.progress,
+                                                  scheduler=self.pool.address, cache=folder / "reference").to_dict(),
+                               code="control")
+        return sweep, best
+
+    def larger_bound(self, k: KoopConfig, folder: Path, d: dict, pc, aggregation: dict | None) -> dict:
+        """The second table, at |u| <= bound (``OUT/bound{u}``): the map run again with pcontrol.u_max = bound and
+        its best cell from the phases; MPC with mpc.u_max = bound and the demo's Deep Koopman model, its DMD on time
+        delays and, with aggregation, each seed's picked model (the rounds themselves ran at the config's bound).
+        Not the fair comparison of the first table (the paper's bound): it measures how much the bound limits."""
+        u, re = self.opts.bound, k.sim.flow.re
+        out, tag = folder / f"bound{u:g}", f"re{re:g}_bound{u:g}"
+        pc = replace(pc, u_max=u)
+        mc = replace(k.control.mpc, steps=d["control_steps"], u_max=u)
+        goal, starts = Path(d["goal"]["path"]), d["starts"]
+        sweep, best = self.map_and_best(k, folder, pc, starts, out, tag)
+        rows = {"plaw_best": {**best["spread"], "verdict": best["verdict"]}}
+        for name, model in (("mpc", folder / "model_forced"), ("mpc_hdmd", folder / "model_forced_hdmd")):
+            sp = self.mpc_spread(f"{tag}_{name}", k.sim, mc, model, goal, folder, out / name, starts)
+            rows[name] = {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp))}
+        if aggregation:
+            spreads, runs, dirs = [], [], []
+            for a in aggregation["per_seed"]:
+                pick = a["rounds"][a["picked_index"]]
+                sp = self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}", k.sim, mc, Path(pick["model"]), goal, folder,
+                                     out / f"aggregated_seed{a['seed']}", starts)
+                spreads.append(sp["spread"])
+                runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
+                dirs += phase_dirs(sp)
+            pooled = over_seeds(spreads, runs)
+            rows[self.opts.aggregation_row] = {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs)}
+        return {"u_max": u, "controllers": rows, "sweep": {"best_case": sweep["best_case"], "cases": sweep["cases"],
+                                                           "figure": sweep["figure"]}}
 
     def seeds(self, k: KoopConfig, folder: Path, d: dict) -> dict:
         """The forced Deep Koopman model with train.seed + s (s = 1..seeds-1, the demo's is s = 0), each with its
@@ -221,6 +298,7 @@ class Study:
         goal = Path(d["goal"]["path"])
         phases = [d["spreads"]["mpc"]]
         runs = [{x: p[x] for x in SPREAD_KEYS} for p in demo_phases(folder, d["starts"])]  # seed 0: the demo's
+        dirs = demo_runs(folder, "mpc", d["starts"])
         for s, model in enumerate(self.seed_models(k, folder)[1:], 1):
             lc = replace(base_learn, model=replace(base_learn.model, kind="koopman", forced=True),
                          train=replace(base_learn.train, seed=base_learn.train.seed + s))
@@ -232,7 +310,8 @@ class Study:
                                  folder / f"seed{s}" / "mpc", d["starts"])
             phases.append(sp["spread"])
             runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
-        return {"seeds": o.seeds, **over_seeds(phases, runs)}
+            dirs += phase_dirs(sp)
+        return {"seeds": o.seeds, **over_seeds(phases, runs), "runs": dirs}
 
     def seed_models(self, k: KoopConfig, folder: Path) -> list[Path]:
         """The forced Deep Koopman models of this Re: the demo's (seed 0), then ``seed{s}`` where the seeds ran."""
@@ -251,28 +330,31 @@ class Study:
                     code="learn")
         mc, goal = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"])
         sp = self.mpc_spread(f"re{re:g}_expert_mpc", cfg, mc, model, goal, folder, folder / "expert" / "mpc", d["starts"])
-        return {**sp["spread"], "verdict": sp["verdict"]}
+        return {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp))}
 
-    def aggregated(self, k: KoopConfig, folder: Path, d: dict) -> dict:
+    def aggregated(self, k: KoopConfig, folder: Path, d: dict, expert: list[Path] = ()) -> dict:
         """``aggregate_rounds`` rounds of data aggregation from each training seed's forced Deep Koopman model
         (the plain MPC's runs), one branch per fine-tune rate of ``aggregate_lr`` and goal of ``aggregate_goals``
         (the goal of the rounds' runs: the data the fine-tune sees); per seed the round nearest to suppressing on
         its own run (min max(lift / 0.2, residual / 0.3)) over every branch, then from every phase with the
         config's MPC and the demo's goal; pooled over seeds as ``seeds`` pools them (the verdict: median of the
         worst phases). ``aggregate_model = "hdmd"``: the rounds start from the demo's DMD on time delays and
-        refit it (one model)."""
+        refit it (one model). ``expert`` (the best P-law's runs): episodes added to every round's data, in
+        folders and stages of their own (``aggregate_expert``, ``aggregate_hdmd_expert``, ``*_expert``)."""
         cfg, re, hdmd = k.sim, k.sim.flow.re, self.opts.aggregate_model == "hdmd"
         learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd")) if hdmd else k.learn
         models = [folder / "model_forced_hdmd"] if hdmd else self.seed_models(k, folder)
         mc, goal, start = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"]), folder / "unforced.h5"
         own = d["goal"].get("goal_kind", "re45")  # the demo's goal: its branches keep the folders they always had
         goals = {g: goal if g == own else self.goal_state(k, folder, g) for g in self.opts.aggregate_goals or (own,)}
-        data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"]
-        per_seed, spreads, runs = [], [], []
+        data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5", *expert]
+        per_seed, spreads, runs, dirs = [], [], [], []
+        x = "_expert" if expert else ""
         for s, model in enumerate(models):
-            out = folder / ("aggregate_hdmd" if hdmd else "aggregate") if s == 0 else folder / f"seed{s}" / "aggregate"
-            tag = (f"re{re:g}_aggregate_hdmd" if hdmd else f"re{re:g}_aggregate") if s == 0 else \
-                f"re{re:g}_seed{s}_aggregate"
+            out = folder / (("aggregate_hdmd" if hdmd else "aggregate") + x) if s == 0 else \
+                folder / f"seed{s}" / f"aggregate{x}"
+            tag = (f"re{re:g}_aggregate_hdmd{x}" if hdmd else f"re{re:g}_aggregate{x}") if s == 0 else \
+                f"re{re:g}_seed{s}_aggregate{x}"
             # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
             # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
             rounds = []
@@ -295,9 +377,10 @@ class Study:
                              "verdict": sp["verdict"]})
             spreads.append(sp["spread"])
             runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
+            dirs += phase_dirs(sp)
         pooled = over_seeds(spreads, runs)
         return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
-                "row": {**pooled["pooled"], "verdict": pooled["verdict"]}}
+                "row": {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs)}}
 
     def goal_state(self, k: KoopConfig, folder: Path, kind: str) -> Path:
         """A goal state of ``kind`` the demo did not make (``demo.goal_config``), as a stage of the study."""
@@ -313,7 +396,7 @@ class Study:
         mc = replace(k.control.mpc, steps=d["control_steps"])
         sp = self.mpc_spread(f"re{k.sim.flow.re:g}_mpc_hdmd", k.sim, mc, folder / "model_forced_hdmd",
                              Path(d["goal"]["path"]), folder, folder / "mpc_hdmd", d["starts"])
-        return {**sp["spread"], "verdict": sp["verdict"]}
+        return {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp))}
 
     def mpc_spread(self, stage: str, cfg, mc, model: Path, goal: Path, folder: Path, out: Path, starts: int,
                    settings: dict | None = None) -> dict:
@@ -427,27 +510,35 @@ def run_study(configs: list[tuple[str, KoopConfig]], out_dir: Path, log: Callabl
 
 
 def _cell(v: dict, fmt: str) -> str:
-    return f"{v['median']:{fmt}} [{v['min']:{fmt}}, {v['max']:{fmt}}]"
+    """median [min, max]; a value that is not a number (NaN, written as null by ``--json``) as n/a."""
+    f = lambda x: "n/a" if x is None or x != x else f"{x:{fmt}}"  # noqa: E731
+    return f"{f(v['median'])} [{f(v['min'])}, {f(v['max'])}]"
 
 
-def table_rows(s: dict) -> list[str]:
-    """The Markdown table: Re down the side, the controllers across their metrics."""
+def table_rows(s: dict, bound: bool = False) -> list[str]:
+    """The Markdown table: Re down the side, the controllers across their metrics (``bound``: the second table's
+    rows, at the larger input bound)."""
     keys = (("lift_ratio", ".3f"), ("residual_ratio", ".3f"), ("u_mean", "+.4f"), ("abs_u_mean", ".4f"),
             ("max_abs_u", ".3f"), ("cl_mean", "+.4f"))
     lines = ["| Re | controller | verdict (worst phase) | lift ratio | residual ratio | mean u | mean abs u | max abs u "
-             "| mean C_L |", "|---|---|---|---|---|---|---|---|---|"]
+             "| mean C_L | controller / solver time |", "|---|---|---|---|---|---|---|---|---|---|"]
     for re, r in s["re"].items():
+        if bound and not r.get("bound"):
+            continue
+        have = r["bound"] if bound else r
         for name, label in {**CONTROLLERS, **EXTRA}.items():
-            if name not in r["controllers"]:
+            if name not in have["controllers"]:
                 continue
-            m = r["controllers"][name]
+            m = have["controllers"][name]
             extra = ""
             if name == "plaw_best":
-                b = r["sweep"]["best_case"]
+                b = have["sweep"]["best_case"]
                 extra = f" (K = {b['gain']:g} at x = {b['x']:g} D)"
-            if name == "mpc" and r.get("seeds"):
+            if name == "mpc" and r.get("seeds") and not bound:
                 extra = f" ({r['seeds']['seeds']} seeds x {r['starts']} phases)"
-            lines.append(f"| {re} | {label}{extra} | {m['verdict']} | " + " | ".join(_cell(m[k], f) for k, f in keys) + " |")
+            share = _cell(m["controller_share"], ".1%") if "controller_share" in m else ""  # the MPC rows
+            lines.append(f"| {re} | {label}{extra} | {m['verdict']} | " + " | ".join(_cell(m[k], f) for k, f in keys)
+                         + f" | {share} |")
     return lines
 
 
@@ -457,6 +548,13 @@ def report(s: dict) -> str:
              f"from the same phase; {s['criterion']} ('lift cancelled, wake still sheds': the lift ratio alone is "
              "small). Every controller within |u| <= the config's bound.", ""]
     lines += table_rows(s)
+    bounds = sorted({r["bound"]["u_max"] for r in s["re"].values() if r.get("bound")})
+    if bounds:
+        lines += ["", f"## A second table: every controller within |u| <= {', '.join(f'{u:g}' for u in bounds)}", "",
+                  "Not the fair comparison above (the paper's bound): how much the bound limits each controller. "
+                  "The map is run again at this bound and its best cell from the same phases; the MPC rows use the "
+                  "same models as above (the aggregation's picked round, whose rounds ran at the first bound).", ""]
+        lines += table_rows(s, bound=True)
     lines += ["", "## The flow at each Re", "", "| Re | St (raw / blockage-corrected) | Williamson 1996 at Re_eff | mean C_D "
               "(raw / corrected) | reference | C_L amplitude |", "|---|---|---|---|---|---|"]
     for re, r in s["re"].items():
@@ -513,7 +611,14 @@ def residual_figure(s: dict, path: Path) -> Path:
         m = [s["re"][r]["controllers"][name]["residual_ratio"] for r in have]
         med = np.array([v["median"] for v in m])
         err = np.array([[v["median"] - v["min"] for v in m], [v["max"] - v["median"] for v in m]])
-        ax.errorbar(x, med, yerr=err, marker="o", capsize=3, label=label)
+        line = ax.errorbar(x, med, yerr=err, marker="o", capsize=3, label=label)
+        have = [r for r in res if name in (s["re"][r].get("bound") or {}).get("controllers", {})]
+        if have:  # the second table's rows: the same colour, dashed, open markers
+            m = [s["re"][r]["bound"]["controllers"][name]["residual_ratio"] for r in have]
+            u = s["re"][have[0]]["bound"]["u_max"]
+            ax.errorbar(np.array([float(r) for r in have]) + 0.6 * (n - 2) + 0.3, [v["median"] for v in m],
+                        yerr=[[v["median"] - v["min"] for v in m], [v["max"] - v["median"] for v in m]], marker="o",
+                        mfc="none", ls="--", capsize=3, color=line[0].get_color(), label=f"{label}, |u| <= {u:g}")
     ax.axhline(0.3, color="k", ls=":", lw=1, label="calm wake (0.3)")
     ax.set(xlabel="Re", ylabel="residual ratio (controlled / uncontrolled)", ylim=(0, None),
            title="Wake unsteadiness under control, last 100 intervals")
@@ -533,4 +638,7 @@ def summary_rows(s: dict) -> list[tuple]:
             m = r["controllers"][name]
             rows.append((f"Re {re}: {label}", m["verdict"], None,
                          f"lift {_cell(m['lift_ratio'], '.3f')}, residual {_cell(m['residual_ratio'], '.3f')}"))
+        for name, m in (r.get("bound") or {}).get("controllers", {}).items():
+            rows.append((f"Re {re}, |u| <= {r['bound']['u_max']:g}: {({**CONTROLLERS, **EXTRA})[name]}", m["verdict"],
+                         None, f"lift {_cell(m['lift_ratio'], '.3f')}, residual {_cell(m['residual_ratio'], '.3f')}"))
     return rows + [("table", str(Path(s["figure"]).parent / "study.md"), None, ""), ("figure", s["figure"], None, "")]

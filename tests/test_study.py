@@ -4,6 +4,7 @@ import json
 from statistics import median
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -24,6 +25,10 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
             for key in ("lift_ratio", "residual_ratio", "u_mean", "abs_u_mean", "max_abs_u", "cl_mean"):
                 assert m[key]["min"] <= m[key]["median"] <= m[key]["max"], (re, name, key)
         assert row["controllers"]["mpc"]["max_abs_u"]["max"] <= 0.42 + 1e-9
+        for name, m in row["controllers"].items():  # every MPC row: its controller's share of the solver's time
+            assert ("controller_share" in m) == name.startswith("mpc"), (re, name)
+            if name.startswith("mpc"):
+                assert 0 < m["controller_share"]["min"] <= m["controller_share"]["max"], (re, name)
         re_eff = row["flow"]["re_effective"]  # Re (1 + eps), the blockage correction
         assert float(re) < re_eff < 1.1 * float(re)
         assert row["flow"]["st_williamson"] == pytest.approx(-3.3265 / re_eff + 0.1816 + 1.6e-4 * re_eff)
@@ -57,35 +62,49 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     assert json.loads(again.stdout.strip().splitlines()[-1])["re"] == d["re"]
 
 
+def re60_copy(tiny_study, tmp_path: Path, *keep: str, sets: tuple[str, ...] = ()):
+    """A copy of the tiny study's Re 60 demo folder in ``tmp_path`` (without the study's own stages but ``keep``),
+    its config (the tiny sets and ``sets``) and its demo summary pointing at the copy: (folder, config, demo)."""
+    import shutil
+
+    from koop.config import load
+    from tests.helpers import TINY_SETS
+
+    args, out, _ = tiny_study
+    re60 = tmp_path / "re60"
+    drop = [p for p in ("seed*", "aggregate*", "expert", "sweep", "best_plaw") if p not in keep]
+    shutil.copytree(out / "re60", re60, ignore=shutil.ignore_patterns(*drop, "*.gif", "*.png"))
+    tiny = [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"]
+    k = load(args[args.index("--configs") + 1].split(",")[1], [*tiny, *sets])
+    demo = json.loads((re60 / "summary.json").read_text())
+    demo["goal"]["path"] = str(re60 / Path(demo["goal"]["path"]).name)
+    return re60, k, {**demo, "starts": 1}
+
+
+def run_on_pool(study, fn, *args):
+    """``fn(*args)`` with a one-worker pool on ``study`` (as ``Study.run`` gives its stages one)."""
+    from taichi_cfd.pool import Pool
+
+    study.pool = Pool(1)
+    try:
+        return fn(*args)
+    finally:
+        study.pool.close()
+
+
 def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_over_all(tiny_study, tmp_path):
     """``--aggregate-model hdmd --aggregate-goals re45,base`` on a copy of the tiny study's Re 60 folder: per goal
     of the rounds' runs (the base flow made as a stage of the study) round 0 runs MPC with the demo's DMD on time
     delays and round 1's model is a closed-form refit on the data plus that run (no init); the round nearest to
     suppressing over both branches is then run from the phases with the demo's goal."""
-    import shutil
-
-    from koop.config import load
     from koop.study import Study, StudyOptions
     from mpc.config import margin
-    from taichi_cfd.pool import Pool
-    from tests.helpers import TINY_SETS
 
-    args, out, _ = tiny_study
-    re60 = tmp_path / "re60"
-    shutil.copytree(out / "re60", re60, ignore=shutil.ignore_patterns("seed*", "aggregate*", "expert", "sweep",
-                                                                     "best_plaw", "*.gif", "*.png"))
-    sets = [x for i, x in enumerate(TINY_SETS) if i and TINY_SETS[i - 1] == "--set"]
-    k = load(args[args.index("--configs") + 1].split(",")[1], [*sets, "sim.steady_tol=0.3"])  # a short SFD (30 D/U)
-    demo = json.loads((re60 / "summary.json").read_text())
-    demo["goal"]["path"] = str(re60 / Path(demo["goal"]["path"]).name)
+    re60, k, demo = re60_copy(tiny_study, tmp_path, sets=("sim.steady_tol=0.3",))  # a short SFD (30 D/U)
     study = Study([("re60", k)], tmp_path, StudyOptions(aggregate_rounds=1, aggregate_model="hdmd",
                                                         aggregate_goals=("re45", "base")), log=lambda _: None,
                   progress=False)
-    study.pool = Pool(1)
-    try:
-        agg = study.aggregated(k, re60, {**demo, "starts": 1})
-    finally:
-        study.pool.close()
+    agg = run_on_pool(study, study.aggregated, k, re60, demo)
     (a,) = agg["per_seed"]
     assert [(r["round"], Path(r["goal"]).name) for r in a["rounds"]] == [
         (0, "goal_re45.h5"), (1, "goal_re45.h5"), (0, "goal_base_re60.h5"), (1, "goal_base_re60.h5")]
@@ -99,6 +118,59 @@ def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_o
         assert str(branch / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]  # on its own branch's run
     assert (re60 / "aggregate_hdmd" / "mpc" / "spread.json").is_file()
     assert a["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress")
+
+
+def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_its_own(tiny_study, tmp_path):
+    """``--aggregate-expert``: the best P-law's phase runs join every round's data (here the delay model's
+    closed-form refit), in ``aggregate_hdmd_expert`` and its own row, beside the plain aggregation's."""
+    from koop.study import AGGREGATED_HDMD_EXPERT, Study
+
+    _, out, _ = tiny_study
+    re60, k, demo = re60_copy(tiny_study, tmp_path)
+    best = json.loads((out / "re60" / "best_plaw" / "spread.json").read_text())
+    expert = [Path(p["out"]) / "episode.h5" for p in best["phases"]]
+    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", aggregate_expert=True)
+    assert opts.aggregation_row == AGGREGATED_HDMD_EXPERT[0]
+    study = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
+    agg = run_on_pool(study, study.aggregated, k, re60, demo, expert)
+    meta = json.loads((re60 / "aggregate_hdmd_expert" / "round0" / "model" / "model.json").read_text())
+    assert meta["kind"] == "hdmd" and {str(e) for e in expert} <= set(meta["data"]["files"])
+    assert str(re60 / "aggregate_hdmd_expert" / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]
+    assert not (re60 / "aggregate_hdmd").exists() and "re60_aggregate_hdmd_expert_round0_train" in \
+        json.loads((tmp_path / "stages.json").read_text())
+    assert [r["round"] for r in agg["per_seed"][0]["rounds"]] == [0, 1]
+
+
+def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path):
+    """``--bound 1`` on a copy of the tiny study's Re 60 folder: the map is run again with pcontrol.u_max = 1 (its
+    large-gain case goes past the paper's 0.42, within 1), its best cell from the phases, and MPC with the demo's
+    Deep Koopman and delay models at mpc.u_max = 1; the report gets the second, labelled table."""
+    from dataclasses import replace
+
+    import h5py
+
+    from koop.study import Study, report
+
+    _, out, _ = tiny_study
+    d = json.loads((out / "summary.json").read_text())
+    re60, k, demo = re60_copy(tiny_study, tmp_path)
+    study = Study([("re60", k)], tmp_path, StudyOptions(bound=1.0, sweep_x=(2.14,), sweep_gain=(0.4, 40.0)),
+                  log=lambda _: None, progress=False)
+    b = run_on_pool(study, study.larger_bound, k, re60, demo, replace(k.control.pcontrol, steps=demo["control_steps"]),
+                    None)
+    assert b["u_max"] == 1.0 and set(b["controllers"]) == {"plaw_best", "mpc", "mpc_hdmd"}
+    for name, m in b["controllers"].items():
+        assert m["max_abs_u"]["max"] <= 1.0 + 1e-9, name
+        assert m["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress")
+    with h5py.File(re60 / "bound1" / "sweep" / "cases" / "x2.14_K+40.h5") as f:
+        u = np.abs(f["u"][:])
+    assert 0.42 < u.max() <= 1.0 + 1e-12  # K = 40 saturates at the larger bound, not at the paper's
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert {"re60_bound1_sweep", "re60_bound1_best_plaw", "re60_bound1_mpc", "re60_bound1_mpc_hdmd"} <= set(stages)
+    text = report({**d, "re": {"60": {**d["re"]["60"], "bound": b}}})
+    assert "A second table: every controller within |u| <= 1" in text and "| 60 | MPC, DMD with time delays |" in text
+    with pytest.raises(ConfigError, match="bound"):
+        StudyOptions(bound=5.0)
 
 
 def test_study_options_refuse_what_cannot_run():

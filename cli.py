@@ -279,6 +279,9 @@ def study(
                                                       "seed's, fine-tuned) or hdmd (DMD on time delays, refitted).")] = "koopman",
     aggregate_goals: Annotated[str, typer.Option(help="Goals of the aggregation rounds' MPC runs, each a branch of rounds "
                                                       "(re45, base; '' : --goal); the picked round runs with --goal.")] = "",
+    aggregate_mpc: Annotated[str, typer.Option(help="The MPC the aggregation's picked round runs with from every "
+                                                    "phase: config (the config's) or rounds (the plain MPC of its "
+                                                    "rounds).")] = "config",
     aggregate_expert: Annotated[bool, typer.Option(help="The aggregation rounds' data also hold the best P-law's "
                                                         "runs (a row of its own).")] = False,
     bound: Annotated[Optional[float], typer.Option(help="A second, labelled table with every controller within "
@@ -311,7 +314,7 @@ def study(
                   aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
                   aggregate_model=aggregate_model,
                   aggregate_goals=tuple(g.strip() for g in aggregate_goals.split(",") if g.strip()), bound=bound,
-                  aggregate_expert=aggregate_expert,
+                  aggregate_expert=aggregate_expert, aggregate_mpc=aggregate_mpc,
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
                         "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,

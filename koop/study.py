@@ -11,7 +11,11 @@ Per config (one Reynolds number; folder ``re{Re}`` of the study):
 3. ``best_plaw``: that cell from the same phases as the MPC (``mpc.spread.run_spread``); ``mpc_hdmd``: MPC
    with the demo's DMD on time delays (``learn.hankel``) from the same phases;
 4. ``seed{s}`` (Reynolds numbers in ``seed_re``): the forced Deep Koopman model trained again with
-   ``train.seed = s``, and its MPC from the same phases.
+   ``train.seed = s``, and its MPC from the same phases;
+5. the levers (``expert_epochs``, ``aggregate_rounds`` with its branches, ``aggregate_mpc`` and
+   ``aggregate_expert``) and, with ``bound``, ``bound{u}``: a second, labelled table at |u| <= bound (the map
+   again, its best cell, and the MPC rows' models). Every MPC row carries its controller's share of the
+   solver's time.
 
 Then ``resolution``: the developed shedding at the highest Re at 20 cells per D and at each of
 ``resolution`` (St, mean C_D), so that the grid is shown to be fine enough where it matters most.
@@ -86,6 +90,8 @@ class StudyOptions:
     # training seed (fine-tuned a round), or "hdmd", the demo's DMD on time delays (refitted a round)
     aggregate_goals: tuple[str, ...] = ()  # the goals of the rounds' plain MPC runs to try (GOALS; each its own
     # branches, the pick over all of them; empty: the demo's goal). The picked round runs with the demo's goal.
+    aggregate_mpc: str = "config"  # the MPC the picked round runs with from every phase: "config" (the config's,
+    # e.g. offset-free) or "rounds" (the plain MPC the rounds ran and were picked by)
     aggregate_expert: bool = False  # the rounds' data also hold the best P-law's phase runs (states of a calmer
     # wake the model has not seen; its own folders and row, beside the plain aggregation's)
     bound: float | None = None  # a second, labelled table at |u| <= bound (mpc.u_max and pcontrol.u_max): the map
@@ -112,6 +118,8 @@ class StudyOptions:
         if any(g not in GOALS for g in self.aggregate_goals) or len(set(self.aggregate_goals)) < len(self.aggregate_goals):
             raise ConfigError(f"study: aggregate_goals {self.aggregate_goals} must be distinct, each one of "
                               f"{', '.join(GOALS)}")
+        if self.aggregate_mpc not in ("config", "rounds"):
+            raise ConfigError(f"study: aggregate_mpc = {self.aggregate_mpc!r} is not config or rounds")
         if self.aggregate_model == "hdmd" and self.aggregate_lr:
             raise ConfigError("study: aggregate_lr is for fine-tuning a network; the hdmd rounds refit in closed form")
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
@@ -279,13 +287,15 @@ class Study:
             spreads, runs, dirs = [], [], []
             for a in aggregation["per_seed"]:
                 pick = a["rounds"][a["picked_index"]]
-                sp = self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}", k.sim, mc, Path(pick["model"]), goal, folder,
-                                     out / f"aggregated_seed{a['seed']}", starts)
+                final, x_mpc = self.final_mpc(mc)
+                sp = self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}{x_mpc}", k.sim, final, Path(pick["model"]), goal,
+                                     folder, out / f"aggregated_seed{a['seed']}{x_mpc}", starts)
                 spreads.append(sp["spread"])
                 runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
                 dirs += phase_dirs(sp)
             pooled = over_seeds(spreads, runs)
-            rows[self.opts.aggregation_row] = {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs)}
+            rows[self.opts.aggregation_row] = {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs),
+                                               "final_mpc": self.opts.aggregate_mpc}
         return {"u_max": u, "controllers": rows, "sweep": {"best_case": sweep["best_case"], "cases": sweep["cases"],
                                                            "figure": sweep["figure"]}}
 
@@ -368,7 +378,9 @@ class Study:
             pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
             picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
             # the round's goal joins the stage's settings only when it is not the demo's (earlier runs stay cached)
-            sp = self.mpc_spread(f"{tag}_mpc", cfg, mc, Path(pick.model), goal, folder, out / "mpc", d["starts"],
+            final, x_mpc = self.final_mpc(mc)
+            sp = self.mpc_spread(f"{tag}_mpc{x_mpc}", cfg, final, Path(pick.model), goal, folder, out / f"mpc{x_mpc}",
+                                 d["starts"],
                                  {"round": pick.round, "lr": pick.lr, **({} if picked_goal == own else
                                                                           {"round_goal": picked_goal})})
             per_seed.append({"seed": s, "rounds": [r.__dict__ for r in rounds], "picked": pick.round,
@@ -380,7 +392,13 @@ class Study:
             dirs += phase_dirs(sp)
         pooled = over_seeds(spreads, runs)
         return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
-                "row": {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs)}}
+                "row": {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs),
+                        "final_mpc": self.opts.aggregate_mpc}}
+
+    def final_mpc(self, mc):
+        """The MPC the aggregation's picked round runs with from every phase, and the suffix of its stage and folder:
+        the config's (``aggregate_mpc = "config"``, no suffix), or the plain MPC its rounds ran (``"rounds"``)."""
+        return (mc, "") if self.opts.aggregate_mpc == "config" else (replace(mc, disturbance=False), "_plain")
 
     def goal_state(self, k: KoopConfig, folder: Path, kind: str) -> Path:
         """A goal state of ``kind`` the demo did not make (``demo.goal_config``), as a stage of the study."""
@@ -534,6 +552,8 @@ def table_rows(s: dict, bound: bool = False) -> list[str]:
             if name == "plaw_best":
                 b = have["sweep"]["best_case"]
                 extra = f" (K = {b['gain']:g} at x = {b['x']:g} D)"
+            if m.get("final_mpc") == "rounds":
+                extra = " (plain MPC, as its rounds)"
             if name == "mpc" and r.get("seeds") and not bound:
                 extra = f" ({r['seeds']['seeds']} seeds x {r['starts']} phases)"
             share = _cell(m["controller_share"], ".1%") if "controller_share" in m else ""  # the MPC rows

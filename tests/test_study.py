@@ -122,14 +122,16 @@ def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_o
 
 def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_its_own(tiny_study, tmp_path):
     """``--aggregate-expert``: the best P-law's phase runs join every round's data (here the delay model's
-    closed-form refit), in ``aggregate_hdmd_expert`` and its own row, beside the plain aggregation's."""
+    closed-form refit), in ``aggregate_hdmd_expert`` and its own row, beside the plain aggregation's; with
+    ``--aggregate-mpc rounds`` the picked round runs from the phases with the plain MPC its rounds ran, not the
+    config's offset-free one."""
     from koop.study import AGGREGATED_HDMD_EXPERT, Study
 
     _, out, _ = tiny_study
-    re60, k, demo = re60_copy(tiny_study, tmp_path)
+    re60, k, demo = re60_copy(tiny_study, tmp_path, sets=("mpc.disturbance=true",))
     best = json.loads((out / "re60" / "best_plaw" / "spread.json").read_text())
     expert = [Path(p["out"]) / "episode.h5" for p in best["phases"]]
-    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", aggregate_expert=True)
+    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", aggregate_expert=True, aggregate_mpc="rounds")
     assert opts.aggregation_row == AGGREGATED_HDMD_EXPERT[0]
     study = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
     agg = run_on_pool(study, study.aggregated, k, re60, demo, expert)
@@ -139,6 +141,12 @@ def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_i
     assert not (re60 / "aggregate_hdmd").exists() and "re60_aggregate_hdmd_expert_round0_train" in \
         json.loads((tmp_path / "stages.json").read_text())
     assert [r["round"] for r in agg["per_seed"][0]["rounds"]] == [0, 1]
+    assert agg["row"]["final_mpc"] == "rounds"
+    branch = re60 / "aggregate_hdmd_expert"
+    for r in (branch / "round0" / "mpc", branch / "mpc_plain" / "phase_0"):
+        assert json.loads((r / "summary.json").read_text())["policy"]["disturbance"] is False  # the config's: true
+    with pytest.raises(ConfigError, match="aggregate_mpc"):
+        StudyOptions(aggregate_mpc="offset")
 
 
 def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path):

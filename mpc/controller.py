@@ -21,7 +21,7 @@ import torch
 from learn.linear import clip_spectral_radius, fit_a
 from learn.model import folded
 from mpc.config import MPCConfig
-from mpc.qp import BoxQP, condense, input_weight, qp_matrices
+from mpc.qp import BoxQP, input_weight, qp_parts
 from taichi_cfd.errors import ControlError
 from taichi_cfd.policy import Observation, Policy
 
@@ -132,7 +132,7 @@ class MPCPolicy(Policy):
         self.latents = np.zeros((0, k))  # the last history + 1 latents
         self.inputs = np.zeros(0)  # the inputs after each of them
         self.prev = np.zeros(cfg.horizon)  # the last QP solution, for the warm start
-        self._qp_of: tuple[bytes, tuple] | None = None  # (A's bytes, (H, L, l)): a global A's QP, built once
+        self._qp_of: tuple[bytes, tuple] | None = None  # (A's bytes, (H, L, l, D)): a global A's QP, built once
         self.failures: list[tuple[int, str]] = []
 
     def refit(self, latents: np.ndarray, inputs: np.ndarray) -> np.ndarray:
@@ -166,15 +166,14 @@ class MPCPolicy(Policy):
         states, inputs = self.states()
         c0 = states[-1]
         cfg = self.cfg
-        if cfg.disturbance:  # l depends on the estimate: condensed anew
-            d = disturbance_estimate(states, inputs, a, self.b)
-            h, g = condense(a, self.b, c0, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track, d)
-        else:  # H, L, l depend on A alone (B, Q, R, the goal are fixed): kept while A stays (a global A)
-            if self._qp_of is None or self._qp_of[0] != a.tobytes():
-                self._qp_of = (a.tobytes(), qp_matrices(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q,
-                                                        cfg.rate, cfg.track))
-            h, lin, off = self._qp_of[1]
-            g = lin @ c0 + off  # condense's g, the same sums
+        # H, L, l, D depend on A alone (B, Q, R, the goal are fixed): kept while A stays (a global A)
+        if self._qp_of is None or self._qp_of[0] != a.tobytes():
+            self._qp_of = (a.tobytes(), qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q,
+                                                 cfg.rate, cfg.track))
+        h, lin, off, dist = self._qp_of[1]
+        g = lin @ c0 + off  # condense's g: g = L c_0 + l (+ D d, offset-free)
+        if cfg.disturbance:  # d: the model's mean one-step residual over the buffer
+            g = g + dist @ disturbance_estimate(states, inputs, a, self.b)
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
         return self.qp.solve(h, g, u0)
 

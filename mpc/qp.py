@@ -91,33 +91,41 @@ def qp_matrices(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, 
     needs no goal; ``track`` = 0 drops the goal).  H = 2 (track G'QG + rate dG'Q dG + R I),
     L = 2 (track G'QF + rate dG'Q dF), l = -2 track G'Q (1 (x) c_goal); a (k, k), b (k,), q (k, k) or None: I.
     ``d`` (k,): a constant disturbance in the model, c_{t+1} = A c_t + B u_t + d (offset-free MPC,
-    ``mpc.disturbance``), adds 2 track G'Q S + 2 rate dG'Q dS to l (S: ``disturbance_response``, dS its steps)."""
+    ``mpc.disturbance``), adds D d to l (``qp_parts``' D)."""
+    h, lin, off, dist = qp_parts(a, b, c_goal, horizon, r, q, rate, track)
+    return h, lin, off if d is None else off + dist @ np.asarray(d, float)
+
+
+def qp_parts(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float,
+             q: np.ndarray | None = None, rate: float = 0.0, track: float = 1.0
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``qp_matrices``' (H, L, l) and D (T, k), the linear term's response to a constant disturbance d, so that
+    g = L c_0 + l + D d: the states move by S = P d (``disturbance_matrix``; dS = dP d its steps), and
+    D = 2 track G'Q P + 2 rate dG'Q dP. Everything depends on A (and the fixed B, Q, R, goal) alone: an MPC
+    with a global A builds them once and forms g each interval from c_0 and its estimate of d."""
     f, g_mat = prediction_matrices(a, b, horizon)
     qg = g_mat if q is None else weigh(q, g_mat, horizon)  # (I_T (x) Q) G
-    h, lin = track * (g_mat.T @ qg), track * (qg.T @ f)
+    p, dp = disturbance_matrix(a, horizon)
+    h, lin, dist = track * (g_mat.T @ qg), track * (qg.T @ f), track * (qg.T @ p)
     off = -2.0 * track * (qg.T @ np.tile(c_goal, horizon))
-    s = None if d is None else disturbance_response(a, np.asarray(d, float), horizon)
-    if s is not None:
-        off = off + 2.0 * track * (qg.T @ s)
     if rate:
         df, dg = rate_matrices(f, g_mat, horizon)
         qdg = dg if q is None else weigh(q, dg, horizon)
-        h, lin = h + rate * (dg.T @ qdg), lin + rate * (qdg.T @ df)
-        if s is not None:
-            k = a.shape[0]
-            ds = np.diff(s.reshape(horizon, k), axis=0, prepend=np.zeros((1, k))).reshape(-1)
-            off = off + 2.0 * rate * (qdg.T @ ds)
-    return 2.0 * (h + r * np.eye(horizon)), 2.0 * lin, off
+        h, lin, dist = h + rate * (dg.T @ qdg), lin + rate * (qdg.T @ df), dist + rate * (qdg.T @ dp)
+    return 2.0 * (h + r * np.eye(horizon)), 2.0 * lin, off, 2.0 * dist
 
 
-def disturbance_response(a: np.ndarray, d: np.ndarray, horizon: int) -> np.ndarray:
-    """S (T k,): the states' response to a constant disturbance d (k,) in c_{t+1} = A c_t + B u_t + d,
-    S_t = sum_{i=0..t} A^i d = A S_{t-1} + d (state c_{t+1}), so that C = F c_0 + G U + S."""
-    out, s = np.empty((horizon, len(d))), np.zeros(len(d))
+def disturbance_matrix(a: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(P (T k, k), dP (T k, k)): the states' response S = P d to a constant disturbance d in
+    c_{t+1} = A c_t + B u_t + d, P_t = sum_{i=0..t} A^i (state c_{t+1}), and its steps dP_t = A^t
+    (dS_t = S_t - S_{t-1}, S_{-1} = 0), the rate cost's."""
+    k = a.shape[0]
+    p, dp, power, acc = np.empty((horizon, k, k)), np.empty((horizon, k, k)), np.eye(k), np.zeros((k, k))
     for t in range(horizon):
-        s = a @ s + d
-        out[t] = s
-    return out.reshape(-1)
+        acc = acc + power
+        p[t], dp[t] = acc, power
+        power = a @ power
+    return p.reshape(horizon * k, k), dp.reshape(horizon * k, k)
 
 
 def condense(a: np.ndarray, b: np.ndarray, c0: np.ndarray, c_goal: np.ndarray, horizon: int,

@@ -161,10 +161,26 @@ def test_mpc_plans_on_the_delay_state_and_its_prediction_is_the_model_s(tmp_path
     assert sol.ok and np.abs(sol.u).max() <= mc.u_max + 1e-9
     from mpc.qp import condense
     h, g = condense(a, pol.b, s[-1], pol.c_goal, mc.horizon, pol.weight, pol.q, mc.rate, mc.track)
-    kept, lin, off = pol._qp_of[1]  # the global A's QP, built once and kept: condense's matrices to the bit
+    kept, lin, off, dist = pol._qp_of[1]  # the global A's QP, built once and kept: condense's matrices to the bit
     np.testing.assert_array_equal(kept, h)
     np.testing.assert_array_equal(lin @ s[-1] + off, g)
     assert np.array_equal(pol.plan(a).u, sol.u) and pol._qp_of[0] == a.tobytes()
+    # offset-free (mpc.disturbance): the same kept matrices, g moved by D d, as condense with the estimate d
+    from dataclasses import replace
+
+    from mpc.controller import disturbance_estimate
+    from mpc.qp import BoxQP
+
+    off_free = MPCPolicy(model, goal, replace(mc, disturbance=True))
+    off_free.latents, off_free.inputs = pol.latents + 0.05, pol.inputs  # shifted: the model is off by a constant
+    s_d, u_d = off_free.states()
+    d = disturbance_estimate(s_d, u_d, a, pol.b)
+    assert np.abs(d).max() > 1e-3  # a real offset to correct
+    h_d, g_d = condense(a, pol.b, s_d[-1], pol.c_goal, mc.horizon, pol.weight, pol.q, mc.rate, mc.track, d)
+    planned = off_free.plan(a)
+    np.testing.assert_array_equal(off_free._qp_of[1][0], h_d)
+    np.testing.assert_allclose(lin @ s_d[-1] + off + dist @ d, g_d, rtol=1e-12, atol=1e-12 * np.abs(g_d).max())
+    np.testing.assert_allclose(planned.u, BoxQP(mc.horizon, mc.u_max).solve(h_d, g_d).u, atol=1e-9)
 
 
 def test_the_clip_scales_only_the_growing_eigenvalues_even_of_a_defective_delay_system():

@@ -162,7 +162,8 @@ class MPCPolicy(Policy):
             s = np.stack([self.model.state(c[: j + 1], u[:j]).numpy() for j in range(d, len(c))])
         return s, inputs[d:]
 
-    def plan(self, a: np.ndarray):
+    def problem(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H (T, T), g (T,)): the condensed QP of this interval, from the buffer and the model's A (k, k)."""
         states, inputs = self.states()
         c0 = states[-1]
         cfg = self.cfg
@@ -174,8 +175,11 @@ class MPCPolicy(Policy):
         g = lin @ c0 + off  # condense's g: g = L c_0 + l (+ D d, offset-free)
         if cfg.disturbance:  # d: the model's mean one-step residual over the buffer
             g = g + dist @ disturbance_estimate(states, inputs, a, self.b)
+        return h, g
+
+    def plan(self, a: np.ndarray):
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
-        return self.qp.solve(h, g, u0)
+        return self.qp.solve(*self.problem(a), u0)
 
     def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
         t0 = time.perf_counter()

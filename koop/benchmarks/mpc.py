@@ -61,7 +61,7 @@ def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -
             pol.inputs[-1] = ep.u[k]  # what was applied in the run
             if len(pol.latents) == n + 1 and k < len(ep.u) - 1:
                 a = pol.refit(pol.latents, pol.inputs[-n:])
-                out.append(condense(a, pol.b, pol.latents[-1], pol.c_goal, cfg.horizon, pol.weight, pol.q))
+                out.append(pol.problem(a))  # the QP the policy solves: its state, cost and disturbance
     return out[:solves]
 
 

@@ -158,6 +158,16 @@ def timing(runs: list[Path]) -> dict:
             "controller_share": _median_range([x["controller_ms_per_step"] / x["solver_ms_per_interval"] for x in s])}
 
 
+def pooled_row(sps: list[dict]) -> dict:
+    """One table row from spreads of the same controller (one per training seed; each with ``spread`` and its
+    ``phases``): ``over_seeds`` of them and the controller's ``timing`` over every phase run, and the row
+    (the pooled spread, the verdict of the seeds' worst phases, the timing)."""
+    runs = [{x: p[x] for x in SPREAD_KEYS} for sp in sps for p in sp["phases"]]
+    pooled = over_seeds([sp["spread"] for sp in sps], runs)
+    t = timing([d for sp in sps for d in phase_dirs(sp)])
+    return {**pooled, "row": {**pooled["pooled"], "verdict": pooled["verdict"], **t}}
+
+
 def _median_range(values: list[float]) -> dict:
     return {"median": float(np.median(values)), "min": float(np.min(values)), "max": float(np.max(values))}
 
@@ -233,12 +243,13 @@ class Study:
                 "mpc_hdmd": self.delay_mpc(k, folder, d)}
         seeds = self.seeds(k, folder, d) if re in o.seed_re and o.seeds > 1 else None
         if seeds:
-            rows["mpc"] = {**seeds["pooled"], "verdict": seeds["verdict"], **timing(seeds.pop("runs"))}
+            rows["mpc"] = seeds.pop("row")
         levers = not o.lever_re or re in o.lever_re
+        best_runs = [r / "episode.h5" for r in phase_dirs(best)]  # the best P-law's phase runs (the levers' data)
         if o.expert_epochs and levers:
-            rows[EXPERT[0]] = self.expert(k, folder, d, [Path(p["out"]) / "episode.h5" for p in best["phases"]])
-        expert = [Path(p["out"]) / "episode.h5" for p in best["phases"]] if o.aggregate_expert else []
-        aggregation = self.aggregated(k, folder, d, expert) if o.aggregate_rounds and levers else None
+            rows[EXPERT[0]] = self.expert(k, folder, d, best_runs)
+        aggregation = self.aggregated(k, folder, d, best_runs if o.aggregate_expert else []) \
+            if o.aggregate_rounds and levers else None
         if aggregation:
             rows[o.aggregation_row] = aggregation.pop("row")
         bound = self.larger_bound(k, folder, d, pc, aggregation) if o.bound is not None else None
@@ -284,18 +295,11 @@ class Study:
             sp = self.mpc_spread(f"{tag}_{name}", k.sim, mc, model, goal, folder, out / name, starts)
             rows[name] = {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp))}
         if aggregation:
-            spreads, runs, dirs = [], [], []
-            for a in aggregation["per_seed"]:
-                pick = a["rounds"][a["picked_index"]]
-                final, x_mpc = self.final_mpc(mc)
-                sp = self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}{x_mpc}", k.sim, final, Path(pick["model"]), goal,
-                                     folder, out / f"aggregated_seed{a['seed']}{x_mpc}", starts)
-                spreads.append(sp["spread"])
-                runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
-                dirs += phase_dirs(sp)
-            pooled = over_seeds(spreads, runs)
-            rows[self.opts.aggregation_row] = {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs),
-                                               "final_mpc": self.opts.aggregate_mpc}
+            final, x_mpc = self.final_mpc(mc)
+            sps = [self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}{x_mpc}", k.sim, final,
+                                   Path(a["rounds"][a["picked_index"]]["model"]), goal, folder,
+                                   out / f"aggregated_seed{a['seed']}{x_mpc}", starts) for a in aggregation["per_seed"]]
+            rows[self.opts.aggregation_row] = {**pooled_row(sps)["row"], "final_mpc": self.opts.aggregate_mpc}
         return {"u_max": u, "controllers": rows, "sweep": {"best_case": sweep["best_case"], "cases": sweep["cases"],
                                                            "figure": sweep["figure"]}}
 
@@ -306,9 +310,7 @@ class Study:
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"]
         mc = replace(k.control.mpc, steps=d["control_steps"])
         goal = Path(d["goal"]["path"])
-        phases = [d["spreads"]["mpc"]]
-        runs = [{x: p[x] for x in SPREAD_KEYS} for p in demo_phases(folder, d["starts"])]  # seed 0: the demo's
-        dirs = demo_runs(folder, "mpc", d["starts"])
+        sps = [{"spread": d["spreads"]["mpc"], "phases": demo_phases(folder, d["starts"])}]  # seed 0: the demo's
         for s, model in enumerate(self.seed_models(k, folder)[1:], 1):
             lc = replace(base_learn, model=replace(base_learn.model, kind="koopman", forced=True),
                          train=replace(base_learn.train, seed=base_learn.train.seed + s))
@@ -318,10 +320,8 @@ class Study:
                                             progress=self.progress, restart_stale=True), code="learn")
             sp = self.mpc_spread(f"re{cfg.flow.re:g}_seed{s}_mpc", cfg, mc, model, goal, folder,
                                  folder / f"seed{s}" / "mpc", d["starts"])
-            phases.append(sp["spread"])
-            runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
-            dirs += phase_dirs(sp)
-        return {"seeds": o.seeds, **over_seeds(phases, runs), "runs": dirs}
+            sps.append(sp)
+        return {"seeds": o.seeds, **pooled_row(sps)}
 
     def seed_models(self, k: KoopConfig, folder: Path) -> list[Path]:
         """The forced Deep Koopman models of this Re: the demo's (seed 0), then ``seed{s}`` where the seeds ran."""
@@ -358,8 +358,8 @@ class Study:
         own = d["goal"].get("goal_kind", "re45")  # the demo's goal: its branches keep the folders they always had
         goals = {g: goal if g == own else self.goal_state(k, folder, g) for g in self.opts.aggregate_goals or (own,)}
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5", *expert]
-        per_seed, spreads, runs, dirs = [], [], [], []
-        x = "_expert" if expert else ""
+        per_seed, sps = [], []
+        x, (final, x_mpc) = "_expert" if expert else "", self.final_mpc(mc)
         for s, model in enumerate(models):
             out = folder / (("aggregate_hdmd" if hdmd else "aggregate") + x) if s == 0 else \
                 folder / f"seed{s}" / f"aggregate{x}"
@@ -378,7 +378,6 @@ class Study:
             pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
             picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
             # the round's goal joins the stage's settings only when it is not the demo's (earlier runs stay cached)
-            final, x_mpc = self.final_mpc(mc)
             sp = self.mpc_spread(f"{tag}_mpc{x_mpc}", cfg, final, Path(pick.model), goal, folder, out / f"mpc{x_mpc}",
                                  d["starts"],
                                  {"round": pick.round, "lr": pick.lr, **({} if picked_goal == own else
@@ -387,13 +386,10 @@ class Study:
                              "picked_lr": pick.lr, "picked_goal": picked_goal, "picked_index": rounds.index(pick),
                              "spread": sp["spread"],
                              "verdict": sp["verdict"]})
-            spreads.append(sp["spread"])
-            runs += [{x: p[x] for x in SPREAD_KEYS} for p in sp["phases"]]
-            dirs += phase_dirs(sp)
-        pooled = over_seeds(spreads, runs)
+            sps.append(sp)
+        pooled = pooled_row(sps)
         return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
-                "row": {**pooled["pooled"], "verdict": pooled["verdict"], **timing(dirs),
-                        "final_mpc": self.opts.aggregate_mpc}}
+                "row": {**pooled["row"], "final_mpc": self.opts.aggregate_mpc}}
 
     def final_mpc(self, mc):
         """The MPC the aggregation's picked round runs with from every phase, and the suffix of its stage and folder:

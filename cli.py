@@ -284,6 +284,8 @@ def study(
                                                     "rounds).")] = "config",
     aggregate_expert: Annotated[bool, typer.Option(help="The aggregation rounds' data also hold the best P-law's "
                                                         "runs (a row of its own).")] = False,
+    aggregate_weight: Annotated[int, typer.Option(min=1, max=100, help="Times each round's MPC episode stands in "
+                                                                     "the rounds' data (1: once).")] = 1,
     bound: Annotated[Optional[float], typer.Option(help="A second, labelled table with every controller within "
                                                          "|u| <= BOUND (the map again, the MPC rows' models); "
                                                          "the first keeps the config's bound.")] = None,
@@ -314,7 +316,7 @@ def study(
                   aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
                   aggregate_model=aggregate_model,
                   aggregate_goals=tuple(g.strip() for g in aggregate_goals.split(",") if g.strip()), bound=bound,
-                  aggregate_expert=aggregate_expert, aggregate_mpc=aggregate_mpc,
+                  aggregate_expert=aggregate_expert, aggregate_mpc=aggregate_mpc, aggregate_weight=aggregate_weight,
                   resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
                   demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
                         "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,

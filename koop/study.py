@@ -94,6 +94,8 @@ class StudyOptions:
     # e.g. offset-free) or "rounds" (the plain MPC the rounds ran and were picked by)
     aggregate_expert: bool = False  # the rounds' data also hold the best P-law's phase runs (states of a calmer
     # wake the model has not seen; its own folders and row, beside the plain aggregation's)
+    aggregate_weight: int = 1  # every round's MPC episode stands this many times in the rounds' data (the refit
+    # weighs the controlled flow's transitions so against the campaign's; folders ``*_w{n}`` when not 1)
     bound: float | None = None  # a second, labelled table at |u| <= bound (mpc.u_max and pcontrol.u_max): the map
     # again and its best cell, MPC with the demo's Deep Koopman and delay models and with the aggregation's pick
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
@@ -122,6 +124,9 @@ class StudyOptions:
             raise ConfigError(f"study: aggregate_mpc = {self.aggregate_mpc!r} is not config or rounds")
         if self.aggregate_model == "hdmd" and self.aggregate_lr:
             raise ConfigError("study: aggregate_lr is for fine-tuning a network; the hdmd rounds refit in closed form")
+        if not (isinstance(self.aggregate_weight, int) and 1 <= self.aggregate_weight <= 100):
+            raise ConfigError(f"study: aggregate_weight = {self.aggregate_weight!r} must be an integer in 1..100 (the "
+                              "times each MPC episode stands in the rounds' data)")
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
             raise ConfigError(f"study: expert_epochs = {self.expert_epochs} and aggregate_rounds = "
                               f"{self.aggregate_rounds} must be >= 0 (0: no such row)")
@@ -299,7 +304,8 @@ class Study:
             sps = [self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}{x_mpc}", k.sim, final,
                                    Path(a["rounds"][a["picked_index"]]["model"]), goal, folder,
                                    out / f"aggregated_seed{a['seed']}{x_mpc}", starts) for a in aggregation["per_seed"]]
-            rows[self.opts.aggregation_row] = {**pooled_row(sps)["row"], "final_mpc": self.opts.aggregate_mpc}
+            rows[self.opts.aggregation_row] = {**pooled_row(sps)["row"], "final_mpc": self.opts.aggregate_mpc,
+                                                "weight": self.opts.aggregate_weight}
         return {"u_max": u, "controllers": rows, "sweep": {"best_case": sweep["best_case"], "cases": sweep["cases"],
                                                            "figure": sweep["figure"]}}
 
@@ -359,7 +365,8 @@ class Study:
         goals = {g: goal if g == own else self.goal_state(k, folder, g) for g in self.opts.aggregate_goals or (own,)}
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5", *expert]
         per_seed, sps = [], []
-        x, (final, x_mpc) = "_expert" if expert else "", self.final_mpc(mc)
+        w = self.opts.aggregate_weight
+        x, (final, x_mpc) = ("_expert" if expert else "") + (f"_w{w}" if w != 1 else ""), self.final_mpc(mc)
         for s, model in enumerate(models):
             out = folder / (("aggregate_hdmd" if hdmd else "aggregate") + x) if s == 0 else \
                 folder / f"seed{s}" / f"aggregate{x}"
@@ -373,7 +380,7 @@ class Study:
                 for n, lr in enumerate(self.opts.aggregate_lr or (None,)):
                     branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, g_path, start, g_out,
                                        self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
-                                       name=g_tag, cache=folder / "reference", lr=lr)
+                                       name=g_tag, cache=folder / "reference", lr=lr, weight=w)
                     rounds += branch if n == 0 else branch[1:]  # a goal's round 0 (the seed's own model): once
             pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
             picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
@@ -389,7 +396,7 @@ class Study:
             sps.append(sp)
         pooled = pooled_row(sps)
         return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
-                "row": {**pooled["row"], "final_mpc": self.opts.aggregate_mpc}}
+                "row": {**pooled["row"], "final_mpc": self.opts.aggregate_mpc, "weight": w}}
 
     def final_mpc(self, mc):
         """The MPC the aggregation's picked round runs with from every phase, and the suffix of its stage and folder:
@@ -469,7 +476,7 @@ class AggregationRound:
 
 def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, start: Path, out: Path, rounds: int,
               epochs: int = 1, stages: Stages | None = None, progress: bool = True, name: str | None = None,
-              cache: Path | None = None, lr: float | None = None) -> list[AggregationRound]:
+              cache: Path | None = None, lr: float | None = None, weight: int = 1) -> list[AggregationRound]:
     """Data aggregation in closed loop (DAgger-like): round j runs MPC with model_j from ``start`` for
     ``mc.steps`` intervals, adds its episode to the training data, and fine-tunes model_{j+1} from
     model_j on ``data`` + every MPC episode so far for ``epochs`` epochs (at ``lr``, default train.lr) -
@@ -478,9 +485,12 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     Folders OUT/round{j}/mpc and OUT/round{j}/model; with ``lr``, OUT/lr{lr}/round{j}/... except round 0's run, which every rate
     shares. Every step a cached stage (``stages``, named ``name``[_lr{lr}]_round{j}_*; ``cache``: the
     uncontrolled references). A model of a closed-form kind (``CLOSED_FORM``, ``learn_cfg.model.kind``) is refitted
-    on the same data instead (no init, no epochs). Returns the rounds (round ``rounds`` is the final model's run)."""
-    if not isinstance(rounds, int) or rounds < 1 or not isinstance(epochs, int) or epochs < 1:
-        raise ConfigError(f"aggregation: rounds = {rounds!r} and epochs = {epochs!r} must be integers >= 1")
+    on the same data instead (no init, no epochs). ``weight`` w: every MPC episode stands w times in the data (a
+    refit weighs its transitions w times against ``data``'s, a fine-tune sees its windows w times an epoch).
+    Returns the rounds (round ``rounds`` is the final model's run)."""
+    if not all(isinstance(n, int) and n >= 1 for n in (rounds, epochs, weight)):
+        raise ConfigError(f"aggregation: rounds = {rounds!r}, epochs = {epochs!r} and weight = {weight!r} must be "
+                          "integers >= 1")
     stages = stages or Stages(Path(out), tag="aggregate")
     name = name or Path(out).name
     train = replace(learn_cfg.train, epochs=epochs, **({} if lr is None else {"lr": lr}))
@@ -498,9 +508,11 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
         nxt = branch / f"round{j}" / "model"
         if j < rounds:
             init = None if lc.model.kind in CLOSED_FORM else model  # a refit, or a fine-tune from model_j
-            stages.run(f"{tag}_round{j}_train", {"learn": lc.to_dict(), "init": str(init)},
-                   [*data, *episodes, model], [nxt / "model.pt"],
-                   lambda: train_files(cfg, lc, [*data, *episodes], nxt, init=init, progress=progress), code="learn")
+            weighted = [e for e in episodes for _ in range(weight)]  # each MPC episode w times
+            stages.run(f"{tag}_round{j}_train", {"learn": lc.to_dict(), "init": str(init),
+                                                 **({"weight": weight} if weight != 1 else {})},
+                       [*data, *episodes, model], [nxt / "model.pt"],
+                       lambda: train_files(cfg, lc, [*data, *weighted], nxt, init=init, progress=progress), code="learn")
         done.append(AggregationRound(j, str(model), str(run_dir), r["lift_ratio"], r["residual_ratio"],
                                      r["u_mean"], r["verdict"], str(nxt) if j < rounds else "", lr, str(goal)))
         model = nxt
@@ -550,6 +562,8 @@ def table_rows(s: dict, bound: bool = False) -> list[str]:
                 extra = f" (K = {b['gain']:g} at x = {b['x']:g} D)"
             if m.get("final_mpc") == "rounds":
                 extra = " (plain MPC, as its rounds)"
+            if m.get("weight", 1) != 1:
+                extra += f" (its runs {m['weight']} times in the data)"
             if name == "mpc" and r.get("seeds") and not bound:
                 extra = f" ({r['seeds']['seeds']} seeds x {r['starts']} phases)"
             share = _cell(m["controller_share"], ".1%") if "controller_share" in m else ""  # the MPC rows

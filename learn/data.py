@@ -74,9 +74,14 @@ def folder_refusal(folder: Path) -> str:
 def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
                   grid_shape: tuple[int, int] | None = None) -> list[EpisodeArrays]:
     """Read episode files; refuse (naming the file) a folder, a file that is not a readable episode
-    (``open_episode``), one holding NaN or inf, and (``ObservationMismatch``) one whose channels or grid differ."""
-    out = []
+    (``open_episode``), one holding NaN or inf, and (``ObservationMismatch``) one whose channels or grid differ.
+    A file listed n times (data weighted n times) is read once and stands n times in the list: the same arrays."""
+    out, seen = [], {}
     for p in paths:
+        key = Path(p).resolve()
+        if key in seen:  # a file listed again (weighted data): the same arrays, not a second copy in memory
+            out.append(seen[key])
+            continue
         if Path(p).is_dir():
             raise DataFileError(folder_refusal(Path(p)))
         with open_episode(p) as ep:
@@ -98,6 +103,7 @@ def load_episodes(paths: list[str | Path], channels: list[str] | None = None,
                                      list(ch), str(ep.attrs.get("content_hash", "")),
                                      tuple(float(v) for v in ep.attrs["grid_extent"]), ep.probe_xy.copy(),
                                      ep.truncated, signal_kind(ep.attrs, ep.config), ep.cl.astype(np.float64)))
+            seen[key] = out[-1]
     return out
 
 

@@ -25,6 +25,8 @@ from learn.dynamics import LinearDynamics, ModelError
 from learn.files import save_folder
 from learn.linear import clip_spectral_radius, pod
 
+CHUNK = 256  # frames (or delay runs) of the one-step error evaluated at once: a bounded memory for any data size
+
 
 class DMDModel:
     name = "dmd"
@@ -82,12 +84,15 @@ class DMDModel:
         """Mean squared one-step prediction error on normalised frames (the decoded a_{t+1} vs z_{t+1})."""
         pos = set(frames)
         pairs = [(e, i) for e, i in frames if (e, i + 1) in pos]
-        x0 = torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in pairs]))
-        x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in pairs]))
-        u = torch.tensor([[float(episodes[e].u[i])] for e, i in pairs])
-        c = self.encode(x0)
-        c1 = c @ self.a.T + (u @ self.b.T if self.b is not None else 0.0)
-        return float(((self.norm.apply(self.decode(c1)) - self.norm.apply(x1)) ** 2).mean())
+        total = 0.0
+        for j in range(0, len(pairs), CHUNK):  # in chunks: every frame twice at once would not fit in memory
+            part = pairs[j: j + CHUNK]
+            x0 = torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in part]))
+            x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in part]))
+            u = torch.tensor([[float(episodes[e].u[i])] for e, i in part])
+            c1 = self.encode(x0) @ self.a.T + (u @ self.b.T if self.b is not None else 0.0)
+            total += float(((self.norm.apply(self.decode(c1)) - self.norm.apply(x1)) ** 2).sum())
+        return total / (len(pairs) * int(np.prod(episodes[0].frames.shape[1:])))
 
     def last_seen(self, history: int) -> int:
         """The prediction starts from the first frame's coefficients (A and B are global): frame 0."""

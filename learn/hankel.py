@@ -28,7 +28,7 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dmd import DMDModel
+from learn.dmd import CHUNK, DMDModel
 from learn.dynamics import LinearDynamics, ModelError
 from learn.files import save_folder
 from learn.linear import pod, ridge_fit
@@ -178,9 +178,16 @@ class HankelDMDModel(DMDModel):
         if not config.model.forced:
             raise ModelError("model.kind = 'hdmd' is a model with inputs: set model.forced = true (or use 'dmd')")
         r, d, k = config.model.latent, config.model.delays, config.model.rollout
-        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
+        # an episode listed w times (the same arrays, ``load_episodes``): its frames enter the POD once and its
+        # runs the fit w times - the data's weight, at the memory of one copy
+        canon = {}
+        canon = [canon.setdefault(id(ep), e) for e, ep in enumerate(episodes)]
+        distinct = sorted({(canon[e], i) for e, i in frames})
+        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in distinct]))).flatten(1).double()
         modes, energy = pod(z, r)  # (r, D)
-        coef = z @ modes.T  # (N, r)
+        row = {f: j for j, f in enumerate(distinct)}
+        coef = (z @ modes.T)[[row[(canon[e], i)] for e, i in frames]]  # (N, r), one row per frame as listed
+        del z
         c, u = runs(coef, episodes, frames, d, 1)
         if not len(c):
             raise ModelError(f"no run of {d + 2} consecutive training frames for model.delays = {d}: lower it")
@@ -206,12 +213,16 @@ class HankelDMDModel(DMDModel):
         rows = [(e, i) for e, i in frames if all((e, i + j) in pos for j in range(-d, 2))]
         if not rows:
             return float("nan")
-        x = torch.from_numpy(np.stack([episodes[e].frames[i - d: i + 1] for e, i in rows]))  # (P, d + 1, C, H, W)
-        u = torch.from_numpy(np.stack([episodes[e].u[i - d: i + 1] for e, i in rows]))  # (P, d + 1)
-        x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in rows]))
-        s = self.state(self.encode(x), u[:, :-1])  # (P, n_s)
-        s1 = s @ self.a_s.T + u[:, -1:] @ self.b_s.T
-        return float(((self.norm.apply(self.decode(s1)) - self.norm.apply(x1)) ** 2).mean())
+        total = 0.0
+        for j in range(0, len(rows), CHUNK):  # in chunks: (d + 1) frames a row would not fit in memory at once
+            part = rows[j: j + CHUNK]
+            x = torch.from_numpy(np.stack([episodes[e].frames[i - d: i + 1] for e, i in part]))  # (p, d + 1, C, H, W)
+            u = torch.from_numpy(np.stack([episodes[e].u[i - d: i + 1] for e, i in part]))  # (p, d + 1)
+            x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in part]))
+            s = self.state(self.encode(x), u[:, :-1])  # (p, n_s)
+            s1 = s @ self.a_s.T + u[:, -1:] @ self.b_s.T
+            total += float(((self.norm.apply(self.decode(s1)) - self.norm.apply(x1)) ** 2).sum())
+        return total / (len(rows) * int(np.prod(episodes[0].frames.shape[1:])))
 
     def last_seen(self, history: int) -> int:
         """The delay state of frame d: frames 0..d."""

@@ -92,7 +92,7 @@ def run_on_pool(study, fn, *args):
         study.pool.close()
 
 
-def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_over_all(tiny_study, tmp_path):
+def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_over_all(tiny_study, tmp_path, taichi):
     """``--aggregate-model hdmd --aggregate-goals re45,base`` on a copy of the tiny study's Re 60 folder: per goal
     of the rounds' runs (the base flow made as a stage of the study) round 0 runs MPC with the demo's DMD on time
     delays and round 1's model is a closed-form refit on the data plus that run (no init); the round nearest to
@@ -120,36 +120,41 @@ def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_o
     assert a["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress")
 
 
-def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_its_own(tiny_study, tmp_path):
+def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_its_own(tiny_study, tmp_path, taichi):
     """``--aggregate-expert``: the best P-law's phase runs join every round's data (here the delay model's
     closed-form refit), in ``aggregate_hdmd_expert`` and its own row, beside the plain aggregation's; with
     ``--aggregate-mpc rounds`` the picked round runs from the phases with the plain MPC its rounds ran, not the
-    config's offset-free one."""
+    config's offset-free one; with ``--aggregate-weight 2`` each round's MPC episode stands twice in the refit's
+    data (folders ``*_w2``)."""
     from koop.study import AGGREGATED_HDMD_EXPERT, Study
 
     _, out, _ = tiny_study
     re60, k, demo = re60_copy(tiny_study, tmp_path, sets=("mpc.disturbance=true",))
     best = json.loads((out / "re60" / "best_plaw" / "spread.json").read_text())
     expert = [Path(p["out"]) / "episode.h5" for p in best["phases"]]
-    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", aggregate_expert=True, aggregate_mpc="rounds")
+    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", aggregate_expert=True, aggregate_mpc="rounds",
+                        aggregate_weight=2)
     assert opts.aggregation_row == AGGREGATED_HDMD_EXPERT[0]
     study = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
     agg = run_on_pool(study, study.aggregated, k, re60, demo, expert)
-    meta = json.loads((re60 / "aggregate_hdmd_expert" / "round0" / "model" / "model.json").read_text())
+    branch = re60 / "aggregate_hdmd_expert_w2"
+    meta = json.loads((branch / "round0" / "model" / "model.json").read_text())
     assert meta["kind"] == "hdmd" and {str(e) for e in expert} <= set(meta["data"]["files"])
-    assert str(re60 / "aggregate_hdmd_expert" / "round0" / "mpc" / "episode.h5") in meta["data"]["files"]
-    assert not (re60 / "aggregate_hdmd").exists() and "re60_aggregate_hdmd_expert_round0_train" in \
-        json.loads((tmp_path / "stages.json").read_text())
+    assert meta["data"]["files"].count(str(branch / "round0" / "mpc" / "episode.h5")) == 2  # weighted twice
+    assert all(meta["data"]["files"].count(str(e)) == 1 for e in expert)  # the P-law's runs: once
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert not (re60 / "aggregate_hdmd").exists() and "re60_aggregate_hdmd_expert_w2_round0_train" in stages
     assert [r["round"] for r in agg["per_seed"][0]["rounds"]] == [0, 1]
-    assert agg["row"]["final_mpc"] == "rounds"
-    branch = re60 / "aggregate_hdmd_expert"
+    assert agg["row"]["final_mpc"] == "rounds" and agg["row"]["weight"] == 2
     for r in (branch / "round0" / "mpc", branch / "mpc_plain" / "phase_0"):
         assert json.loads((r / "summary.json").read_text())["policy"]["disturbance"] is False  # the config's: true
     with pytest.raises(ConfigError, match="aggregate_mpc"):
         StudyOptions(aggregate_mpc="offset")
+    with pytest.raises(ConfigError, match="aggregate_weight"):
+        StudyOptions(aggregate_weight=0)
 
 
-def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path):
+def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path, taichi):
     """``--bound 1`` on a copy of the tiny study's Re 60 folder: the map is run again with pcontrol.u_max = 1 (its
     large-gain case goes past the paper's 0.42, within 1), its best cell from the phases, and MPC with the demo's
     Deep Koopman and delay models at mpc.u_max = 1; the report gets the second, labelled table."""

@@ -1,6 +1,8 @@
 """DMD on time-delay coordinates (``learn.hankel``): the delay state, an exact delayed linear system
 recovered, and the MPC planning on the delay state."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -17,9 +19,9 @@ from learn.dmd import DMDModel
 R, N = 3, 400
 
 
-def _delayed_episode(seed=0):
+def _delayed_episode(seed=0, gain=1.0):
     """Frames (N, 2, 4, 8) = mean + sum_i a_i(t) phi_i with a delayed linear system of order 2 in a
-    and u: a_{t+1} = M0 a_t + M1 a_{t-1} + b0 u_t + b1 u_{t-1}, random inputs, orthonormal modes."""
+    and u: a_{t+1} = M0 a_t + M1 a_{t-1} + gain (b0 u_t + b1 u_{t-1}), random inputs, orthonormal modes."""
     rng, fixed = np.random.default_rng(seed), np.random.default_rng(0)  # inputs and start; the system and modes
     rot = lambda w: np.array([[np.cos(w), -np.sin(w), 0], [np.sin(w), np.cos(w), 0], [0, 0, 1]])
     m0, m1 = rot(0.3) @ np.diag([1.0, 1.0, 0.5]), -0.5 * np.eye(R)  # a damped oscillator in a_t, a_{t-1}
@@ -29,7 +31,7 @@ def _delayed_episode(seed=0):
     a = np.zeros((N, R))
     a[:2] = rng.normal(size=(2, R))
     for t in range(1, N - 1):
-        a[t + 1] = m0 @ a[t] + m1 @ a[t - 1] + b0 * u[t] + b1 * u[t - 1]
+        a[t + 1] = m0 @ a[t] + m1 @ a[t - 1] + gain * (b0 * u[t] + b1 * u[t - 1])
     frames = (a @ modes).reshape(N, 2, 4, 8) + 1.0
     return EpisodeArrays(path=None, frames=frames.astype(np.float32), u=u.astype(np.float32), channels=["a", "b"],
                          content_hash="x")
@@ -75,6 +77,30 @@ def test_an_exact_delayed_linear_system_is_recovered_where_one_step_dmd_is_not(t
     torch.testing.assert_close(predict(loaded, frames, u, 16, 64), predict(models['hdmd'], frames, u, 16, 64))
     view = control_predict(loaded, frames, u, history=16, horizon=16)  # from the newest frame's delay state
     assert float((view - frames[:, 16:33]).abs().max()) < 1e-3
+
+
+def test_an_episode_listed_twice_weighs_its_runs_twice_with_its_frames_in_memory_once(tmp_path):
+    """Two episodes of different systems (the input gain 1 and 2): the fit on [e0, e1, e1], e1 the same arrays
+    twice (``load_episodes`` of a file listed twice), predicts as the fit on [e0, e1, a copy of e1] (the frames
+    twice in the POD, whose subspace is the same: three exact modes), and not as the unweighted [e0, e1]: the
+    weight moves the compromise towards e1's system."""
+    import copy
+
+    e0, e1 = _delayed_episode(seed=0), _delayed_episode(seed=1, gain=2.0)
+    test = _delayed_episode(seed=2, gain=2.0)
+    frames, u = torch.from_numpy(test.frames[None, 100:165]), torch.from_numpy(test.u[None, 100:165])
+
+    def fitted(eps, name):
+        cls, cfg, _, norm, meta = _fit("hdmd", 1, eps)
+        split = split_windows([N] * len(eps), window=33, stride=1, fractions=cfg.train.fractions)
+        cfg = replace(cfg, train=replace(cfg.train, ridge=1.0))  # a compromise between the systems, not exact
+        model = cls.fit_new(cfg, eps, split, norm, meta, tmp_path / name)[0]
+        pred = predict(model, frames, u, history=16, steps=64)
+        return float((pred - frames[:, :64]).abs().sum() / (frames[:, :64] - 1.0).abs().sum())
+
+    same, copied, once = fitted([e0, e1, e1], "same"), fitted([e0, e1, copy.deepcopy(e1)], "copy"), fitted([e0, e1], "once")
+    assert abs(same - copied) < 1e-4 * copied, (same, copied)
+    assert same < once - 1e-3, (same, once)  # twice e1's weight: nearer e1's system, the test's
 
 
 def test_the_refinement_s_rollout_is_the_augmented_system_s_and_its_runs_are_consecutive_frames():

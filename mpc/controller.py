@@ -162,11 +162,20 @@ class MPCPolicy(Policy):
             s = np.stack([self.model.state(c[: j + 1], u[:j]).numpy() for j in range(d, len(c))])
         return s, inputs[d:]
 
+    def newest(self) -> np.ndarray:
+        """The plan's initial state (n,): the newest latent, or a delay model's state at it (``states()[0][-1]``)."""
+        if not self.delayed:
+            return self.latents[-1]
+        inputs = self.inputs[-(len(self.latents) - 1):]
+        with torch.inference_mode():
+            return self.model.state(torch.from_numpy(self.latents), torch.from_numpy(inputs)).numpy()
+
     def problem(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H (T, T), g (T,)): the condensed QP of this interval, from the buffer and the model's A (k, k)."""
-        states, inputs = self.states()
-        c0 = states[-1]
         cfg = self.cfg
+        # every state of the buffer only for the disturbance estimate; the plan starts from the newest
+        states, inputs = self.states() if cfg.disturbance else (None, None)
+        c0 = states[-1] if cfg.disturbance else self.newest()
         # H, L, l, D depend on A alone (B, Q, R, the goal are fixed): kept while A stays (a global A)
         if self._qp_of is None or self._qp_of[0] != a.tobytes():
             self._qp_of = (a.tobytes(), qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q,

@@ -176,6 +176,7 @@ def test_mpc_plans_on_the_delay_state_and_its_prediction_is_the_model_s(tmp_path
     s, u_after = pol.states()
     assert s.shape == (6, 2 * R + 1) and len(u_after) == 5
     torch.testing.assert_close(torch.from_numpy(s[-1]), model.state(c, torch.from_numpy(pol.inputs)).double())
+    np.testing.assert_array_equal(pol.newest(), s[-1])  # the plain MPC's start, built alone: the same bits
     f, g = prediction_matrices(model.a_s.double().numpy(), pol.b, 8)  # the QP's stacked states from s_k
     uu = np.linspace(-0.3, 0.3, 8)
     planned = (f @ s[-1] + g @ uu).reshape(8, -1)[:, :R]

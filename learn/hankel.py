@@ -180,8 +180,8 @@ class HankelDMDModel(DMDModel):
         r, d, k = config.model.latent, config.model.delays, config.model.rollout
         # an episode listed w times (the same arrays, ``load_episodes``): its frames enter the POD once and its
         # runs the fit w times - the data's weight, at the memory of one copy
-        canon = {}
-        canon = [canon.setdefault(id(ep), e) for e, ep in enumerate(episodes)]
+        first: dict[int, int] = {}  # id of the arrays -> the first index they stand at
+        canon = [first.setdefault(id(ep), e) for e, ep in enumerate(episodes)]
         distinct = sorted({(canon[e], i) for e, i in frames})
         z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in distinct]))).flatten(1).double()
         modes, energy = pod(z, r)  # (r, D)

@@ -173,9 +173,11 @@ class MPCPolicy(Policy):
     def problem(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H (T, T), g (T,)): the condensed QP of this interval, from the buffer and the model's A (k, k)."""
         cfg = self.cfg
-        # every state of the buffer only for the disturbance estimate; the plan starts from the newest
-        states, inputs = self.states() if cfg.disturbance else (None, None)
-        c0 = states[-1] if cfg.disturbance else self.newest()
+        if cfg.disturbance:  # every state of the buffer, for the estimate; the plan starts from the newest
+            states, inputs = self.states()
+            c0 = states[-1]
+        else:
+            c0 = self.newest()
         # H, L, l, D depend on A alone (B, Q, R, the goal are fixed): kept while A stays (a global A)
         if self._qp_of is None or self._qp_of[0] != a.tobytes():
             self._qp_of = (a.tobytes(), qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q,

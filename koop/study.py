@@ -19,13 +19,15 @@ Per config (one Reynolds number; folder ``re{Re}`` of the study):
 
 Then ``resolution``: the developed shedding at the highest Re at 20 cells per D and at each of
 ``resolution`` (St, mean C_D), so that the grid is shown to be fine enough where it matters most.
-Files: ``summary.json`` (per Re: the flow check, each controller's spread and verdict), ``study.md``
+Files: ``summary.json`` (per Re: the flow check, each controller's spread and verdict; ``wall``: each Re's loop
+time from nothing and in this run), ``study.md``
 (the table), ``residual_vs_re.png``. Every stage is skipped when its inputs and code are unchanged.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -216,11 +218,15 @@ class Study:
         # (its workers keep their compiled kernels from one stage to the next)
         self.pool = Pool(self.configs[0][1].sim.solver.threads)
         try:
-            per_re = {f"{k.sim.flow.re:g}": self.one_re(name, k) for name, k in self.configs}
+            per_re, wall = {}, {}
+            for name, k in self.configs:
+                re, t0 = f"{k.sim.flow.re:g}", time.perf_counter()
+                per_re[re] = self.one_re(name, k)
+                wall[re] = self.loop_wall(re, per_re[re], time.perf_counter() - t0)
             resolution = self.resolution()
         finally:
             self.pool.close()
-        summary = {"machine": machine(), "criterion": CRITERION, "re": per_re, "resolution": resolution,
+        summary = {"machine": machine(), "criterion": CRITERION, "re": per_re, "wall": wall, "resolution": resolution,
                    "options": {k: v for k, v in self.opts.__dict__.items()}, "controllers": CONTROLLERS}
         summary["figure"] = str(residual_figure(summary, self.out / "residual_vs_re.png"))
         write_json_atomic(self.out / "summary.json", summary)
@@ -264,7 +270,15 @@ class Study:
                           "figure": sweep["figure"]},
                 "controllers": rows, "seeds": seeds, "aggregation": aggregation, "bound": bound,
                 "mpc_r": d["mpc"]["r"], "controller_ms_per_step": d["mpc"]["controller_ms_per_step"],
-                "solver_ms_per_interval": d["mpc"]["solver_ms_per_interval"]}
+                "solver_ms_per_interval": d["mpc"]["solver_ms_per_interval"], "demo_wall_s": d["wall_s"]}
+
+    def loop_wall(self, re: str, row: dict, elapsed: float) -> dict:
+        """The Re's loop time: ``elapsed`` in this run (a skipped stage costs ~0) and ``from_nothing_s``: the demo's
+        stages as if every one had run now (``Stages.full_wall``) plus the study's stages of this Re that this run
+        ran or skipped, each at the wall time recorded when it ran (so under the load of that moment)."""
+        demo = row.pop("demo_wall_s")["all_stages"]
+        study = sum(self.stages.done[n]["wall_s"] for n in self.stages.wall if n.startswith(f"re{re}_"))
+        return {"elapsed_s": elapsed, "demo_s": demo, "study_s": study, "from_nothing_s": demo + study}
 
     def map_and_best(self, k: KoopConfig, folder: Path, pc, starts: int, out: Path, tag: str) -> tuple[dict, dict]:
         """The P-law over sweep_x x sweep_gain from the developed state (``OUT/sweep``) and its best cell - the one
@@ -600,6 +614,14 @@ def report(s: dict) -> str:
             lines.append(f"| {c} | {r['st']:.4f} | {r['cd_mean']:.4f} | {r['cl_amplitude']:.4f} | "
                          f"{100 * res['st_change'][c]:+.2f} % | {100 * res['cd_change'][c]:+.2f} % |")
     lines += aggregation_lines(s)
+    walls = s.get("wall", {})
+    if walls:
+        lines += ["", f"## Each Re's loop from nothing ({s['machine']})", "", "Every stage's wall time as recorded "
+                  "when it ran (the demo's and this Re's study stages, each under the load of its moment), summed; "
+                  "summary.json's `wall` also has this run's elapsed time, in which a cached stage costs nothing.", "",
+                  "| Re | minutes | the demo | the study's stages |", "|---|---|---|---|"]
+        lines += [f"| {re} | {w['from_nothing_s'] / 60:.1f} | {w['demo_s'] / 60:.1f} | {w['study_s'] / 60:.1f} |"
+                  for re, w in walls.items()]
     lines += ["", f"![residual ratio against Re]({Path(s['figure']).name})", ""]
     return "\n".join(lines)
 

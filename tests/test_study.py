@@ -55,6 +55,14 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
         assert meta["init"]["from"] == str(out / "re60" / init)  # fine-tuned from that seed's model, on its own run
         assert meta["learn_config"]["train"]["lr"] == float(lr)
     table = (out / "study.md").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    for re, w in summary["wall"].items():  # each Re's loop: its demo's stages and its own, as recorded
+        demo = json.loads((out / f"re{re}" / "stages.json").read_text())
+        assert w["demo_s"] == pytest.approx(sum(s["wall_s"] for s in demo.values() if not s.get("pool")))
+        ran = json.loads((out / "stages.json").read_text())
+        assert w["study_s"] == pytest.approx(sum(s["wall_s"] for n, s in ran.items() if n.startswith(f"re{re}_")))
+        assert w["from_nothing_s"] == pytest.approx(w["demo_s"] + w["study_s"]) and w["elapsed_s"] > 0
+        assert f"| {re} | {w['from_nothing_s'] / 60:.1f} |" in table
     again = runner.invoke(app, args)  # unchanged: every stage skipped, the same table
     assert again.exit_code == 0, again.output
     assert "re60_sweep: unchanged, skipped" in again.output and "re60_seed1_mpc: unchanged, skipped" in again.output

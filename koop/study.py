@@ -653,7 +653,7 @@ def residual_figure(s: dict, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     res = sorted(s["re"], key=float)
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig, ax = plt.subplots(figsize=(6.5, 4))  # the legend beside the axes: it would hide the calm rows below 0.3
     names = {**CONTROLLERS, **EXTRA}
     for n, (name, label) in enumerate(names.items()):
         have = [r for r in res if name in s["re"][r]["controllers"]]
@@ -674,7 +674,7 @@ def residual_figure(s: dict, path: Path) -> Path:
     ax.axhline(0.3, color="k", ls=":", lw=1, label="calm wake (0.3)")
     ax.set(xlabel="Re", ylabel="residual ratio (controlled / uncontrolled)", ylim=(0, None),
            title="Wake unsteadiness under control, last 100 intervals")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
     return save_figure(fig, path, dpi=130, bbox_inches="tight")
 
 

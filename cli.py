@@ -16,8 +16,9 @@ import typer
 
 from koop.benchmarks.cli import bench_app
 from koop.control_cli import mpc_app, pcontrol_app
-from koop.console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, ResumeOpt, SchedulerOpt,
-                          SetOpt, WorkersOpt, done, err, grid, init, init_torch, load, log, out, rows, warn)
+from koop.console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, RecipeOpt, ResumeOpt,
+                          SchedulerOpt, SetOpt, WorkersOpt, done, err, grid, init, init_torch, load, log, out,
+                          recipe_params, rows, warn)
 
 # Each command imports its library inside its body: `koop --help` and a refused option start
 # without Taichi, torch or matplotlib.
@@ -253,6 +254,8 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
 
 @app.command()
 def study(
+    ctx: typer.Context,
+    recipe: RecipeOpt = None,
     configs: Annotated[str, typer.Option(help="Comma list of config files, one per Reynolds number.")] =
         "configs/re60.toml,configs/re80.toml,configs/re100.toml",
     set_: SetOpt = None,
@@ -301,7 +304,10 @@ def study(
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
     """Control past the paper: the demo at each config's Reynolds number, the best P-law of a sensor x gain
-    map, extra training seeds, one table and a figure of residual ratio against Re (study.md, summary.json)."""
+    map, extra training seeds, one table and a figure of residual ratio against Re (study.md, summary.json).
+    The recipe of docs/control.md's study at Re 60, 80 and 100: koop study --recipe configs/study.toml."""
+    if recipe is not None:  # the file's options, then this command line's
+        return study(ctx, **recipe_params(ctx, recipe, "study"))
     from koop.study import run_study, summary_rows
 
     named = [(p.strip(), load(Path(p.strip()), set_)) for p in configs.split(",") if p.strip()]

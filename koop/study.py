@@ -221,8 +221,8 @@ class Study:
             per_re, wall = {}, {}
             for name, k in self.configs:
                 re, t0 = f"{k.sim.flow.re:g}", time.perf_counter()
-                per_re[re] = self.one_re(name, k)
-                wall[re] = self.loop_wall(re, per_re[re], time.perf_counter() - t0)
+                per_re[re], demo_s = self.one_re(name, k)
+                wall[re] = self.loop_wall(re, demo_s, time.perf_counter() - t0)
             resolution = self.resolution()
         finally:
             self.pool.close()
@@ -233,7 +233,8 @@ class Study:
         write_text_atomic(self.out / "study.md", report(summary))
         return summary
 
-    def one_re(self, name: str, k: KoopConfig) -> dict:
+    def one_re(self, name: str, k: KoopConfig) -> tuple[dict, float]:
+        """The Re's row of the summary, and its demo's wall time as if every stage had run (``loop_wall``)."""
         cfg, o, re = k.sim, self.opts, k.sim.flow.re
         folder = self.out / f"re{re:g}"
         self.log(f"[study] Re {re:g} ({name}): the demo -> {folder}")
@@ -270,13 +271,13 @@ class Study:
                           "figure": sweep["figure"]},
                 "controllers": rows, "seeds": seeds, "aggregation": aggregation, "bound": bound,
                 "mpc_r": d["mpc"]["r"], "controller_ms_per_step": d["mpc"]["controller_ms_per_step"],
-                "solver_ms_per_interval": d["mpc"]["solver_ms_per_interval"], "demo_wall_s": d["wall_s"]}
+                "solver_ms_per_interval": d["mpc"]["solver_ms_per_interval"]}, d["wall_s"]["all_stages"]
 
-    def loop_wall(self, re: str, row: dict, elapsed: float) -> dict:
+    def loop_wall(self, re: str, demo: float, elapsed: float) -> dict:
         """The Re's loop time: ``elapsed`` in this run (a skipped stage costs ~0) and ``from_nothing_s``: the demo's
         stages as if every one had run now (``Stages.full_wall``) plus the study's stages of this Re that this run
-        ran or skipped, each at the wall time recorded when it ran (so under the load of that moment)."""
-        demo = row.pop("demo_wall_s")["all_stages"]
+        ran or skipped, each at the wall time recorded when it ran (so under the load of that moment); ``demo``: the
+        demo's ``full_wall``."""
         study = sum(self.stages.done[n]["wall_s"] for n in self.stages.wall if n.startswith(f"re{re}_"))
         return {"elapsed_s": elapsed, "demo_s": demo, "study_s": study, "from_nothing_s": demo + study}
 

@@ -32,6 +32,7 @@ class DMDModel:
     name = "dmd"
     linear_dynamics = True  # MPC can use it
     history = None  # A and B are global: the history only gives the initial state
+    fixed_dynamics = True  # fit_dynamics' A is the same whatever the history (the MPC forms it once)
 
     def __init__(self, modes: torch.Tensor, a: torch.Tensor, b: torch.Tensor | None, norm: Normaliser,
                  config: LearnConfig, meta: dict):

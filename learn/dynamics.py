@@ -86,6 +86,7 @@ class NetworkModel:
     name = "network"
     history: int | None = None
     linear_dynamics = False
+    fixed_dynamics = False  # True: fit_dynamics' A does not depend on the history (a learned global A)
 
     def __init__(self, net: torch.nn.Module, norm: Normaliser, config: LearnConfig, meta: dict):
         self.net, self.norm, self.config, self.meta = net, norm, config, meta

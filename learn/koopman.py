@@ -84,6 +84,11 @@ class KoopmanModel(NetworkModel):
         if self.net.a is not None:  # the networks' parts are still zero: c = Phi z exactly
             self.net.set_dmd(latent_pairs(self.net.encoder, self.norm, episodes, frames), self.config.train.ridge)
 
+    @property
+    def fixed_dynamics(self) -> bool:
+        """With the learned global A (``model.global_a``) fit_dynamics' A is that A whatever the history."""
+        return getattr(self.net, "a", None) is not None
+
     def last_seen(self, history: int) -> int:
         """With the learned global A (``model.global_a``) the history gives the initial state only: frame 0;
         else A is fitted on the history's transitions: frame ``history``."""

@@ -132,11 +132,26 @@ class MPCPolicy(Policy):
         self.latents = np.zeros((0, k))  # the last history + 1 latents
         self.inputs = np.zeros(0)  # the inputs after each of them
         self.prev = np.zeros(cfg.horizon)  # the last QP solution, for the warm start
-        self._qp_of: tuple[bytes, tuple] | None = None  # (A's bytes, (H, L, l, D)): a global A's QP, built once
+        self._qp_of: tuple[np.ndarray, tuple] | None = None  # (A, (H, L, l, D)): the QP's parts while A stays
         self.failures: list[tuple[int, str]] = []
+        # A model whose A is global (``fixed_dynamics``: DMD, DMD on time delays, Deep Koopman with its learned A)
+        # under its own fit: A does not depend on the buffer, so it is formed and its QP condensed here, once - the
+        # setup of a fixed linear MPC (``setup_ms``) - not at the first interval (55 - 110 ms there for a 278-state
+        # delay model) nor again at every one
+        self._fixed_a: np.ndarray | None = None
+        self.setup_ms = 0.0
+        if cfg.refit == "model" and getattr(model, "fixed_dynamics", False):
+            t0 = time.perf_counter()
+            self._fixed_a = self._fit(np.zeros((cfg.history + 1, k)), np.zeros(cfg.history))
+            self._parts(self._fixed_a)
+            self.setup_ms = 1e3 * (time.perf_counter() - t0)
 
     def refit(self, latents: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """A (k, k) from latents (n + 1, k) and inputs (n,) by the model's fit with the MPC's ridge."""
+        """A (k, k) from latents (n + 1, k) and inputs (n,) by the model's fit with the MPC's ridge (a global A: the
+        one formed at construction)."""
+        return self._fit(latents, inputs) if self._fixed_a is None else self._fixed_a
+
+    def _fit(self, latents: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             c = torch.from_numpy(latents).float()[None]
             u = torch.from_numpy(inputs).float()[None]
@@ -178,15 +193,19 @@ class MPCPolicy(Policy):
             c0 = states[-1]
         else:
             c0 = self.newest()
-        # H, L, l, D depend on A alone (B, Q, R, the goal are fixed): kept while A stays (a global A)
-        if self._qp_of is None or self._qp_of[0] != a.tobytes():
-            self._qp_of = (a.tobytes(), qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q,
-                                                 cfg.rate, cfg.track))
-        h, lin, off, dist = self._qp_of[1]
+        h, lin, off, dist = self._parts(a)
         g = lin @ c0 + off  # condense's g: g = L c_0 + l (+ D d, offset-free)
         if cfg.disturbance:  # d: the model's mean one-step residual over the buffer
             g = g + dist @ disturbance_estimate(states, inputs, a, self.b)
         return h, g
+
+    def _parts(self, a: np.ndarray) -> tuple:
+        """(H, L, l, D) of ``mpc.qp.qp_parts``: they depend on A alone (B, Q, R, the goal are fixed), so they are
+        kept while A stays (a global A: the same array every interval)."""
+        if self._qp_of is None or not (a is self._qp_of[0] or np.array_equal(a, self._qp_of[0])):
+            cfg = self.cfg
+            self._qp_of = (a, qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track))
+        return self._qp_of[1]
 
     def plan(self, a: np.ndarray):
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one

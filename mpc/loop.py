@@ -166,6 +166,7 @@ class MPCPart:
     goal: str
     start: str
     qp_failure_log: list  # [{interval, status}] of the QPs that failed
+    setup_ms: float = 0.0  # the controller's one-off setup: a global A's QP condensed at construction
 
 
 @dataclass(frozen=True)
@@ -273,6 +274,7 @@ def summary_rows(r: ClosedLoopRun) -> list[tuple]:
         rows += [("controller ms / interval", mpc.controller_ms_per_step, None,
                   f"{100 * mpc.controller_ms_per_step / r.solver_ms_per_interval:.1f} % of the solver's"),
                  ("QP ms (median)", mpc.qp_ms_median, None, r.policy["plugin"]),
+                 ("controller setup ms", mpc.setup_ms, None, "once: a global A's QP condensed before the loop"),
                  ("QP failures", mpc.qp_failures, None, "u = 0 for those intervals")]
     if "weight" in r.policy:
         policy = r.policy

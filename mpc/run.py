@@ -31,7 +31,8 @@ def run_mpc(cfg: Config, mc: MPCConfig, model_dir: Path, goal: Path, start: Path
     run = run_loop(loop_config(cfg, start, mc.steps), policy, out_dir, "mpc", resume=resume, progress=progress,
                    cache=cache, on_snapshot=on_snapshot)
     part = MPCPart(**qp_costs(Path(run.episode)), model=str(model_dir), plugin=mc.plugin, goal=str(goal),
-                   start=str(start), qp_failure_log=[{"interval": k, "status": status} for k, status in policy.failures])
+                   start=str(start), qp_failure_log=[{"interval": k, "status": status} for k, status in policy.failures],
+                   setup_ms=policy.setup_ms)
     run = replace(run, controller=part)
     if figures:
         run = replace(run, figures=loop_figures(Path(out_dir), "mpc", run))

@@ -50,10 +50,18 @@ class TinyStudy:
         re60 = self.tmp / "tiny_re60.toml"
         re60.write_text((ROOT / "configs" / "tiny.toml").read_text().replace("re = 50.0", "re = 60.0"))
         self.out = self.tmp / "s"
-        self.args = ["study", "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}", "--out", str(self.out),
-                     *TINY_DEMO, "--sweep-x", "2,3", "--sweep-gain", "0.4", "--sweep-steps", "12", "--seeds", "2",
-                     "--seed-re", "60", "--lever-re", "60", "--baselines-re", "50", "--expert-epochs", "1", "--aggregate-rounds", "1", "--aggregate-lr",
-                     "0.001,0.0005", "--resolution", "12", "--resolution-t", "60", *TINY_SETS, "--json", "--quiet"]
+        # half of the options in a recipe file (``koop study --recipe``), the rest on the command line; ``flags``:
+        # the same study with every option on the command line (a rerun with them finds every stage done)
+        sets = TINY_SETS[1::2]
+        recipe = self.tmp / "recipe.toml"
+        recipe.write_text("[study]\nsweep-x = [2, 3]\nsweep_gain = [0.4]\nsweep-steps = 12\nseeds = 2\n"
+                          f"seed-re = [60]\nset = {json.dumps(sets[:8])}\n")
+        self.args = ["study", "--recipe", str(recipe), "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}",
+                     "--out", str(self.out), *TINY_DEMO, "--lever-re", "60", "--baselines-re", "50", "--expert-epochs",
+                     "1", "--aggregate-rounds", "1", "--aggregate-lr", "0.001,0.0005", "--resolution", "12",
+                     "--resolution-t", "60", *TINY_SETS[16:], "--json", "--quiet"]
+        self.flags = ["study", *TINY_SETS[:16], *self.args[3:], "--sweep-x", "2,3", "--sweep-gain", "0.4",
+                      "--sweep-steps", "12", "--seeds", "2", "--seed-re", "60"]
         self.stdout, self.stderr = self.tmp / "stdout.txt", self.tmp / "stderr.txt"
         with open(self.stdout, "w") as out, open(self.stderr, "w") as err:
             # its own process group: a session that ends early stops it and its Dask workers together

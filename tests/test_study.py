@@ -15,7 +15,9 @@ from taichi_cfd.config import ConfigError
 runner = CliRunner()
 
 
-def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
+def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study, tiny_study_process):
+    """The study of a recipe file (the sweep, the seeds, half the sets) and flags, then again, then with every option
+    on the command line: the recipe's options took effect, and both reruns find every stage done."""
     args, out, d = tiny_study
     assert set(d["re"]) == {"50", "60"}
     for re, row in d["re"].items():  # the levers' rows at --lever-re 60 only
@@ -68,6 +70,10 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study):
     assert "re60_sweep: unchanged, skipped" in again.output and "re60_seed1_mpc: unchanged, skipped" in again.output
     assert "resolution_12: unchanged, skipped" in again.output and (out / "study.md").read_text() == table
     assert json.loads(again.stdout.strip().splitlines()[-1])["re"] == d["re"]
+    spelled = runner.invoke(app, tiny_study_process.flags)  # the recipe's options as flags: the same study
+    assert spelled.exit_code == 0, spelled.output
+    assert "re60_sweep: unchanged, skipped" in spelled.output and "re60_seed1_mpc: unchanged, skipped" in spelled.output
+    assert (out / "study.md").read_text() == table
 
 
 def re60_copy(tiny_study, tmp_path: Path, *keep: str, sets: tuple[str, ...] = ()):
@@ -213,3 +219,33 @@ def test_study_options_refuse_what_cannot_run():
     assert r.exit_code == 2 and "same Reynolds number" in r.output
     r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml", "--lever-re", "60", "--out", "runs/never"])
     assert r.exit_code == 2 and "lever_re (60.0,) names a Reynolds number no config has" in r.output
+
+
+
+def test_a_study_recipe_is_checked_like_the_flags_and_the_command_line_wins(tmp_path):
+    """``koop study --recipe``: a key that is no option, a value its option refuses, a file with another table or
+    none are refused with the file named; a list becomes the comma list; an option given on the command line wins."""
+    def study(text: str, *flags: str):
+        (tmp_path / "r.toml").write_text(text)
+        return runner.invoke(app, ["study", "--recipe", str(tmp_path / "r.toml"), *flags, "--out", "runs/never"])
+
+    r = study("[study]\nrounds = 3\n")
+    assert r.exit_code == 2 and "'rounds' is not an option of this command" in r.output and "aggregate-rounds" in r.output
+    r = study("[study]\naggregate-rounds = -1\n")
+    assert r.exit_code == 2 and "aggregate-rounds = -1" in r.output and "greater than or equal to 0" in r.output
+    r = study("[demo]\nseeds = 2\n")
+    assert r.exit_code == 2 and "must hold one [study] table" in r.output
+    r = study("[study\n")
+    assert r.exit_code == 2 and "not valid TOML" in r.output
+    r = runner.invoke(app, ["study", "--recipe", str(tmp_path / "none.toml"), "--out", "runs/never"])
+    assert r.exit_code == 2 and "none.toml does not exist" in r.output
+    # the list reaches the study's own check as the comma list; the command line's --configs wins over the file's
+    r = study('[study]\nconfigs = ["configs/tiny.toml", "configs/tiny.toml"]\nlever-re = [60]\n', "--configs",
+              "configs/tiny.toml")
+    assert r.exit_code == 2 and "lever_re (60.0,) names a Reynolds number no config has" in r.output
+    r = study('[study]\nconfigs = ["configs/tiny.toml", "configs/tiny.toml"]\n')
+    assert r.exit_code == 2 and "same Reynolds number" in r.output
+    # the shipped recipe: every option and --set accepted (on the tiny config twice, refused only for the Re)
+    r = runner.invoke(app, ["study", "--recipe", "configs/study.toml", "--configs", "configs/tiny.toml,configs/tiny.toml",
+                            "--out", "runs/never"])
+    assert r.exit_code == 2 and "same Reynolds number" in r.output

@@ -191,7 +191,10 @@ def test_mpc_plans_on_the_delay_state_and_its_prediction_is_the_model_s(tmp_path
     kept, lin, off, dist = pol._qp_of[1]  # the global A's QP, built once and kept: condense's matrices to the bit
     np.testing.assert_array_equal(kept, h)
     np.testing.assert_array_equal(lin @ s[-1] + off, g)
-    assert np.array_equal(pol.plan(a).u, sol.u) and pol._qp_of[0] == a.tobytes()
+    assert np.array_equal(pol.plan(a).u, sol.u) and pol._qp_of[0] is a
+    # the global A was formed and its QP condensed at construction: the model's A_s, the same as a fit on the buffer
+    assert pol.setup_ms > 0 and a is pol._fixed_a and np.array_equal(a, model.a_s.double().numpy())
+    np.testing.assert_array_equal(pol._fit(pol.latents, pol.inputs), a)
     # offset-free (mpc.disturbance): the same kept matrices, g moved by D d, as condense with the estimate d
     from dataclasses import replace
 

@@ -9,7 +9,7 @@ RUN = dict(lift_ratio=0.1, residual_ratio=0.2, lift_amplitude=0.01, lift_amplitu
            u_mean=0.001, abs_u_mean=0.2, cl_mean=0.0, cl_mean_reference=0.01, verdict="suppresses", out="o",
            episode="o/episode.h5", reference="r.h5", solver_ms_per_interval=3.0, wall_s=1.0, policy={"kind": "x"})
 MPC = dict(controller_ms_per_step=2.0, qp_ms_median=0.1, qp_failures=0, model="m", plugin="qpoases", goal="g.h5",
-           start="s.h5", qp_failure_log=[{"interval": 3, "status": "x"}])
+           start="s.h5", qp_failure_log=[{"interval": 3, "status": "x"}], setup_ms=5.0)
 PLAW = dict(probe_xy=[2.14, 0.02], gain=0.4, every_step=False, lag=1)
 
 

@@ -221,7 +221,6 @@ def test_study_options_refuse_what_cannot_run():
     assert r.exit_code == 2 and "lever_re (60.0,) names a Reynolds number no config has" in r.output
 
 
-
 def test_a_study_recipe_is_checked_like_the_flags_and_the_command_line_wins(tmp_path):
     """``koop study --recipe``: a key that is no option, a value its option refuses, a file with another table or
     none are refused with the file named; a list becomes the comma list; an option given on the command line wins."""

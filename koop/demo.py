@@ -452,14 +452,18 @@ class Demo:
                 ("unforced", False, [self.start], self.unforced_test, base_learn.eval.horizons),
                 ("forced", True, [out / "campaign" / "manifest.json", self.plaw], self.test_files, self.forced_h)):
             folders = self.folders[name] = {}
-            set_kinds = kinds + (("hdmd",) if forced_model else ())  # time delays: a model of the inputs' effect
+            # time delays: a model of the inputs' effect, linear, and with the config's mean-field terms (model.landau)
+            set_kinds = kinds + ((("hdmd",) + (("hdmd_mf",) if base_learn.model.landau else ())) if forced_model else ())
             for kind in set_kinds:
                 tc = base_learn.train  # the forced Deep Koopman model: the config's budget
                 if kind == "koopman" and not forced_model:
                     tc = replace(tc, epochs=o.unforced_epochs)
                 elif kind in BASELINES:  # as many updates as Deep Koopman on this data (trained first)
                     tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=trained[name]["updates"])
-                lc = replace(base_learn, model=replace(base_learn.model, kind=kind, forced=forced_model), train=tc)
+                model_cfg = replace(base_learn.model, kind=kind, forced=forced_model)
+                if kind.startswith("hdmd"):  # one kind, two models: the linear delay model and its mean-field terms
+                    model_cfg = replace(model_cfg, kind="hdmd", landau=base_learn.model.landau if kind == "hdmd_mf" else 0)
+                lc = replace(base_learn, model=model_cfg, train=tc)
                 folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
                 stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"
                 trained[stage.removeprefix("train_")] = self.stages.run(

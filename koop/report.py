@@ -35,7 +35,8 @@ def _num(x, fmt=".3f") -> str:
     return "-" if x is None else format(x, fmt)
 
 
-LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "hdmd": "DMD, time delays", "takeishi": "Takeishi", "vbf": "Deep VBF",
+LABELS = {"koopman": "Deep Koopman", "dmd": "DMD", "hdmd": "DMD, time delays",
+          "hdmd_mf": "DMD, time delays, mean-field terms", "takeishi": "Takeishi", "vbf": "Deep VBF",
           "mean_field": "mean field", "persistence": "persistence"}
 
 

@@ -373,7 +373,8 @@ class Study:
         refit it (one model). ``expert`` (the best P-law's runs): episodes added to every round's data, in
         folders and stages of their own (``aggregate_expert``, ``aggregate_hdmd_expert``, ``*_expert``)."""
         cfg, re, hdmd = k.sim, k.sim.flow.re, self.opts.aggregate_model == "hdmd"
-        learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd")) if hdmd else k.learn
+        # the demo's linear delay model (model_forced_hdmd), refitted: no mean-field terms whatever the config's landau
+        learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd", landau=0)) if hdmd else k.learn
         models = [folder / "model_forced_hdmd"] if hdmd else self.seed_models(k, folder)
         mc, goal, start = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"]), folder / "unforced.h5"
         own = d["goal"].get("goal_kind", "re45")  # the demo's goal: its branches keep the folders they always had

@@ -56,6 +56,11 @@ class ModelConfig:
     rollout_iters: int = 50
     """hdmd with ``rollout``: L-BFGS iterations of the refinement (the iterate with the lowest rollout
     error on the validation frames is kept)."""
+    landau: int = 0
+    """hdmd: q > 0 adds the mean-field terms of the first q POD coefficients to the delay model,
+    W [rho^2, rho^2 a_1..a_q, u a_1..a_q] with rho^2 = a_1^2 + a_2^2 (the shedding pair's amplitude:
+    Landau saturation and the mean-flow shift, and the input acting on the leading modes;
+    ``learn.hankel.landau_features``); 0: the linear delay model."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -72,6 +77,12 @@ class ModelConfig:
         if not isinstance(self.delays, int) or not 0 <= self.delays <= 16:
             raise ConfigError(f"model.delays = {self.delays!r} must be an integer in [0, 16] (the history holds 16 "
                               "transitions)")
+        if not isinstance(self.landau, int) or not (self.landau == 0 or 2 <= self.landau <= self.latent):
+            raise ConfigError(f"model.landau = {self.landau!r} must be 0 (off) or an integer q in [2, model.latent = "
+                              f"{self.latent}]: the terms use the first two POD coefficients' amplitude")
+        if self.landau and self.rollout:
+            raise ConfigError("model.landau and model.rollout cannot be combined (the rollout refinement is for the "
+                              "linear delay model): set one of them to 0")
         if self.rollout < 0 or self.rollout_iters < 1:
             raise ConfigError(f"model.rollout = {self.rollout} must be >= 0 (0: one-step fit) and model.rollout_iters "
                               f"= {self.rollout_iters} >= 1")

@@ -139,13 +139,14 @@ def control_predict(model: DynamicsModel, frames: torch.Tensor, u: torch.Tensor,
                     horizon: int, max_radius: float | None = None) -> torch.Tensor | None:
     """The MPC's prediction: A from the history's n transitions, then from the newest encoded frame
     c_n under the recorded inputs u_n..u_{n+T-1}. frames (S, >= n + 1, C, H, W), u (S, >= n + T)
-    -> (S, T + 1, C, H, W) physical, steps n..n+T; None for a model without linear latent dynamics."""
+    -> (S, T + 1, C, H, W) physical, steps n..n+T; None for a model without a state to restart from (the VBF)."""
     c = model.encode(frames[:, : history + 1])
     dyn = model.fit_dynamics(c, u[:, :history], max_radius=max_radius)
-    if not isinstance(dyn, LinearDynamics):
+    if not isinstance(dyn, LinearDynamics) and not hasattr(dyn, "restart"):
         return None
     newest = model.state(c, u[:, :history]) if hasattr(model, "state") else c[:, history]  # a delay state
-    dyn = LinearDynamics(dyn.a, dyn.b, newest)
+    # from the newest state: a linear model's A, B, or a nonlinear map restarted there (``learn.hankel``)
+    dyn = LinearDynamics(dyn.a, dyn.b, newest) if isinstance(dyn, LinearDynamics) else dyn.restart(newest)
     return model.decode(dyn.rollout(u[:, history:], horizon + 1))
 
 

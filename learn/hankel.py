@@ -16,6 +16,19 @@ the first block and 1 at u_t's new place. So evaluation and MPC use it like any 
 state at a frame needs the d frames (and inputs) before it, which the history supplies: the
 prediction of a sequence starts at its frame d + 1 (frames 1..d + 1 are the encoded truth), and the
 MPC starts its plan from the state at its newest frame (``state``). d = 0 is plain DMDc.
+
+With ``model.landau`` = q > 0 the map gains the mean-field terms of the leading coefficients,
+
+    a_{t+1} = M s_t + b u_t + W phi(a_t, u_t),   phi = [rho^2, rho^2 a_1..a_q, u_t a_1..a_q]   (2 q + 1,)
+
+with rho^2 = a_1^2 + a_2^2, the amplitude of the shedding pair: rho^2 a_i is the Landau term that
+saturates a growing oscillation on its limit cycle, rho^2 alone the mean-flow shift it drives, and
+u a_i lets the input act on the leading modes (a bilinear term). [M b W] is fitted by the same ridge
+least squares (the model stays linear in its parameters); the rollout iterates the map, evaluation
+uses it like any model, and MPC linearises it at its newest state every interval (``linearise``).
+A linear delay model fitted on the same data misses a forced wake's amplitude: on the demo's
+held-out forcing its predicted shedding amplitude after 48 - 64 steps lies between half and 1.5
+times the truth (docs/learning.md).
 """
 
 from __future__ import annotations
@@ -73,6 +86,35 @@ def augmented(m: torch.Tensor, b: torch.Tensor, r: int, d: int) -> tuple[torch.T
     if d > 0:
         bs[r * (d + 1), 0] = 1.0  # u_t becomes u_{(t+1)-1}
     return a, bs
+
+
+def landau_features(a: torch.Tensor, u: torch.Tensor, q: int) -> torch.Tensor:
+    """phi (..., 2 q + 1) = [rho^2, rho^2 a_1..a_q, u a_1..a_q] of coefficients a (..., r) and inputs u (...),
+    rho^2 = a_1^2 + a_2^2."""
+    rho2 = (a[..., :2] ** 2).sum(-1, keepdim=True)
+    return torch.cat([rho2, rho2 * a[..., :q], u[..., None].to(a) * a[..., :q]], dim=-1)
+
+
+def landau_jacobian(a: torch.Tensor, u: float, q: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(d phi / d a (2 q + 1, r), d phi / d u (2 q + 1,)) of ``landau_features`` at one a (r,) and u."""
+    r = a.shape[-1]
+    rho2 = float((a[:2] ** 2).sum())
+    drho = torch.zeros(r, dtype=a.dtype)
+    drho[:2] = 2.0 * a[:2]  # d rho^2 / d a
+    eye = torch.eye(q, r, dtype=a.dtype)
+    ja = torch.cat([drho[None], rho2 * eye + a[:q, None] * drho[None], u * eye])
+    ju = torch.cat([torch.zeros(q + 1, dtype=a.dtype), a[:q]])
+    return ja, ju
+
+
+def shift_state(s: torch.Tensor, nxt: torch.Tensor, u: torch.Tensor, r: int, d: int) -> torch.Tensor:
+    """s_{t+1} (..., n_s) from s_t, the new coefficients a_{t+1} (..., r) and u_t (...): a_{t+1} in front, each older
+    block and input one place down."""
+    ns = s.shape[-1]
+    parts = [nxt, s[..., : r * d]]
+    if d > 0:
+        parts += [u[..., None].to(s), s[..., r * (d + 1): ns - 1]]
+    return torch.cat(parts, dim=-1)
 
 
 def runs(coef: torch.Tensor, episodes: list[EpisodeArrays], frames: list[tuple[int, int]], d: int,
@@ -155,19 +197,51 @@ class DelayedDynamics(LinearDynamics):
         return torch.cat([self.head, tail[..., :r]], dim=1)
 
 
+@dataclass
+class LandauDynamics:
+    """The delay model with mean-field terms (``model.landau``) from the state ``s1`` (B, n_s), after the encoded
+    frames ``head`` (B, d', r) (d' = d from a history's start; 0 from a newest state, ``restart``)."""
+
+    model: "HankelDMDModel"
+    s1: torch.Tensor
+    head: torch.Tensor
+
+    def restart(self, s: torch.Tensor) -> "LandauDynamics":
+        return LandauDynamics(self.model, s, self.head[:, :0])
+
+    def rollout(self, u: torch.Tensor | None, steps: int) -> torch.Tensor:
+        """(B, steps, r): the encoded head frames, then s1's coefficients and the map's from there on under
+        u[:, d':] (u[:, j] follows frame j)."""
+        d0 = self.head.shape[1]
+        if steps <= d0:
+            return self.head[:, :steps]
+        out, s = [self.s1[:, : self.model.r]], self.s1
+        for j in range(steps - d0 - 1):
+            s = self.model.step(s, u[:, d0 + j])
+            out.append(s[:, : self.model.r])
+        return torch.cat([self.head, torch.stack(out, dim=1)], dim=1)
+
+
 class HankelDMDModel(DMDModel):
-    """DMD's basis, fit_new (closed form, saved as a folder) and encode; its own state and dynamics."""
+    """DMD's basis, fit_new (closed form, saved as a folder) and encode; its own state and dynamics. ``w``
+    (r, 2 q + 1): the mean-field terms' weights (``model.landau`` = q; None: the linear delay model)."""
 
     name = "hdmd"
-    linear_dynamics = True  # MPC can use it (on the delay state)
     history = None  # A and B are global: the history gives the initial state (its first d + 1 frames)
 
     def __init__(self, modes: torch.Tensor, m: torch.Tensor, b: torch.Tensor, norm: Normaliser,
-                 config: LearnConfig, meta: dict):
+                 config: LearnConfig, meta: dict, w: torch.Tensor | None = None):
         super().__init__(modes, m, b, norm, config, meta)
-        self.m, self.delays, self.r = m, config.model.delays, modes.shape[0]
+        self.m, self.delays, self.r, self.w = m, config.model.delays, modes.shape[0], w
+        self.q = 0 if w is None else (w.shape[1] - 1) // 2
         self.a_s, self.b_s = augmented(m.double(), b.double(), self.r, self.delays)
         self.a_s, self.b_s = self.a_s.float(), self.b_s.float()
+        # linear: MPC plans on its delay state's A_s, B_s; with the mean-field terms MPC linearises it every interval
+        # and no eigenvalue clip applies (the Landau terms are what bound the amplitude)
+        self.linear_dynamics = self.fixed_dynamics = w is None
+        if w is not None:
+            self.max_radius = 0.0
+            self.name = "hdmd_mf"  # its rows and files: "DMD, time delays, mean-field terms" (the kind stays hdmd)
 
     @classmethod
     def fit(cls, config: LearnConfig, episodes: list[EpisodeArrays], frames: list[tuple[int, int]],
@@ -192,8 +266,14 @@ class HankelDMDModel(DMDModel):
         if not len(c):
             raise ModelError(f"no run of {d + 2} consecutive training frames for model.delays = {d}: lower it")
         s = delay_states(c[:, : d + 1], u, d)[:, 0]  # (P, n_s)
-        mb = ridge_fit(torch.cat([s, u[:, -1:]], dim=1), c[:, -1], config.train.ridge)  # (r, n_s + 1)
+        q = config.model.landau
+        x = torch.cat([s, u[:, -1:]] + ([landau_features(c[:, d], u[:, -1], q)] if q else []), dim=1)
+        mb = ridge_fit(x, c[:, -1], config.train.ridge)  # (r, n_s + 1 [+ 2 q + 1])
         meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(), "pod_energy": energy}
+        if q:
+            ns = s.shape[1]
+            return cls(modes.float(), mb[:, :ns].float(), mb[:, ns: ns + 1].float(), norm, config, meta,
+                       w=mb[:, ns + 1:].float())
         if k > 0:
             train = runs(coef, episodes, frames, d, k)
             if not len(train[0]):
@@ -220,9 +300,31 @@ class HankelDMDModel(DMDModel):
             u = torch.from_numpy(np.stack([episodes[e].u[i - d: i + 1] for e, i in part]))  # (p, d + 1)
             x1 = torch.from_numpy(np.stack([episodes[e].frames[i + 1] for e, i in part]))
             s = self.state(self.encode(x), u[:, :-1])  # (p, n_s)
-            s1 = s @ self.a_s.T + u[:, -1:] @ self.b_s.T
+            s1 = self.step(s, u[:, -1])
             total += float(((self.norm.apply(self.decode(s1)) - self.norm.apply(x1)) ** 2).sum())
         return total / (len(rows) * int(np.prod(episodes[0].frames.shape[1:])))
+
+    def step(self, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """s_{t+1} (..., n_s) from s_t (..., n_s) and u_t (...): A_s s + B_s u, plus W phi(a_t, u_t) on the newest
+        coefficients with the mean-field terms."""
+        if self.w is None:
+            return s @ self.a_s.T.to(s) + u[..., None].to(s) @ self.b_s.T.to(s)
+        nxt = s @ self.m.T.to(s) + u[..., None].to(s) @ self.b.T.to(s)
+        nxt = nxt + landau_features(s[..., : self.r], u, self.q) @ self.w.T.to(s)
+        return shift_state(s, nxt, u, self.r, self.delays)
+
+    def linearise(self, s: np.ndarray, u: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A (n_s, n_s), B (n_s,), s_{t+1} (n_s,)) at s_t = s (n_s,), u_t = u: the Jacobians of ``step`` and its value,
+        float64, so that s_{t+1} ~ s' + A (s_t - s) + B (u_t - u) near there (the MPC's model each interval)."""
+        st = torch.from_numpy(np.asarray(s, np.float64))
+        a_s, b_s = augmented(self.m.double(), self.b.double(), self.r, self.delays)
+        nxt = self.step(st[None], torch.tensor([float(u)], dtype=torch.float64))[0]
+        if self.w is not None:
+            ja, ju = landau_jacobian(st[: self.r], float(u), self.q)
+            w = self.w.double()
+            a_s[: self.r, : self.r] += w @ ja
+            b_s[: self.r, 0] += w @ ju
+        return a_s.numpy(), b_s[:, 0].numpy(), nxt.numpy()
 
     def last_seen(self, history: int) -> int:
         """The delay state of frame d: frames 0..d."""
@@ -245,15 +347,18 @@ class HankelDMDModel(DMDModel):
         if c.shape[1] < d + 1:
             raise ModelError(f"a history of {c.shape[1]} frames is too short for model.delays = {d}: the delay "
                              f"state needs {d + 1} (raise eval.history / mpc.history, or fit with fewer delays)")
+        if self.w is not None:  # nothing to clip: the map is not linear
+            return LandauDynamics(self, self.state(c[:, : d + 1], u[:, :d]), head=c[:, :d])
         radius = self.max_radius if max_radius is None else max_radius
         a = (clip_growing(self.a_s, radius) if radius > 0 else self.a_s).expand(c.shape[0], -1, -1)
         return DelayedDynamics(a, self.b_s, self.state(c[:, : d + 1], u[:, :d]), head=c[:, :d])
 
-    def rollout(self, dyn: DelayedDynamics, u: torch.Tensor | None, steps: int) -> torch.Tensor:
+    def rollout(self, dyn: "DelayedDynamics | LandauDynamics", u: torch.Tensor | None, steps: int) -> torch.Tensor:
         return dyn.rollout(u, steps)
 
     def input_matrix(self) -> torch.Tensor:
-        """B_s (n_s, 1): the input matrix of the delay state (its first r rows: b on the coefficients)."""
+        """B_s (n_s, 1): the input matrix of the delay state (its first r rows: b on the coefficients; with the
+        mean-field terms, the linear part's: the MPC prices its input weight on it)."""
         return self.b_s
 
     def goal_state(self, c: torch.Tensor) -> torch.Tensor:
@@ -266,12 +371,12 @@ class HankelDMDModel(DMDModel):
         return self.norm.invert(z)
 
     def save(self, folder: Path) -> Path:
-        return save_folder(folder, {"modes": self.modes, "m": self.m, "b": self.b,
-                                    "norm_mean": torch.from_numpy(self.norm.mean),
-                                    "norm_std": torch.from_numpy(self.norm.std)}, self.meta)
+        blob = {"modes": self.modes, "m": self.m, "b": self.b, "norm_mean": torch.from_numpy(self.norm.mean),
+                "norm_std": torch.from_numpy(self.norm.std)}
+        return save_folder(folder, blob if self.w is None else {**blob, "w": self.w}, self.meta)
 
     @classmethod
     def from_blob(cls, blob: dict, meta: dict) -> "HankelDMDModel":
         cfg = LearnConfig.from_dict(meta["learn_config"])
         norm = Normaliser(blob["norm_mean"].numpy(), blob["norm_std"].numpy())
-        return cls(blob["modes"], blob["m"], blob["b"], norm, cfg, meta)
+        return cls(blob["modes"], blob["m"], blob["b"], norm, cfg, meta, w=blob.get("w"))

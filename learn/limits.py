@@ -120,13 +120,15 @@ def oracles(name: str, model: DynamicsModel, ridge: float = 1.0, max_radius: flo
 def limit_models(models: dict[str, DynamicsModel], train_data: list[Path] | None = None,
                  max_radius: float | None = None) -> tuple[dict, dict]:
     """The +globalA predictors (for models that refit A on the history) and the oracles of every
-    linear model (the hindsight A clipped to ``max_radius``; None: each model's own)."""
+    linear model and of the delay model with mean-field terms - on its POD basis the floor and the best
+    linear A in hindsight are those of the linear delay model (the hindsight A clipped to ``max_radius``;
+    None: each model's own)."""
     extra, oracle_fns = {}, {}
     for name, m in models.items():
-        if not m.linear_dynamics:
+        if not m.linear_dynamics and not callable(getattr(m, "linearise", None)):  # the VBF: no latent to refit
             continue
         ridge = float(getattr(getattr(m, "config", None), "train", None).ridge) if hasattr(m, "config") else 1.0
-        if m.name not in ("dmd", "hdmd") and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
+        if m.name not in ("dmd", "hdmd", "hdmd_mf") and getattr(getattr(m, "net", None), "a", None) is None:  # not global already
             extra[f"{name}+globalA"] = GlobalA(m, global_a(m, training_frames(m, train_data), ridge))
         oracle_fns.update(oracles(name, m, ridge, max_radius))
     return extra, oracle_fns

@@ -9,6 +9,10 @@ MPC, every interval k (Morton et al. 2018 and their published code, sisl/deep_fl
     A   = ridge LS on (c_{j+1} - B u_j) vs c_j   over the last ``history`` transitions
     U*  = argmin QP(A, B, c_k, c_goal)           condensed, |u| <= u_max        (T,)
     u_k = U*_0                                   (u = 0 while the buffer fills, or when the QP fails)
+
+A nonlinear model (``linearise``: DMD on time delays with mean-field terms) is linearised at the newest
+state s_k and the last input u_{k-1} instead of refitting A: s_{t+1} ~ A_k s_t + B_k u_t + e_k over the horizon,
+e_k = f(s_k, u_{k-1}) - A_k s_k - B_k u_{k-1}, the condensed QP rebuilt for (A_k, B_k) every interval.
 """
 
 from __future__ import annotations
@@ -28,7 +32,9 @@ from taichi_cfd.policy import Observation, Policy
 
 
 def require_linear(model) -> None:
-    if not model.linear_dynamics:
+    """Refuse a model MPC cannot plan on: neither linear latent dynamics nor a map it can linearise
+    (``linearise``: the delay model with mean-field terms, ``learn.hankel``), or no inputs."""
+    if not model.linear_dynamics and not callable(getattr(model, "linearise", None)):
         raise ControlError(f"model kind {getattr(model, 'name', '?')!r} has no linear latent dynamics "
                            "c_{t+1} = A c_t + B u_t (the VBF's transitions are state-dependent mixtures): "
                            "use a koopman, takeishi or dmd model for MPC")
@@ -120,6 +126,7 @@ class MPCPolicy(Policy):
         self.q = decoder_metric(model, c_goal, columns=cols) if cfg.scale == "field" else None  # (k, k) or I
         k = len(c_goal)
         self.weight = input_weight(self.b[:k], cfg.r, cfg.scale, self.q)  # R, priced on the latent's B
+        self.nonlinear = not model.linear_dynamics  # planned on its linearisation at every interval (``linearised``)
         self.delayed = hasattr(model, "goal_state")  # the plan runs on the model's delay state s (n,)
         if self.delayed:  # goal: c at every delay; Q weighs the newest latent only
             self.c_goal = model.goal_state(torch.from_numpy(c_goal)).numpy()
@@ -207,9 +214,27 @@ class MPCPolicy(Policy):
             self._qp_of = (a, qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track))
         return self._qp_of[1]
 
-    def plan(self, a: np.ndarray):
+    def linearised(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H (T, T), g (T,)) of this interval for a nonlinear model: A_k, B_k its Jacobians at the newest state s_k
+        and the last input (``model.linearise``), the offset e_k = f(s_k, u_{k-1}) - A_k s_k - B_k u_{k-1} held as a
+        constant disturbance over the horizon (``qp_parts``' D), plus, offset-free (``mpc.disturbance``), the model's
+        mean one-step residual over the buffer."""
+        cfg = self.cfg
+        s0, u_ref = self.newest(), float(self.inputs[-1]) if len(self.inputs) else 0.0
+        a, b, nxt = self.model.linearise(s0, u_ref)
+        e = nxt - a @ s0 - b * u_ref
+        if cfg.disturbance:
+            states, inputs = self.states()
+            with torch.inference_mode():
+                pred = self.model.step(torch.from_numpy(states[:-1]), torch.from_numpy(inputs)).numpy()
+            e = e + (states[1:] - pred).mean(0)
+        h, lin, off, dist = qp_parts(a, b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track)
+        return h, lin @ s0 + off + dist @ e
+
+    def plan(self, a: np.ndarray | None):
+        """The QP's solution this interval: on A (k, k), or (None) on a nonlinear model's linearisation."""
         u0 = np.append(self.prev[1:], self.prev[-1]) if self.warm_start else None  # shifted by one
-        return self.qp.solve(*self.problem(a), u0)
+        return self.qp.solve(*(self.linearised() if a is None else self.problem(a)), u0)
 
     def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
         t0 = time.perf_counter()
@@ -219,7 +244,7 @@ class MPCPolicy(Policy):
         cost = float(np.linalg.norm(c - self.c_goal[: len(c)]))
         u, qp_ms, ok, iters = 0.0, 0.0, float("nan"), 0  # qp_ok NaN: no QP ran (the buffer fills)
         if len(self.latents) == n + 1:  # inputs[-n:] are those after latents[:-1]
-            sol = self.plan(self.refit(self.latents, self.inputs[-n:]))
+            sol = self.plan(None if self.nonlinear else self.refit(self.latents, self.inputs[-n:]))
             qp_ms, iters = sol.ms, sol.iterations
             if sol.ok:
                 ok, u, self.prev = 1.0, float(sol.u[0]), sol.u

@@ -38,6 +38,7 @@ from mpc.loop import load_run_json
 from mpc.pcontrol import run_pcontrol
 from mpc.qp import qp_matrices
 from taichi_cfd.datafile import DataFileError, atomic_path, open_episode, write_json_atomic
+from taichi_cfd.errors import ControlError
 
 # mpc.figures (matplotlib) is imported in draw_law: the law's numbers need no figure
 
@@ -131,6 +132,9 @@ def feedback_gains(rec: RecordedMPCRun, latents: np.ndarray) -> tuple[np.ndarray
     the MPC refitted it there (a global A: the same each time) from latents (N, k)."""
     mc, u = rec.mc, rec.u
     policy = MPCPolicy(rec.model, rec.goal, mc, extent=rec.extent[:2])
+    if policy.nonlinear:
+        raise ControlError(f"the {rec.model.name} model's map is not linear (model.landau): the exact law is read off "
+                           "an MPC run with a linear model (koopman, dmd or hdmd without mean-field terms)")
     hist = mc.history
     steps = np.arange(hist, len(u))  # intervals where the MPC planned
     ks, k0s = np.zeros((len(steps), latents.shape[1])), np.zeros(len(steps))

@@ -113,7 +113,7 @@ def test_demo_on_the_study_s_re50_folder_finds_every_stage_done_and_gives_its_nu
     assert {"solver", "validation", "prediction", "mpc", "mpc_dmd", "analysis", "pcontrol", "pcontrol_mpc_law",
             "answer", "budget_cut", "machine", "wall_s"} <= set(d)
     assert set(d["prediction"]) == {f"{m}_{k}" for m in ("koopman", "dmd", "takeishi", "vbf", "mean_field",
-                                                          "persistence") for k in ("unforced", "forced")} | {"hdmd_forced"}
+                                                          "persistence") for k in ("unforced", "forced")} | {"hdmd_forced", "hdmd_mf_forced"}
     e = d["prediction"]["koopman_forced"]["8"]
     assert set(e) >= {"rel_err_mean", "rel_err_max", "fluct_err_mean", "fluct_err_max", "fluct_err_ci90", "independent"}
     assert e["fluct_err_ci90"][0] <= e["fluct_err_mean"] <= e["fluct_err_ci90"][1]

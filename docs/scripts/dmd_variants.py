@@ -1,7 +1,8 @@
 """Scratch comparison of one-step least-squares models on a demo's POD coefficients (docs/learning.md,
-"Past one global linear A"): plain DMDc, time delays, a bilinear term a_t u_t, quadratic terms.
+"Past one global linear A" and "Mean-field terms"): plain DMDc, time delays, a bilinear term a_t u_t, quadratic
+terms, powers of the input, the mean-field terms of ``model.landau``.
 
-    python docs/scripts/dmd_variants.py RUN_FOLDER [r] [horizon]
+    python docs/scripts/dmd_variants.py RUN_FOLDER [r] [horizon] [--mean-field]
 
 RUN_FOLDER is a demo's folder (its model_forced/model.json names the training files; campaign_test
 holds the held-out steps and feedback episodes). Per model: the fluctuation error of the decoded POD
@@ -18,9 +19,17 @@ from learn.data import load_episodes
 
 
 def features(a, u, t, d, kind):
-    """[a_t .. a_{t-d}, u_{t-1} .. u_{t-d}, u_t] and, by kind, a_t u_t or the products of a_t's first q entries."""
+    """[a_t .. a_{t-d}, u_{t-1} .. u_{t-d}, u_t] and, by kind, a_t u_t, the products of a_t's first q entries,
+    u_t^2 and u_t^3 ("input3"), or the mean-field terms of the first q ("landauq": rho^2, rho^2 a_1..a_q,
+    u_t a_1..a_q with rho^2 = a_1^2 + a_2^2; "cubicq": the first two of them, no input term)."""
     parts = [a[t - j] for j in range(d + 1)] + [u[t - j:t - j + 1] for j in range(1, d + 1)] + [u[t:t + 1]]
-    if kind == "bilinear":
+    rho2 = a[t][0] ** 2 + a[t][1] ** 2
+    if kind == "input3":
+        parts.append(np.array([u[t] ** 2, u[t] ** 3]))
+    elif kind.startswith("landau") or kind.startswith("cubic"):
+        q = int(kind.removeprefix("landau").removeprefix("cubic"))
+        parts += [np.array([rho2]), rho2 * a[t][:q]] + ([u[t] * a[t][:q]] if kind.startswith("landau") else [])
+    elif kind == "bilinear":
         parts.append(a[t] * u[t])
     elif kind.startswith("quad"):
         q = int(kind[4:])
@@ -28,7 +37,7 @@ def features(a, u, t, d, kind):
     return np.concatenate(parts)
 
 
-def main(root: str, r: int = 32, horizon: int = 64) -> None:
+def main(root: str, r: int = 32, horizon: int = 64, mean_field: bool = False) -> None:
     files = json.load(open(f"{root}/model_forced/model.json"))["data"]["files"]
     eps = load_episodes(files)
     cut = [int(round(0.85 * len(ep.frames))) for ep in eps]
@@ -61,13 +70,37 @@ def main(root: str, r: int = 32, horizon: int = 64) -> None:
                 errs.append(np.abs(pred - truth).sum() / np.abs(truth).sum())
         return 100 * float(np.mean(errs)), len(errs)
 
+    if mean_field:  # where the linear delay model's error sits, then the mean-field terms (docs/learning.md)
+        m, groups, err, total, ratio = fit(4, "linear", 1.0), [(0, 2), (2, 4), (4, 8), (8, 16), (16, r)], 0, 0, []
+        for ep in test:
+            zt, u = z(ep.frames), ep.u.astype(np.float64)
+            at = (phi @ zt.T).T
+            for s0 in range(16, len(zt) - horizon - 1, 8):
+                a = at.copy()
+                for t in range(s0, s0 + horizon):
+                    a[t + 1] = m @ features(a, u, t, 4, "linear")
+                p, q = a[s0 + horizon // 2 + 1:s0 + horizon + 1], at[s0 + horizon // 2 + 1:s0 + horizon + 1]
+                err = err + np.array([((p[:, i:j] - q[:, i:j]) ** 2).sum() for i, j in groups])
+                total += (zt[s0 + horizon // 2 + 1:s0 + horizon + 1] ** 2).sum()
+                ratio.append(np.linalg.norm(p[-16:, :2], axis=1).mean() / np.linalg.norm(q[-16:, :2], axis=1).mean())
+        print(f"linear d = 4, steps {horizon // 2 + 1}..{horizon}: squared error per mode group / squared field: "
+              + ", ".join(f"modes {i + 1}-{j}: {100 * e / total:.1f} %" for (i, j), e in zip(groups, err)))
+        print("predicted / true amplitude of modes 1-2 over the last 16 steps, 10 / 50 / 90 % of the starts: "
+              + " / ".join(f"{v:.2f}" for v in np.percentile(ratio, [10, 50, 90])))
+        variants = [("linear", 4, 1.0), ("input3", 4, 1.0), ("cubic4", 4, 1.0), ("landau2", 4, 1.0),
+                    ("landau4", 4, 1.0), ("landau6", 4, 1.0), ("landau8", 4, 1.0), ("landau16", 4, 1.0),
+                    ("landau6", 2, 1.0), ("landau6", 8, 1.0)]
+    else:
+        variants = [("linear", 0, 1.0), ("linear", 1, 1.0), ("linear", 2, 1.0), ("linear", 4, 1.0),
+                    ("linear", 8, 1.0), ("bilinear", 0, 1.0), ("bilinear", 2, 1.0), ("bilinear", 4, 10.0),
+                    ("quad4", 0, 1.0), ("quad4", 2, 100.0), ("quad8", 2, 100.0)]
     print(f"| model | ridge | fluct. error 1..{horizon} | starts |\n|---|---|---|---|")
-    for kind, d, ridge in [("linear", 0, 1.0), ("linear", 1, 1.0), ("linear", 2, 1.0), ("linear", 4, 1.0),
-                           ("linear", 8, 1.0), ("bilinear", 0, 1.0), ("bilinear", 2, 1.0), ("bilinear", 4, 10.0),
-                           ("quad4", 0, 1.0), ("quad4", 2, 100.0), ("quad8", 2, 100.0)]:
+    for kind, d, ridge in variants:
         e, n = score(fit(d, kind, ridge), d, kind)
         print(f"| {kind}, d = {d} | {ridge:g} | {e:.1f} % | {n} |", flush=True)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], *(int(v) for v in sys.argv[2:4]))
+    flag = "--mean-field" in sys.argv
+    args = [a for a in sys.argv[1:] if a != "--mean-field"]
+    main(args[0], *(int(v) for v in args[1:3]), mean_field=flag)

@@ -460,9 +460,10 @@ class Demo:
                     tc = replace(tc, epochs=o.unforced_epochs)
                 elif kind in BASELINES:  # as many updates as Deep Koopman on this data (trained first)
                     tc = replace(tc, epochs=max(tc.epochs, 1000), max_updates=trained[name]["updates"])
-                model_cfg = replace(base_learn.model, kind=kind, forced=forced_model)
-                if kind.startswith("hdmd"):  # one kind, two models: the linear delay model and its mean-field terms
-                    model_cfg = replace(model_cfg, kind="hdmd", landau=base_learn.model.landau if kind == "hdmd_mf" else 0)
+                model_cfg = replace(base_learn.model, forced=forced_model, **(
+                    # one kind, two models: the linear delay model and the one with the config's mean-field terms
+                    {"kind": "hdmd", "landau": base_learn.model.landau if kind == "hdmd_mf" else 0}
+                    if kind.startswith("hdmd") else {"kind": kind}))
                 lc = replace(base_learn, model=model_cfg, train=tc)
                 folder = folders[kind] = out / (f"model_{name}" if kind == "koopman" else f"model_{name}_{kind}")
                 stage = f"train_{name}" if kind == "koopman" else f"train_{name}_{kind}"

@@ -228,7 +228,8 @@ class MPCPolicy(Policy):
             with torch.inference_mode():
                 pred = self.model.step(torch.from_numpy(states[:-1]), torch.from_numpy(inputs)).numpy()
             e = e + (states[1:] - pred).mean(0)
-        h, lin, off, dist = qp_parts(a, b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track)
+        out = self.latents.shape[1] if self.delayed else None  # Q weighs the newest latent of a delay state alone
+        h, lin, off, dist = qp_parts(a, b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track, out)
         return h, lin @ s0 + off + dist @ e
 
     def plan(self, a: np.ndarray | None):

@@ -70,13 +70,38 @@ def input_weight(b: np.ndarray, r: float, scale: str = "step", q: np.ndarray | N
     raise ValueError(f"unknown input-weight scale {scale!r}; choose step or field")
 
 
+def output_matrices(a: np.ndarray, b: np.ndarray, horizon: int, m: int) -> tuple[np.ndarray, ...]:
+    """(F (T m, n), G (T m, T), P (T m, n), dP (T m, n)): ``prediction_matrices``' F, G and ``disturbance_matrix``'
+    P, dP restricted to the first m coordinates of every state (rows C = [I_m 0]: C A^{t+1}, C A^{t-j} B,
+    C sum_{i<=t} A^i, C A^t) - all that a cost on those coordinates needs, at m n^2 a step instead of n^3
+    (a delay state, n = r (d + 1) + d, priced on its newest r coefficients)."""
+    n = a.shape[0]
+    b = np.asarray(b, float).reshape(n)
+    f, p, dp = np.empty((horizon, m, n)), np.empty((horizon, m, n)), np.empty((horizon, m, n))
+    cab = np.empty((horizon, m))  # C A^t B
+    power, acc = np.eye(m, n), np.zeros((m, n))  # C A^t, C sum_{i<=t} A^i
+    for t in range(horizon):
+        cab[t] = power @ b
+        acc = acc + power
+        p[t], dp[t] = acc, power
+        power = power @ a
+        f[t] = power
+    g_mat = np.zeros((horizon, m, horizon))
+    for t in range(horizon):
+        for j in range(t + 1):
+            g_mat[t, :, j] = cab[t - j]
+    return (f.reshape(horizon * m, n), g_mat.reshape(horizon * m, horizon), p.reshape(horizon * m, n),
+            dp.reshape(horizon * m, n))
+
+
 def rate_matrices(f: np.ndarray, g_mat: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """(dF (T k, k), dG (T k, T)): the latent's steps d_t = c_{t+1} - c_t = (dF c_0 + dG U)_t, t = 0..T-1,
-    from ``prediction_matrices``' F and G (d_0 = c_1 - c_0: dF_0 = F_0 - I)."""
-    k = f.shape[1]
-    df = np.diff(f.reshape(horizon, k, k), axis=0, prepend=np.eye(k)[None])
-    dg = np.diff(g_mat.reshape(horizon, k, horizon), axis=0, prepend=np.zeros((1, k, horizon)))
-    return df.reshape(horizon * k, k), dg.reshape(horizon * k, horizon)
+    """(dF (T m, n), dG (T m, T)): the steps d_t = y_{t+1} - y_t = (dF c_0 + dG U)_t, t = 0..T-1, of the stacked
+    y_t = C c_t from F (T m, n) and G (T m, T) (``prediction_matrices``: m = n, C = I; ``output_matrices``:
+    C = [I_m 0]); d_0 = y_1 - y_0: dF_0 = F_0 - C."""
+    m, n = f.shape[0] // horizon, f.shape[1]
+    df = np.diff(f.reshape(horizon, m, n), axis=0, prepend=np.eye(m, n)[None])
+    dg = np.diff(g_mat.reshape(horizon, m, horizon), axis=0, prepend=np.zeros((1, m, horizon)))
+    return df.reshape(horizon * m, n), dg.reshape(horizon * m, horizon)
 
 
 def qp_matrices(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float,
@@ -97,15 +122,25 @@ def qp_matrices(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, 
 
 
 def qp_parts(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: float,
-             q: np.ndarray | None = None, rate: float = 0.0, track: float = 1.0
+             q: np.ndarray | None = None, rate: float = 0.0, track: float = 1.0, out: int | None = None
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``qp_matrices``' (H, L, l) and D (T, k), the linear term's response to a constant disturbance d, so that
     g = L c_0 + l + D d: the states move by S = P d (``disturbance_matrix``; dS = dP d its steps), and
     D = 2 track G'Q P + 2 rate dG'Q dP. Everything depends on A (and the fixed B, Q, R, goal) alone: an MPC
-    with a global A builds them once and forms g each interval from c_0 and its estimate of d."""
-    f, g_mat = prediction_matrices(a, b, horizon)
+    with a global A builds them once and forms g each interval from c_0 and its estimate of d. ``out`` = m: Q
+    (n, n) weighs the first m coordinates alone (a delay state's newest latent; refused otherwise; None: I_m on
+    them), and every
+    product is formed on those rows (``output_matrices``): the same matrices to round-off, for an A that
+    changes every interval (a nonlinear model's linearisation)."""
+    if out is not None:
+        if q is not None and (np.any(q[out:]) or np.any(q[:, out:])):
+            raise ValueError(f"qp_parts(out={out}): Q weighs coordinates past the first {out}")
+        f, g_mat, p, dp = output_matrices(a, b, horizon, out)
+        q, c_goal = (None if q is None else q[:out, :out]), np.asarray(c_goal)[:out]
+    else:
+        f, g_mat = prediction_matrices(a, b, horizon)
+        p, dp = disturbance_matrix(a, horizon)
     qg = g_mat if q is None else weigh(q, g_mat, horizon)  # (I_T (x) Q) G
-    p, dp = disturbance_matrix(a, horizon)
     h, lin, dist = track * (g_mat.T @ qg), track * (qg.T @ f), track * (qg.T @ p)
     off = -2.0 * track * (qg.T @ np.tile(c_goal, horizon))
     if rate:

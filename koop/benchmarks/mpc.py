@@ -60,6 +60,9 @@ def recorded_sequence(cfg: MPCConfig, model_dir: Path, run: Path, solves: int) -
             pol.act(Observation(k, float(ep.t[k]), ep.snapshots[k], ep.probes[k], 0.0, 0.0, None))
             pol.inputs[-1] = ep.u[k]  # what was applied in the run
             if len(pol.latents) == n + 1 and k < len(ep.u) - 1:
+                if pol.nonlinear:  # a nonlinear model's QP: its linearisation at the newest state
+                    out.append(pol.linearised())
+                    continue
                 a = pol.refit(pol.latents, pol.inputs[-n:])
                 out.append(pol.problem(a))  # the QP the policy solves: its state, cost and disturbance
     return out[:solves]

@@ -181,3 +181,28 @@ def test_field_scale_is_invariant_under_a_change_of_latent_coordinates():
     assert input_weight(b, 0.7, "field", np.eye(K)) == pytest.approx(input_weight(b, 0.7, "step"))
     with pytest.raises(ValueError, match="decoder's metric"):
         input_weight(b, 1.0, "field")
+
+
+def test_a_cost_on_the_leading_coordinates_gives_the_full_condensing_s_matrices_from_their_rows_alone():
+    """qp_parts(out=m): Q weighing the first m coordinates only, every product formed on those rows
+    (``output_matrices``) - the full condensing's H, L, l, D to round-off, tracking, rate and disturbance; the
+    simulated cost of a plan agrees; a Q that weighs other coordinates is refused."""
+    from mpc.qp import qp_parts
+
+    a, b, c0, cg = system(5)
+    m, rng = 2, np.random.default_rng(6)
+    w = rng.normal(size=(m, m))
+    q = np.zeros((K, K))
+    q[:m, :m] = w @ w.T + np.eye(m)
+    full = qp_parts(a, b, cg, T, 0.3, q, rate=0.7, track=1.2)
+    rows = qp_parts(a, b, cg, T, 0.3, q, rate=0.7, track=1.2, out=m)
+    for x, y in zip(full, rows):
+        np.testing.assert_allclose(y, x, rtol=1e-10, atol=1e-10 * np.abs(x).max())
+    d, u = rng.normal(size=K) * 0.1, rng.normal(size=T)
+    h, lin, off, dist = rows
+    g = lin @ c0 + off + dist @ d
+    const = brute_rate_cost(a, b, c0, cg, np.zeros(T), 0.3, q, 0.7, 1.2, d)
+    assert 0.5 * u @ h @ u + g @ u + const == pytest.approx(brute_rate_cost(a, b, c0, cg, u, 0.3, q, 0.7, 1.2, d),
+                                                           rel=1e-9)
+    with pytest.raises(ValueError, match="past the first 2"):
+        qp_parts(a, b, cg, T, 0.3, q + np.eye(K), out=m)

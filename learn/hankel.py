@@ -317,7 +317,7 @@ class HankelDMDModel(DMDModel):
         """(A (n_s, n_s), B (n_s,), s_{t+1} (n_s,)) at s_t = s (n_s,), u_t = u: the Jacobians of ``step`` and its value,
         float64, so that s_{t+1} ~ s' + A (s_t - s) + B (u_t - u) near there (the MPC's model each interval)."""
         st = torch.from_numpy(np.asarray(s, np.float64))
-        a_s, b_s = augmented(self.m.double(), self.b.double(), self.r, self.delays)
+        a_s, b_s = self.a_s.double(), self.b_s.double()  # copies: M's and b's float32 entries and the shifts' 0 / 1
         nxt = self.step(st[None], torch.tensor([float(u)], dtype=torch.float64))[0]
         if self.w is not None:
             ja, ju = landau_jacobian(st[: self.r], float(u), self.q)

@@ -44,11 +44,17 @@ def prediction_matrices(a: np.ndarray, b: np.ndarray, horizon: int) -> tuple[np.
         p = a @ p
         f[t], ab[t] = p, q
         q = a @ q
-    g_mat = np.zeros((horizon, k, horizon))  # c_{t+1} = F_t c0 + sum_{j<=t} A^{t-j} B u_j
+    return f.reshape(horizon * k, k), input_matrix(ab, horizon)  # c_{t+1} = F_t c0 + sum_{j<=t} A^{t-j} B u_j
+
+
+def input_matrix(ab: np.ndarray, horizon: int) -> np.ndarray:
+    """G (T m, T), block lower-triangular Toeplitz: G[t, :, j] = ab[t - j] for j <= t, from ab (T, m) = C A^t B."""
+    m = ab.shape[1]
+    g_mat = np.zeros((horizon, m, horizon))
     for t in range(horizon):
         for j in range(t + 1):
             g_mat[t, :, j] = ab[t - j]
-    return f.reshape(horizon * k, k), g_mat.reshape(horizon * k, horizon)
+    return g_mat.reshape(horizon * m, horizon)
 
 
 def input_weight(b: np.ndarray, r: float, scale: str = "step", q: np.ndarray | None = None) -> float:
@@ -86,12 +92,7 @@ def output_matrices(a: np.ndarray, b: np.ndarray, horizon: int, m: int) -> tuple
         p[t], dp[t] = acc, power
         power = power @ a
         f[t] = power
-    g_mat = np.zeros((horizon, m, horizon))
-    for t in range(horizon):
-        for j in range(t + 1):
-            g_mat[t, :, j] = cab[t - j]
-    return (f.reshape(horizon * m, n), g_mat.reshape(horizon * m, horizon), p.reshape(horizon * m, n),
-            dp.reshape(horizon * m, n))
+    return f.reshape(horizon * m, n), input_matrix(cab, horizon), p.reshape(horizon * m, n), dp.reshape(horizon * m, n)
 
 
 def rate_matrices(f: np.ndarray, g_mat: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
@@ -129,9 +130,8 @@ def qp_parts(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: 
     D = 2 track G'Q P + 2 rate dG'Q dP. Everything depends on A (and the fixed B, Q, R, goal) alone: an MPC
     with a global A builds them once and forms g each interval from c_0 and its estimate of d. ``out`` = m: Q
     (n, n) weighs the first m coordinates alone (a delay state's newest latent; refused otherwise; None: I_m on
-    them), and every
-    product is formed on those rows (``output_matrices``): the same matrices to round-off, for an A that
-    changes every interval (a nonlinear model's linearisation)."""
+    them), and every product is formed on those rows (``output_matrices``): the same matrices to round-off,
+    for an A that changes every interval (a nonlinear model's linearisation)."""
     if out is not None:
         if q is not None and (np.any(q[out:]) or np.any(q[:, out:])):
             raise ValueError(f"qp_parts(out={out}): Q weighs coordinates past the first {out}")

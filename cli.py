@@ -210,7 +210,7 @@ def demo(
     validate_cells: Annotated[int, typer.Option(help="Resolution of the quick DFG 2D-1 check.")] = 20,
     windows: Annotated[int, typer.Option(help="Independent (frame-disjoint) test windows per horizon and signal "
                                                 "kind; sizes the test episodes.")] = 10,
-    campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 0.5,
+    campaign_scale: Annotated[float, typer.Option(help="Fraction of the config's campaign snapshots the demo simulates.")] = 1.0,
     control_steps: Annotated[int, typer.Option(help="Intervals of each MPC and P-control run.")] = 400,
     dmd_r: Annotated[Optional[float], typer.Option(help="MPC input weight r for the DMD model [default: the config's mpc.r].")] = None,
     starts: Annotated[int, typer.Option(min=1, help="Start phases of both MPCs and the P-law at d* (spread over half a period).")] = 3,
@@ -294,7 +294,7 @@ def study(
                                                          "the first keeps the config's bound.")] = None,
     validate_cells: Annotated[int, typer.Option(help="Resolution of each demo's DFG 2D-1 check.")] = 20,
     windows: Annotated[int, typer.Option(help="Independent test windows of each demo.")] = 10,
-    campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 0.5,
+    campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 1.0,
     unforced_epochs: Annotated[int, typer.Option(min=1, help="Epochs of each demo's unforced Deep Koopman model.")] = 3,
     baselines: Annotated[bool, typer.Option(help="Each demo also trains and evaluates the paper's baselines "
                                                  "(Takeishi, Deep VBF), each to Deep Koopman's update count.")] = False,

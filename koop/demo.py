@@ -262,7 +262,7 @@ class DemoOptions:
     unforced_epochs: int = UNFORCED_EPOCHS
     control: ControlConfig = field(default_factory=ControlConfig)
     campaign: dict = field(default_factory=dict)  # the config's [campaign] table
-    campaign_scale: float = 0.5  # of the campaign's snapshots, for training
+    campaign_scale: float = 1.0  # of the campaign's snapshots, for training
     control_steps: int = 400  # intervals of every closed loop
     dmd_r: float | None = None  # the DMD MPC's mpc.r (None: the config's)
     starts: int = STARTS  # start phases of both MPCs and the P-law at d*

@@ -65,8 +65,10 @@ class DMDModel:
     @classmethod
     def fit_new(cls, config: LearnConfig, episodes, split, norm: Normaliser, meta: dict, out_dir: Path,
                 init=None) -> tuple["DMDModel", dict]:
-        """Closed-form fit on the training frames, saved as the model folder ``out_dir`` (no training run:
-        nothing to resume, CPU only); the one-step error on train and validation frames as history."""
+        """Closed-form fit on the training frames and, where it selects nothing on them, the validation frames
+        (``selects_on_validation``), saved as the model folder ``out_dir`` (no training run: nothing to resume, CPU
+        only); the one-step error on train and validation frames as history (``meta['fit_frames']`` says which
+        frames the fit saw)."""
         if init is not None:
             raise ModelError("--init applies to trained networks, not to DMD")
         t0 = time.perf_counter()
@@ -74,12 +76,23 @@ class DMDModel:
         obs = meta["observation"]
         meta = {**meta, "channels": list(obs["channels"]), "grid": [obs["ny"], obs["nx"]]}
         frames = {k: sorted({(e, i + j) for e, i in split[k] for j in range(window)}) for k in ("train", "val")}
-        model = cls.fit(config, episodes, frames["train"], norm, meta, val_frames=frames["val"])
+        # a closed-form fit that selects nothing on the validation frames fits on them too, so that it uses every
+        # non-test frame (its validation error is then in-sample); only hdmd's rollout refinement picks its iterate
+        # there and keeps them out
+        held = cls.selects_on_validation(config)
+        fit_frames = frames["train"] if held else sorted(set(frames["train"]) | set(frames["val"]))
+        model = cls.fit(config, episodes, fit_frames, norm, {**meta, "fit_frames": "train" if held else "train + val"},
+                        val_frames=frames["val"] if held else None)
         errs = [model.one_step_error(episodes, frames[k] or frames["train"]) for k in ("train", "val")]
         hist = {"epoch": [1], "train": [errs[0]], "val": [errs[1]], "lr": [0.0], "wall_s": [time.perf_counter() - t0]}
         model.meta["history"] = hist
         model.save(out_dir)
         return model, hist
+
+    @staticmethod
+    def selects_on_validation(config: LearnConfig) -> bool:
+        """Whether the fit picks anything on the validation frames (DMD: no, they join the fit)."""
+        return False
 
     def one_step_error(self, episodes: list[EpisodeArrays], frames: list[tuple[int, int]]) -> float:
         """Mean squared one-step prediction error on normalised frames (the decoded a_{t+1} vs z_{t+1})."""

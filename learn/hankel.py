@@ -287,6 +287,11 @@ class HankelDMDModel(DMDModel):
                                              config.train.ridge, config.model.rollout_iters)
         return cls(modes.float(), mb[:, :-1].float(), mb[:, -1:].float(), norm, config, meta)
 
+    @staticmethod
+    def selects_on_validation(config: LearnConfig) -> bool:
+        """The rollout refinement (``model.rollout`` > 0) keeps the iterate of the lowest validation error."""
+        return config.model.rollout > 0
+
     def one_step_error(self, episodes: list[EpisodeArrays], frames: list[tuple[int, int]]) -> float:
         """Mean squared one-step error on normalised frames, over frames with d predecessors and a successor."""
         d, pos = self.delays, set(frames)

@@ -50,6 +50,7 @@ class TrainingRun:
     budget_cut: bool  # train.max_minutes stopped it: the model depends on the machine's speed
     figure: str  # loss.png
     warnings: list[str]
+    fit_frames: str = "train"  # the frames the weights were fitted on: a closed-form fit's "train + val" (in-sample val)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -183,7 +184,7 @@ def training_result(cfg: LearnConfig, out_dir: Path, model: DynamicsModel, hist:
                        train_loss=hist["train"][-1] if hist["train"] else float("nan"),
                        windows=meta["data"]["windows"], wall_s=hist["wall_s"][-1] if hist["wall_s"] else wall,
                        stopped_by=budget["stopped_by"], budget_cut=budget["budget_cut"], figure=str(fig),
-                       warnings=warnings)
+                       warnings=warnings, fit_frames=model.meta.get("fit_frames", "train"))
 
 
 @dataclass(frozen=True)
@@ -258,7 +259,8 @@ def train_rows(r: TrainingRun) -> list[tuple]:
     w = r.windows
     return [("model", r.model, None, r.out), ("epochs", r.epochs, None, f"best {r.best_epoch}"),
             ("windows train / val / test", f"{w['train']} / {w['val']} / {w['test']}", None, ""),
-            ("training loss", r.train_loss, None, "last epoch"), ("validation loss", r.val_loss, None, "best"),
+            ("training loss", r.train_loss, None, "last epoch"), ("validation loss", r.val_loss, None,
+             "best" if r.fit_frames == "train" else f"in-sample: fitted on {r.fit_frames}"),
             ("loss curve", r.figure, None, ""), ("wall time [s]", r.wall_s, None, "")]
 
 

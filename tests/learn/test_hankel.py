@@ -103,6 +103,29 @@ def test_an_episode_listed_twice_weighs_its_runs_twice_with_its_frames_in_memory
     assert same < once - 1e-3, (same, once)  # twice e1's weight: nearer e1's system, the test's
 
 
+def test_a_closed_form_fit_uses_the_validation_frames_unless_it_selects_on_them(tmp_path):
+    """DMD and the delay model select nothing on the validation frames: fit_new fits on train + val (the same
+    matrices as ``fit`` on those frames, not on the training frames alone) and says so; the rollout
+    refinement picks its iterate on them, so they stay out of its fit."""
+    import dataclasses
+    eps = [_delayed_episode(seed=3), _delayed_episode(seed=4, gain=2.0)]
+    for kind, d in (("dmd", 0), ("hdmd", 1)):
+        cls, cfg, _, norm, meta = _fit(kind, d, eps)
+        split = split_windows([N] * 2, window=33, stride=1, fractions=cfg.train.fractions)
+        cfg = replace(cfg, train=replace(cfg.train, ridge=1.0))
+        model = cls.fit_new(cfg, eps, split, norm, meta, tmp_path / kind)[0]
+        frames = {k: {(e, i + j) for e, i in split[k] for j in range(33)} for k in ("train", "val")}
+        full = cls.fit(cfg, eps, sorted(frames["train"] | frames["val"]), norm, {**meta, **model.meta})
+        train = cls.fit(cfg, eps, sorted(frames["train"]), norm, {**meta, **model.meta})
+        key = "m" if kind == "hdmd" else "a"
+        torch.testing.assert_close(getattr(model, key), getattr(full, key))
+        assert (getattr(model, key) - getattr(train, key)).abs().max() > 1e-4
+        assert model.meta["fit_frames"] == "train + val" and load_model(tmp_path / kind).meta["fit_frames"] == "train + val"
+    cfg = LearnConfig(model=dataclasses.replace(cfg.model, rollout=8, rollout_iters=2), train=cfg.train)
+    model = HankelDMDModel.fit_new(cfg, eps, split, norm, meta, tmp_path / "rollout")[0]
+    assert model.meta["fit_frames"] == "train" and model.meta["rollout_fit"]["runs"] > 0
+
+
 def test_the_refinement_s_rollout_is_the_augmented_system_s_and_its_runs_are_consecutive_frames():
     r, d, k = 3, 2, 6
     g = torch.Generator().manual_seed(1)

@@ -9,12 +9,12 @@ training continues from its checkpoint):
 2. ``sim_unforced``      warm-up into developed shedding, then ``sim.snapshots`` unforced snapshots
    (its final state starts every later episode and closed loop); ``goal`` the MPC's goal state, the
    Re 45 steady state (the paper's) or, ``goal = "base"``, the base flow at the run's Re (SFD);
-3. ``campaign``          the control data (``[campaign]`` of the config, trimmed to the demo's
-   budget: chirps, steps, a multisine, switched P-feedback), run as Dask tasks;
-   ``campaign_test``    held-out episodes, also on Dask: the unforced continuation, ``windows`` x
-   (longest horizon + 1) snapshots, and random steps and switched feedback, one of each with other
-   seeds and gains than any training episode, together long enough for ``windows`` frame-disjoint
-   64-step sequences (run first: the unforced continuation is the longest task);
+3. ``campaigns``         one stage of Dask tasks, two folders: ``campaign``, the control data (``[campaign]``
+   of the config, scaled by ``campaign_scale``: chirps, steps, a multisine, switched P-feedback), and
+   ``campaign_test``, the held-out episodes: the unforced continuation, ``windows`` x (longest
+   horizon + 1) snapshots, and random steps and switched feedback, one of each with other seeds and
+   gains than any training episode, together long enough for ``windows`` frame-disjoint 64-step
+   sequences (submitted first: the unforced continuation is the longest task);
    ``pcontrol_d*``      the paper's P-law at d* in closed loop: a result, and a training episode of the
    suppressed wake (the states MPC drives the flow into);
 4. ``figures``           channels and vorticity of the unforced and the first forced episode;
@@ -54,7 +54,7 @@ from mpc.spread import Pool, loop_task, phase_leads, spread_of
 from taichi_cfd import validate as v
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
-from taichi_cfd.campaign import EpisodeSpec, expand, manifest_files, run_campaign
+from taichi_cfd.campaign import EpisodeSpec, expand, manifest_files, run_campaigns
 from taichi_cfd.episode import resume_or_restart, run_steady
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.runtime import ensure_taichi
@@ -414,18 +414,21 @@ class Demo:
         return unforced, got["goal"]
 
     def campaigns(self) -> None:
-        """The held-out set (first: its unforced continuation is the longest task), then the training
-        campaign, on the demo's pool."""
+        """The held-out set and the training campaign on the demo's pool, one stage: their episodes are submitted
+        together, the held-out unforced continuation (the longest task) first, so that neither worker waits for
+        one campaign's last episode."""
         base = replace(self.cfg, solver=replace(self.cfg.solver, threads=1))
-        for name, test in (("campaign_test", True), ("campaign", False)):
-            specs = demo_campaign(self.opts.campaign, self.start, test, self.opts.campaign_scale, self.forced_len,
-                                  self.unforced_len)
-            folder = self.out / name
-            self.camp[name] = self.stages.run(
-                name, {"specs": [s.changes for s in specs], "base": base.to_dict()}, [self.start],
-                [folder / "manifest.json"],
-                lambda: {"files": [str(p) for p in run_campaign(base, specs, folder, scheduler=self.pool.address,
-                                                                progress=self.opts.progress, log=self.log).files()]})
+        groups = {name: demo_campaign(self.opts.campaign, self.start, test, self.opts.campaign_scale, self.forced_len,
+                                      self.unforced_len)
+                  for name, test in (("campaign_test", True), ("campaign", False))}
+
+        def run() -> dict:
+            done = run_campaigns(base, [(specs, self.out / name) for name, specs in groups.items()],
+                                 scheduler=self.pool.address, progress=self.opts.progress, log=self.log)
+            return {name: {"files": [str(p) for p in c.files()]} for name, c in zip(groups, done)}
+        self.camp = self.stages.run("campaigns", {name: [s.changes for s in specs] for name, specs in groups.items()}
+                                    | {"base": base.to_dict()}, [self.start],
+                                    [self.out / name / "manifest.json" for name in groups], run)
 
     def figures(self) -> None:
         """Channels and vorticity of the unforced and the first forced episode."""

@@ -13,6 +13,7 @@ are global); ``max_radius`` clips A's eigenvalues at prediction like the Koopman
 
 from __future__ import annotations
 
+import hashlib
 import time
 from pathlib import Path
 
@@ -26,6 +27,27 @@ from learn.files import save_folder
 from learn.linear import clip_spectral_radius, pod
 
 CHUNK = 256  # frames (or delay runs) of the one-step error evaluated at once: a bounded memory for any data size
+_POD: dict[str, tuple[torch.Tensor, float, torch.Tensor]] = {}  # the last POD ``frame_pod`` computed, by its inputs
+
+
+def frame_pod(episodes: list[EpisodeArrays], frames: list[tuple[int, int]], norm: Normaliser,
+              r: int) -> tuple[torch.Tensor, float, torch.Tensor]:
+    """(modes Phi (r, D), their energy fraction, coefficients (N, r) of the listed frames) of the normalised frames
+    ``frames`` (episode, index): ``pod`` of z (N, D), float64. The last result is kept, keyed by the frames' bytes,
+    the normaliser and r: the demo fits DMD and both delay models on the same frames, and the POD - the Gram
+    matrix of some 3300 x 32768 frames and its eigenvectors - is then computed once instead of three times."""
+    h = hashlib.sha256(f"{r} {len(frames)}".encode())
+    for a in (norm.mean, norm.std):
+        h.update(np.ascontiguousarray(a).tobytes())
+    for e, i in frames:
+        h.update(np.ascontiguousarray(episodes[e].frames[i]).tobytes())
+    key = h.hexdigest()
+    if key not in _POD:
+        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
+        modes, energy = pod(z, r)
+        _POD.clear()  # one entry: a bounded memory
+        _POD[key] = (modes, energy, z @ modes.T)
+    return _POD[key]
 
 
 class DMDModel:
@@ -46,9 +68,7 @@ class DMDModel:
         """POD of the given training frames (episode, index), then least squares on their consecutive pairs
         (``val_frames`` unused: nothing is selected)."""
         r, forced = config.model.latent, config.model.forced
-        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in frames]))).flatten(1).double()
-        modes, energy = pod(z, r)  # (r, D)
-        coef = z @ modes.T  # (N, r)
+        modes, energy, coef = frame_pod(episodes, frames, norm, r)  # (r, D), (N, r)
         pos = {f: k for k, f in enumerate(frames)}
         pairs = [(pos[(e, i)], pos[(e, i + 1)]) for e, i in frames if (e, i + 1) in pos]
         src, dst = zip(*pairs)

@@ -41,10 +41,10 @@ import torch
 
 from learn.config import LearnConfig
 from learn.data import EpisodeArrays, Normaliser
-from learn.dmd import CHUNK, DMDModel
+from learn.dmd import CHUNK, DMDModel, frame_pod
 from learn.dynamics import LinearDynamics, ModelError
 from learn.files import save_folder
-from learn.linear import pod, ridge_fit
+from learn.linear import ridge_fit
 
 
 def delay_states(c: torch.Tensor, u: torch.Tensor, d: int) -> torch.Tensor:
@@ -257,11 +257,9 @@ class HankelDMDModel(DMDModel):
         first: dict[int, int] = {}  # id of the arrays -> the first index they stand at
         canon = [first.setdefault(id(ep), e) for e, ep in enumerate(episodes)]
         distinct = sorted({(canon[e], i) for e, i in frames})
-        z = norm.apply(torch.from_numpy(np.stack([episodes[e].frames[i] for e, i in distinct]))).flatten(1).double()
-        modes, energy = pod(z, r)  # (r, D)
+        modes, energy, coef = frame_pod(episodes, distinct, norm, r)  # (r, D), (N', r)
         row = {f: j for j, f in enumerate(distinct)}
-        coef = (z @ modes.T)[[row[(canon[e], i)] for e, i in frames]]  # (N, r), one row per frame as listed
-        del z
+        coef = coef[[row[(canon[e], i)] for e, i in frames]]  # (N, r), one row per frame as listed
         c, u = runs(coef, episodes, frames, d, 1)
         if not len(c):
             raise ModelError(f"no run of {d + 2} consecutive training frames for model.delays = {d}: lower it")

@@ -200,22 +200,33 @@ def run_campaign(base: Config, specs: list[EpisodeSpec], out_dir: Path, schedule
                  workers: int | None = None, progress: bool = True, log=print) -> Campaign:
     """Run every unfinished episode (``base`` with the spec's changes) on Dask; returns the campaign
     (its manifest also ``out_dir/manifest.json``)."""
+    return run_campaigns(base, [(specs, out_dir)], scheduler, workers, progress, log)[0]
+
+
+def run_campaigns(base: Config, groups: list[tuple[list[EpisodeSpec], Path]], scheduler: str | None = None,
+                  workers: int | None = None, progress: bool = True, log=print) -> list[Campaign]:
+    """Several campaigns - (specs, out_dir) each, one manifest per folder - as one set of tasks on one pool,
+    submitted in order (the longest first keeps the workers busy: no worker waits for one campaign's last
+    episode while the next campaign's are still to come); returns each folder's campaign."""
     check_workers(workers, "one per {solver.threads} cores")
-    out_dir = check_output_folder(out_dir)
-    cfgs = [episode_config(base, s) for s in specs]  # every episode validated before any runs
-    manifest, todo = _pending(base, specs, out_dir, log)
-    entries = manifest["episodes"]
-    if not todo:
-        return Campaign(out_dir, manifest["config"], entries, manifest.get("wall_s"))
-    t0 = time.perf_counter()
-    pool = Pool(workers or min(default_workers(cfgs[0].solver.threads), len(todo)), scheduler)
-    try:
-        _run_pending(pool, base, todo, out_dir, manifest, progress, log)
-    finally:
-        pool.close()
-    manifest["wall_s"] = time.perf_counter() - t0
-    write_json_atomic(out_dir / MANIFEST, manifest)
-    return Campaign(out_dir, manifest["config"], entries, manifest["wall_s"])
+    folders = [check_output_folder(out_dir) for _, out_dir in groups]
+    cfgs = [episode_config(base, s) for specs, _ in groups for s in specs]  # every episode validated before any runs
+    pending = [_pending(base, specs, folder, log) for (specs, _), folder in zip(groups, folders)]
+    todo = [(s, folder, manifest) for (manifest, specs), folder in zip(pending, folders) for s in specs]
+    if todo:
+        t0 = time.perf_counter()
+        pool = Pool(workers or min(default_workers(cfgs[0].solver.threads), len(todo)), scheduler)
+        try:
+            _run_pending(pool, base, todo, progress, log)
+        finally:
+            pool.close()
+        wall = time.perf_counter() - t0
+        for (manifest, specs), folder in zip(pending, folders):
+            if specs:  # the folders that had episodes to run: this run's wall time
+                manifest["wall_s"] = wall
+                write_json_atomic(folder / MANIFEST, manifest)
+    return [Campaign(folder, manifest["config"], manifest["episodes"], manifest.get("wall_s"))
+            for (manifest, _), folder in zip(pending, folders)]
 
 
 def _pending(base: Config, specs: list[EpisodeSpec], out_dir: Path, log) -> tuple[dict, list[EpisodeSpec]]:
@@ -235,27 +246,31 @@ def _pending(base: Config, specs: list[EpisodeSpec], out_dir: Path, log) -> tupl
     return manifest, todo
 
 
-def _run_pending(pool, base: Config, todo: list[EpisodeSpec], out_dir: Path, manifest: dict, progress: bool,
-                 log) -> None:
-    """Every episode of ``todo`` as a task on ``pool`` (retried when its worker dies); each entry of the
-    manifest is replaced by the episode's result, and the manifest rewritten, as it finishes."""
+def _run_pending(pool, base: Config, todo: list[tuple[EpisodeSpec, Path, dict]], progress: bool, log) -> None:
+    """Every episode of ``todo`` - (spec, its folder, that folder's manifest) - as a task on ``pool`` (retried when
+    its worker dies); each entry of its manifest is replaced by the episode's result, and the manifest rewritten,
+    as it finishes."""
     from dask.distributed import as_completed
 
-    client, entries = pool.start(), manifest["episodes"]
+    client = pool.start()
     log(f"[campaign] {len(todo)} episodes on {len(client.scheduler_info()['workers'])} Dask workers; "
         f"dashboard {client.dashboard_link}")
-    owner = {pool.submit(run_one, base, s, str(out_dir), key=f"episode-{s.key}", retries=3): s for s in todo}
+    # the task's key names the folder too: the same episode in two folders is two tasks, not one
+    owner = {pool.submit(run_one, base, s, str(folder), retries=3,
+                         key=f"episode-{s.key}-{hashlib.sha256(str(folder).encode()).hexdigest()[:8]}"):
+             (s, folder, manifest) for s, folder, manifest in todo}
     cols = (TextColumn("[bold]campaign"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
             TimeRemainingColumn(), TextColumn("{task.fields[last]}"))
     with Progress(*cols, disable=not progress) as bar:
         task = bar.add_task("campaign", total=len(todo), last="")
         for fut in as_completed(list(owner)):
-            name = owner[fut].name
+            spec, folder, manifest = owner[fut]
+            entries, name = manifest["episodes"], spec.name
             try:
                 entries[name] = fut.result()
             except Exception as e:  # a failed episode is recorded, the others go on
                 entries[name] = {**entries[name], "status": "failed", "error": str(e).splitlines()[0]}
-            write_json_atomic(out_dir / MANIFEST, manifest)
+            write_json_atomic(folder / MANIFEST, manifest)
             bar.update(task, advance=1, last=f"{name}: {entries[name]['status']}")
 
 

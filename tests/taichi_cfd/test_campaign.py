@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from taichi_cfd.campaign import EpisodeSpec, expand, read_manifest, run_campaign
+from taichi_cfd.campaign import EpisodeSpec, expand, read_manifest, run_campaign, run_campaigns
 from taichi_cfd.config import ConfigError, load_config
 from taichi_cfd.datafile import open_episode
 
@@ -65,6 +65,22 @@ def test_campaign_kill_a_worker_mid_episode_then_resume_skips_finished(tmp_path)
     again = run_campaign(_base(), SPECS, out, workers=2, progress=False, log=lambda *_: None)
     assert time.time() - t0 < 10 and again.episodes["e1"]["wall_s"] == m.episodes["e1"]["wall_s"]
     assert read_manifest(out)["episodes"].keys() == {"e0", "e1", "e2"}
+
+
+def test_two_campaigns_on_one_pool_keep_their_own_folders_and_manifests(tmp_path):
+    """``run_campaigns`` (the demo's held-out and training sets at once): the same episode in both folders is
+    two tasks and two files with the same bits, each manifest lists only its own episodes, and a rerun skips
+    them all."""
+    groups = [(SPECS[:1], tmp_path / "a"), (SPECS[:2], tmp_path / "b")]
+    a, b = run_campaigns(_base(), groups, workers=2, progress=False, log=lambda *_: None)
+    assert a.episodes.keys() == {"e0"} and b.episodes.keys() == {"e0", "e1"}
+    assert read_manifest(tmp_path / "a")["episodes"].keys() == {"e0"}
+    assert [p.parent for p in a.files()] == [tmp_path / "a"] and {p.parent for p in b.files()} == {tmp_path / "b"}
+    assert a.episodes["e0"]["content_hash"] == b.episodes["e0"]["content_hash"]
+    assert all(e["status"] == "done" for e in b.episodes.values())
+    t0 = time.time()
+    again = run_campaigns(_base(), groups, workers=2, progress=False, log=lambda *_: None)
+    assert time.time() - t0 < 10 and again[1].episodes["e1"]["wall_s"] == b.episodes["e1"]["wall_s"]
 
 
 def test_campaign_on_a_scheduler_and_worker_started_as_separate_processes(tmp_path):

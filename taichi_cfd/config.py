@@ -136,7 +136,9 @@ class SolverConfig:
     arch: str = "cpu"
     """Taichi backend: 'cpu', or 'cuda' / 'vulkan' / 'metal' where present."""
     threads: int = 2
-    """CPU threads for the Taichi CPU backend."""
+    """CPU threads for the Taichi CPU backend. 1: the steps between two divergence checks run as one
+    serial launch (``Kernels.step_pairs``), which saves the per-launch overhead: the fastest per core,
+    and what every Dask worker's episode runs with."""
     lanes: int = 16
     """CPU: nodes per SIMD block of the bulk kernel (16 fp32 = one AVX-512 register, 8 for
     AVX2); 1 = scalar code, which compiles faster (smoke tests). Other archs use 1."""

@@ -104,6 +104,7 @@ class EpisodeWriter:
         self.columns = tuple(columns)  # controller columns, control/<name> (N,)
         self.full = ["fields/" + n for n in FULL_FIELDS] if full_shape else []  # (N, ny, nx) each
         self.tmp = partial_path(self.path)
+        self._ds: dict[str, h5py.Dataset] | None = None  # by append
         self.path.parent.mkdir(parents=True, exist_ok=True)
         c, (h, w), p = len(channels), grid_shape, len(probe_xy)
         if resume_rows is not None:
@@ -150,21 +151,25 @@ class EpisodeWriter:
                probes: np.ndarray, residual: np.ndarray, control: dict[str, float] | None = None,
                full: np.ndarray | None = None) -> None:
         k = self.n
-        for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control, *self.full):
-            self.f[name].resize(k + 1, axis=0)
+        if self._ds is None:  # the datasets' handles, looked up once (a lookup by name costs ~0.2 ms)
+            self._ds = {name: self.f[name] for name in ("snapshots", "probes", "residual", "row_hash", *SERIES,
+                                                         *self._control, *self.full)}
+        d = self._ds
+        for ds in d.values():
+            ds.resize(k + 1, axis=0)
         for name, field in zip(self.full, full if full is not None else []):
-            self.f[name][k] = field
+            d[name][k] = field
         for c in self.columns:
-            self.f[f"control/{c}"][k] = float((control or {}).get(c, np.nan))
+            d[f"control/{c}"][k] = float((control or {}).get(c, np.nan))
         snap = np.ascontiguousarray(snapshot, dtype=np.float32)
-        self.f["snapshots"][k] = snap
+        d["snapshots"][k] = snap
         row = np.array([u, t, cd, cl], float)
         for name, v in zip(SERIES, row):
-            self.f[name][k] = v
-        self.f["probes"][k] = probes
-        self.f["residual"][k] = residual
+            d[name][k] = v
+        d["probes"][k] = probes
+        d["residual"][k] = residual
         h = hashlib.sha256(snap.tobytes() + row.tobytes() + np.asarray(probes, float).tobytes())
-        self.f["row_hash"][k] = h.hexdigest().encode()
+        d["row_hash"][k] = h.hexdigest().encode()
         self.n = k + 1
 
     def flush(self) -> None:

@@ -366,6 +366,22 @@ class Kernels:
         self._boundary(f1, f0, force, wall)
 
     @ti.kernel
+    def step_pairs(self, f0: ti.template(), f1: ti.template(), force: ti.template(), wall: ti.template(),
+                   pairs: ti.i32):
+        """``pairs`` times step_two's f0 -> f1 -> f0 in one launch, on one thread: the outer loop is
+        serial, so Taichi runs the node loops inside it serially too. The path of a solver on one CPU
+        thread (``Solver.step``; a Dask worker's episodes): one launch per interval instead of one per two
+        steps, each of which costs ~0.3-0.8 ms of Python and of starting its eight parallel tasks
+        (a third of a step on the quick grid; docs/solver.md). The same rules; LLVM compiles the fused
+        body with other rounding choices, so populations differ from step_two's at round-off."""
+        ti.loop_config(serialize=True)
+        for _ in range(pairs):
+            self._bulk(f0, f1)
+            self._boundary(f0, f1, force, wall)
+            self._bulk(f1, f0)
+            self._boundary(f1, f0, force, wall)
+
+    @ti.kernel
     def sfd(self, f: ti.template(), fbar: ti.template(), chi: float, rate: float):
         # Selective frequency damping (Akervik et al. 2006) on the populations, explicit Euler:
         #   f <- f - chi (f - fbar),  fbar <- fbar + (f - fbar) / Delta   (per step, lattice units)

@@ -45,6 +45,8 @@ class Solver:
         self.u = 0.0
         self._sfd: tuple[float, float] | None = None
         self._check_steps = self.units.steps(sol.check_every)
+        # one CPU thread: all the steps between two checks in one serial launch (Kernels.step_pairs)
+        self.serial = sol.arch == "cpu" and sol.threads == 1
 
     # ------------------------------------------------------------------ state
     @property
@@ -118,13 +120,19 @@ class Solver:
     def step(self, n: int = 1) -> None:
         """Advance ``n`` time steps with the current input; checks for divergence."""
         while n > 0:
-            # Pairs of steps from buffer 0 in one launch (half the launch overhead).
+            # Pairs of steps from buffer 0 in one launch (half the launch overhead), or on one CPU
+            # thread every pair up to the next divergence check.
             if self._sfd is not None:
                 self.kernels.step_one(self.f[self.cur], self.f[1 - self.cur], self.b_force, self.buffers.wall)
                 self.cur = 1 - self.cur
                 self.kernels.sfd(self.f[self.cur], self.buffers.fbar, *self._sfd)
                 self.it += 1
                 n -= 1
+            elif n >= 2 and self.cur == 0 and self.serial:  # every pair up to the next check, one launch
+                pairs = max(1, min(n, self._next_check - self.it) // 2)
+                self.kernels.step_pairs(self.f[0], self.f[1], self.b_force, self.buffers.wall, pairs)
+                self.it += 2 * pairs
+                n -= 2 * pairs
             elif n >= 2 and self.cur == 0:
                 self.kernels.step_two(self.f[0], self.f[1], self.b_force, self.buffers.wall)
                 self.it += 2

@@ -4,7 +4,10 @@ For each grid (the config's, and the same domain at ``scale`` times the resoluti
 ``scale^2`` times the cells) and each CPU thread count, timed in the same process with the
 repeats interleaved (a slow phase of the machine falls on every implementation alike):
 
-- ``taichi``: ``Solver.step`` with the default blocked SIMD kernel (``solver.kernel = "blocked"``);
+- ``taichi``: ``Solver.step`` with the default blocked SIMD kernel (``solver.kernel = "blocked"``) and
+  ``solver.threads`` = the thread count: at one thread the steps between two divergence checks run as one
+  serial launch (``Kernels.step_pairs``), at more a launch per two steps;
+- ``taichi_pairs`` (one thread): the same solver with a launch per two steps, what the serial launch saves;
 - ``taichi_reference``: the same with the earlier scalar-layout kernel (``"reference"``);
 - ``numba``: the bulk update alone (interior nodes, no boundary pass) as a plain numba loop
   nest, the compiled-code reference (skipped, with the reason, when numba is absent);
@@ -58,7 +61,8 @@ def _time_grid(config: Config, threads: int, steps: int, numpy_steps: int, repea
                reference: bool, numba_note: str | None) -> dict:
     """MLUPS of every implementation on one grid with ``threads`` threads (Taichi re-initialised)."""
     init_taichi(config.solver.arch, threads, config.solver.precision)
-    kernels = _compiled_kernels(config, reference)
+    kernels = _compiled_kernels(dataclasses.replace(config, solver=dataclasses.replace(config.solver, threads=threads)),
+                                reference)
     s0 = kernels["taichi"]
     runs = _runs(config, kernels, threads, steps, numpy_steps, numba_note)
     times: dict[str, list[float]] = {k: [] for k in runs}
@@ -82,8 +86,12 @@ def _time_grid(config: Config, threads: int, steps: int, numpy_steps: int, repea
 
 
 def _compiled_kernels(config: Config, reference: bool) -> dict:
-    """The blocked solver (and the reference kernel's), every kernel compiled before any timing."""
+    """The blocked solver at the config's thread count (at one thread also with a launch per pair of steps,
+    the many-thread path) and the reference kernel's, every kernel compiled before any timing."""
     kernels = {"taichi": Solver(config)}
+    if kernels["taichi"].serial:  # one thread: beside the serial launch, the same steps a launch per pair
+        kernels["taichi_pairs"] = Solver(config)
+        kernels["taichi_pairs"].serial = False
     if reference:
         kernels["taichi_reference"] = Solver(dataclasses.replace(
             config, solver=dataclasses.replace(config.solver, kernel="reference")))
@@ -150,6 +158,8 @@ def bench_solver(config: Config, threads: tuple[int, ...] = (1, 2), scales: tupl
             d.pop("grid", None), d.pop("cells", None)
         rat = r["ratios"]
         for t, d in per.items():
+            if "taichi_pairs" in d:
+                rat[f"serial_vs_pairs_{t}t"] = d["taichi"] / d["taichi_pairs"]
             if "taichi_reference" in d:
                 rat[f"taichi_vs_reference_{t}t"] = d["taichi"] / d["taichi_reference"]
             if d.get("numba"):
@@ -173,7 +183,9 @@ def bench_solver(config: Config, threads: tuple[int, ...] = (1, 2), scales: tupl
 def rows(r: dict) -> list[tuple[str, ...]]:
     """Table rows (grid, threads, implementation, MLUPS or GB/s, against Taichi) for the CLI."""
     out = []
-    names = {"taichi": "Taichi, blocked SIMD kernel (full step)", "taichi_reference": "Taichi, reference kernel (full step)",
+    names = {"taichi": "Taichi, blocked SIMD kernel (full step)",
+             "taichi_pairs": "the same, a launch per two steps (the path of threads > 1)",
+             "taichi_reference": "Taichi, reference kernel (full step)",
              "numba": "numba loop nest (bulk only)", "numpy": "numpy oracle (full step)"}
     for g in r["grids"]:
         grid = f"{g['grid'][0]} x {g['grid'][1]}"

@@ -51,6 +51,41 @@ def test_taichi_matches_numpy_oracle_fp32_roundoff(taichi, name):
     np.testing.assert_allclose(s.get_state()["f"], ref.f, rtol=0, atol=5e-6)
 
 
+@pytest.mark.parametrize("precision,atol", [("fp64", 1e-13), ("fp32", 5e-6)])
+def test_one_thread_steps_to_each_check_in_one_launch_and_matches_the_oracle(precision, atol, monkeypatch):
+    """solver.threads = 1 on the CPU: the steps up to the next divergence check run as one serial launch
+    (Kernels.step_pairs), to the numpy oracle's populations and forces (the input held 10 steps at a
+    time), and a run split at other points gives the same bits."""
+    from taichi_cfd.runtime import ensure_taichi
+    ensure_taichi("cpu", threads=2, precision=precision)
+    cfg = small_unconfined(f"solver.precision='{precision}'", "solver.threads=1")
+    s = Solver(cfg)
+    launches = []
+    kernel = s.kernels.step_pairs
+    monkeypatch.setattr(s.kernels, "step_pairs", lambda *a: (launches.append(a[-1]), kernel(*a))[1])
+    ref = NumpyLBM(cfg, s.get_state()["f"])
+    for k in range(30):
+        u = 0.8 * np.sin(0.5 * k)
+        s.set_input(u)
+        ref.set_input(u)
+        s.step(10)
+        for _ in range(10):
+            ref.step()
+    assert launches == [5] * 30  # 10 steps, no check between: five pairs in one launch each
+    np.testing.assert_allclose(s.get_state()["f"], ref.f, rtol=0, atol=atol)
+    fx, fy, tz = ref.force
+    u = s.units
+    np.testing.assert_allclose(s.forces(), (u.force_coefficient(fx), u.force_coefficient(fy), u.torque_coefficient(tz)),
+                               rtol=1e-10 if precision == "fp64" else 1e-3)
+    a, b = Solver(cfg), Solver(cfg)
+    for x in (a, b):
+        x.set_input(0.3)
+    a.step(2 * s._check_steps + 10)  # past two checks: launches end at them
+    for n in (4, 6, s._check_steps, s._check_steps):
+        b.step(n)
+    assert np.array_equal(a.get_state()["f"], b.get_state()["f"])
+
+
 def test_paired_steps_equal_single_steps(taichi):
     cfg = small_unconfined()
     a, b = Solver(cfg), Solver(cfg)

@@ -21,6 +21,11 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     ``precision`` sets Taichi's default float type, which types the literals and
     constants (lattice weights, relaxation rates) inside the kernels; it must match the
     solver's population precision.
+
+    ``fast_math=False``: LLVM keeps every float operation as written (no contraction into FMAs, no
+    reassociation), so a kernel's rounding does not depend on how its loops are fused or launched:
+    one serial launch per interval (``Kernels.step_pairs``, one thread) and a launch per pair of
+    steps (more threads) give the same bits. The step is as fast as with fast math (docs/solver.md).
     """
     global _GENERATION
     if arch not in ARCHS:
@@ -29,7 +34,7 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     _memoize_source_positions()
     _memoize_source_lookups()
     with cache_lock():  # ti.init writes the previous program's kernels to the cache, then reads its index
-        ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug,
+        ti.init(arch=getattr(ti, arch), cpu_max_num_threads=threads, debug=debug, fast_math=False,
                 default_fp=ti.f64 if precision == "fp64" else ti.f32, log_level=ti.ERROR if arch != "cpu" else ti.WARN)
     _finish_at_exit()
     global _CURRENT

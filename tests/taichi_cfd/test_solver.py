@@ -55,7 +55,8 @@ def test_taichi_matches_numpy_oracle_fp32_roundoff(taichi, name):
 def test_one_thread_steps_to_each_check_in_one_launch_and_matches_the_oracle(precision, atol, monkeypatch):
     """solver.threads = 1 on the CPU: the steps up to the next divergence check run as one serial launch
     (Kernels.step_pairs), to the numpy oracle's populations and forces (the input held 10 steps at a
-    time), and a run split at other points gives the same bits."""
+    time); a run split at other points, and the same run with a launch per pair of steps (the path of
+    more threads), give the same bits."""
     from taichi_cfd.runtime import ensure_taichi
     ensure_taichi("cpu", threads=2, precision=precision)
     cfg = small_unconfined(f"solver.precision='{precision}'", "solver.threads=1")
@@ -77,13 +78,17 @@ def test_one_thread_steps_to_each_check_in_one_launch_and_matches_the_oracle(pre
     u = s.units
     np.testing.assert_allclose(s.forces(), (u.force_coefficient(fx), u.force_coefficient(fy), u.torque_coefficient(tz)),
                                rtol=1e-10 if precision == "fp64" else 1e-3)
-    a, b = Solver(cfg), Solver(cfg)
-    for x in (a, b):
+    a, b, c = Solver(cfg), Solver(cfg), Solver(cfg)
+    c.serial = False  # a launch per pair, as with solver.threads > 1
+    for x in (a, b, c):
         x.set_input(0.3)
     a.step(2 * s._check_steps + 10)  # past two checks: launches end at them
+    c.step(2 * s._check_steps + 10)
     for n in (4, 6, s._check_steps, s._check_steps):
         b.step(n)
     assert np.array_equal(a.get_state()["f"], b.get_state()["f"])
+    assert np.array_equal(a.get_state()["f"], c.get_state()["f"])
+    assert np.array_equal(a.get_state()["force"], c.get_state()["force"])
 
 
 def test_paired_steps_equal_single_steps(taichi):

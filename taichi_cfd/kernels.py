@@ -372,7 +372,7 @@ class Kernels:
         serial, so Taichi runs the node loops inside it serially too. The path of a solver on one CPU
         thread (``Solver.step``; a Dask worker's episodes): one launch per interval instead of one per two
         steps, each of which costs ~0.3-0.8 ms of Python and of starting its eight parallel tasks
-        (a third of a step on the quick grid; docs/solver.md). The same arithmetic in the same order
+        (a fifth to a third of a step on the quick grid; docs/solver.md). The same arithmetic in the same order
         (Taichi runs without fast math, ``init_taichi``): the same bits as step_two's launches."""
         ti.loop_config(serialize=True)
         for _ in range(pairs):

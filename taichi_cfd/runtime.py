@@ -25,7 +25,8 @@ def init_taichi(arch: str = "cpu", threads: int = 2, precision: str = "fp32", de
     ``fast_math=False``: LLVM keeps every float operation as written (no contraction into FMAs, no
     reassociation), so a kernel's rounding does not depend on how its loops are fused or launched:
     one serial launch per interval (``Kernels.step_pairs``, one thread) and a launch per pair of
-    steps (more threads) give the same bits. The step is as fast as with fast math (docs/solver.md).
+    steps (more threads) give the same bits. The one-thread step is as fast as with fast math; the
+    per-pair path may be ~10 % slower (noisy runs, docs/solver.md).
     """
     global _GENERATION
     if arch not in ARCHS:

@@ -8,6 +8,7 @@ own results (``summary_rows`` and friends) and ``koop.console`` only draws them.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
@@ -15,10 +16,10 @@ from typing import Annotated, Optional
 import typer
 
 from koop.benchmarks.cli import bench_app
-from koop.control_cli import mpc_app, pcontrol_app
-from koop.console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, RecipeOpt, ResumeOpt,
+from koop.control_cli import lqg, mpc_app, pcontrol_app
+from koop.console import (QUICK, ConfigOpt, DeviceOpt, JsonOpt, KoopGroup, QuietOpt, ResumeOpt,
                           SchedulerOpt, SetOpt, WorkersOpt, done, err, grid, init, init_torch, load, log, out,
-                          recipe_params, rows, warn)
+                          rows, warn)
 
 # Each command imports its library inside its body: `koop --help` and a refused option start
 # without Taichi, torch or matplotlib.
@@ -28,6 +29,7 @@ app = typer.Typer(cls=KoopGroup, add_completion=False, no_args_is_help=True, pre
 app.add_typer(bench_app, name="bench")
 app.add_typer(mpc_app, name="mpc")
 app.add_typer(pcontrol_app, name="pcontrol")
+app.command("lqg")(lqg)
 
 
 class Case(str, Enum):
@@ -71,14 +73,21 @@ def sim(
     resume: ResumeOpt = False,
     steady: Annotated[bool, typer.Option("--steady", help="Run to a steady state (the goal state at Re 45).")] = False,
     base_flow: Annotated[bool, typer.Option("--base-flow", help="The unstable base flow by selective frequency damping.")] = False,
+    near_base: Annotated[Optional[Path], typer.Option("--near-base", help="An identification episode from this base "
+                                                      "flow file, small inputs (a chirp of |u| 0.02 unless --set).")] = None,
     json_: JsonOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Simulate one episode (or a goal state) and write it as an HDF5 data file."""
-    from taichi_cfd.episode import run_episode, run_steady, summary_rows
+    from taichi_cfd.episode import near_base as near_base_config, run_episode, run_steady, summary_rows
 
     project = load(config, set_, flow_re=re, sim_snapshots=snapshots)
     init(project)
+    if near_base is not None:
+        given = {x.split("=")[0].strip() for x in set_ or ()}
+        amp = None if "forcing.amplitude" in given else 0.02
+        project = replace(project, sim=near_base_config(project.sim, near_base, project.sim.forcing.amplitude
+                                                        if amp is None else amp))
     if steady or base_flow:
         r = run_steady(project.sim, out_path, sfd=base_flow, progress=not quiet)
     else:
@@ -246,88 +255,45 @@ def demo(
     done(s, json_)
 
 
-def _floats(text: str, name: str) -> tuple[float, ...]:
-    from mpc.sweep import parse_range
-
-    return tuple(float(v) for v in parse_range(text, name))
-
-
 @app.command()
 def study(
-    ctx: typer.Context,
-    recipe: RecipeOpt = None,
-    configs: Annotated[str, typer.Option(help="Comma list of config files, one per Reynolds number.")] =
-        "configs/re60.toml,configs/re80.toml,configs/re100.toml",
+    recipe: Annotated[Optional[Path], typer.Option(help="TOML file with one \\[study] table: the options and every "
+                                                        "lever.")] = None,
+    configs: Annotated[Optional[str], typer.Option(help="Config files, one per Re, comma-separated.")] = None,
     set_: SetOpt = None,
-    out_dir: Annotated[Path, typer.Option("--out", help="Study folder (one demo folder per Re inside).")] = Path("runs/study"),
-    goal: Annotated[str, typer.Option(help="The MPC's goal at each Re: re45 or base (the base flow at that Re).")] = "base",
-    starts: Annotated[int, typer.Option(min=1, help="Start phases of every controller.")] = 3,
-    control_steps: Annotated[int, typer.Option(min=1, help="Intervals of each closed loop.")] = 400,
-    sweep_x: Annotated[str, typer.Option(help="Sensor x / D of the P-law map (a:b:step or a list).")] = "1.32,2.14,3,3.78",
-    sweep_gain: Annotated[str, typer.Option(help="Gains K of the P-law map.")] = "0.2,0.4,0.8,1.6",
-    sweep_steps: Annotated[int, typer.Option(min=1, help="Intervals of each map case.")] = 300,
-    seeds: Annotated[int, typer.Option(min=1, help="Training seeds of the forced Deep Koopman model at --seed-re.")] = 1,
-    seed_re: Annotated[str, typer.Option(help="Reynolds numbers that get the extra seeds.")] = "60,100",
-    lever_re: Annotated[str, typer.Option(help="Reynolds numbers that get the levers' rows (--expert-epochs, "
-                                               "--aggregate-rounds); '' : every Re.")] = "",
-    resolution: Annotated[str, typer.Option(help="Cells per D of the resolution check at the highest Re ('' for none).")] = "30",
-    resolution_t: Annotated[float, typer.Option(help="D/U of each resolution run.")] = 200.0,
-    expert_epochs: Annotated[int, typer.Option(min=0, help="Epochs of fine-tuning the forced Deep Koopman model with "
-                                                           "the best P-law's runs in its data (0: no such row).")] = 0,
-    aggregate_rounds: Annotated[int, typer.Option(min=0, help="Rounds of data aggregation in closed loop (MPC, add its "
-                                                              "episode, fine-tune one epoch); 0: no such row.")] = 0,
-    aggregate_lr: Annotated[str, typer.Option(help="Learning rates of the aggregation's fine-tune, each a branch of "
-                                                   "rounds, the best picked per seed ('' : train.lr).")] = "",
-    aggregate_model: Annotated[str, typer.Option(help="The model the aggregation's rounds start from: koopman (each "
-                                                      "seed's, fine-tuned) or hdmd (DMD on time delays, refitted).")] = "koopman",
-    aggregate_goals: Annotated[str, typer.Option(help="Goals of the aggregation rounds' MPC runs, each a branch of rounds "
-                                                      "(re45, base; '' : --goal); the picked round runs with --goal.")] = "",
-    aggregate_mpc: Annotated[str, typer.Option(help="The MPC the aggregation's picked round runs with from every "
-                                                    "phase: config (the config's) or rounds (the plain MPC of its "
-                                                    "rounds).")] = "config",
-    aggregate_expert: Annotated[bool, typer.Option(help="The aggregation rounds' data also hold the best P-law's "
-                                                        "runs (a row of its own).")] = False,
-    aggregate_weight: Annotated[int, typer.Option(min=1, max=100, help="Times each round's MPC episode stands in "
-                                                                     "the rounds' data (1: once).")] = 1,
-    bound: Annotated[Optional[float], typer.Option(help="A second, labelled table with every controller within "
-                                                         "|u| <= BOUND (the map again, the MPC rows' models); "
-                                                         "the first keeps the config's bound.")] = None,
-    validate_cells: Annotated[int, typer.Option(help="Resolution of each demo's DFG 2D-1 check.")] = 20,
-    windows: Annotated[int, typer.Option(help="Independent test windows of each demo.")] = 10,
-    campaign_scale: Annotated[float, typer.Option(help="Fraction of the campaign each demo simulates.")] = 1.0,
-    unforced_epochs: Annotated[int, typer.Option(min=1, help="Epochs of each demo's unforced Deep Koopman model.")] = 3,
-    baselines: Annotated[bool, typer.Option(help="Each demo also trains and evaluates the paper's baselines "
-                                                 "(Takeishi, Deep VBF), each to Deep Koopman's update count.")] = False,
-    baselines_re: Annotated[str, typer.Option(help="With --baselines, the Reynolds numbers whose demo trains them; "
-                                                   "'' : every Re.")] = "",
+    out_dir: Annotated[Optional[Path], typer.Option("--out", help="The study's folder.")] = None,
+    starts: Annotated[Optional[int], typer.Option(min=1, help="Start phases of every controller.")] = None,
+    control_steps: Annotated[Optional[int], typer.Option(min=1, help="Intervals of each closed loop (or "
+                                                                      "--steps).")] = None,
+    steps: Annotated[Optional[int], typer.Option(min=1, hidden=True, help="--control-steps.")] = None,
+    seeds: Annotated[Optional[int], typer.Option(min=1, help="Training seeds at seed_re.")] = None,
     json_: JsonOpt = False,
     quiet: Annotated[bool, typer.Option(help="No progress bars.")] = False,
 ) -> None:
-    """Control past the paper: the demo at each config's Reynolds number, the best P-law of a sensor x gain
-    map, extra training seeds, one table and a figure of residual ratio against Re (study.md, summary.json).
-    The recipe of docs/control.md's study at Re 60, 80 and 100: koop study --recipe configs/study.toml."""
-    if recipe is not None:  # the file's options, then this command line's
-        return study(ctx, **recipe_params(ctx, recipe, "study"))
-    from koop.study import run_study, summary_rows
+    r"""Control past the paper: the demo at each config's Reynolds number, the best P-law of a sensor x gain map,
+    extra training seeds, one table and a figure of residual ratio against Re (study.md, summary.json).
 
-    named = [(p.strip(), load(Path(p.strip()), set_)) for p in configs.split(",") if p.strip()]
-    if named:
-        init(named[0][1])
-    s = run_study(named, out_dir, log=log, progress=not quiet, sweep_x=_floats(sweep_x, "sweep-x"),
-                  sweep_gain=_floats(sweep_gain, "sweep-gain"), sweep_steps=sweep_steps, seeds=seeds,
-                  seed_re=_floats(seed_re, "seed-re"), resolution_t=resolution_t,
-                  lever_re=_floats(lever_re, "lever-re") if lever_re.strip() else (),
-                  baselines_re=_floats(baselines_re, "baselines-re") if baselines_re.strip() else (),
-                  expert_epochs=expert_epochs, aggregate_rounds=aggregate_rounds,
-                  aggregate_lr=_floats(aggregate_lr, "aggregate-lr") if aggregate_lr.strip() else (),
-                  aggregate_model=aggregate_model,
-                  aggregate_goals=tuple(g.strip() for g in aggregate_goals.split(",") if g.strip()), bound=bound,
-                  aggregate_expert=aggregate_expert, aggregate_mpc=aggregate_mpc, aggregate_weight=aggregate_weight,
-                  resolution=tuple(int(c) for c in _floats(resolution, "resolution")) if resolution.strip() else (),
-                  demo={"goal": goal, "starts": starts, "control_steps": control_steps, "validate_cells": validate_cells,
-                        "windows": windows, "campaign_scale": campaign_scale, "unforced_epochs": unforced_epochs,
-                        "baselines": baselines})
-    rows(f"koop study -> {out_dir}", summary_rows(s))
+    Every lever is a field of the recipe file's \[study] section: the P-law
+    map, the seeds' Re, data aggregation, the input bound, the resolution
+    check, each demo's budget (docs/control.md; each field's line in
+    koop/study_config.py). An option given here wins over the recipe's value;
+    --set entries come after the recipe's set. Given in neither: the configs
+    re60, re80 and re100 in configs/, --out runs/study, 3 starts, 400 steps,
+    1 seed.
+
+    Re 60, 80 and 100 as in the docs: koop study --recipe configs/study.toml
+    """
+    from koop.study import run_study, summary_rows
+    from koop.study_config import StudyConfig, read_recipe
+
+    c = StudyConfig.from_table(read_recipe(recipe) if recipe is not None else {}, recipe, set=set_,
+                               out=out_dir and str(out_dir),
+                               configs=configs and [p.strip() for p in configs.split(",") if p.strip()],
+                               starts=starts, control_steps=control_steps or steps, seeds=seeds)
+    named = [(p, load(Path(p), list(c.set))) for p in c.configs]
+    init(named[0][1])
+    s = run_study(named, Path(c.out), log=log, progress=not quiet, **c.study_options())
+    rows(f"koop study -> {c.out}", summary_rows(s))
     done(s, json_)
 
 

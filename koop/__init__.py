@@ -5,13 +5,26 @@ The application layer over the three libraries (``taichi_cfd`` -> files -> ``lea
 API in a few names (each loaded on first use, so ``import koop`` starts neither Taichi nor torch)::
 
     import koop
-    k = koop.load_config("configs/tiny.toml", ["sim.snapshots=40"])
-    koop.init(k, "cpu")                                     # Taichi and torch with the config's threads
-    ep = koop.simulate(k.sim, "runs/api/unforced.h5")       # one episode -> HDF5
-    m = koop.train(k.sim, k.learn, [ep.path], "runs/api/dmd")
-    r = koop.evaluate([m.folder], [ep.path], "runs/api/eval")
-    koop.run_mpc(k.sim, k.control.mpc, m.folder, goal, start, "runs/api/mpc")
-    koop.run_demo(k.sim, k.learn, "runs/demo", control=k.control, campaign=k.campaign)
+
+    sets = ["sim.snapshots=128", "forcing.kind='steps'", "model.kind='dmd'", "eval.horizons=[32]",
+            "eval.table_steps=[32]", "mpc.steps=40"]
+    k = koop.load_config("configs/tiny.toml", sets)
+    koop.init(k, "cpu")                                      # Taichi and torch with the config's threads
+    ep = koop.simulate(k.sim, "runs/api/steps.h5")           # warm-up, then 128 snapshots under random input steps
+    m = koop.train(k.sim, k.learn, [ep.path], "runs/api/dmd")  # the model folder: m.out
+    t = koop.load_config("configs/tiny.toml", [*sets, f"sim.initial='{ep.path}'"])
+    test = koop.simulate(t.sim, "runs/api/test.h5")          # the 128 snapshots after them, unseen
+    r = koop.evaluate([m.out], [test.path], "runs/api/eval")  # r.evaluation.table: DMD beside the mean field
+    g = koop.load_config("configs/tiny.toml", ["flow.re=45", "sim.steady_max=300"])
+    goal = koop.steady(g.sim, "runs/api/goal_re45.h5")       # the MPC's goal: the Re 45 steady state (the demo's)
+    c = koop.run_mpc(k.sim, k.control.mpc, m.out, goal.path, ep.path, "runs/api/mpc")  # from ep's final state
+    print(r.evaluation.table, c.lift_ratio, c.verdict)
+
+``koop.run_pcontrol(k.sim, k.control.pcontrol, ep.path, "runs/api/pcontrol")`` closes the loop with the
+P-law instead, and ``koop.run_demo(k.sim, k.learn, "runs/demo", control=k.control, campaign=k.campaign)``
+runs the whole loop, cached and resumable (``koop demo``). Each function refuses a bad argument - a string
+where a list of files is expected, the whole ``k`` for ``k.sim`` - with one line, a ``KoopError``, as the
+command line does (``taichi_cfd.errors``).
 """
 
 from __future__ import annotations

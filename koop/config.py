@@ -2,7 +2,7 @@
 
     [flow] [solver] [observation] [sim] [forcing]   -> KoopConfig.sim      (taichi_cfd.config.Config)
     [model] [train] [eval]                          -> KoopConfig.learn    (learn.config.LearnConfig)
-    [mpc] [pcontrol]                                -> KoopConfig.control  (mpc.config.ControlConfig)
+    [mpc] [pcontrol] [lqg]                          -> KoopConfig.control  (mpc.config.ControlConfig)
     [campaign]                                      -> KoopConfig.campaign (checked by taichi_cfd.campaign.expand)
 
 ``--set section.field=value`` overrides apply before any section is built, so a bad value is
@@ -22,6 +22,7 @@ from mpc.config import ControlConfig
 from taichi_cfd.campaign import expand
 from taichi_cfd.config import SECTIONS as SIM_SECTIONS
 from taichi_cfd.config import Config, ConfigError, load_raw
+from taichi_cfd.errors import path_arg, paths_arg
 
 KNOWN = (*SIM_SECTIONS, *LEARN_SECTIONS, *CONTROL_SECTIONS, "campaign")
 
@@ -38,7 +39,11 @@ class KoopConfig:
 def load(path: str | Path | None = None, sets: list[str] | tuple[str, ...] | None = None,
          extra: tuple[str, ...] = ()) -> KoopConfig:
     """The file (defaults when ``path`` is None) with ``extra`` then ``sets`` applied, every section built."""
-    raw = load_raw(path, [*extra, *(sets or ())])
+    if path is not None:
+        path_arg(path, "load_config: path", "a TOML file")
+    sets = paths_arg(sets or [], "load_config: sets", "--set entries like 'sim.snapshots=40'", empty_ok=True,
+                     strings=True)
+    raw = load_raw(path, [*extra, *sets])
     unknown = sorted(set(raw) - set(KNOWN))
     if unknown:
         raise ConfigError(f"unknown config section(s) {unknown}; known: {sorted(KNOWN)}")

@@ -57,44 +57,6 @@ StartsOpt = Annotated[int, typer.Option(min=1, help="Run from N phases of the sh
                                         "half a period), each against its own reference; report median / min / max.")]
 WorkersOpt = Annotated[Optional[int], typer.Option(min=1, help="Dask workers (default: cores / solver.threads).")]
 SchedulerOpt = Annotated[Optional[str], typer.Option(help="Address of a running Dask scheduler (default: a LocalCluster).")]
-RecipeOpt = Annotated[Optional[Path], typer.Option(help="TOML file whose 'study' table holds options of this command "
-                                                       "(e.g. configs/study.toml); an option given here wins.")]
-
-
-def recipe_params(ctx: typer.Context, path: Path, table: str, skip: tuple[str, ...] = ("json_", "quiet")) -> dict:
-    """The command's parameters (``ctx.params``) with the recipe file's ``[table]`` in place of every option left at
-    its default. A key is an option's name without its dashes (``aggregate-rounds`` or ``aggregate_rounds``); a
-    list becomes the comma list the option takes (``configs``, ``sweep-gain``, ...), except ``set``, whose entries
-    come before the command line's ``--set``. Each value goes through the option's own type and range check."""
-    import tomllib
-
-    try:
-        raw = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"recipe {path} does not exist") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"recipe {path} is not valid TOML: {e}") from None
-    if set(raw) != {table} or not isinstance(raw[table], dict):
-        raise ConfigError(f"recipe {path} must hold one [{table}] table (it has {sorted(raw) or 'none'})")
-    params = {p.name: p for p in ctx.command.params if p.name not in (*skip, "recipe")}
-    merged = {**ctx.params, "recipe": None}
-    for key, value in raw[table].items():
-        name = "set_" if key == "set" else key.replace("-", "_")
-        if name not in params:
-            known = ", ".join(sorted("set" if n == "set_" else n.replace("_", "-") for n in params))
-            raise ConfigError(f"recipe {path}: {key!r} is not an option of this command; known: {known}")
-        param = params[name]
-        if isinstance(value, list) and not param.multiple:
-            value = ",".join(str(v) for v in value)
-        try:
-            value = param.process_value(ctx, value)
-        except typer.BadParameter as e:  # click's own check (type, range), with the recipe's key
-            raise ConfigError(f"recipe {path}: {key} = {value!r}: {e.message}") from None
-        if name == "set_":
-            merged[name] = [*value, *(ctx.params.get(name) or [])]
-        elif getattr(ctx.get_parameter_source(name), "name", "DEFAULT") == "DEFAULT":  # not given here
-            merged[name] = value
-    return merged
 
 
 def load(path: Optional[Path], sets: Optional[list[str]], **fields):
@@ -109,8 +71,11 @@ def load(path: Optional[Path], sets: Optional[list[str]], **fields):
 
 def init(k, device: str | None = None) -> None:
     """Taichi for the solver sections; torch (``device``) with the config's thread count."""
+    from koop.config import KoopConfig
+    from taichi_cfd.errors import config_arg
     from taichi_cfd.runtime import ensure_taichi
 
+    config_arg(k, KoopConfig, "init: k")  # the whole project config (koop.load_config's), not one of its sections
     s = k.sim.solver
     ensure_taichi(s.arch, s.threads, s.precision)  # a command run in a process that has this runtime keeps it
     if device is not None:

@@ -12,6 +12,9 @@ from koop.console import (QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, Schedu
                           StartOpt, StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
 from mpc import DEFAULT_START
 
+BaseOpt = Annotated[Optional[Path], typer.Option("--base", help="The Re's base flow (koop sim --base-flow), for the drag "
+                                                "share and the 'stabilised' verdict [koop mpc: the goal, if it is one].")]
+
 # each command imports its mpc module (Taichi, torch, matplotlib) when it runs: `koop --help` starts without them
 
 mpc_app = typer.Typer(invoke_without_command=True, help="Model predictive control with a learned model; "
@@ -26,6 +29,7 @@ def mpc(
     model: Annotated[Optional[Path], typer.Option("--model", "-m", help="Model folder (koopman, takeishi or dmd).")] = None,
     goal: Annotated[Optional[Path], typer.Option("--goal", help="Goal state file (koop sim --steady --re 45, or --base-flow).")] = None,
     start: StartOpt = DEFAULT_START,
+    base: BaseOpt = None,
     steps: Annotated[Optional[int], typer.Option(help="Control intervals (mpc.steps).")] = None,
     config: ConfigOpt = QUICK,
     set_: SetOpt = None,
@@ -46,7 +50,7 @@ def mpc(
     init(project)
     init_torch("cpu", 1)
     r = run_closed_loop("mpc", project.sim, start, out_dir, starts, workers=workers, scheduler=scheduler, resume=resume,
-                        progress=not quiet, mc=project.control.mpc, model_dir=model, goal=goal)
+                        progress=not quiet, mc=project.control.mpc, model_dir=model, goal=goal, base=base)
     rows(*closed_loop_rows("mpc", r))
     done(r, json_)
 
@@ -80,6 +84,33 @@ def mpc_analyze(
     done(r, json_)
 
 
+def lqg(
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Identification episode near the base flow "
+                                             "(koop sim --near-base; repeatable).")],
+    base: Annotated[Path, typer.Option("--base", help="The Re's base flow (koop sim --base-flow): the state "
+                                       "the LQR drives the flow to.")],
+    start: StartOpt = DEFAULT_START,
+    config: ConfigOpt = QUICK,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/lqg/run"),
+    starts: StartsOpt = 1,
+    workers: WorkersOpt = None,
+    json_: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """The field's linear baseline: LQR + Kalman filter on a model identified near the base flow (config section lqg)."""
+    from mpc.spread import closed_loop_rows, run_closed_loop
+
+    project = load(config, set_)
+    init(project)
+    lc = project.control.lqg
+    r = run_closed_loop("lqg", project.sim, start, out_dir, starts, workers=workers, progress=not quiet, lc=lc,
+                        files=list(data), base=base)
+    title, table = closed_loop_rows("lqg", r)
+    rows(title if starts > 1 else f"koop lqg (n = {lc.modes}, r = {lc.r:g}, {lc.sensor} sensor)", table)
+    done(r, json_)
+
+
 @pcontrol_app.callback()
 def pcontrol(
     ctx: typer.Context,
@@ -91,6 +122,7 @@ def pcontrol(
     from_mpc: Annotated[Optional[Path], typer.Option("--from-mpc", help="Take the point, K and the lag from "
                                                      "`koop mpc analyze RUN`.")] = None,
     start: StartOpt = DEFAULT_START,
+    base: BaseOpt = None,
     config: ConfigOpt = QUICK,
     set_: SetOpt = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/pcontrol/run"),
@@ -111,7 +143,8 @@ def pcontrol(
     project = load(config, set_, pcontrol_steps=steps, pcontrol_every_step=every_step or None, pcontrol_lag=lag)
     init(project)
     r = run_closed_loop("pcontrol", project.sim, start, out_dir, starts, workers=workers, scheduler=scheduler,
-                        resume=resume, progress=not quiet, pc=project.control.pcontrol, gain=gain, probe=xy)
+                        resume=resume, progress=not quiet, pc=project.control.pcontrol, gain=gain, probe=xy,
+                        base=base)
     rows(*closed_loop_rows("pcontrol", r))
     done(r, json_)
 

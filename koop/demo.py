@@ -56,12 +56,14 @@ from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic, write_text_atomic
 from taichi_cfd.campaign import EpisodeSpec, expand, manifest_files, run_campaigns
 from taichi_cfd.episode import resume_or_restart, run_steady
+from taichi_cfd.errors import config_arg, path_arg
 from taichi_cfd.resources import check_output_folder
 from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
 
-from koop.report import answer, report, report_html, spread_verdict
+from koop.report import answer, report, report_html
+from mpc.spread import spread_verdict
 
 BASELINES = ("takeishi", "vbf")
 FORCED_HORIZON = 64   # the paper's forced prediction: 64 steps
@@ -271,6 +273,10 @@ class DemoOptions:
     progress: bool = True
 
     def __post_init__(self):
+        config_arg(self.control, ControlConfig, "run_demo: control")
+        if not isinstance(self.campaign, dict):
+            raise ConfigError(f"run_demo: campaign must be the [campaign] table (a dict, k.campaign), got "
+                              f"{type(self.campaign).__name__}")
         for name in ("windows", "unforced_epochs", "control_steps", "starts"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -292,6 +298,10 @@ class DemoOptions:
 def check_options(**options) -> DemoOptions:
     """The demo's options, refused before any work starts when no stage can run with them
     (``control`` / ``campaign`` None: the defaults)."""
+    unknown = sorted(set(options) - set(DemoOptions.__dataclass_fields__))
+    if unknown:
+        raise ConfigError(f"run_demo: no option {', '.join(unknown)}; the options are "
+                          f"{', '.join(DemoOptions.__dataclass_fields__)}")
     return DemoOptions(**{k: v for k, v in options.items() if not (k in ("control", "campaign") and v is None)})
 
 
@@ -300,6 +310,9 @@ def run_demo(cfg: Config, learn_cfg: LearnConfig, out_dir: Path, log: Callable[[
     """Every stage in order (module docstring) on one config; returns the summary (also
     ``summary.json``). ``options``: ``DemoOptions``' fields (windows, baselines, epochs, control
     steps, ...). The campaigns and closed loops run on a Dask pool of ``solver.threads`` workers."""
+    config_arg(cfg, Config, "run_demo: cfg")
+    config_arg(learn_cfg, LearnConfig, "run_demo: learn_cfg")
+    path_arg(out_dir, "run_demo: out_dir", "a run folder")
     opts = check_options(**options)
     if pool is not None:  # a caller's pool (koop study: one for every Re), left running
         return Demo(cfg, learn_cfg, Path(out_dir), opts, pool, log, owns_pool=False).run()
@@ -326,6 +339,7 @@ class Demo:
         self.start = out / "unforced.h5"  # its final state starts every later episode and closed loop
         # MPC's target: the Re 45 steady state (the paper's) or the unstable base flow at the run's Re (SFD)
         self.goal = out / goal_file(opts.goal, cfg.flow.re)
+        self.base = self.goal if opts.goal == "base" else None  # the Re's base flow: every loop's drag share
         self.reference = out / "reference"  # the uncontrolled runs, one per start phase
         self.pc = replace(opts.control.pcontrol, steps=opts.control_steps)
         # both models share the config's r (``dmd_r``: another for DMD); with mpc.scale = "field" one r
@@ -373,7 +387,7 @@ class Demo:
         folder = self.out / f"pcontrol_{name.replace('*', 'star').replace('/', '_')}"
         pc = replace(self.pc, lag=lag)
         fn = partial(loop_task, "pcontrol", self.cfg, pc=pc, start=self.start, out_dir=folder, gain=gain,
-                     probe=probe if isinstance(probe, str) else tuple(probe), cache=self.reference)
+                     probe=probe if isinstance(probe, str) else tuple(probe), cache=self.reference, base=self.base)
         return (f"pcontrol_{name}", {"pcontrol": pc.__dict__, "probe": probe, "gain": gain}, [self.start],
                 [folder / "summary.json"], fn, "control")
 
@@ -513,7 +527,7 @@ class Demo:
                           [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
                           partial(loop_task, "pcontrol", pcfg, pc=self.pc, start=self.start,
                                   out_dir=out / f"pcontrol_dstar_phase{j}", probe="d*", cache=self.reference,
-                                  figures=False),
+                                  figures=False, base=self.base),
                           "control"))
             by_phase.append(phase)
         law_job = self.pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"],
@@ -541,7 +555,8 @@ class Demo:
         solver = {"re": cfg.flow.re, "st": unforced["st"], "st_corrected": unforced["st"] / (1 + eps),
                   "cd_mean": unforced["cd_mean"], "cl_amplitude": unforced["cl_amplitude"], "mlups": unforced["mlups"]}
         prediction = {f"{kind}_{name}": res for name, r in evaluated.items() for kind, res in r["models"].items()}
-        steady = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
+        steady = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean", "cd_mean",
+                  "cd_mean_reference", "cd_base", "drag_share", "u2_mean", "bound_fraction")
         keys = (*steady, "verdict", "controller_ms_per_step", "solver_ms_per_interval", "qp_failures", "r", "scale")
         for name in ("mpc", "mpc_dmd"):
             loops[name]["r"] = loops[name]["policy"]["r"]
@@ -564,9 +579,9 @@ class Demo:
                                             "verdict": verdict(law["lift_ratio"], law["residual_ratio"]),
                                             "suppresses": suppresses(law["lift_ratio"], law["residual_ratio"]),
                                             "steady": abs(law["u_mean"]) <= STEADY}},
-                "pcontrol": {p: {k: loops[f"pcontrol {p}"][k] for k in (*steady, "verdict")} for p in PROBES},
+                "pcontrol": {p: {k: loops[f"pcontrol {p}"].get(k) for k in (*steady, "verdict")} for p in PROBES},
                 "pcontrol_mpc_law": {"probe_xy": law["probe_xy"], "gain": law["gain"], "lag": analysis["lag"],
-                                     **{k: law[k] for k in steady}},
+                                     **{k: law.get(k) for k in steady}},
                 "data": {"unforced": unforced, "campaign": self.camp["campaign"]["files"],
                          "campaign_test": self.camp["campaign_test"]["files"]},
                 "training": {k: {x: r[x] for x in ("model", "epochs", "updates", "best_epoch", "val_loss", "stopped_by",

@@ -16,6 +16,7 @@ from markdown_it import MarkdownIt
 
 from learn.evaluate import ci_text, clip_text
 from mpc.config import CRITERION, verdict
+from mpc.spread import spread_verdict
 from taichi_cfd import validate as v
 from taichi_cfd.signals import williamson_st
 
@@ -45,9 +46,6 @@ def _error_ci(e: dict) -> str:
     return ci_text(e, unit=" %", count=False)
 
 
-def spread_verdict(sp: dict) -> str:
-    """The verdict on a spread's worst phase (``mpc.config.verdict`` of the largest lift and residual ratios)."""
-    return verdict(sp["lift_ratio"]["max"], sp["residual_ratio"]["max"])
 
 
 NO_BASELINES = ("trained to Deep Koopman's count of optimizer updates, each takes about as long as Deep Koopman's "
@@ -179,8 +177,9 @@ def _control_section(s: dict) -> list[str]:
              "cancels the lift while the residual stays large: lift cancelled, wake still sheds). The MPC's goal: "
              f"{GOAL_TEXT[s['goal'].get('goal_kind', 're45')]}. Mean u, mean |u| and mean C_L over the same "
              "intervals: a controller that calms the wake by holding a steady rotation shows there.", "",
-             "| controller | paper | lift ratio | residual ratio | max abs u | mean u | mean abs u | mean C_L |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| controller | paper | lift ratio | residual ratio | max abs u | mean u | mean abs u | mean C_L | mean C_D "
+             "(uncontrolled) | drag share | mean u^2 | at the bound |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     law = s["pcontrol_mpc_law"]
     rows = [(f"MPC, Deep Koopman (r = {s['mpc']['r']:g}, {s['mpc'].get('scale', 'step')} scale)", PAPER["mpc"], s["mpc"]),
             (f"MPC, DMD (r = {s['mpc_dmd']['r']:g}, {s['mpc_dmd'].get('scale', 'step')} scale)", "", s["mpc_dmd"])]
@@ -189,7 +188,10 @@ def _control_section(s: dict) -> list[str]:
                  PAPER["analysis"], law))
     for label, paper, m in rows:
         lines.append(f"| {label} | {paper} | {_num(m['lift_ratio'])} | {_num(m['residual_ratio'])} | {_num(m['max_abs_u'])} | "
-                     f"{_num(m.get('u_mean'), '+.4f')} | {_num(m.get('abs_u_mean'), '.4f')} | {_num(m.get('cl_mean'), '+.4f')} |")
+                     f"{_num(m.get('u_mean'), '+.4f')} | {_num(m.get('abs_u_mean'), '.4f')} | {_num(m.get('cl_mean'), '+.4f')} | "
+                     f"{_num(m.get('cd_mean'), '.4f')} ({_num(m.get('cd_mean_reference'), '.4f')}) | "
+                     f"{_num(m.get('drag_share'), '.0%')} | {_num(m.get('u2_mean'), '.4f')} | "
+                     f"{_num(m.get('bound_fraction'), '.0%')} |")
     if s["starts"] <= 1:
         return lines
     lines += ["", f"From {s['starts']} phases of the shedding cycle (leads "

@@ -41,14 +41,14 @@ from koop.demo import GOALS, Stages, goal_config, goal_file, machine, run_demo
 from koop.config import KoopConfig
 from learn.pipeline import train_files
 from mpc.config import CRITERION, margin, verdict
-from mpc.loop import load_run_json
+from mpc.loop import base_flow_cd, load_run_json
 from mpc.run import run_mpc
 from mpc.spread import SPREAD_KEYS, Pool, run_spread, spread_of
 from mpc.sweep import run_sweep
 from taichi_cfd import validate as v
 from taichi_cfd.config import ConfigError
 from taichi_cfd.datafile import write_json_atomic, write_text_atomic
-from taichi_cfd.episode import run_steady
+from taichi_cfd.episode import near_base, run_episode, run_steady
 from taichi_cfd.figures import save_figure
 from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.signals import blockage_epsilon, williamson_st
@@ -63,7 +63,8 @@ AGGREGATED_HDMD = ("mpc_hdmd_aggregated", "MPC, DMD with time delays after data 
 AGGREGATED_EXPERT = ("mpc_aggregated_expert", "MPC, Deep Koopman after data aggregation with the best P-law's runs")
 AGGREGATED_HDMD_EXPERT = ("mpc_hdmd_aggregated_expert",
                           "MPC, DMD with time delays after data aggregation with the best P-law's runs")
-EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT))  # rows the options add
+LQG = ("lqg", "LQG, identified near the base flow")
+EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT, LQG))  # rows the options add
 CLOSED_FORM = ("dmd", "hdmd")  # model kinds fitted in closed form: a round refits them, no init, no rate
 # Mean drag of the unconfined cylinder, approx. (Henderson 1995, Phys. Fluids 7; large-domain DNS)
 CD_REFERENCE = {100.0: "1.33-1.35 (Henderson 1995, approx.)"}
@@ -98,6 +99,9 @@ class StudyOptions:
     # wake the model has not seen; its own folders and row, beside the plain aggregation's)
     aggregate_weight: int = 1  # every round's MPC episode stands this many times in the rounds' data (the refit
     # weighs the controlled flow's transitions so against the campaign's; folders ``*_w{n}`` when not 1)
+    lqg: bool = False  # a row of the LQG baseline (mpc.lqg) at every Re: identified on two episodes near the Re's
+    # base flow (a chirp and random steps, |u| <= 0.02, ``near_base_snapshots`` each), from the demo's phases
+    near_base_snapshots: int = 30  # snapshots of each identification episode (the instability grows meanwhile)
     bound: float | None = None  # a second, labelled table at |u| <= bound (mpc.u_max and pcontrol.u_max): the map
     # again and its best cell, MPC with the demo's Deep Koopman and delay models and with the aggregation's pick
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
@@ -135,11 +139,19 @@ class StudyOptions:
         if self.bound is not None and not (math.isfinite(self.bound) and 0 < self.bound <= 3):
             raise ConfigError(f"study: bound = {self.bound} must lie in (0, 3] (the input bound of the second table; "
                               "the paper's is 0.42)")
+        if not (isinstance(self.near_base_snapshots, int) and self.near_base_snapshots >= 2):
+            raise ConfigError(f"study: near_base_snapshots = {self.near_base_snapshots!r} must be an integer >= 2")
         if min(self.sweep_steps, self.seeds) < 1:
             raise ConfigError(f"study: sweep_steps = {self.sweep_steps} and seeds = {self.seeds} must be >= 1")
         if any(c < 10 or c > 80 for c in self.resolution) or not self.resolution_t > 50:
             raise ConfigError(f"study: resolution {self.resolution} must lie in 10..80 cells per D and resolution_t = "
                               f"{self.resolution_t} above 50 D/U (shedding must develop)")
+
+
+def base_file(folder: Path, cfg) -> Path | None:
+    """The demo folder's base flow at the config's Re (its goal with goal = "base"), for the drag share; None without."""
+    path = Path(folder) / goal_file("base", cfg.flow.re)
+    return path if path.is_file() else None
 
 
 def demo_runs(folder: Path, name: str, starts: int) -> list[Path]:
@@ -169,7 +181,7 @@ def pooled_row(sps: list[dict]) -> dict:
     """One table row from spreads of the same controller (one per training seed; each with ``spread`` and its
     ``phases``): ``over_seeds`` of them and the controller's ``timing`` over every phase run, and the row
     (the pooled spread, the verdict of the seeds' worst phases, the timing)."""
-    runs = [{x: p[x] for x in SPREAD_KEYS} for sp in sps for p in sp["phases"]]
+    runs = [{x: p.get(x) for x in SPREAD_KEYS} for sp in sps for p in sp["phases"]]
     pooled = over_seeds([sp["spread"] for sp in sps], runs)
     t = timing([d for sp in sps for d in phase_dirs(sp)])
     return {**pooled, "row": {**pooled["pooled"], "verdict": pooled["verdict"], **t}}
@@ -245,10 +257,13 @@ class Study:
         pc = replace(k.control.pcontrol, steps=steps)
         sweep, best = self.map_and_best(k, folder, pc, starts, folder, f"re{re:g}")
         b = sweep["best_case"]
-        refs = [p["cl_mean_reference"] for p in demo_phases(folder, starts)]  # each phase's uncontrolled run
-        rows = {"uncontrolled": {"verdict": "does not suppress", "cl_mean": _median_range(refs),
+        phases = demo_phases(folder, starts)
+        refs = [p["cl_mean_reference"] for p in phases]  # each phase's uncontrolled run
+        cd_unc = _median_range([p["cd_mean_reference"] for p in phases])
+        rows = {"uncontrolled": {"verdict": "does not suppress", "cl_mean": _median_range(refs), "cd_mean": cd_unc,
                                  **{x: _median_range([v]) for x, v in (("lift_ratio", 1.0), ("residual_ratio", 1.0),
-                                    ("max_abs_u", 0.0), ("u_mean", 0.0), ("abs_u_mean", 0.0))}},
+                                    ("max_abs_u", 0.0), ("u_mean", 0.0), ("abs_u_mean", 0.0), ("drag_share", 0.0),
+                                    ("u2_mean", 0.0), ("bound_fraction", 0.0))}},
                 "plaw_paper": d["spreads"]["pcontrol_d*"], "plaw_best": {**best["spread"], "verdict": best["verdict"]},
                 "mpc": {**d["spreads"]["mpc"], **timing(demo_runs(folder, "mpc", starts))},
                 "mpc_dmd": {**d["spreads"]["mpc_dmd"], **timing(demo_runs(folder, "mpc_dmd", starts))},
@@ -265,7 +280,11 @@ class Study:
         if aggregation:
             rows[o.aggregation_row] = aggregation.pop("row")
         bound = self.larger_bound(k, folder, d, pc, aggregation) if o.bound is not None else None
-        return {"config": name, "folder": str(folder), "flow": flow_check(re, d["solver"], cfg.flow.blockage),
+        if o.lqg:
+            rows[LQG[0]] = self.lqg(k, folder, d)
+        base = base_file(folder, cfg)
+        flow = {**flow_check(re, d["solver"], cfg.flow.blockage), "cd_base": base_flow_cd(cfg, base)}
+        return {"config": name, "folder": str(folder), "flow": flow,
                 "starts": starts, "control_steps": steps, "goal": d["goal"].get("goal_kind", "re45"),
                 "sweep": {"best_case": b, "cases": sweep["cases"], "suppressing_cases": sweep["suppressing_cases"],
                           "figure": sweep["figure"]},
@@ -295,7 +314,8 @@ class Study:
                                [out / "best_plaw" / "spread.json"],
                                lambda: run_spread("pcontrol", cfg, starts, start, out / "best_plaw", pc=pc,
                                                   gain=b["gain"], probe=(b["x"], sweep["y"]), progress=self.progress,
-                                                  scheduler=self.pool.address, cache=folder / "reference").to_dict(),
+                                                  scheduler=self.pool.address, cache=folder / "reference",
+                                                  base=base_file(folder, cfg)).to_dict(),
                                code="control")
         return sweep, best
 
@@ -435,6 +455,33 @@ class Study:
                              Path(d["goal"]["path"]), folder, folder / "mpc_hdmd", d["starts"])
         return {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp))}
 
+    def lqg(self, k: KoopConfig, folder: Path, d: dict) -> dict:
+        """The LQG baseline from the demo's phases (OUT/lqg): the Re's base flow (the demo's goal with goal "base",
+        else made here by SFD as the demo makes it), two identification episodes from it (``near_base``: a chirp and
+        random steps at |u| <= 0.02, ``near_base_snapshots`` each), and the LQG identified on them, each a stage."""
+        cfg, tag, out, o = k.sim, f"re{k.sim.flow.re:g}", folder / "lqg", self.opts
+        base = folder / goal_file("base", cfg.flow.re)
+        if not base.is_file():
+            base_cfg, _ = goal_config(cfg, "base")
+            self.stages.run(f"{tag}_lqg_base", base_cfg.to_dict(), [], [base],
+                            lambda: run_steady(base_cfg, base, sfd=True, progress=self.progress).to_dict(), code="sim")
+        files = []
+        for name, forcing in (("near_chirp", {}), ("near_steps", {"kind": "steps", "seed": 5})):
+            c = near_base(replace(cfg, sim=replace(cfg.sim, snapshots=o.near_base_snapshots),
+                                  forcing=replace(cfg.forcing, **forcing)), base)
+            path = out / f"{name}.h5"
+            self.stages.run(f"{tag}_lqg_{name}", c.to_dict(), [base], [path],
+                            lambda c=c, path=path: run_episode(c, path, progress=self.progress).to_dict(), code="sim")
+            files.append(path)
+        lc, start = replace(k.control.lqg, steps=d["control_steps"]), folder / "unforced.h5"
+        sp = self.stages.run(f"{tag}_lqg", {"lqg": lc.__dict__, "starts": d["starts"]}, [*files, base, start],
+                             [out / "loops" / "spread.json"],
+                             lambda: run_spread("lqg", cfg, d["starts"], start, out / "loops", lc=lc, files=files,
+                                                base=base, progress=self.progress, scheduler=self.pool.address,
+                                                cache=folder / "reference").to_dict(),
+                             code="control")
+        return {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp))}
+
     def mpc_spread(self, stage: str, cfg, mc, model: Path, goal: Path, folder: Path, out: Path, starts: int,
                    settings: dict | None = None) -> dict:
         """The cached stage of MPC with ``model`` from the demo's ``starts`` phases (its references shared)."""
@@ -541,8 +588,10 @@ def over_seeds(spreads: list[dict], runs: list[dict]) -> dict:
     over seeds, and the verdict of those medians (the study's rule for a row with several seeds)."""
     worst = {x: _median_range([sp[x]["max"] for sp in spreads]) for x in ("lift_ratio", "residual_ratio")}
     worst["abs_u_mean"] = _median_range([max(abs(sp["u_mean"]["min"]), abs(sp["u_mean"]["max"])) for sp in spreads])
-    return {"pooled": spread_of(runs), "per_seed": spreads, "worst_phase": worst,
-            "verdict": verdict(worst["lift_ratio"]["median"], worst["residual_ratio"]["median"])}
+    pooled = spread_of(runs)
+    share = (pooled.get("drag_share") or {}).get("median")
+    return {"pooled": pooled, "per_seed": spreads, "worst_phase": worst,
+            "verdict": verdict(worst["lift_ratio"]["median"], worst["residual_ratio"]["median"], share)}
 
 
 def run_study(configs: list[tuple[str, KoopConfig]], out_dir: Path, log: Callable[[str], None] = print,
@@ -552,7 +601,9 @@ def run_study(configs: list[tuple[str, KoopConfig]], out_dir: Path, log: Callabl
 
 
 def _cell(v: dict, fmt: str) -> str:
-    """median [min, max]; a value that is not a number (NaN, written as null by ``--json``) as n/a."""
+    """median [min, max]; a value that is not a number (NaN, written as null by ``--json``) or not known as n/a."""
+    if v is None:  # a row recorded before the value was (e.g. a cached spread without the drag share)
+        return "n/a"
     f = lambda x: "n/a" if x is None or x != x else f"{x:{fmt}}"  # noqa: E731
     return f"{f(v['median'])} [{f(v['min'])}, {f(v['max'])}]"
 
@@ -560,10 +611,12 @@ def _cell(v: dict, fmt: str) -> str:
 def table_rows(s: dict, bound: bool = False) -> list[str]:
     """The Markdown table: Re down the side, the controllers across their metrics (``bound``: the second table's
     rows, at the larger input bound)."""
-    keys = (("lift_ratio", ".3f"), ("residual_ratio", ".3f"), ("u_mean", "+.4f"), ("abs_u_mean", ".4f"),
+    keys = (("lift_ratio", ".3f"), ("residual_ratio", ".3f"), ("cd_mean", ".3f"), ("drag_share", ".0%"),
+            ("u_mean", "+.4f"), ("abs_u_mean", ".4f"), ("u2_mean", ".4f"), ("bound_fraction", ".0%"),
             ("max_abs_u", ".3f"), ("cl_mean", "+.4f"))
-    lines = ["| Re | controller | verdict (worst phase) | lift ratio | residual ratio | mean u | mean abs u | max abs u "
-             "| mean C_L | controller / solver time |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| Re | controller | verdict (worst phase) | lift ratio | residual ratio | mean C_D | drag share | mean u "
+             "| mean abs u | mean u^2 | at the bound | max abs u | mean C_L | controller / solver time |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for re, r in s["re"].items():
         if bound and not r.get("bound"):
             continue
@@ -583,7 +636,7 @@ def table_rows(s: dict, bound: bool = False) -> list[str]:
             if name == "mpc" and r.get("seeds") and not bound:
                 extra = f" ({r['seeds']['seeds']} seeds x {r['starts']} phases)"
             share = _cell(m["controller_share"], ".1%") if "controller_share" in m else ""  # the MPC rows
-            lines.append(f"| {re} | {label}{extra} | {m['verdict']} | " + " | ".join(_cell(m[k], f) for k, f in keys)
+            lines.append(f"| {re} | {label}{extra} | {m['verdict']} | " + " | ".join(_cell(m.get(k), f) for k, f in keys)
                          + f" | {share} |")
     return lines
 
@@ -602,12 +655,13 @@ def report(s: dict) -> str:
                   "same models as above (the aggregation's picked round, whose rounds ran at the first bound).", ""]
         lines += table_rows(s, bound=True)
     lines += ["", "## The flow at each Re", "", "| Re | St (raw / blockage-corrected) | Williamson 1996 at Re_eff | mean C_D "
-              "(raw / corrected) | reference | C_L amplitude |", "|---|---|---|---|---|---|"]
+              "(raw / corrected) | reference | base flow C_D | C_L amplitude |", "|---|---|---|---|---|---|---|"]
     for re, r in s["re"].items():
         f = r["flow"]
         lines.append(f"| {re} | {f['st']:.4f} / {f['st_corrected']:.4f} | {f['st_williamson']:.4f} (Re_eff "
                      f"{f['re_effective']:.1f}, {100 * f['st_error']:+.1f} %) | {f['cd_mean']:.3f} / "
-                     f"{f['cd_corrected']:.3f} | {f['cd_reference']} | {f['cl_amplitude']:.3f} |")
+                     f"{f['cd_corrected']:.3f} | {f['cd_reference']} | "
+                     f"{'n/a' if f.get('cd_base') is None else format(f['cd_base'], '.3f')} | {f['cl_amplitude']:.3f} |")
     res = s.get("resolution")
     if res:
         lines += ["", f"Resolution at Re {res['re']:g} (impulsive start, {res['t_end']:g} D/U):", "",
@@ -686,8 +740,8 @@ def summary_rows(s: dict) -> list[tuple]:
     for re, r in s["re"].items():
         f = r["flow"]
         rows.append((f"Re {re}: St corrected", f["st_corrected"], None, f"Williamson 1996: {f['st_williamson']:.4f}"))
-        for name, label in CONTROLLERS.items():
-            if name == "uncontrolled":
+        for name, label in {**CONTROLLERS, LQG[0]: LQG[1]}.items():
+            if name == "uncontrolled" or name not in r["controllers"]:
                 continue
             m = r["controllers"][name]
             rows.append((f"Re {re}: {label}", m["verdict"], None,

@@ -80,12 +80,14 @@ class ModelConfig:
         if not isinstance(self.landau, int) or not (self.landau == 0 or 2 <= self.landau <= self.latent):
             raise ConfigError(f"model.landau = {self.landau!r} must be 0 (off) or an integer q in [2, model.latent = "
                               f"{self.latent}]: the terms use the first two POD coefficients' amplitude")
+        if self.rollout < 0:  # each field's own range first, then how fields combine
+            raise ConfigError(f"model.rollout = {self.rollout} must be >= 0 (0: the one-step fit; n > 0: refine on "
+                              "n-step rollouts)")
+        if self.rollout_iters < 1:
+            raise ConfigError(f"model.rollout_iters = {self.rollout_iters} must be >= 1")
         if self.landau and self.rollout:
             raise ConfigError("model.landau and model.rollout cannot be combined (the rollout refinement is for the "
                               "linear delay model): set one of them to 0")
-        if self.rollout < 0 or self.rollout_iters < 1:
-            raise ConfigError(f"model.rollout = {self.rollout} must be >= 0 (0: one-step fit) and model.rollout_iters "
-                              f"= {self.rollout_iters} >= 1")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from learn.train import loss_figure, train
 from taichi_cfd.campaign import MANIFEST, manifest_files
 from taichi_cfd.config import Config, ObservationConfig
 from taichi_cfd.datafile import DataFileError, package_version, write_json_atomic, write_text_atomic
-from taichi_cfd.errors import ConfigError
+from taichi_cfd.errors import ConfigError, config_arg, path_arg, paths_arg
 from taichi_cfd.resources import check_output_folder
 
 
@@ -68,8 +68,16 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     normaliser; an input matrix B it lacks starts at zero), e.g. a forced model from an
     unforced one.
     """
-    check_output_folder(out_dir)
-    data = expand_manifests(data)
+    config_arg(sim_cfg, Config, "train: sim_cfg")
+    config_arg(cfg, LearnConfig, "train: cfg")
+    given = paths_arg(data, "train: data", "episode files (.h5)")
+    check_output_folder(path_arg(out_dir, "train: out_dir", "a model folder"))
+    if init is not None:
+        path_arg(init, "train: init", "a model folder")
+    data = expand_manifests(given)
+    if not data:  # manifests with no finished episode
+        raise DataFileError(f"{', '.join(map(str, given))}: no finished episode to train on; finish the campaign "
+                            "(koop campaign --resume) or give episode files")
     if resume and not (Path(out_dir) / "checkpoint.pt").exists():
         raise ModelError(f"{Path(out_dir) / 'checkpoint.pt'}: nothing to resume; train without --resume")
     episodes = load_training_episodes(data, sim_cfg.observation)
@@ -212,7 +220,13 @@ def evaluate_files(model_dirs: list[Path], data: list[Path], out_dir: Path, cfg:
     adds what limits each linear model (``learn.limits``: a global A fitted on its training
     data - ``train_data``, default the files in its model.json - and two oracles).
     """
-    check_output_folder(out_dir)
+    model_dirs = paths_arg(model_dirs, "evaluate: model_dirs", "model folders")
+    data = paths_arg(data, "evaluate: data", "episode files (.h5)")
+    check_output_folder(path_arg(out_dir, "evaluate: out_dir", "a folder"))
+    if cfg is not None:
+        config_arg(cfg, EvalConfig, "evaluate: cfg")
+    if train_data is not None:
+        paths_arg(train_data, "evaluate: train_data", "episode files (.h5)", empty_ok=True)  # []: model.json's
     check_max_radius(max_radius)
     models = {}
     for d in model_dirs:

@@ -23,17 +23,37 @@ REFITS = ("model", "window")  # mpc.refit: the model's A, or the online ridge fi
 SUPPRESSED = 0.2  # lift ratio at or below which the vortex lift is cancelled
 CALMED = 0.3  # residual ratio at or below which the wake itself has stopped shedding
 STEADY = 0.005  # |mean u| at or below which it does so without holding a steady rotation
+STABLE = 0.05  # residual ratio at or below which a suppressing run has reached the base flow ...
+DRAG_SHARE = 0.95  # ... when its mean drag has also come down by this share of the attainable reduction
 VERDICTS = ("suppresses", "lift cancelled, wake still sheds", "does not suppress")
+STABILISED = "stabilised"  # a suppressing run that reached the base flow: residual <= STABLE, drag share >= DRAG_SHARE
 
 
-def verdict(lift_ratio: float, residual_ratio: float) -> str:
+def verdict(lift_ratio: float, residual_ratio: float, drag_share: float | None = None) -> str:
     """What a closed loop did to the shedding, from its two ratios against the uncontrolled run:
     "suppresses" only when the lift is cancelled (lift ratio <= SUPPRESSED) and the wake is calm
     (residual ratio <= CALMED); a run that cancels the lift while the field keeps oscillating is
-    "lift cancelled, wake still sheds"; anything else "does not suppress"."""
+    "lift cancelled, wake still sheds"; anything else "does not suppress". A suppressing run is
+    "stabilised" when it has reached the base flow: residual ratio <= STABLE and its drag down by
+    at least DRAG_SHARE of the attainable reduction (``drag_share``, see ``drag_share``; None or
+    NaN, no base flow known: never "stabilised")."""
     if not lift_ratio <= SUPPRESSED:  # NaN included
         return VERDICTS[2]
-    return VERDICTS[0] if residual_ratio <= CALMED else VERDICTS[1]
+    if not residual_ratio <= CALMED:
+        return VERDICTS[1]
+    stable = drag_share is not None and residual_ratio <= STABLE and drag_share >= DRAG_SHARE  # NaN: False
+    return STABILISED if stable else VERDICTS[0]
+
+
+def drag_share(cd: float, cd_uncontrolled: float, cd_base: float | None) -> float:
+    """The share of the attainable drag reduction a controller reached:
+    (C_D,unc - C_D) / (C_D,unc - C_D,base), C_D,base the base flow's (the steady, unstable branch at
+    the same Re). 1: the base flow's drag; 0: the uncontrolled drag; NaN where no base flow is known
+    or the two drags coincide (nothing to attain)."""
+    if cd_base is None or not np.isfinite(cd_base):
+        return float("nan")
+    attainable = cd_uncontrolled - cd_base
+    return float((cd_uncontrolled - cd) / attainable) if abs(attainable) > 1e-12 else float("nan")
 
 
 def margin(lift_ratio, residual_ratio):
@@ -41,11 +61,13 @@ def margin(lift_ratio, residual_ratio):
     return np.maximum(np.asarray(lift_ratio) / SUPPRESSED, np.asarray(residual_ratio) / CALMED)
 
 
-def suppresses(lift_ratio: float, residual_ratio: float) -> bool:
-    return verdict(lift_ratio, residual_ratio) == VERDICTS[0]
+def suppresses(lift_ratio: float, residual_ratio: float, drag_share: float | None = None) -> bool:
+    """True for "suppresses" and for the stronger "stabilised"."""
+    return verdict(lift_ratio, residual_ratio, drag_share) in (VERDICTS[0], STABILISED)
 
 
-CRITERION = f"suppresses: lift ratio <= {SUPPRESSED:g} and residual ratio <= {CALMED:g}"
+CRITERION = (f"suppresses: lift ratio <= {SUPPRESSED:g} and residual ratio <= {CALMED:g}; stabilised: also residual "
+             f"ratio <= {STABLE:g} and drag share >= {DRAG_SHARE:.0%}")
 
 
 def _finite(section: str, obj) -> None:
@@ -180,13 +202,47 @@ def parse_probe(text: str) -> tuple[float, float]:
     return (x, y)
 
 
-SECTIONS = {"mpc": MPCConfig, "pcontrol": PControlConfig}
+SENSORS = ("field", "probes")
+
+
+@dataclass(frozen=True)
+class LQGConfig:
+    """The LQG baseline's settings (``[lqg]``); checked on construction."""
+
+    modes: int = 8
+    """POD modes n of the identified model (the state dimension)."""
+    r: float = 1.0
+    """Input weight R of the LQR cost sum a'a + R u^2."""
+    sensor: str = "field"
+    """What the Kalman filter measures: field (the snapshot's POD coefficients) or probes (the loop's probe velocities)."""
+    u_max: float = 0.42
+    """Input bound |u| <= u_max (u = Omega D / U; the paper's bound)."""
+    noise_floor: float = 1e-6
+    """Smallest measurement-noise variance V (relative to the measurement's variance), keeps V invertible."""
+    steps: int = 400
+    """Control intervals of a closed loop."""
+
+    def __post_init__(self):
+        if not (isinstance(self.modes, int) and not isinstance(self.modes, bool) and 1 <= self.modes <= 200):
+            raise ConfigError(f"lqg.modes = {self.modes!r} must be an integer in 1..200 (POD modes of the model)")
+        if not (isinstance(self.steps, int) and not isinstance(self.steps, bool) and self.steps >= 1):
+            raise ConfigError(f"lqg.steps = {self.steps!r} must be an integer >= 1 (control intervals)")
+        for name in ("r", "u_max", "noise_floor"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"lqg.{name} = {v!r} must be a finite number > 0")
+        if self.sensor not in SENSORS:
+            raise ConfigError(f"lqg.sensor = {self.sensor!r} is not one of {', '.join(SENSORS)}")
+
+
+SECTIONS = {"mpc": MPCConfig, "pcontrol": PControlConfig, "lqg": LQGConfig}
 
 
 @dataclass(frozen=True)
 class ControlConfig:
     mpc: MPCConfig = MPCConfig()
     pcontrol: PControlConfig = PControlConfig()
+    lqg: LQGConfig = LQGConfig()
 
     @classmethod
     def from_dict(cls, data: dict) -> "ControlConfig":

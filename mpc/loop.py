@@ -8,8 +8,11 @@ Metrics over the last ``window`` intervals (100):
 
     lift_ratio     = amplitude(C_L) / amplitude(C_L of the reference)      amplitude: half the peak-to-peak
     residual_ratio = mean |r| / mean |r of the reference|                 r: (x, y)-momentum residual
+    drag_share     = (mean C_D of the reference - mean C_D) / (mean C_D of the reference - C_D of the base flow)
+    u2_mean        = mean u^2 (the control effort); bound_fraction: the share of intervals at |u| = u_max
     verdict        = mpc.config.verdict: "suppresses" only when both ratios are small (lift <= 0.2,
-                     residual <= 0.3); "lift cancelled, wake still sheds" when only the lift ratio is
+                     residual <= 0.3), "stabilised" when also residual <= 0.05 and drag share >= 95 %;
+                     "lift cancelled, wake still sheds" when only the lift ratio is
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mpc import DEFAULT_START
-from mpc.config import CRITERION, verdict
+from mpc.config import CRITERION, drag_share, verdict
 from taichi_cfd.config import Config, ObservationConfig
 from taichi_cfd.datafile import DataFileError, atomic_path, open_episode
 from taichi_cfd.episode import checkpoint_path, run_episode, simulate_once
@@ -116,24 +119,44 @@ def residual_norm(res: np.ndarray) -> np.ndarray:
     return np.hypot(res[:, 0], res[:, 1])
 
 
-def metrics(run: Path, reference: Path, window: int = WINDOW) -> dict:
+def base_flow_cd(cfg: Config, path: str | Path | None) -> float | None:
+    """C_D of a base-flow file (``koop sim --base-flow``) at ``cfg``'s Reynolds number; None when ``path`` is None
+    or holds another state (a steady state, another Re: then it says nothing of this Re's attainable drag)."""
+    if path is None:
+        return None
+    with open_episode(path) as ep:
+        kind, re = str(ep.attrs.get("kind", "")), float(ep.attrs.get("re", float("nan")))
+        return float(ep.cd[0]) if kind == "base_flow" and abs(re - cfg.flow.re) < 1e-9 else None
+
+
+def metrics(run: Path, reference: Path, window: int = WINDOW, u_max: float | None = None,
+            cd_base: float | None = None) -> dict:
     """lift_ratio, residual_ratio, max_abs_u over the last ``window`` intervals of both runs, and the
-    steady cost over the same intervals (mean u, mean |u|, mean C_L): a controller that calms the
-    wake by holding a steady rotation shows there, not in the amplitude ratios."""
+    steady cost over the same intervals (mean u, mean |u|, mean u^2, mean C_L): a controller that calms the
+    wake by holding a steady rotation shows there, not in the amplitude ratios. Drag: both mean C_D,
+    ``cd_base`` (the base flow's, None: not known) and the share of the attainable reduction;
+    ``bound_fraction``: the share of the window's intervals at the input bound ``u_max`` (None: not known, NaN)."""
     with open_episode(run) as ep, open_episode(reference) as ref:
         n = min(len(ep.cl), len(ref.cl))
         w = min(window, n)
         sl = slice(n - w, n)  # the last w intervals of both
         lift, lift_ref = amplitude(ep.cl[sl]), amplitude(ref.cl[sl])
         res, res_ref = residual_norm(ep.residual[sl]).mean(), residual_norm(ref.residual[sl]).mean()
+        u = np.asarray(ep.u[sl], dtype=float)
+        cd, cd_ref = float(np.mean(ep.cd[sl])), float(np.mean(ref.cd[sl]))
+        share = drag_share(cd, cd_ref, cd_base)
+        share = None if not np.isfinite(share) else share  # not known: null in the JSON files
+        at_bound = float(np.mean(np.abs(u) >= u_max * (1 - 1e-6))) if u_max else None
         return {"lift_ratio": float(lift / lift_ref), "residual_ratio": float(res / res_ref),
                 "lift_amplitude": float(lift), "lift_amplitude_reference": float(lift_ref),
                 "residual_mean": float(res), "residual_mean_reference": float(res_ref),
                 "max_abs_u": float(np.max(np.abs(ep.u[:n]))), "steps": int(n), "window": int(w),
-                "cd_mean": float(np.mean(ep.cd[sl])), "cd_mean_reference": float(np.mean(ref.cd[sl])),
-                "u_mean": float(np.mean(ep.u[sl])), "abs_u_mean": float(np.mean(np.abs(ep.u[sl]))),
+                "cd_mean": cd, "cd_mean_reference": cd_ref,
+                "u_mean": float(np.mean(u)), "abs_u_mean": float(np.mean(np.abs(u))),
                 "cl_mean": float(np.mean(ep.cl[sl])), "cl_mean_reference": float(np.mean(ref.cl[sl])),
-                "verdict": verdict(float(lift / lift_ref), float(res / res_ref))}
+                "verdict": verdict(float(lift / lift_ref), float(res / res_ref), share),
+                "cd_base": None if cd_base is None else float(cd_base), "drag_share": share,
+                "u2_mean": float(np.mean(u ** 2)), "bound_fraction": at_bound}
 
 
 def write_loop_csv(episode: Path, path: Path, extra: dict[str, np.ndarray] | None = None) -> Path:
@@ -202,7 +225,11 @@ class ClosedLoopRun:
     abs_u_mean: float
     cl_mean: float
     cl_mean_reference: float
-    verdict: str  # mpc.config.verdict of the two ratios: suppresses / lift cancelled, wake still sheds / ...
+    verdict: str  # mpc.config.verdict of the two ratios (and the drag share): stabilised / suppresses / ...
+    cd_base: float | None  # C_D of the Re's base flow (None: not known)
+    drag_share: float | None  # (cd_mean_reference - cd_mean) / (cd_mean_reference - cd_base); None without cd_base
+    u2_mean: float  # the control effort, mean u^2
+    bound_fraction: float | None  # share of the window's intervals at |u| = u_max (None: the policy has no bound)
     out: str
     episode: str
     reference: str
@@ -231,9 +258,11 @@ def qp_costs(episode: Path) -> dict:
 
 
 def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool = False,
-             progress: bool = True, cache: Path | None = None, on_snapshot=None) -> ClosedLoopRun:
+             progress: bool = True, cache: Path | None = None, on_snapshot=None,
+             base: str | Path | None = None) -> ClosedLoopRun:
     """Run ``policy`` in closed loop (``cfg`` from ``loop_config``) and its reference; the summary
-    (the caller adds its controller's part and writes summary.json once)."""
+    (the caller adds its controller's part and writes summary.json once). ``base``: the Re's base-flow file, for
+    the drag share (``base_flow_cd``; None or another state: NaN)."""
     out_dir = check_output_folder(out_dir)
     episode = out_dir / "episode.h5"
     if resume and not checkpoint_path(episode).is_file():  # before the reference is simulated
@@ -242,7 +271,7 @@ def run_loop(cfg: Config, policy: Policy, out_dir: Path, name: str, resume: bool
     ref = reference_run(cfg, cache or out_dir.parent / "reference", progress)
     info = run_episode(cfg, episode, resume=resume, progress=progress, policy=policy, label=name,
                        on_snapshot=on_snapshot)
-    loop_metrics = metrics(episode, ref)
+    loop_metrics = metrics(episode, ref, u_max=policy.describe().get("u_max"), cd_base=base_flow_cd(cfg, base))
     write_loop_csv(episode, out_dir / f"{name}.csv")
     return ClosedLoopRun(**loop_metrics, out=str(out_dir), episode=str(episode), reference=str(ref),
                          solver_ms_per_interval=1e3 * info.solver_s / max(info.intervals_run, 1),
@@ -267,6 +296,12 @@ def summary_rows(r: ClosedLoopRun) -> list[tuple]:
             ("lift ratio", r.lift_ratio, None, f"last {r.window} intervals vs uncontrolled"),
             ("residual ratio", r.residual_ratio, None, "mean |momentum residual|, same intervals"),
             ("lift amplitude", r.lift_amplitude, None, f"uncontrolled {r.lift_amplitude_reference:.4f}"),
+            ("mean C_D", r.cd_mean, None, f"uncontrolled {r.cd_mean_reference:.4f}, base flow "
+             + ("n/a (--base)" if r.cd_base is None else f"{r.cd_base:.4f}")),
+            ("drag share", "n/a" if r.drag_share is None else r.drag_share, None,
+             "of the attainable reduction (C_D,unc - C_D) / (C_D,unc - C_D,base)"),
+            ("effort mean u^2", r.u2_mean, None, "" if r.bound_fraction is None else
+             f"at the bound {r.bound_fraction:.0%} of the intervals"),
             ("max |u|", r.max_abs_u, None, ""), ("intervals", r.steps, None, ""),
             ("solver ms / interval", r.solver_ms_per_interval, None, "")]
     if isinstance(r.controller, MPCPart):

@@ -11,7 +11,7 @@ from mpc.config import PControlConfig, parse_probe
 from mpc.loop import ClosedLoopRun, PLawPart, checked_start, loop_config, run_loop, summary_rows
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import write_json_atomic
-from taichi_cfd.errors import ControlError
+from taichi_cfd.errors import ControlError, config_arg, path_arg
 from taichi_cfd.policy import PPolicy
 from taichi_cfd.resources import check_output_folder
 
@@ -47,14 +47,18 @@ def pcontrol_policy(cfg: Config, pc: PControlConfig, gain: float | None = None,
 
 def run_pcontrol(cfg: Config, pc: PControlConfig, start: Path, out_dir: Path, gain: float | None = None,
                  probe: str | tuple[float, float] | None = None, resume: bool = False, progress: bool = True,
-                 cache: Path | None = None, figures: bool = True) -> ClosedLoopRun:
+                 cache: Path | None = None, figures: bool = True, base: Path | None = None) -> ClosedLoopRun:
     """The P-law u = K v(probe) in closed loop from ``start`` for ``pc.steps`` intervals; the run
-    folder gets episode.h5, pcontrol.csv, summary.json and (``figures``) the run's figures."""
-    check_output_folder(out_dir)
+    folder gets episode.h5, pcontrol.csv, summary.json and (``figures``) the run's figures. ``base``: the Re's
+    base-flow file (``koop sim --base-flow``), for the drag share."""
+    config_arg(cfg, Config, "run_pcontrol: cfg")
+    config_arg(pc, PControlConfig, "run_pcontrol: pc")
+    path_arg(start, "run_pcontrol: start", "a start file (.h5, an episode whose final state starts the loop)")
+    check_output_folder(path_arg(out_dir, "run_pcontrol: out_dir", "a run folder"))
     policy, probes = pcontrol_policy(cfg, pc, gain, probe)  # a bad gain or probe: refused before any simulation
     start = checked_start(cfg, start, progress)
     run = run_loop(loop_config(cfg, start, pc.steps, probes), policy, out_dir, "pcontrol", resume=resume,
-                   progress=progress, cache=cache)
+                   progress=progress, cache=cache, base=base)
     run = replace(run, controller=PLawPart(list(policy.probe_xy), policy.gain, pc.every_step, pc.lag))
     if figures:
         from mpc.figures import loop_figures

@@ -32,7 +32,8 @@ from taichi_cfd.signals import strouhal, williamson_st
 
 # mpc.run, learn.runtime (torch) and mpc.figures (matplotlib) are imported where used: P-law runs start without torch
 
-SPREAD_KEYS = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean")
+SPREAD_KEYS = ("lift_ratio", "residual_ratio", "max_abs_u", "u_mean", "abs_u_mean", "cl_mean", "cd_mean",
+               "cd_mean_reference", "drag_share", "u2_mean", "bound_fraction")
 
 
 @dataclass(frozen=True)
@@ -60,8 +61,19 @@ class Spread:
 
 def spread_of(runs: list[dict], keys: tuple[str, ...] = SPREAD_KEYS) -> dict:
     """{key: {median, min, max}} of each closed-loop summary value over ``runs`` (the phases)."""
-    return {k: {"median": float(np.median([r[k] for r in runs])), "min": float(min(r[k] for r in runs)),
-                "max": float(max(r[k] for r in runs))} for k in keys}
+    def of(v):  # a value not known in any run (None, e.g. no base flow): each statistic None
+        if any(x is None or x != x for x in v):
+            return {"median": None, "min": None, "max": None}
+        return {"median": float(np.median(v)), "min": float(min(v)), "max": float(max(v))}
+
+    return {k: of([r.get(k) for r in runs]) for k in keys}
+
+
+def spread_verdict(sp: dict) -> str:
+    """The verdict of a spread: ``mpc.config.verdict`` of the worst phase's lift and residual ratios (the largest)
+    and the median drag share."""
+    share = sp.get("drag_share", {}).get("median")
+    return verdict(sp["lift_ratio"]["max"], sp["residual_ratio"]["max"], share)
 
 
 def run_one_loop(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
@@ -70,6 +82,10 @@ def run_one_loop(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
         from mpc.run import run_mpc
 
         return run_mpc(cfg, **kwargs)
+    if kind == "lqg":
+        from mpc.lqg import run_lqg
+
+        return run_lqg(cfg, **kwargs)
     return run_pcontrol(cfg, **kwargs)
 
 
@@ -145,10 +161,10 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
               for j, (lead, r) in enumerate(zip(leads, runs))]
     figure = compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
                             labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases],
-                            title=f"{'MPC' if kind == 'mpc' else 'P-law'} from {starts} start phases")
+                            title=f"{ {'mpc': 'MPC', 'lqg': 'LQG'}.get(kind, 'P-law')} from {starts} start phases")
     sp = spread_of(phases)
     s = Spread(kind, starts, t, source, leads, phases, sp, runs[0].steps, runs[0].window, str(out),
-               runs[0].policy, str(figure), verdict(sp["lift_ratio"]["max"], sp["residual_ratio"]["max"]))
+               runs[0].policy, str(figure), spread_verdict(sp))
     write_json_atomic(out / "spread.json", s.to_dict())
     return s
 
@@ -164,6 +180,9 @@ def spread_rows(s: Spread) -> list[tuple[str, object, None, str]]:
                                              f"T = {s.period:.2f} D/U from {s.period_from}")]
     for k in SPREAD_KEYS:
         v = s.spread[k]
+        if v["median"] is None:
+            rows.append((f"{k.replace('_', ' ')}: median", "n/a", None, "not known (drag share: give --base)"))
+            continue
         rows.append((f"{k.replace('_', ' ')}: median", v["median"], None, f"min {v['min']:.4g}, max {v['max']:.4g}"))
     return rows + [("intervals", s.steps, None, f"ratios over the last {s.window}"),
                    ("run folder", s.out, None, ""), ("figure", s.figure, None, "")]
@@ -174,8 +193,8 @@ def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: 
                     **kwargs) -> "ClosedLoopRun | Spread":
     """``koop mpc`` / ``koop pcontrol``: one run (``starts`` 1: run_mpc / run_pcontrol with ``kwargs``)
     or the spread over ``starts`` phases (run_spread)."""
-    if kind not in ("mpc", "pcontrol"):
-        raise ConfigError(f"kind = {kind!r}: 'mpc' or 'pcontrol'")
+    if kind not in ("mpc", "pcontrol", "lqg"):
+        raise ConfigError(f"kind = {kind!r}: 'mpc', 'pcontrol' or 'lqg'")
     if kind == "mpc" and (kwargs.get("model_dir") is None or kwargs.get("goal") is None):
         raise ConfigError("koop mpc needs --model DIR and --goal FILE (e.g. koop sim --steady --re 45 --out "
                           "runs/goal/steady_re45.h5)")
@@ -191,6 +210,8 @@ def closed_loop_rows(kind: str, r: "ClosedLoopRun | Spread") -> tuple[str, list[
     """The title and rows of run_closed_loop's result."""
     if isinstance(r, Spread):
         return f"koop {kind} --starts {r.starts}", spread_rows(r)
+    if kind == "lqg":
+        return "koop lqg", summary_rows(r)
     if kind == "mpc":
         p = r.policy
         weight = "||B||^2" if p.get("scale", "step") == "step" else "B'QB"

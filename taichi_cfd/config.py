@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from taichi_cfd.errors import ConfigError, folder_given
+from taichi_cfd.errors import ConfigError, folder_given, paths_arg
 from taichi_cfd.units import Units
 
 
@@ -195,9 +195,26 @@ class ObservationConfig:
     """Sampled fields: rho, mx, my, energy (conservative, as the paper), ux, uy, p, vorticity."""
     probes: tuple[tuple[float, float], ...] = (NAMED_PROBES["d*/2"], D_STAR, NAMED_PROBES["2d*"])
     """Velocity probes (x, y) in D; default d*/2, d* (the paper's (2.14, 0.02)) and 2 d*."""
+    pressure: tuple[float, ...] = ()
+    """Surface pressure probes: angles in degrees from the rear stagnation point (+x), counter-clockwise; C_p each."""
+    noise_snr: float = 0.0
+    """Measurement noise of the probes a controller sees, SNR = reference scale / noise std (U, or 1 in C_p); 0: none."""
+    noise_seed: int = 0
+    """Seed of the measurement noise (same seed, same noise)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "channels", tuple(self.channels))
+        if isinstance(self.pressure, (str, bytes)) or not hasattr(self.pressure, "__iter__"):
+            raise ConfigError(f"observation.pressure = {self.pressure!r}: give a list of angles in degrees, "
+                              "e.g. [0, 90, 180]")
+        for a in self.pressure:
+            if isinstance(a, bool) or not isinstance(a, (int, float)) or not math.isfinite(a):
+                raise ConfigError(f"observation.pressure entry {a!r} must be a finite angle in degrees")
+        object.__setattr__(self, "pressure", tuple(float(a) for a in self.pressure))
+        if not (math.isfinite(self.noise_snr) and self.noise_snr >= 0):
+            raise ConfigError(f"observation.noise_snr = {self.noise_snr} must be a finite number >= 0 (0: no noise)")
+        if isinstance(self.noise_seed, bool) or not isinstance(self.noise_seed, int) or self.noise_seed < 0:
+            raise ConfigError(f"observation.noise_seed = {self.noise_seed!r} must be a whole number >= 0")
         try:
             object.__setattr__(self, "probes", tuple(tuple(float(c) for c in p) for p in self.probes))
         except (TypeError, ValueError):
@@ -337,6 +354,9 @@ class SimConfig:
                               "(sim.warmup_min / warmup_max) sets where recording starts")
 
 
+# [observation] fields added after the format was fixed: left out of Config.to_dict at these defaults
+OPTIONAL_OBSERVATION: dict[str, Any] = {"pressure": (), "noise_snr": 0.0, "noise_seed": 0}
+
 SECTIONS: dict[str, type] = {"flow": FlowConfig, "solver": SolverConfig, "observation": ObservationConfig,
                              "sim": SimConfig, "forcing": ForcingConfig}
 
@@ -380,9 +400,19 @@ class Config:
         for p in o.probes:
             if not (x0 <= p[0] <= x1 - h and y0 + h / 2 <= p[1] <= y1 - h / 2):
                 raise ConfigError(f"probe {p} lies outside the domain x in [{x0}, {x1}], y in [{y0}, {y1}] D")
+        if o.pressure and not self.flow.cylinder:
+            raise ConfigError("observation.pressure samples the cylinder's surface: it needs flow.cylinder = true")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The config as plain data; the optional observation fields (OPTIONAL_OBSERVATION) are left
+        out at their defaults, so that a config without them has the same JSON (episode attributes,
+        checkpoints, manifests) as before they existed."""
+        out = dataclasses.asdict(self)
+        o = out["observation"]
+        for name, default in OPTIONAL_OBSERVATION.items():
+            if o.get(name) == default:
+                del o[name]
+        return out
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -508,5 +538,6 @@ def load_raw(path: str | Path | None = None, overrides: list[str] | tuple[str, .
 
 def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Load the flow sections of a TOML config (defaults when ``path`` is None), overrides applied."""
-    data = load_raw(path, overrides)
+    data = load_raw(path, paths_arg(overrides, "load_config: overrides", "--set entries like 'sim.snapshots=40'",
+                                    empty_ok=True, strings=True))
     return Config.from_dict({k: v for k, v in data.items() if k not in OTHER_SECTIONS})

@@ -14,6 +14,14 @@ Layout (N snapshots, C channels, H x W observation grid, P probes)::
     control/<name> (N,) float64       closed-loop episodes: the controller's columns (qp_ms, ...)
     fields/<name> (N, ny, nx) float32 sim.full_fields: u, v, p, vorticity on the whole lattice
 
+    optional, only when configured (readers of the files without them need nothing new; the
+    format_version is unchanged, since every earlier field keeps its meaning):
+    pressure   (N, M) float64         [observation] pressure: surface C_p (clean)
+    pressure_angle (M,) float64       their angles, degrees from the rear stagnation point, ccw
+    pressure_xy (M, 2) float64        the points sampled, D (radius 0.5 + 1.5 cells)
+    probes_noisy   (N, P, 2) float64  [observation] noise_snr > 0: the probes as the controller saw them
+    pressure_noisy (N, M) float64     the same for C_p (with pressure probes)
+
     attrs: format, format_version, kind (episode | steady | base_flow), config (JSON),
            channels (JSON), grid_extent [x_min, x_max, y_min, y_max], grid_shape [H, W],
            re, version, content_hash, truncated, plus the run summary (JSON)
@@ -41,6 +49,7 @@ FORMAT = "koop-episode"
 FULL_FIELDS = ("u", "v", "p", "vorticity")  # sim.full_fields: fields/<name> (N, ny, nx) on the lattice
 FORMAT_VERSION = 1
 SERIES = ("u", "t", "cd", "cl")
+SENSORS = ("pressure", "probes_noisy", "pressure_noisy")  # optional per-row datasets (N, ...)
 
 
 
@@ -99,8 +108,15 @@ class EpisodeWriter:
 
     def __init__(self, path: str | Path, channels: tuple[str, ...], grid_shape: tuple[int, int],
                  probe_xy: np.ndarray, attrs: dict, resume_rows: int | None = None,
-                 columns: tuple[str, ...] = (), full_shape: tuple[int, int] | None = None):
+                 columns: tuple[str, ...] = (), full_shape: tuple[int, int] | None = None,
+                 pressure_angle: np.ndarray | None = None, pressure_xy: np.ndarray | None = None,
+                 noisy: bool = False):
         self.path = Path(path)
+        m = 0 if pressure_angle is None else len(pressure_angle)
+        # the optional sensor datasets (SENSORS) this file has, and their row shapes
+        self.sensors = {name: shape for name, shape, on in (
+            ("pressure", (m,), m > 0), ("probes_noisy", (len(probe_xy), 2), noisy),
+            ("pressure_noisy", (m,), noisy and m > 0)) if on}
         self.columns = tuple(columns)  # controller columns, control/<name> (N,)
         self.full = ["fields/" + n for n in FULL_FIELDS] if full_shape else []  # (N, ny, nx) each
         self.tmp = partial_path(self.path)
@@ -114,8 +130,9 @@ class EpisodeWriter:
                 raise DataFileError(f"{self.tmp}: nothing to resume (no partial file)")
             self.f = h5py.File(self.tmp, "r+")
             self.n = resume_rows
-            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control, *self.full):
-                if self.f[name].shape[0] < resume_rows:
+            for name in ("snapshots", "probes", "residual", "row_hash", *SERIES, *self._control, *self.full,
+                         *self.sensors):
+                if name not in self.f or self.f[name].shape[0] < resume_rows:
                     raise DataFileError(f"{self.tmp}: field {name!r} has fewer rows than the checkpoint")
                 self.f[name].resize(resume_rows, axis=0)
             return
@@ -134,6 +151,11 @@ class EpisodeWriter:
             fh, fw = full_shape
             self.f.create_dataset(name, (0, fh, fw), maxshape=(None, fh, fw), dtype="f4", chunks=(1, fh, fw),
                                   compression="gzip", compression_opts=1, shuffle=True)
+        for name, shape in self.sensors.items():
+            self.f.create_dataset(name, (0, *shape), maxshape=(None, *shape), dtype="f8", chunks=(1024, *shape))
+        if m:
+            self.f.create_dataset("pressure_angle", data=np.asarray(pressure_angle, float))
+            self.f.create_dataset("pressure_xy", data=np.asarray(pressure_xy, float).reshape(m, 2))
         self.f.create_dataset("probe_xy", data=np.asarray(probe_xy, float))
         a = self.f.attrs
         a["format"], a["format_version"], a["version"] = FORMAT, FORMAT_VERSION, package_version()
@@ -149,11 +171,20 @@ class EpisodeWriter:
 
     def append(self, snapshot: np.ndarray, u: float, t: float, cd: float, cl: float,
                probes: np.ndarray, residual: np.ndarray, control: dict[str, float] | None = None,
-               full: np.ndarray | None = None) -> None:
+               full: np.ndarray | None = None, pressure: np.ndarray | None = None,
+               probes_noisy: np.ndarray | None = None, pressure_noisy: np.ndarray | None = None) -> None:
+        """One row; ``pressure`` (M,) and the noisy copies go to the datasets the file was made with
+        (``self.sensors``), which must then be given; the row hash covers them too."""
         k = self.n
+        given = {"pressure": pressure, "probes_noisy": probes_noisy, "pressure_noisy": pressure_noisy}
+        extra = {}
+        for name in self.sensors:
+            if given[name] is None:
+                raise ValueError(f"{self.path}: the file has a {name!r} dataset: give its row")
+            extra[name] = np.asarray(given[name], float)
         if self._ds is None:  # the datasets' handles, looked up once (a lookup by name costs ~0.2 ms)
             self._ds = {name: self.f[name] for name in ("snapshots", "probes", "residual", "row_hash", *SERIES,
-                                                         *self._control, *self.full)}
+                                                         *self._control, *self.full, *self.sensors)}
         d = self._ds
         for ds in d.values():
             ds.resize(k + 1, axis=0)
@@ -168,7 +199,10 @@ class EpisodeWriter:
             d[name][k] = v
         d["probes"][k] = probes
         d["residual"][k] = residual
-        h = hashlib.sha256(snap.tobytes() + row.tobytes() + np.asarray(probes, float).tobytes())
+        for name, v in extra.items():
+            d[name][k] = v
+        h = hashlib.sha256(snap.tobytes() + row.tobytes() + np.asarray(probes, float).tobytes()
+                           + b"".join(v.tobytes() for v in extra.values()))
         d["row_hash"][k] = h.hexdigest().encode()
         self.n = k + 1
 
@@ -214,6 +248,16 @@ class Episode:
     file: h5py.File
     control: dict[str, np.ndarray] | None = None
     """Controller columns (N,) by name (closed-loop episodes), else empty."""
+    pressure: np.ndarray | None = None
+    """(N, M) surface C_p ([observation] pressure), None in a file without pressure probes."""
+    pressure_angle: np.ndarray | None = None
+    """(M,) their angles in degrees (0 = rear stagnation point, counter-clockwise), or None."""
+    pressure_xy: np.ndarray | None = None
+    """(M, 2) the points sampled, D, or None."""
+    probes_noisy: np.ndarray | None = None
+    """(N, P, 2) the probes as a controller saw them ([observation] noise_snr > 0), else None."""
+    pressure_noisy: np.ndarray | None = None
+    """(N, M) the C_p a controller saw, else None."""
 
     @property
     def channels(self) -> list[str]:
@@ -279,6 +323,15 @@ def open_episode(path: str | Path) -> Episode:
             raise DataFileError(f"{path}: field 'probes' has shape {probes.shape}, expected ({n}, {len(pxy)}, 2)")
         if res.shape != (n, 2):
             raise DataFileError(f"{path}: field 'residual' has shape {res.shape}, expected ({n}, 2)")
+        sensors = {k: f[k][...] for k in ("pressure", "pressure_angle", "pressure_xy", *SENSORS) if k in f}
+        m = len(sensors["pressure_angle"]) if "pressure_angle" in sensors else 0
+        want = {"pressure": (n, m), "pressure_angle": (m,), "pressure_xy": (m, 2),
+                "probes_noisy": (n, len(pxy), 2), "pressure_noisy": (n, m)}
+        if ("pressure" in sensors) != ("pressure_angle" in sensors):
+            raise DataFileError(f"{path}: fields 'pressure' and 'pressure_angle' come together; one is missing")
+        for k, v in sensors.items():
+            if v.shape != want[k]:
+                raise DataFileError(f"{path}: field {k!r} has shape {v.shape}, expected {want[k]}")
     except DataFileError:
         f.close()
         raise
@@ -288,4 +341,4 @@ def open_episode(path: str | Path) -> Episode:
                             "damaged or not written by koop: simulate it again") from None
     control = {k: f["control"][k][...] for k in f["control"]} if "control" in f else {}
     return Episode(path=path, snapshots=snaps, probes=probes, probe_xy=pxy, residual=res,
-                   attrs=dict(f.attrs), file=f, control=control, **series)
+                   attrs=dict(f.attrs), file=f, control=control, **series, **sensors)

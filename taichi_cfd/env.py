@@ -7,7 +7,13 @@
   u = a u_max (the normalised, symmetric box RL libraries expect). An action outside the box is
   clipped (gymnasium's convention), with one warning per environment; a non-finite one is refused;
 - observation (``obs``): "probes" - (u, v) / U at the probe points, (2 P,); "forces" -
-  (C_D, C_L); "snapshot" - the observation grid's channels (C, H, W); all float32;
+  (C_D, C_L); "snapshot" - the observation grid's channels (C, H, W); "sensors" - the probes then
+  the surface C_p of ``[observation] pressure``, (2 P + M,); all float32. ``probes``: the points
+  (default DEFAULT_PROBES), or "config" for the config's ``[observation] probes``. With
+  ``[observation] noise_snr`` > 0 (e.g. ``sets=("observation.noise_snr=10",)``) "probes" and
+  "sensors" carry the same seeded measurement noise as an episode's controller sees
+  (``observation.MeasurementNoise``; its key drawn from ``reset(seed)``), and ``info`` the clean
+  values ("probes", "pressure") beside the noisy ones ("probes_noisy", "pressure_noisy");
 - reward (``reward``), averaged over the step: "lift" -C_L^2, "drag" -C_D (HydroGym's), or
   "residual" -|momentum residual| (PyFR's definition, at the end of the step);
 - ``reset(seed)`` starts from a developed Re shedding state (simulated once per flow config and
@@ -37,7 +43,7 @@ from taichi_cfd.episode import FlowRunner, simulate_once
 from taichi_cfd.runtime import ensure_taichi
 from taichi_cfd.solver import SimulationDiverged
 
-OBSERVATIONS = ("probes", "forces", "snapshot")
+OBSERVATIONS = ("probes", "forces", "snapshot", "sensors")
 ACTION_SCALES = ("physical", "unit")
 REWARDS = ("lift", "drag", "residual")
 # the three paper probes (d*/2, d*, 2 d*) plus a small wake grid, x in {1, 2, 3, 4}, y in {-1, 1}
@@ -66,7 +72,11 @@ class CylinderEnv(gym.Env):
         if not (np.isfinite(u_max) and 0 < u_max <= 3):
             raise ValueError(f"u_max = {u_max} must lie in (0, 3] (the paper: ~0.42)")
         cfg = load_config(config, list(sets))
-        cfg = replace(cfg, observation=replace(cfg.observation, probes=tuple(tuple(p) for p in probes)))
+        if isinstance(probes, str):
+            if probes != "config":
+                raise ValueError(f"probes = {probes!r}: give a list of (x, y) points in D, or 'config'")
+        else:
+            cfg = replace(cfg, observation=replace(cfg.observation, probes=tuple(tuple(p) for p in probes)))
         n = cfg.flow.units.steps(cfg.sim.snapshot_interval)
         if not isinstance(substeps, int) or substeps < 1 or n % substeps:
             raise ValueError(f"substeps = {substeps!r} must divide the {n} solver steps of a snapshot interval")
@@ -82,7 +92,8 @@ class CylinderEnv(gym.Env):
         self.action_space = gym.spaces.Box(-bound, bound, (1,), np.float32)
         self._warned = False
         o = cfg.observation
-        shape = {"probes": (2 * len(o.probes),), "forces": (2,), "snapshot": (len(o.channels), o.ny, o.nx)}[obs]
+        shape = {"probes": (2 * len(o.probes),), "forces": (2,), "snapshot": (len(o.channels), o.ny, o.nx),
+                 "sensors": (2 * len(o.probes) + len(o.pressure),)}[obs]
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape, np.float32)
         self.k, self._last = 0, None
         self.solver_s = 0.0  # wall time inside the solver's steps (koop bench env)
@@ -90,11 +101,20 @@ class CylinderEnv(gym.Env):
     def _observe(self):
         ob = self.runner.observe(self.k)  # the residual too, for info
         x = {"probes": lambda: ob.probes.reshape(-1), "forces": lambda: np.array([ob.cd, ob.cl]),
-             "snapshot": lambda: ob.snapshot}[self.obs_kind]()
+             "snapshot": lambda: ob.snapshot,
+             "sensors": lambda: np.concatenate([ob.probes.reshape(-1), np.zeros(0) if ob.pressure is None
+                                                else ob.pressure])}[self.obs_kind]()
         return np.asarray(x, np.float32), ob
 
     def _info(self, ob) -> dict:
-        return {"t": ob.t, "cd": ob.cd, "cl": ob.cl, "residual": ob.residual, "probes": ob.probes}
+        info = {"t": ob.t, "cd": ob.cd, "cl": ob.cl, "residual": ob.residual, "probes": ob.true_probes}
+        if ob.pressure is not None:
+            info["pressure"] = ob.true_pressure
+        if ob.probes_clean is not None:  # measurement noise: what the observation carried
+            info["probes_noisy"] = ob.probes
+            if ob.pressure is not None:
+                info["pressure_noisy"] = ob.pressure
+        return info
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -103,6 +123,8 @@ class CylinderEnv(gym.Env):
         phase = int(self.np_random.integers(16)) if phase is None else int(phase)
         for _ in range(phase):  # a random point of the shedding cycle
             self.runner.step(0.0)
+        if self.runner.observer.noise.active:  # drawn after the phase, so that the phase of a seed is unchanged
+            self.runner.noise_key = int(self.np_random.integers(2**31))
         self.runner.t0 = self.runner.solver.t
         self.k = 0
         x, ob = self._observe()

@@ -26,6 +26,7 @@ from filelock import FileLock, Timeout
 
 from taichi_cfd.config import Config
 from taichi_cfd.datafile import DataFileError, EpisodeWriter, atomic_path, open_episode, partial_path
+from taichi_cfd.errors import config_arg, path_arg
 from taichi_cfd.policy import Observation, Policy, policy_for
 from taichi_cfd.observation import Observer
 from taichi_cfd.progress import RunProgress
@@ -173,6 +174,7 @@ class FlowRunner:
         self.interval_steps = self.solver.units.steps(cfg.sim.snapshot_interval)
         self.t0 = 0.0
         self.step_s = 0.0  # wall time spent advancing the flow in ``step``
+        self.noise_key = 0  # measurement noise of an observation: f(noise_seed, stream, noise_key, solver step)
 
     @property
     def t(self) -> float:
@@ -197,11 +199,19 @@ class FlowRunner:
         if not (np.isfinite(ux).all() and np.isfinite(uy).all() and math.isfinite(cd) and math.isfinite(cl)):
             self.solver.check()  # names the step and the cause; never a NaN row in a file
             raise SimulationDiverged(f"simulation diverged at step {self.solver.it}: non-finite forces")
-        probes = self.observer.probes(ux, uy)
+        obs = self.observer
+        probes = obs.probes(ux, uy)
+        pressure = obs.pressure(rho) if obs.has_pressure else None
+        sensors = {"pressure": pressure}
+        if obs.noise.active:  # the controller sees clean + noise; the clean values go beside them
+            key = (self.noise_key, self.solver.it)
+            sensors = {"pressure": None if pressure is None else obs.noise(pressure, 1, *key),
+                       "probes_clean": probes, "pressure_clean": pressure}
+            probes = obs.noise(probes, 0, *key)
         if not full:
-            return Observation(k, self.t, None, probes, cd, cl, None)
-        return Observation(k, self.t, self.observer.snapshot(rho, ux, uy), probes, cd, cl,
-                           self.observer.residual(self.t, rho, ux, uy))
+            return Observation(k, self.t, None, probes, cd, cl, None, **sensors)
+        return Observation(k, self.t, obs.snapshot(rho, ux, uy), probes, cd, cl,
+                           obs.residual(self.t, rho, ux, uy), **sensors)
 
     def step(self, u: float, policy: Policy | None = None, k: int = 0) -> None:
         """Hold u over one interval; a policy with ``substeps`` > 1 re-acts inside it."""
@@ -239,7 +249,8 @@ def run_episode(cfg: Config, out: str | Path, resume: bool = False, progress: bo
     called after row k is written and checkpointed (a ``SnapshotHook``, the last ``RowCallback``;
     tests interrupt through it).
     """
-    out = check_output_file(out)
+    config_arg(cfg, Config, "simulate: cfg")
+    out = check_output_file(path_arg(out, "simulate: out", "an episode file path (.h5)"))
     sim, o = cfg.sim, cfg.observation
     check_memory(cfg)
     check_disk(cfg, sim.snapshots, out)
@@ -400,14 +411,25 @@ def _first_row(cfg: Config, out: Path, run: FlowRunner, policy: Policy, resumed,
     return 0
 
 
+def sensor_layout(obs: Observer, noisy: bool = True) -> dict:
+    """EpisodeWriter's optional sensor datasets for ``obs``'s config: the surface pressure points (when
+    ``[observation] pressure`` is set) and the noisy copies (when ``noise_snr`` > 0 and ``noisy``)."""
+    out: dict = {"noisy": noisy and obs.noise.active}
+    if obs.has_pressure:
+        out.update(pressure_angle=obs.pressure_angle, pressure_xy=obs.pressure_xy)
+    return out
+
+
 def _record_row(k: int, run: FlowRunner, policy: Policy, writer: EpisodeWriter, full: bool) -> Row:
     """One row: observe, act, write (whole or not at all), step the interval with the input held."""
     s = run.solver
     ob = run.observe(k)
     u, info = policy.act(ob)
     with deferred_interrupt():  # a row is written whole or not at all
-        writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.probes, ob.residual, info,
-                      full=run.observer.full_fields(*s.fields()) if full else None)
+        noisy = ob.probes_clean is not None
+        writer.append(ob.snapshot, u, ob.t, ob.cd, ob.cl, ob.true_probes, ob.residual, info,
+                      full=run.observer.full_fields(*s.fields()) if full else None, pressure=ob.true_pressure,
+                      probes_noisy=ob.probes if noisy else None, pressure_noisy=ob.pressure if noisy else None)
     run.step(u, policy, k)
     return Row(k, ob, u, info, writer, run, policy)
 
@@ -422,7 +444,8 @@ def _record(cfg: Config, out: Path, run: FlowRunner, policy: Policy, resumed, t_
     ckpt = Checkpointer(out, cfg, attrs["policy"])
     k0 = _first_row(cfg, out, run, policy, resumed, ckpt, progress)
     writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), run.observer.probe_xy, attrs, columns=policy.columns,
-                           resume_rows=k0 if resumed is not None else None, full_shape=full)
+                           resume_rows=k0 if resumed is not None else None, full_shape=full,
+                           **sensor_layout(run.observer))
     it0, t_rec_wall = s.it, time.perf_counter()
     try:
         with RunProgress(label, sim.snapshots * sim.snapshot_interval, s.geometry.cells,
@@ -498,7 +521,8 @@ def run_steady(cfg: Config, out: str | Path, sfd: bool = False, kick: bool | Non
     plus the residual history. ``kick`` (default: only with SFD) applies the warm-up kick,
     so that a steady result cannot be an artefact of the mirror symmetry.
     """
-    out = check_output_file(out)
+    config_arg(cfg, Config, "steady: cfg")
+    out = check_output_file(path_arg(out, "steady: out", "an episode file path (.h5)"))
     check_memory(cfg)
     check_disk(cfg, 1, out)
     t_start = time.perf_counter()
@@ -538,8 +562,10 @@ def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_s
     # symmetry of the final field about y = 0 (uy odd, ux even), relative to U
     u = s.units.u_lu
     asym = float(max(np.abs(ux - ux[:, ::-1]).max(), np.abs(uy + uy[:, ::-1]).max()) / u)
-    writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs)
-    writer.append(obs.snapshot(rho, ux, uy), 0.0, 0.0, cd, cl, obs.probes(ux, uy), hist[-1, 1:3])
+    writer = EpisodeWriter(out, o.channels, (o.ny, o.nx), obs.probe_xy, attrs,
+                           **sensor_layout(obs, noisy=False))  # a goal state: clean values only
+    writer.append(obs.snapshot(rho, ux, uy), 0.0, 0.0, cd, cl, obs.probes(ux, uy), hist[-1, 1:3],
+                  pressure=obs.pressure(rho) if obs.has_pressure else None)
     writer.f.create_dataset("residual_history", data=hist)  # (M, 4): t, residual x, residual y, C_L
     info = SteadySummary(path=str(out), kind=kind, converged=converged, t=s.t,
                          residual_last=[float(hist[-1, 1]), float(hist[-1, 2])],
@@ -548,6 +574,28 @@ def _steady(cfg: Config, out: Path, s: Solver, sfd: bool, kick: bool | None, t_s
     writer.close(truncated=False, attrs={"summary": json.dumps(info.to_dict(), default=float)},
                  final_state=s.get_state()["f"])
     return replace(info, file_mb=out.stat().st_size / 1e6)
+
+
+NEAR_BASE_AMPLITUDE = 0.02  # |u| of an identification episode near the base flow: small, so that it stays linear
+
+
+def near_base(cfg: Config, base: str | Path, amplitude: float | None = None) -> Config:
+    """``cfg`` turned into an identification episode near the equilibrium: it starts at the base flow ``base``
+    (``run_steady(sfd=True)`` at the same Re) and records the flow under the config's forcing - a chirp unless
+    another open-loop signal is set - at a small amplitude (default NEAR_BASE_AMPLITUDE, in u = Omega D / U), so that a
+    model sees the dynamics it must control near the goal while the flow is still near it, before the
+    instability grows to the limit cycle (record fewer snapshots than its growth takes)."""
+    with open_episode(base) as ep:
+        kind, re = str(ep.attrs.get("kind", "")), float(ep.attrs.get("re", float("nan")))
+    if kind != "base_flow":
+        raise DataFileError(f"{base}: holds a {kind or 'recorded episode'}, not a base flow; write one with "
+                            f"koop sim --base-flow --re {cfg.flow.re:g}")
+    if abs(re - cfg.flow.re) > 1e-9:
+        raise DataFileError(f"{base}: the base flow at Re {re:g}, the config's Re is {cfg.flow.re:g}")
+    amp = NEAR_BASE_AMPLITUDE if amplitude is None else amplitude
+    kind = cfg.forcing.kind if cfg.forcing.kind in ("chirp", "steps", "multisine", "constant") else "chirp"
+    forcing = replace(cfg.forcing, kind=kind, amplitude=amp)
+    return replace(cfg, sim=replace(cfg.sim, initial=str(base), lead=0.0), forcing=forcing)
 
 
 def summary_rows(r: EpisodeSummary | SteadySummary, cfg: Config) -> list[tuple]:

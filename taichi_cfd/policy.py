@@ -23,7 +23,11 @@ class Observation:
     """What a policy sees after each snapshot interval (physical units, see ``observation``).
 
     ``snapshot`` (C, H, W) on the observation grid, or None at the substeps of a policy
-    that acts more often than once per interval; ``probes`` (P, 2) velocities (u, v) / U.
+    that acts more often than once per interval; ``probes`` (P, 2) velocities (u, v) / U;
+    ``pressure`` (M,) surface C_p at the ``[observation] pressure`` angles, None when none are set.
+    With ``[observation] noise_snr`` > 0 ``probes`` and ``pressure`` are what the sensors report,
+    clean + noise (``observation.MeasurementNoise``), and ``probes_clean`` / ``pressure_clean`` the
+    noiseless values; without noise those two are None (``probes`` / ``pressure`` are clean).
     """
 
     k: int
@@ -33,6 +37,19 @@ class Observation:
     cd: float
     cl: float
     residual: np.ndarray | None
+    pressure: np.ndarray | None = None
+    probes_clean: np.ndarray | None = None
+    pressure_clean: np.ndarray | None = None
+
+    @property
+    def true_probes(self) -> np.ndarray:
+        """(P, 2) the noiseless probe velocities."""
+        return self.probes if self.probes_clean is None else self.probes_clean
+
+    @property
+    def true_pressure(self) -> np.ndarray | None:
+        """(M,) the noiseless C_p, or None."""
+        return self.pressure if self.pressure_clean is None else self.pressure_clean
 
 
 class Policy:

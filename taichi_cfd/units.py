@@ -51,6 +51,12 @@ class Units:
         """C_M = 2 T / (rho U^2 D^2)."""
         return 2.0 * torque_lu / (rho * self.u_lu**2 * self.d_lu**2)
 
+    def pressure_coefficient(self, rho_lu, rho_inf: float = 1.0):
+        """C_p = (p - p_inf) / (rho_0 U^2 / 2) from the lattice density: p = c_s^2 rho, c_s^2 = 1/3,
+        p_inf = c_s^2 rho_inf (rho_inf = rho_0 = 1, the reference density of the inflow and the
+        pressure outlet), so C_p = 2 c_s^2 (rho - rho_inf) / U_lu^2."""
+        return 2.0 * (rho_lu - rho_inf) / (3.0 * self.u_lu**2)
+
     def omega_lu(self, u: float) -> float:
         """Angular velocity in lattice units from the input u = Omega D / U."""
         return u * self.u_lu / self.d_lu

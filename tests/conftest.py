@@ -50,18 +50,27 @@ class TinyStudy:
         re60 = self.tmp / "tiny_re60.toml"
         re60.write_text((ROOT / "configs" / "tiny.toml").read_text().replace("re = 50.0", "re = 60.0"))
         self.out = self.tmp / "s"
-        # half of the options in a recipe file (``koop study --recipe``), the rest on the command line; ``flags``:
-        # the same study with every option on the command line (a rerun with them finds every stage done)
+        # the levers and half of the --set entries in a recipe file's [study] table (``koop study --recipe``; some
+        # keys in the old hyphenated spelling), the configs, the folder, the phases, the steps and the rest of the
+        # sets on the command line; ``whole``: the same study from one recipe holding every option (a rerun with it
+        # finds every stage done)
         sets = TINY_SETS[1::2]
-        recipe = self.tmp / "recipe.toml"
-        recipe.write_text("[study]\nsweep-x = [2, 3]\nsweep_gain = [0.4]\nsweep-steps = 12\nseeds = 2\n"
-                          f"seed-re = [60]\nset = {json.dumps(sets[:8])}\n")
-        self.args = ["study", "--recipe", str(recipe), "--configs", f"{ROOT / 'configs' / 'tiny.toml'},{re60}",
-                     "--out", str(self.out), *TINY_DEMO, "--lever-re", "60", "--baselines-re", "50", "--expert-epochs",
-                     "1", "--aggregate-rounds", "1", "--aggregate-lr", "0.001,0.0005", "--resolution", "12",
-                     "--resolution-t", "60", *TINY_SETS[16:], "--json", "--quiet"]
-        self.flags = ["study", *TINY_SETS[:16], *self.args[3:], "--sweep-x", "2,3", "--sweep-gain", "0.4",
-                      "--sweep-steps", "12", "--seeds", "2", "--seed-re", "60"]
+        levers = {"sweep_x": [2, 3], "sweep-gain": [0.4], "sweep_steps": 12, "seeds": 2, "seed-re": [60],
+                  "validate_cells": 10, "windows": 2, "campaign_scale": 1, "unforced_epochs": 2, "baselines": True,
+                  "goal": "re45", "lever_re": [60], "baselines_re": [50], "expert_epochs": 1, "aggregate_rounds": 1,
+                  "aggregate_lr": [0.001, 0.0005], "resolution": [12], "resolution_t": 60}
+        spelled = [t for k in ("validate_cells", "windows", "campaign_scale", "unforced_epochs", "baselines", "goal")
+                   for t in ("--" + k.replace("_", "-"), *(() if levers[k] is True else (str(levers[k]),)))]
+        assert sorted([*spelled, "--starts", "2", "--control-steps", "20"]) == sorted(TINY_DEMO)  # koop demo's, as in
+        # tests/test_cli.py (its rerun on the study's re50 folder finds every stage done)
+        configs = [str(ROOT / "configs" / "tiny.toml"), str(re60)]
+        recipe, whole = self.tmp / "recipe.toml", self.tmp / "whole.toml"
+        recipe.write_text(_toml({**levers, "set": sets[:8]}))
+        whole.write_text(_toml({**levers, "set": sets, "configs": configs, "out": str(self.out), "starts": 2,
+                                "control_steps": 20}))
+        self.args = ["study", "--recipe", str(recipe), "--configs", ",".join(configs), "--out", str(self.out),
+                     "--starts", "2", "--steps", "20", *TINY_SETS[16:], "--json", "--quiet"]
+        self.whole = ["study", "--recipe", str(whole), "--json", "--quiet"]
         self.stdout, self.stderr = self.tmp / "stdout.txt", self.tmp / "stderr.txt"
         with open(self.stdout, "w") as out, open(self.stderr, "w") as err:
             # its own process group: a session that ends early stops it and its Dask workers together
@@ -83,6 +92,11 @@ class TinyStudy:
             os.killpg(self.proc.pid, signal.SIGTERM)
             self.proc.wait(timeout=60)
         shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def _toml(table: dict) -> str:
+    """A recipe file: ``table`` as its one [study] table (JSON's spelling of these values is TOML's)."""
+    return "[study]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in table.items())
 
 
 _STUDY: list[TinyStudy] = []  # the session's, when a collected test reads it

@@ -1,6 +1,7 @@
 """``import koop``: the package's version and main names, and the README's Python example, run as it stands."""
 
 import ast
+import json
 import os
 import re
 import shutil
@@ -51,3 +52,26 @@ def test_a_wheel_installs_only_the_four_packages_and_cli(tmp_path):
         top = next(n for n in z.namelist() if n.endswith(".dist-info/top_level.txt"))
         assert sorted(z.read(top).decode().split()) == ["cli", "koop", "learn", "mpc", "taichi_cfd"]
         assert "koop/benchmarks/numpy_lbm.py" in z.namelist() and "koop/__init__.py" in z.namelist()
+
+
+def docstring_example() -> str:
+    """The example of ``koop.__doc__``: the indented block after its ``::`` line, dedented."""
+    import textwrap
+
+    block = re.search(r"::\n\n((?:    .*\n|\n)+)", koop.__doc__).group(1)
+    return textwrap.dedent(block)
+
+
+def test_the_docstring_example_runs(tmp_path):
+    """``koop.__doc__``'s example as it stands, in an empty folder, on the repository's configs/tiny.toml: every
+    API name it uses exists and runs, from the config to MPC toward the goal it makes with ``koop.steady``."""
+    code = docstring_example().replace('"configs/tiny.toml"', repr(str(ROOT / "configs" / "tiny.toml")))
+    assert "koop.run_mpc(" in code and "koop.steady(" in code and "m.out" in code
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600,
+                       env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    table = json.loads((tmp_path / "runs/api/eval/summary.json").read_text())["table"]
+    assert table["dmd"]["32"]["fluct_err"] < table["mean_field"]["32"]["fluct_err"], table  # the model predicts
+    mpc = json.loads((tmp_path / "runs/api/mpc/summary.json").read_text())
+    assert mpc["goal"].endswith("goal_re45.h5") and mpc["start"].endswith("steps.h5") and mpc["steps"] == 40

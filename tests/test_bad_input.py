@@ -96,6 +96,8 @@ def _ckpt_folder(p: Path, data: bytes) -> None:
 
 MAKERS = {
     "notable.toml": lambda a, p: p.write_text("flow = 5\n"),
+    "sweep.toml": lambda a, p: p.write_text('[study]\nsweep_x = "5:1:1"\n'),  # recipes of koop study
+    "res.toml": lambda a, p: p.write_text("[study]\nresolution = [5]\n"),
     "latin1.toml": lambda a, p: p.write_bytes("[flow]\nre = 50.0  # caf\xe9\n".encode("latin-1")),
     "empty.csv": lambda a, p: p.write_text(""),
     "short.csv": lambda a, p: p.write_text("u\n0.1\n0.2\n"),
@@ -192,6 +194,7 @@ CASES = [
     ([*T, "--data", E, "--set", "train.lr=inf", "--out", "{tmp}/m"], 2, "train.lr = inf"),
     ([*T, "--data", E, "--set", "train.lr=-1", "--out", "{tmp}/m"], 2, "train.lr and train.clip must be > 0"),
     ([*T, "--data", E, "--set", "train.window=2", "--out", "{tmp}/m"], 2, "train.window = 2"),
+    ([*T, "--data", E, "--set", "model.rollout=-3", "--out", "{tmp}/m"], 2, "model.rollout = -3 must be >= 0"),
     ([*T, "--data", E, "--set", "train.fractions=[0.5, 0.6, 0.1]", "--out", "{tmp}/m"], 2, "summing to 1"),
     ([*T, "--data", E, "--set", "train.window=99", "--out", "{tmp}/m"], 1, "no training window of 99 frames"),
     ([*T, "--data", "{f:nan.h5}", "--out", "{tmp}/m"], 1, "snapshot row 2 holds NaN or inf"),
@@ -287,8 +290,10 @@ CASES = [
     (["demo", *Q, "--goal", "re50"], 2, "goal = 're50' is not one of re45, base"),
     # -- study: refused before the first demo -------------------------------------------------
     (["study", "--configs", f"{TINY},{TINY}", "--out", "{tmp}/s"], 2, "same Reynolds number"),
-    (["study", "--configs", TINY, "--sweep-x", "5:1:1", "--out", "{tmp}/s"], 2, "start:stop:step"),
-    (["study", "--configs", TINY, "--resolution", "5", "--out", "{tmp}/s"], 2, "must lie in 10..80 cells per D"),
+    (["study", "--recipe", "{f:sweep.toml}", "--configs", TINY, "--out", "{tmp}/s"], 2, '"start:stop:step"'),
+    (["study", "--recipe", "{f:res.toml}", "--configs", TINY, "--out", "{tmp}/s"], 2, "must lie in 10..80 cells per D"),
+    (["study", "--recipe", "{f:m_garbage}", "--configs", TINY, "--out", "{tmp}/s"], 2, "is a folder: give a TOML"),
+    (["study", "--recipe", "{f:latin1.toml}", "--out", "{tmp}/s"], 2, "is not UTF-8 text (byte 0xe9 on line 2)"),
     (["study", "--configs", TINY, "--seeds", "0", "--out", "{tmp}/s"], 2, "--seeds"),
 ]
 
@@ -490,4 +495,73 @@ def test_the_library_api_refuses_what_the_cli_refuses_arguments(assets, tmp_path
     for call, phrase in cases:
         with pytest.raises(ConfigError, match=phrase):
             call()
+    assert list(tmp_path.iterdir()) == []
+
+
+def _api_cases(koop, k, run) -> list:
+    """(call, the message it must give) for ``test_the_api_refuses_a_wrong_argument_in_one_line``."""
+    return [
+        (lambda: koop.load_config(TINY, "sim.snapshots=5"), "load_config: sets must be a list of --set entries like "
+         "'sim.snapshots=40', got the string 'sim.snapshots=5'; write ['sim.snapshots=5']"),  # was: "--set 's'"
+        (lambda: koop.load_config([TINY]), "load_config: path must be a TOML file (a str or Path), got a list"),
+        (lambda: koop.load_config(TINY, ["model.rollout=-3"]), "model.rollout = -3 must be >= 0"),  # was: landau
+        (lambda: koop.train(k.sim, k.learn, "runs/x.h5", "m"), "train: data must be a list of episode files (.h5), "
+         "got the string 'runs/x.h5'; write ['runs/x.h5']"),  # was: "r: no such episode file"
+        (lambda: koop.train(k.sim, k.learn, Path("runs/x.h5"), "m"), "got the single path 'runs/x.h5'"),
+        (lambda: koop.train(k.sim, k.learn, [], "m"), "train: data is an empty list; give one or more episode files "
+         "(.h5)"),  # was: ": 0 snapshots give no training window"
+        (lambda: koop.train(k, k.learn, ["a.h5"], "m"), "train: sim_cfg must be a Config (taichi_cfd.config), got a "
+         "KoopConfig; pass its .sim"),  # was: AttributeError
+        (lambda: koop.train(k.sim, k, ["a.h5"], "m"), "train: cfg must be a LearnConfig (learn.config), got a "
+         "KoopConfig; pass its .learn"),
+        (lambda: koop.evaluate("runs/dmd", ["a.h5"], "e"), "evaluate: model_dirs must be a list of model folders, got "
+         "the string 'runs/dmd'; write ['runs/dmd']"),  # was: "r/model.pt not found"
+        (lambda: koop.evaluate(["m"], "a.h5", "e"), "evaluate: data must be a list of episode files (.h5), got the "
+         "string 'a.h5'; write ['a.h5']"),
+        (lambda: koop.evaluate([], [], "e"), "evaluate: model_dirs is an empty list; give one or more model "
+         "folders"),  # was: a bare StopIteration
+        (lambda: koop.evaluate([run], ["a.h5"], "e"), "evaluate: model_dirs[0] must be a str or Path (one of the "
+         "model folders), got a TrainingRun; give its .out"),
+        (lambda: koop.evaluate(["m"], ["a.h5"], "e", cfg=k.learn), "evaluate: cfg must be an EvalConfig "
+         "(learn.config), got a LearnConfig; pass its .eval"),
+        (lambda: koop.simulate(k, "e.h5"), "simulate: cfg must be a Config (taichi_cfd.config), got a KoopConfig; "
+         "pass its .sim"),  # was: AttributeError
+        (lambda: koop.steady(k, "g.h5"), "steady: cfg must be a Config (taichi_cfd.config), got a KoopConfig; "
+         "pass its .sim"),
+        (lambda: koop.run_mpc(k, k.control.mpc, "m", "g.h5", "s.h5", "r"), "run_mpc: cfg must be a Config"),
+        (lambda: koop.run_mpc(k.sim, k.control, "m", "g.h5", "s.h5", "r"), "run_mpc: mc must be an MPCConfig "
+         "(mpc.config), got a ControlConfig; pass its .mpc"),  # was: "m/model.pt not found"
+        (lambda: koop.run_mpc(k.sim, k.control.mpc, ["m"], "g.h5", "s.h5", "r"), "run_mpc: model_dir must be a "
+         "model folder (a str or Path), got a list ['m']; give the path alone, 'm'"),
+        (lambda: koop.run_mpc(k.sim, k.control.mpc, run, "g.h5", "s.h5", "r"), "got a TrainingRun; give its .out"),
+        (lambda: koop.run_pcontrol(k, k.control.pcontrol, "s.h5", "r"), "run_pcontrol: cfg must be a Config"),
+        (lambda: koop.run_pcontrol(k.sim, k.control, "s.h5", "r"), "run_pcontrol: pc must be a PControlConfig "
+         "(mpc.config), got a ControlConfig; pass its .pcontrol"),  # was: AttributeError
+        (lambda: koop.run_demo(k, k.learn, "d"), "run_demo: cfg must be a Config (taichi_cfd.config), got a "
+         "KoopConfig; pass its .sim"),  # was: AttributeError
+        (lambda: koop.run_demo(k.sim, k, "d"), "run_demo: learn_cfg must be a LearnConfig"),
+        (lambda: koop.run_demo(k.sim, k.learn, "d", control=k.control.mpc), "run_demo: control must be a "
+         "ControlConfig (mpc.config), got an MPCConfig"),
+        (lambda: koop.run_demo(k.sim, k.learn, "d", epochs=3), "run_demo: no option epochs; the options are "
+         "validate_cells, windows"),  # was: a TypeError
+        (lambda: koop.init(k.sim, "cpu"), "init: k must be a KoopConfig (koop.config), got a Config"),
+    ]
+
+
+def test_the_api_refuses_a_wrong_argument_in_one_line(tmp_path, monkeypatch):
+    """``koop``'s API names, called as a Python user might mistype them: a string where a list of files or --set
+    entries is expected (Python would take it one character at a time), an empty list, the whole KoopConfig for
+    one of its sections, a result for its path. Each is a ``ConfigError`` (``koop`` CLI: exit 2) of one line that
+    names the function and the argument, says what was given and what to give, before any work (no file)."""
+    import koop
+    from taichi_cfd.errors import ConfigError
+
+    monkeypatch.chdir(tmp_path)
+    k = koop.load_config(TINY, [])
+    run = type("TrainingRun", (), {"out": "runs/dmd"})()  # what koop.train returns: its folder is .out
+    cases = _api_cases(koop, k, run)
+    for call, message in cases:
+        with pytest.raises(ConfigError) as e:
+            call()
+        assert message in str(e.value) and "\n" not in str(e.value), str(e.value)
     assert list(tmp_path.iterdir()) == []

@@ -16,11 +16,12 @@ runner = CliRunner()
 
 
 def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study, tiny_study_process):
-    """The study of a recipe file (the sweep, the seeds, half the sets) and flags, then again, then with every option
-    on the command line: the recipe's options took effect, and both reruns find every stage done."""
+    """The study of a recipe file (the levers, half the sets) and the command line (configs, folder, phases, steps,
+    the other sets), then again, then from one recipe holding every option: the recipe's options took effect, and
+    both reruns find every stage done."""
     args, out, d = tiny_study
     assert set(d["re"]) == {"50", "60"}
-    for re, row in d["re"].items():  # the levers' rows at --lever-re 60 only
+    for re, row in d["re"].items():  # the levers' rows at lever_re = [60] only
         assert set(row["controllers"]) == {*CONTROLLERS, *((EXPERT[0], AGGREGATED[0]) if re == "60" else ())}
         for name, m in row["controllers"].items():
             assert m["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress"), name
@@ -70,9 +71,9 @@ def test_study_tiny_at_two_re_runs_every_stage_then_skips_them(tiny_study, tiny_
     assert "re60_sweep: unchanged, skipped" in again.output and "re60_seed1_mpc: unchanged, skipped" in again.output
     assert "resolution_12: unchanged, skipped" in again.output and (out / "study.md").read_text() == table
     assert json.loads(again.stdout.strip().splitlines()[-1])["re"] == d["re"]
-    spelled = runner.invoke(app, tiny_study_process.flags)  # the recipe's options as flags: the same study
-    assert spelled.exit_code == 0, spelled.output
-    assert "re60_sweep: unchanged, skipped" in spelled.output and "re60_seed1_mpc: unchanged, skipped" in spelled.output
+    whole = runner.invoke(app, tiny_study_process.whole)  # every option in the recipe: the same study
+    assert whole.exit_code == 0, whole.output
+    assert "re60_sweep: unchanged, skipped" in whole.output and "re60_seed1_mpc: unchanged, skipped" in whole.output
     assert (out / "study.md").read_text() == table
 
 
@@ -107,7 +108,7 @@ def run_on_pool(study, fn, *args):
 
 
 def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_over_all(tiny_study, tmp_path, taichi):
-    """``--aggregate-model hdmd --aggregate-goals re45,base`` on a copy of the tiny study's Re 60 folder: per goal
+    """``aggregate_model = "hdmd"``, ``aggregate_goals = ["re45", "base"]`` on a copy of the tiny study's Re 60 folder: per goal
     of the rounds' runs (the base flow made as a stage of the study) round 0 runs MPC with the demo's DMD on time
     delays and round 1's model is a closed-form refit on the data plus that run (no init); the round nearest to
     suppressing over both branches is then run from the phases with the demo's goal."""
@@ -135,10 +136,10 @@ def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_o
 
 
 def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_its_own(tiny_study, tmp_path, taichi):
-    """``--aggregate-expert``: the best P-law's phase runs join every round's data (here the delay model's
+    """``aggregate_expert = true``: the best P-law's phase runs join every round's data (here the delay model's
     closed-form refit), in ``aggregate_hdmd_expert`` and its own row, beside the plain aggregation's; with
-    ``--aggregate-mpc rounds`` the picked round runs from the phases with the plain MPC its rounds ran, not the
-    config's offset-free one; with ``--aggregate-weight 2`` each round's MPC episode stands twice in the refit's
+    ``aggregate_mpc = "rounds"`` the picked round runs from the phases with the plain MPC its rounds ran, not the
+    config's offset-free one; with ``aggregate_weight = 2`` each round's MPC episode stands twice in the refit's
     data (folders ``*_w2``)."""
     from koop.study import AGGREGATED_HDMD_EXPERT, Study
 
@@ -169,7 +170,7 @@ def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_i
 
 
 def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path, taichi):
-    """``--bound 1`` on a copy of the tiny study's Re 60 folder: the map is run again with pcontrol.u_max = 1 (its
+    """``bound = 1`` on a copy of the tiny study's Re 60 folder: the map is run again with pcontrol.u_max = 1 (its
     large-gain case goes past the paper's 0.42, within 1), its best cell from the phases, and MPC with the demo's
     Deep Koopman and delay models at mpc.u_max = 1; the report gets the second, labelled table."""
     from dataclasses import replace
@@ -200,7 +201,41 @@ def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, 
         StudyOptions(bound=5.0)
 
 
-def test_study_options_refuse_what_cannot_run():
+def test_the_lqg_row_identifies_near_the_base_flow_and_reports_drag_then_is_cached(tiny_study, tmp_path, taichi):
+    """``lqg = true`` on a copy of the tiny study's Re 60 folder (goal re45, so no base flow there yet): the base
+    flow by SFD, two identification episodes from it (a chirp and random steps at |u| <= 0.02), the LQG from the
+    demo's phase, its row with the drag share against that base flow and the effort; a second call skips every
+    stage; the table shows the row."""
+    from koop.study import LQG, Study, table_rows
+    from taichi_cfd.datafile import open_episode
+
+    _, out, _ = tiny_study
+    d = json.loads((out / "summary.json").read_text())
+    re60, k, demo = re60_copy(tiny_study, tmp_path)
+    logged = []
+    study = Study([("re60", k)], tmp_path, StudyOptions(lqg=True, near_base_snapshots=12), log=logged.append,
+                  progress=False)
+    row = run_on_pool(study, study.lqg, k, re60, demo)
+    assert row["verdict"] in ("stabilised", "suppresses", "lift cancelled, wake still sheds", "does not suppress")
+    with open_episode(re60 / "goal_base_re60.h5") as b, open_episode(re60 / "lqg" / "near_steps.h5") as e:
+        assert b.attrs["kind"] == "base_flow" and len(e.u) == 12 and np.abs(e.u).max() <= 0.02 + 1e-12
+        assert np.abs(e.snapshots[0] - b.snapshots[-1]).max() < 1e-5 * np.abs(b.snapshots[-1]).max()
+        cd_base = float(b.cd[0])
+    phase = json.loads((re60 / "lqg" / "loops" / "phase_0" / "summary.json").read_text())
+    assert phase["cd_base"] == pytest.approx(cd_base) and phase["controller_ms_per_step"] > 0
+    assert row["drag_share"]["median"] == pytest.approx((phase["cd_mean_reference"] - phase["cd_mean"])
+                                                        / (phase["cd_mean_reference"] - cd_base))
+    assert 0 <= row["bound_fraction"]["max"] <= 1 and row["u2_mean"]["min"] >= 0 and "controller_share" in row
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert {"re60_lqg_base", "re60_lqg_near_chirp", "re60_lqg_near_steps", "re60_lqg"} <= set(stages)
+    logged.clear()
+    assert run_on_pool(study, study.lqg, k, re60, demo) == row  # every stage cached
+    assert not any(line.endswith("...") for line in logged), logged
+    text = "\n".join(table_rows({**d, "re": {"60": {**d["re"]["60"], "controllers": {LQG[0]: row}}}}))
+    assert f"| 60 | {LQG[1]} | {row['verdict']} |" in text
+
+
+def test_study_options_refuse_what_cannot_run(tmp_path):
     with pytest.raises(ConfigError, match="at least one sensor"):
         StudyOptions(sweep_x=())
     with pytest.raises(ConfigError, match="aggregate_lr"):
@@ -217,28 +252,30 @@ def test_study_options_refuse_what_cannot_run():
         StudyOptions(resolution=(5,))
     r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml,configs/tiny.toml", "--out", "runs/never"])
     assert r.exit_code == 2 and "same Reynolds number" in r.output
-    r = runner.invoke(app, ["study", "--configs", "configs/tiny.toml", "--lever-re", "60", "--out", "runs/never"])
+    (tmp_path / "r.toml").write_text("[study]\nlever_re = [60]\n")
+    r = runner.invoke(app, ["study", "--recipe", str(tmp_path / "r.toml"), "--configs", "configs/tiny.toml", "--out",
+                            "runs/never"])
     assert r.exit_code == 2 and "lever_re (60.0,) names a Reynolds number no config has" in r.output
 
 
 def test_a_study_recipe_is_checked_like_the_flags_and_the_command_line_wins(tmp_path):
-    """``koop study --recipe``: a key that is no option, a value its option refuses, a file with another table or
-    none are refused with the file named; a list becomes the comma list; an option given on the command line wins."""
+    """``koop study --recipe``: a key that is no field, a value its field refuses, a file with another table or
+    none are refused with the file named; an option given on the command line wins over the file's."""
     def study(text: str, *flags: str):
         (tmp_path / "r.toml").write_text(text)
         return runner.invoke(app, ["study", "--recipe", str(tmp_path / "r.toml"), *flags, "--out", "runs/never"])
 
     r = study("[study]\nrounds = 3\n")
-    assert r.exit_code == 2 and "'rounds' is not an option of this command" in r.output and "aggregate-rounds" in r.output
+    assert r.exit_code == 2 and "[study] has no field 'rounds'" in r.output and "aggregate_rounds" in r.output
     r = study("[study]\naggregate-rounds = -1\n")
-    assert r.exit_code == 2 and "aggregate-rounds = -1" in r.output and "greater than or equal to 0" in r.output
+    assert r.exit_code == 2 and "aggregate_rounds = -1 must be a whole number >= 0" in r.output
     r = study("[demo]\nseeds = 2\n")
     assert r.exit_code == 2 and "must hold one [study] table" in r.output
     r = study("[study\n")
     assert r.exit_code == 2 and "not valid TOML" in r.output
     r = runner.invoke(app, ["study", "--recipe", str(tmp_path / "none.toml"), "--out", "runs/never"])
     assert r.exit_code == 2 and "none.toml does not exist" in r.output
-    # the list reaches the study's own check as the comma list; the command line's --configs wins over the file's
+    # the list reaches the study's own check; the command line's --configs wins over the file's
     r = study('[study]\nconfigs = ["configs/tiny.toml", "configs/tiny.toml"]\nlever-re = [60]\n', "--configs",
               "configs/tiny.toml")
     assert r.exit_code == 2 and "lever_re (60.0,) names a Reynolds number no config has" in r.output
@@ -248,3 +285,80 @@ def test_a_study_recipe_is_checked_like_the_flags_and_the_command_line_wins(tmp_
     r = runner.invoke(app, ["study", "--recipe", "configs/study.toml", "--configs", "configs/tiny.toml,configs/tiny.toml",
                             "--out", "runs/never"])
     assert r.exit_code == 2 and "same Reynolds number" in r.output
+
+
+def test_the_shipped_recipe_resolves_to_the_study_it_ran():
+    """configs/study.toml through the [study] section gives exactly the run_study arguments the old 30-option
+    command line gave it (measured before the levers moved into the recipe): the same StudyOptions, demo options
+    and --set list, so a finished study folder's stages keep their keys; a command-line option wins, --set after."""
+    from koop.study_config import StudyConfig, read_recipe
+
+    c = StudyConfig.from_table(read_recipe("configs/study.toml"), "configs/study.toml")
+    assert c.configs == ("configs/re60.toml", "configs/re80.toml", "configs/re100.toml") and c.out == "runs/study"
+    assert c.set == ("model.delays=8", "mpc.r=30", "mpc.disturbance=true", "train.epochs=2")
+    kw = c.study_options()
+    assert kw.pop("demo") == {"goal": "base", "starts": 3, "control_steps": 400, "validate_cells": 20, "windows": 10,
+                              "campaign_scale": 0.5, "unforced_epochs": 3, "baselines": False}
+    assert StudyOptions(**kw) == StudyOptions(
+        sweep_x=(1.32, 2.14, 3.0, 3.78), sweep_gain=(-0.8, 0.4, 0.8, 1.6), sweep_steps=300, seeds=1,
+        seed_re=(60.0, 100.0), lever_re=(), baselines_re=(), resolution=(), resolution_t=200.0, expert_epochs=0,
+        aggregate_rounds=8, aggregate_lr=(), aggregate_model="hdmd", aggregate_goals=(), aggregate_mpc="rounds",
+        aggregate_expert=False, aggregate_weight=1, bound=None)
+    assert all(type(v) is float for v in (*kw["sweep_x"], *kw["sweep_gain"], *kw["seed_re"], kw["resolution_t"]))
+    given = StudyConfig.from_table(read_recipe("configs/study.toml"), "configs/study.toml", set=["train.epochs=3"],
+                                   configs=["configs/re100.toml"], starts=2, control_steps=100, seeds=3, out="runs/x")
+    assert (given.configs, given.set[-2:], given.starts, given.control_steps, given.seeds, given.out) == (
+        ("configs/re100.toml",), ("train.epochs=2", "train.epochs=3"), 2, 100, 3, "runs/x")
+    assert StudyConfig.from_table({}).study_options() == {**StudyConfig().study_options()}  # no recipe: the defaults
+    assert StudyConfig().study_options()["demo"]["goal"] == "base" and StudyConfig().configs[2] == "configs/re100.toml"
+
+
+RECIPE_REFUSALS = [  # (what the file holds, or a folder / non-UTF-8 bytes; the one line it gets)
+    ("folder", "is a folder: give a TOML file holding one [study] table, e.g. --recipe configs/study.toml"),
+    (b"[study]\nseeds = 2  # caf\xe9\n", "is not UTF-8 text (byte 0xe9 on line 2): save it as UTF-8, as TOML requires"),
+    ("[[study]]\nseeds = 2\n[[study]]\nseeds = 3\n",
+     ": [[study]] is an array of tables (2 of them here): write one [study] table, each key once"),
+    ('[study]\nset = "train.epochs=1"\n',
+     ': [study] set = "train.epochs=1" must be a list of strings, e.g. set = ["train.epochs=1"]'),
+    ("[study]\nseeds = true\n", ": [study] seeds = true must be a whole number, e.g. seeds = 3 (true/false are for "
+                                "the switches baselines, aggregate_expert and lqg)"),
+    ("[study]\nseeds = false\n", ": [study] seeds = false must be a whole number"),
+    ("[study]\ncampaign_scale = true\n", ": [study] campaign_scale = true must be a number, e.g. campaign_scale = 0.5"),
+    ('[study]\nseeds = "3"\n', ': [study] seeds = "3" must be a whole number, e.g. seeds = 3'),
+    ("[study]\nseeds = 2.0\n", ": [study] seeds = 2.0 must be a whole number"),
+    ('[study]\naggregate_rounds = "8"\n', ': [study] aggregate_rounds = "8" must be a whole number'),
+    ("[study]\nsweep_gain = [0.4, true]\n", ": [study] sweep_gain = [0.4, true]: each must be a number"),
+    ("[study]\ngoal = 45\n", ': [study] goal = 45 must be a string in quotes, e.g. goal = "base"'),
+    ("[study]\nbaselines = 1\n", ": [study] baselines = 1 must be true or false"),
+    ("[study]\nrounds = 8\n", ": [study] has no field 'rounds' (did you mean aggregate_rounds?); known: configs, set, "
+                              "out, goal, starts, control_steps,"),
+    ("[study]\nseeds = 2\nseeds-re = [60]\n", "[study] has no field 'seeds-re' (did you mean seed_re?)"),
+    ("[study]\nsweep_x = [2]\nsweep-x = [3]\n", "[study] gives sweep_x twice (as sweep_x and sweep-x): keep one"),
+    ("[study]\nseeds = 0\n", ": study: seeds = 0 must be a whole number >= 1"),
+    ('[study]\naggregate_model = "vbf"\n', ": study: aggregate_model = 'vbf' is not koopman or hdmd"),
+    ('[study]\nconfigs = []\n', ": study: configs is empty: give at least one config file"),
+    ("seeds = 2\n[study]\n", "must hold one [study] table and nothing else (it has ['seeds', 'study'])"),
+    ("study = 3\n", ": study = 3 is a value, not a table: write one [study] table"),
+]
+
+
+@pytest.mark.parametrize("content,message", RECIPE_REFUSALS, ids=[str(i) for i in range(len(RECIPE_REFUSALS))])
+def test_a_bad_recipe_is_refused_in_one_line_naming_the_file_and_what_to_give(content, message, tmp_path, monkeypatch):
+    """Each refusal of the recipe file: exit code 2, one line (a ConfigError, no traceback) naming the file, what it
+    holds and what to write instead; the library gives the same message (``read_recipe``, ``StudyConfig``)."""
+    from koop.study_config import StudyConfig, read_recipe
+
+    monkeypatch.setattr("koop.study.run_study", lambda *a, **k: pytest.fail("a refused recipe reached the study"))
+    path = tmp_path / "r.toml"
+    if content == "folder":
+        path.mkdir()
+    else:
+        path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    r = runner.invoke(app, ["study", "--recipe", str(path), "--out", str(tmp_path / "never")])
+    assert r.exit_code == 2 and (r.exception is None or isinstance(r.exception, SystemExit)), r.output
+    assert "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
+    assert r.output.startswith(f"config error: recipe {path}") and message in r.output.replace("\n", ""), r.output
+    with pytest.raises(ConfigError, match="^recipe ") as e:
+        StudyConfig.from_table(read_recipe(path), path)
+    assert message in str(e.value) and "\n" not in str(e.value)
+    assert not (tmp_path / "never").exists()

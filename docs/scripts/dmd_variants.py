@@ -37,66 +37,81 @@ def features(a, u, t, d, kind):
     return np.concatenate(parts)
 
 
-def main(root: str, r: int = 32, horizon: int = 64, mean_field: bool = False) -> None:
+def basis(root: str, r: int):
+    """The demo's POD basis: (z, the normalised flattened frames; phi, r modes; the training sequences of POD
+    coefficients and inputs, the first 85 % of each training episode; the two held-out episodes)."""
     files = json.load(open(f"{root}/model_forced/model.json"))["data"]["files"]
     eps = load_episodes(files)
     cut = [int(round(0.85 * len(ep.frames))) for ep in eps]
     train = np.concatenate([ep.frames[:k] for ep, k in zip(eps, cut)])
     mean = train.mean(0)
     std = np.sqrt(((train - mean) ** 2).mean(axis=(0, 2, 3)))
-    z = lambda fr: ((fr - mean) / std[:, None, None]).reshape(len(fr), -1).astype(np.float64)
+    z = lambda fr: ((fr - mean) / std[:, None, None]).reshape(len(fr), -1).astype(np.float64)  # noqa: E731
     _, _, vt = np.linalg.svd(np.concatenate([z(ep.frames[:k]) for ep, k in zip(eps, cut)]), full_matrices=False)
     phi = vt[:r]
     seqs = [((phi @ z(ep.frames[:k]).T).T, ep.u[:k].astype(np.float64)) for ep, k in zip(eps, cut)]
     test = load_episodes([f"{root}/campaign_test/test_steps_s11.h5", f"{root}/campaign_test/test_feedback_s21.h5"])
+    return z, phi, seqs, test
 
-    def fit(d, kind, ridge):
-        x = [features(a, u, t, d, kind) for a, u in seqs for t in range(d, len(a) - 1)]
-        y = [a[t + 1] for a, u in seqs for t in range(d, len(a) - 1)]
-        x, y = np.array(x), np.array(y)
-        return np.linalg.solve(x.T @ x + ridge * np.eye(x.shape[1]), x.T @ y).T
 
-    def score(m, d, kind):
-        errs = []
-        for ep in test:
-            zt, u = z(ep.frames), ep.u.astype(np.float64)
-            at = (phi @ zt.T).T
-            for s0 in range(16, len(zt) - horizon - 1, 8):
-                a = at.copy()
-                with np.errstate(all="ignore"):
-                    for t in range(s0, s0 + horizon):
-                        a[t + 1] = m @ features(a, u, t, d, kind)
-                pred, truth = a[s0 + 1:s0 + 1 + horizon] @ phi, zt[s0 + 1:s0 + 1 + horizon]
-                errs.append(np.abs(pred - truth).sum() / np.abs(truth).sum())
-        return 100 * float(np.mean(errs)), len(errs)
+def fit(seqs, d, kind, ridge):
+    """The one-step ridge fit a_{t+1} = M features(t) over every training sequence."""
+    x = [features(a, u, t, d, kind) for a, u in seqs for t in range(d, len(a) - 1)]
+    y = [a[t + 1] for a, u in seqs for t in range(d, len(a) - 1)]
+    x, y = np.array(x), np.array(y)
+    return np.linalg.solve(x.T @ x + ridge * np.eye(x.shape[1]), x.T @ y).T
 
-    if mean_field:  # where the linear delay model's error sits, then the mean-field terms (docs/learning.md)
-        m, groups, err, total, ratio = fit(4, "linear", 1.0), [(0, 2), (2, 4), (4, 8), (8, 16), (16, r)], 0, 0, []
-        for ep in test:
-            zt, u = z(ep.frames), ep.u.astype(np.float64)
-            at = (phi @ zt.T).T
-            for s0 in range(16, len(zt) - horizon - 1, 8):
-                a = at.copy()
+
+def rollouts(test, z, phi, horizon, step):
+    """Per held-out start (every 8th, after 16 frames): (zt, at, s0, a) with a rolled out by ``step(a, u, t)``."""
+    for ep in test:
+        zt, u = z(ep.frames), ep.u.astype(np.float64)
+        at = (phi @ zt.T).T
+        for s0 in range(16, len(zt) - horizon - 1, 8):
+            a = at.copy()
+            with np.errstate(all="ignore"):
                 for t in range(s0, s0 + horizon):
-                    a[t + 1] = m @ features(a, u, t, 4, "linear")
-                p, q = a[s0 + horizon // 2 + 1:s0 + horizon + 1], at[s0 + horizon // 2 + 1:s0 + horizon + 1]
-                err = err + np.array([((p[:, i:j] - q[:, i:j]) ** 2).sum() for i, j in groups])
-                total += (zt[s0 + horizon // 2 + 1:s0 + horizon + 1] ** 2).sum()
-                ratio.append(np.linalg.norm(p[-16:, :2], axis=1).mean() / np.linalg.norm(q[-16:, :2], axis=1).mean())
-        print(f"linear d = 4, steps {horizon // 2 + 1}..{horizon}: squared error per mode group / squared field: "
-              + ", ".join(f"modes {i + 1}-{j}: {100 * e / total:.1f} %" for (i, j), e in zip(groups, err)))
-        print("predicted / true amplitude of modes 1-2 over the last 16 steps, 10 / 50 / 90 % of the starts: "
-              + " / ".join(f"{v:.2f}" for v in np.percentile(ratio, [10, 50, 90])))
-        variants = [("linear", 4, 1.0), ("input3", 4, 1.0), ("cubic4", 4, 1.0), ("landau2", 4, 1.0),
-                    ("landau4", 4, 1.0), ("landau6", 4, 1.0), ("landau8", 4, 1.0), ("landau16", 4, 1.0),
-                    ("landau6", 2, 1.0), ("landau6", 8, 1.0)]
-    else:
-        variants = [("linear", 0, 1.0), ("linear", 1, 1.0), ("linear", 2, 1.0), ("linear", 4, 1.0),
-                    ("linear", 8, 1.0), ("bilinear", 0, 1.0), ("bilinear", 2, 1.0), ("bilinear", 4, 10.0),
-                    ("quad4", 0, 1.0), ("quad4", 2, 100.0), ("quad8", 2, 100.0)]
+                    a[t + 1] = step(a, u, t)
+            yield zt, at, s0, a
+
+
+def score(m, d, kind, test, z, phi, horizon):
+    """Mean fluctuation error (%) of the decoded prediction over steps 1..horizon, and the number of starts."""
+    errs = []
+    for zt, _, s0, a in rollouts(test, z, phi, horizon, lambda a, u, t: m @ features(a, u, t, d, kind)):
+        pred, truth = a[s0 + 1:s0 + 1 + horizon] @ phi, zt[s0 + 1:s0 + 1 + horizon]
+        errs.append(np.abs(pred - truth).sum() / np.abs(truth).sum())
+    return 100 * float(np.mean(errs)), len(errs)
+
+
+def mean_field_report(seqs, test, z, phi, r, horizon) -> None:
+    """Where the linear delay model's error sits (per mode group), and its amplitude of modes 1-2."""
+    m, groups, err, total, ratio = fit(seqs, 4, "linear", 1.0), [(0, 2), (2, 4), (4, 8), (8, 16), (16, r)], 0, 0, []
+    for zt, at, s0, a in rollouts(test, z, phi, horizon, lambda a, u, t: m @ features(a, u, t, 4, "linear")):
+        p, q = a[s0 + horizon // 2 + 1:s0 + horizon + 1], at[s0 + horizon // 2 + 1:s0 + horizon + 1]
+        err = err + np.array([((p[:, i:j] - q[:, i:j]) ** 2).sum() for i, j in groups])
+        total += (zt[s0 + horizon // 2 + 1:s0 + horizon + 1] ** 2).sum()
+        ratio.append(np.linalg.norm(p[-16:, :2], axis=1).mean() / np.linalg.norm(q[-16:, :2], axis=1).mean())
+    print(f"linear d = 4, steps {horizon // 2 + 1}..{horizon}: squared error per mode group / squared field: "
+          + ", ".join(f"modes {i + 1}-{j}: {100 * e / total:.1f} %" for (i, j), e in zip(groups, err)))
+    print("predicted / true amplitude of modes 1-2 over the last 16 steps, 10 / 50 / 90 % of the starts: "
+          + " / ".join(f"{v:.2f}" for v in np.percentile(ratio, [10, 50, 90])))
+
+
+MEAN_FIELD = [("linear", 4, 1.0), ("input3", 4, 1.0), ("cubic4", 4, 1.0), ("landau2", 4, 1.0), ("landau4", 4, 1.0),
+              ("landau6", 4, 1.0), ("landau8", 4, 1.0), ("landau16", 4, 1.0), ("landau6", 2, 1.0), ("landau6", 8, 1.0)]
+VARIANTS = [("linear", 0, 1.0), ("linear", 1, 1.0), ("linear", 2, 1.0), ("linear", 4, 1.0), ("linear", 8, 1.0),
+            ("bilinear", 0, 1.0), ("bilinear", 2, 1.0), ("bilinear", 4, 10.0), ("quad4", 0, 1.0), ("quad4", 2, 100.0),
+            ("quad8", 2, 100.0)]  # (kind, delays d, ridge)
+
+
+def main(root: str, r: int = 32, horizon: int = 64, mean_field: bool = False) -> None:
+    z, phi, seqs, test = basis(root, r)
+    if mean_field:  # where the linear delay model's error sits, then the mean-field terms (docs/learning.md)
+        mean_field_report(seqs, test, z, phi, r, horizon)
     print(f"| model | ridge | fluct. error 1..{horizon} | starts |\n|---|---|---|---|")
-    for kind, d, ridge in variants:
-        e, n = score(fit(d, kind, ridge), d, kind)
+    for kind, d, ridge in MEAN_FIELD if mean_field else VARIANTS:
+        e, n = score(fit(seqs, d, kind, ridge), d, kind, test, z, phi, horizon)
         print(f"| {kind}, d = {d} | {ridge:g} | {e:.1f} % | {n} |", flush=True)
 
 

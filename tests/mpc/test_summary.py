@@ -6,7 +6,8 @@ from mpc.loop import ClosedLoopRun, MPCPart, PLawPart
 
 RUN = dict(lift_ratio=0.1, residual_ratio=0.2, lift_amplitude=0.01, lift_amplitude_reference=0.1, residual_mean=1.0,
            residual_mean_reference=5.0, max_abs_u=0.42, steps=14, window=14, cd_mean=1.3, cd_mean_reference=1.4,
-           u_mean=0.001, abs_u_mean=0.2, cl_mean=0.0, cl_mean_reference=0.01, verdict="suppresses", out="o",
+           u_mean=0.001, abs_u_mean=0.2, cl_mean=0.0, cl_mean_reference=0.01, verdict="suppresses", cd_base=1.2,
+           drag_share=0.5, u2_mean=0.05, bound_fraction=0.0, out="o",
            episode="o/episode.h5", reference="r.h5", solver_ms_per_interval=3.0, wall_s=1.0, policy={"kind": "x"})
 MPC = dict(controller_ms_per_step=2.0, qp_ms_median=0.1, qp_failures=0, model="m", plugin="qpoases", goal="g.h5",
            start="s.h5", qp_failure_log=[{"interval": 3, "status": "x"}], setup_ms=5.0)

@@ -95,3 +95,30 @@ def test_replace_fields_equals_the_file_route_and_refuses_like_it(tmp_path):
                             ({"flow.re": 5000.0}, "unstable")):  # the cross-section check runs too
         with pytest.raises(ConfigError, match=phrase):
             replace_fields(base, changes)
+
+
+@pytest.mark.parametrize("override,message", [
+    (["observation.noise_snr=-1"], r"observation\.noise_snr = -1.* >= 0"),
+    (["observation.noise_snr=inf"], r"observation\.noise_snr = inf must be a finite number"),
+    (["observation.noise_seed=-2"], r"observation\.noise_seed = -2 must be a whole number >= 0"),
+    (["observation.pressure=[0, nan]"], r"observation\.pressure entry nan must be a finite angle"),
+    (["observation.pressure=[0, 'top']"], r"observation\.pressure entry 'top' must be a finite angle"),
+    (["observation.pressure=90"], r"observation\.pressure = 90: give a list of angles"),
+    (["observation.pressure=[0]", "flow.cylinder=false"], r"needs flow\.cylinder = true"),
+])
+def test_bad_sensor_settings_are_refused_in_one_line(override, message):
+    with pytest.raises(ConfigError, match=message) as e:
+        load_config("configs/tiny.toml", override)
+    assert "\n" not in str(e.value)
+
+
+def test_sensor_fields_default_to_nothing_and_leave_the_config_json_as_before():
+    cfg = load_config("configs/tiny.toml")
+    o = cfg.observation
+    assert o.pressure == () and o.noise_snr == 0 and o.noise_seed == 0
+    assert not {"pressure", "noise_snr", "noise_seed"} & set(cfg.to_dict()["observation"])  # the JSON of old files
+    assert Config.from_dict(cfg.to_dict()) == cfg
+    on = load_config("configs/tiny.toml", ["observation.pressure=[0, 90.5, 180]", "observation.noise_snr=10",
+                                            "observation.noise_seed=3"])
+    assert on.observation.pressure == (0.0, 90.5, 180.0) and on.observation.noise_snr == 10.0
+    assert Config.from_dict(on.to_dict()) == on  # round trip through the episode file's JSON

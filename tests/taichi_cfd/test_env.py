@@ -203,3 +203,28 @@ def test_stable_baselines3_checks_the_env_and_ppo_learns_a_few_hundred_steps(sta
     x, _ = env.reset(seed=3)
     a, _ = model.predict(x, deterministic=True)
     assert env.action_space.contains(np.asarray(a, np.float32))
+
+
+def test_sensor_observation_is_the_configs_probes_and_pressure_with_the_episodes_noise(start):
+    from taichi_cfd.observation import MeasurementNoise
+
+    sets = ("observation.pressure=[0, 90, 180]", "observation.noise_snr=10", "observation.noise_seed=2")
+    env = make(start, obs="sensors", probes="config", sets=sets).unwrapped
+    o = env.cfg.observation
+    assert env.observation_space.shape == (2 * len(o.probes) + 3,) and len(o.probes) == 3  # the config's, not the env's 11
+    x, info = env.reset(seed=3)
+    assert x.dtype == np.float32 and env.observation_space.contains(x)
+    seen = np.concatenate([info["probes_noisy"].reshape(-1), info["pressure_noisy"]])
+    np.testing.assert_allclose(x, seen.astype(np.float32))
+    clean = np.concatenate([info["probes"].reshape(-1), info["pressure"]])
+    assert 0 < np.abs(x - clean).max() < 6 / 10  # noise of sigma 1 / SNR = 0.1
+    key = (env.runner.noise_key, env.runner.solver.it)  # the episode's noise model, keyed the same way
+    np.testing.assert_array_equal(info["probes_noisy"], MeasurementNoise(10, 2)(info["probes"], 0, *key))
+    x2, _ = env.reset(seed=3)
+    assert np.array_equal(x, x2)  # same seed, same bits
+    x3, _ = env.reset(seed=4)
+    assert not np.array_equal(x, x3)
+    y, r, term, trunc, info = env.step(np.zeros(1, np.float32))
+    assert y.shape == x.shape and {"probes_noisy", "pressure_noisy"} <= set(info)
+    with pytest.raises(ValueError, match="'config'"):
+        make(start, probes="conf")

@@ -244,3 +244,45 @@ def test_solvers_one_after_another_share_their_flow_s_kernels_and_run_as_new_one
     assert kernels_for(cfg) is not k
     with open_episode(tmp_path / "first.h5") as a, open_episode(tmp_path / "fresh.h5") as b:
         assert a.attrs["content_hash"] == b.attrs["content_hash"]
+
+
+def test_pressure_probes_and_noise_are_recorded_beside_the_clean_probes_and_resume_bit_for_bit(taichi, tmp_path):
+    from taichi_cfd.observation import snr
+
+    cfg = _cfg("sim.snapshots=20", "observation.pressure=[0, 90, 180]", "observation.noise_snr=20",
+               "observation.noise_seed=4")
+    run_episode(cfg, tmp_path / "full.h5", progress=False)
+
+    def stop(k):
+        if k == 12:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_episode(cfg, tmp_path / "cut.h5", progress=False, on_snapshot=stop)
+    run_episode(cfg, tmp_path / "cut.h5", resume=True, progress=False)
+    with open_episode(tmp_path / "full.h5") as a, open_episode(tmp_path / "cut.h5") as b:
+        assert a.pressure.shape == (20, 3) and a.pressure_noisy.shape == (20, 3) and a.probes_noisy.shape == (20, 3, 2)
+        np.testing.assert_array_equal(a.pressure_angle, [0, 90, 180])
+        assert a.pressure_xy.shape == (3, 2)
+        cp_rear, _, cp_front = a.pressure.mean(0)
+        # the front stagnation point (~1.1-1.3 at Re 50; p_inf is the outlet's, 12.5 % blockage) and the base suction
+        assert 0.8 < cp_front < 1.6 and cp_rear < 0
+        noise = np.concatenate([(a.probes_noisy - a.probes).reshape(-1), (a.pressure_noisy - a.pressure).reshape(-1)])
+        assert 0.7 < 1 / (20 * noise.std()) < 1.3  # sigma = 1 / SNR (120 samples)
+        assert np.isfinite(snr(a.probes, a.probes_noisy)).all()
+        for name in ("probes", "pressure", "probes_noisy", "pressure_noisy", "cl"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name  # the noise is keyed, not a stream
+        assert a.attrs["content_hash"] == b.attrs["content_hash"]
+    other = replace(cfg, observation=replace(cfg.observation, noise_seed=5))
+    run_episode(other, tmp_path / "other.h5", progress=False)
+    with open_episode(tmp_path / "full.h5") as a, open_episode(tmp_path / "other.h5") as c:
+        assert np.array_equal(a.probes, c.probes) and np.array_equal(a.pressure, c.pressure)  # the same flow
+        assert not np.array_equal(a.probes_noisy, c.probes_noisy)
+
+
+def test_a_default_episode_has_no_sensor_datasets(taichi, tmp_path):
+    run_episode(_cfg("sim.snapshots=2"), tmp_path / "a.h5", progress=False)
+    with open_episode(tmp_path / "a.h5") as ep:
+        assert ep.pressure is None and ep.probes_noisy is None and ep.pressure_noisy is None
+        assert not {"pressure", "pressure_angle", "pressure_xy", "probes_noisy", "pressure_noisy"} & set(ep.file)
+        assert "pressure" not in json.loads(ep.attrs["config"])["observation"]

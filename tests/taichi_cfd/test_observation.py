@@ -84,3 +84,64 @@ def test_probes_interpolate_velocity(setup):
     xx, yy = np.meshgrid(g.xs, g.ys, indexing="ij")
     p = obs.probes(u * xx, u * yy)
     np.testing.assert_allclose(p, np.array(cfg.observation.probes), atol=1e-10)
+
+
+def test_bilinear_is_exact_between_nodes_for_a_bilinear_field(setup):
+    # f = a + b x + c y + d x y: bilinear interpolation reproduces it inside every cell, not only at nodes
+    from taichi_cfd.observation import Bilinear
+
+    _, g, _ = setup
+    xx, yy = np.meshgrid(g.xs, g.ys, indexing="ij")
+    f = lambda x, y: 0.7 + 2.0 * x - 3.0 * y + 0.5 * x * y  # noqa: E731
+    rng = np.random.default_rng(0)
+    px = rng.uniform(g.xs[1], g.xs[-2], 200)
+    py = rng.uniform(g.ys[1], g.ys[-2], 200)
+    np.testing.assert_allclose(Bilinear(g, px, py)(f(xx, yy)), f(px, py), rtol=0, atol=1e-10)
+    # a cell's centre is the mean of its 4 nodes; a node is the node's own value
+    i, j = 30, 20
+    cx, cy = g.xs[i] + g.h / 2, g.ys[j] + g.h / 2
+    field = f(xx, yy)
+    assert Bilinear(g, np.array([cx]), np.array([cy]))(field)[0] == pytest.approx(field[i:i + 2, j:j + 2].mean(), abs=1e-12)
+    assert Bilinear(g, np.array([g.xs[i]]), np.array([g.ys[j]]))(field)[0] == pytest.approx(field[i, j], abs=1e-12)
+
+
+def test_surface_pressure_points_are_in_the_fluid_and_give_cp(setup):
+    import dataclasses
+
+    from taichi_cfd.observation import PRESSURE_OFFSET_CELLS
+
+    cfg, g, _ = setup
+    o = dataclasses.replace(cfg.observation, pressure=(0.0, 90.0, 180.0, 270.0, 33.3))
+    obs = Observer(g, o, cfg.flow.units)
+    r = 0.5 + PRESSURE_OFFSET_CELLS * g.h
+    np.testing.assert_allclose(np.hypot(*obs.pressure_xy.T), r)
+    np.testing.assert_allclose(obs.pressure_xy[:4], [[r, 0], [0, r], [-r, 0], [0, -r]], atol=1e-12)  # 0 = rear
+    s = obs.surface  # every node of every stencil is fluid, never inside the cylinder
+    for di, dj in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        assert (g.kind[s.i0 + di, s.j0 + dj] != CellKind.SOLID).all()
+    u = cfg.flow.units.u_lu
+    rho = np.ones((g.nx, g.ny))
+    np.testing.assert_allclose(obs.pressure(rho), 0.0, atol=1e-12)  # p = p_inf
+    xx, _ = np.meshgrid(g.xs, g.ys, indexing="ij")
+    eps = 1e-3
+    # C_p = (p - p_inf) / (rho_0 U^2 / 2) with p = rho / 3: exact for a density linear in x
+    np.testing.assert_allclose(obs.pressure(1.0 + eps * xx), 2 * eps * obs.pressure_xy[:, 0] / (3 * u**2), atol=1e-9)
+
+
+def test_measurement_noise_has_the_configured_snr_and_is_seeded():
+    from taichi_cfd.observation import MeasurementNoise, snr
+
+    rng = np.random.default_rng(5)
+    clean = np.sin(np.linspace(0, 40, 20000))[:, None, None] * rng.uniform(0.1, 1, (1, 3, 2))  # (N, P, 2)
+    noise = MeasurementNoise(8.0, seed=11)
+    noisy = np.stack([noise(c, 0, 0, k) for k, c in enumerate(clean)])
+    np.testing.assert_allclose(snr(clean, noisy), 8.0, rtol=0.03)  # every channel, over 20000 samples
+    assert abs(np.mean(noisy - clean)) < 5 * noise.sigma / np.sqrt(noisy.size)  # zero mean
+    # the signal-relative SNR std(s) / std(n) of the same record, for reports
+    np.testing.assert_allclose(snr(clean, noisy, reference=None), clean.std(0) / (noisy - clean).std(0))
+    again = np.stack([MeasurementNoise(8.0, seed=11)(c, 0, 0, k) for k, c in enumerate(clean[:50])])
+    assert np.array_equal(again, noisy[:50])  # same seed, same bits
+    other = np.stack([MeasurementNoise(8.0, seed=12)(c, 0, 0, k) for k, c in enumerate(clean[:50])])
+    assert not np.any(other == noisy[:50])
+    assert not np.array_equal(noise.draw((3, 2), 1, 0, 0), noise.draw((3, 2), 0, 0, 0))  # streams differ
+    assert np.array_equal(MeasurementNoise(0.0)(clean[0], 0, 1), clean[0]) and not MeasurementNoise(0).active

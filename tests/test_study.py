@@ -303,7 +303,7 @@ def test_the_shipped_recipe_resolves_to_the_study_it_ran():
         sweep_x=(1.32, 2.14, 3.0, 3.78), sweep_gain=(-0.8, 0.4, 0.8, 1.6), sweep_steps=300, seeds=1,
         seed_re=(60.0, 100.0), lever_re=(), baselines_re=(), resolution=(), resolution_t=200.0, expert_epochs=0,
         aggregate_rounds=8, aggregate_lr=(), aggregate_model="hdmd", aggregate_goals=(), aggregate_mpc="rounds",
-        aggregate_expert=False, aggregate_weight=1, bound=None)
+        aggregate_expert=False, aggregate_weight=1, bound=None, lqg=True, near_base_snapshots=30)
     assert all(type(v) is float for v in (*kw["sweep_x"], *kw["sweep_gain"], *kw["seed_re"], kw["resolution_t"]))
     given = StudyConfig.from_table(read_recipe("configs/study.toml"), "configs/study.toml", set=["train.epochs=3"],
                                    configs=["configs/re100.toml"], starts=2, control_steps=100, seeds=3, out="runs/x")

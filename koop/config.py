@@ -2,7 +2,7 @@
 
     [flow] [solver] [observation] [sim] [forcing]   -> KoopConfig.sim      (taichi_cfd.config.Config)
     [model] [train] [eval]                          -> KoopConfig.learn    (learn.config.LearnConfig)
-    [mpc] [pcontrol] [lqg]                          -> KoopConfig.control  (mpc.config.ControlConfig)
+    [mpc] [pcontrol] [lqg] [probe_mpc]              -> KoopConfig.control  (mpc.config.ControlConfig)
     [campaign]                                      -> KoopConfig.campaign (checked by taichi_cfd.campaign.expand)
 
 ``--set section.field=value`` overrides apply before any section is built, so a bad value is

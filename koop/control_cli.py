@@ -84,6 +84,35 @@ def mpc_analyze(
     done(r, json_)
 
 
+@mpc_app.command("probes")
+def mpc_probes(
+    data: Annotated[list[Path], typer.Option("--data", "-d", help="Episode file the probe model is fitted on "
+                                             "(it must have recorded the probes; repeatable).")],
+    probe: Annotated[Optional[list[str]], typer.Option("--probe", help="A probe the MPC sees: d*, d*/2, 2d* or X,Y "
+                                                       "in D (repeatable; default: the config's probes).")] = None,
+    base: BaseOpt = None,
+    start: StartOpt = DEFAULT_START,
+    config: ConfigOpt = QUICK,
+    set_: SetOpt = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Run folder.")] = Path("runs/mpc/probes"),
+    starts: StartsOpt = 1,
+    workers: WorkersOpt = None,
+    json_: JsonOpt = False,
+    quiet: QuietOpt = False,
+) -> None:
+    """MPC from probes alone: a delay model of the probe vector, the box QP (config section probe_mpc)."""
+    from mpc.config import parse_probe
+    from mpc.spread import closed_loop_rows, run_closed_loop
+
+    project = load(config, set_)
+    init(project)
+    xy = [parse_probe(p) for p in probe] if probe else None
+    r = run_closed_loop("probe_mpc", project.sim, start, out_dir, starts, workers=workers, progress=not quiet,
+                        pc=project.control.probe_mpc, files=list(data), base=base, probes=xy)
+    rows(*closed_loop_rows("probe_mpc", r))
+    done(r, json_)
+
+
 def lqg(
     data: Annotated[list[Path], typer.Option("--data", "-d", help="Identification episode near the base flow "
                                              "(koop sim --near-base; repeatable).")],

@@ -63,6 +63,7 @@ from taichi_cfd.show import channels_figure, vorticity_gif
 from taichi_cfd.signals import blockage_epsilon
 
 from koop.report import answer, report, report_html
+from mpc.loop import base_flow_cd, with_base
 from mpc.spread import spread_verdict
 
 BASELINES = ("takeishi", "vbf")
@@ -340,6 +341,7 @@ class Demo:
         # MPC's target: the Re 45 steady state (the paper's) or the unstable base flow at the run's Re (SFD)
         self.goal = out / goal_file(opts.goal, cfg.flow.re)
         self.base = self.goal if opts.goal == "base" else None  # the Re's base flow: every loop's drag share
+        # (MPC's from its goal; the P-law runs, which may finish before the SFD does, get it after: with_drag)
         self.reference = out / "reference"  # the uncontrolled runs, one per start phase
         self.pc = replace(opts.control.pcontrol, steps=opts.control_steps)
         # both models share the config's r (``dmd_r``: another for DMD); with mpc.scale = "field" one r
@@ -382,12 +384,19 @@ class Demo:
             return {k: x for k, x in r.items() if not k.startswith("_")}
         return self.stages.run("validation", {"cells": cells}, [], [out / "dfg1.png"], val)
 
+    def with_drag(self, loops: dict) -> dict:
+        """Closed-loop summaries with the base flow's drag (``mpc.loop.with_base``), when the goal is the base flow."""
+        if self.base is None:
+            return loops
+        cd = base_flow_cd(self.cfg, self.base)
+        return {k: with_base(v, cd) if isinstance(v, dict) and "cd_mean" in v else v for k, v in loops.items()}
+
     def pcontrol_job(self, name: str, probe, gain: float | None = None, lag: int = 0) -> tuple:
         """The stage of the P-law at ``probe`` (a name or (x, y)) from the demo's start."""
         folder = self.out / f"pcontrol_{name.replace('*', 'star').replace('/', '_')}"
         pc = replace(self.pc, lag=lag)
         fn = partial(loop_task, "pcontrol", self.cfg, pc=pc, start=self.start, out_dir=folder, gain=gain,
-                     probe=probe if isinstance(probe, str) else tuple(probe), cache=self.reference, base=self.base)
+                     probe=probe if isinstance(probe, str) else tuple(probe), cache=self.reference)
         return (f"pcontrol_{name}", {"pcontrol": pc.__dict__, "probe": probe, "gain": gain}, [self.start],
                 [folder / "summary.json"], fn, "control")
 
@@ -527,14 +536,15 @@ class Demo:
                           [out / f"pcontrol_dstar_phase{j}" / "summary.json"],
                           partial(loop_task, "pcontrol", pcfg, pc=self.pc, start=self.start,
                                   out_dir=out / f"pcontrol_dstar_phase{j}", probe="d*", cache=self.reference,
-                                  figures=False, base=self.base),
+                                  figures=False),
                           "control"))
             by_phase.append(phase)
         law_job = self.pcontrol_job("mpc_law", [analysis["x_over_d"], analysis["y_over_d"]], analysis["gain"],
                                     analysis["lag"])
         jobs = [p[0] for p in by_phase] + [law_job] + [job for round_ in zip(*(p[1:] for p in by_phase)) for job in round_]
-        got = self.stages.run_group("closed_loop_phases_law", jobs, self.pool)
+        got = self.with_drag(self.stages.run_group("closed_loop_phases_law", jobs, self.pool))
         self.loops["pcontrol mpc_law"] = got["pcontrol_mpc_law"]
+        self.loops = self.with_drag(self.loops)
         spreads = {name: spread_of([first, *(got[f"{name}_phase{j}"] for j in range(1, len(leads)))])
                    for name, first in (("mpc", self.loops["mpc"]), ("mpc_dmd", self.loops["mpc_dmd"]),
                                        ("pcontrol_d*", self.loops["pcontrol d*"]))}

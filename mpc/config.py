@@ -235,7 +235,46 @@ class LQGConfig:
             raise ConfigError(f"lqg.sensor = {self.sensor!r} is not one of {', '.join(SENSORS)}")
 
 
-SECTIONS = {"mpc": MPCConfig, "pcontrol": PControlConfig, "lqg": LQGConfig}
+PROBE_CHANNELS = ("v", "uv")
+
+
+@dataclass(frozen=True)
+class ProbeMPCConfig:
+    """MPC from probes alone (``[probe_mpc]``, ``mpc.probe_mpc``): a delay model of the probe vector, the box QP."""
+
+    delays: int = 8
+    """Delays d of the probe vector (and d - 1 of the input) in the model's state."""
+    horizon: int = 20
+    """Prediction horizon T, intervals."""
+    r: float = 1.0
+    """Input weight, relative: R = r trace(G'G) / T, G the inputs' gain on the predicted probes."""
+    ridge: float = 1e-6
+    """Ridge of the least-squares fit on standardised regressors (times the number of rows)."""
+    channel: str = "v"
+    """What each probe gives the model: v (the cross-stream velocity) or uv (both components)."""
+    u_max: float = 0.42
+    """Input bound |u| <= u_max (u = Omega D / U; the paper's bound)."""
+    plugin: str = "qpoases"
+    """CasADi QP solver plug-in (as mpc.plugin)."""
+    steps: int = 400
+    """Control intervals of a closed loop."""
+
+    def __post_init__(self):
+        for name, least in (("delays", 1), ("horizon", 1), ("steps", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise ConfigError(f"probe_mpc.{name} = {v!r} must be an integer >= {least}")
+        for name in ("r", "ridge", "u_max"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"probe_mpc.{name} = {v!r} must be a finite number > 0")
+        if self.channel not in PROBE_CHANNELS:
+            raise ConfigError(f"probe_mpc.channel = {self.channel!r} is not one of {', '.join(PROBE_CHANNELS)}")
+        if self.plugin not in PLUGINS:
+            raise ConfigError(f"probe_mpc.plugin = {self.plugin!r} is not one of {', '.join(PLUGINS)}")
+
+
+SECTIONS = {"mpc": MPCConfig, "pcontrol": PControlConfig, "lqg": LQGConfig, "probe_mpc": ProbeMPCConfig}
 
 
 @dataclass(frozen=True)
@@ -243,6 +282,7 @@ class ControlConfig:
     mpc: MPCConfig = MPCConfig()
     pcontrol: PControlConfig = PControlConfig()
     lqg: LQGConfig = LQGConfig()
+    probe_mpc: ProbeMPCConfig = ProbeMPCConfig()
 
     @classmethod
     def from_dict(cls, data: dict) -> "ControlConfig":

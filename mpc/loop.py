@@ -129,6 +129,18 @@ def base_flow_cd(cfg: Config, path: str | Path | None) -> float | None:
         return float(ep.cd[0]) if kind == "base_flow" and abs(re - cfg.flow.re) < 1e-9 else None
 
 
+def with_base(record: dict, cd_base: float | None) -> dict:
+    """A closed loop's summary (``ClosedLoopRun.to_dict``) given the base flow's C_D after it ran (e.g. a P-law run
+    beside the SFD that makes the base flow): its ``cd_base``, ``drag_share`` and verdict; unchanged when
+    ``cd_base`` is None or the record has one."""
+    if cd_base is None or record.get("cd_base") is not None:
+        return record
+    share = drag_share(record["cd_mean"], record["cd_mean_reference"], cd_base)
+    share = float(share) if np.isfinite(share) else None
+    return {**record, "cd_base": float(cd_base), "drag_share": share,
+            "verdict": verdict(record["lift_ratio"], record["residual_ratio"], share)}
+
+
 def metrics(run: Path, reference: Path, window: int = WINDOW, u_max: float | None = None,
             cd_base: float | None = None) -> dict:
     """lift_ratio, residual_ratio, max_abs_u over the last ``window`` intervals of both runs, and the

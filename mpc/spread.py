@@ -86,6 +86,10 @@ def run_one_loop(kind: str, cfg: Config, **kwargs) -> "ClosedLoopRun":
         from mpc.lqg import run_lqg
 
         return run_lqg(cfg, **kwargs)
+    if kind == "probe_mpc":
+        from mpc.probe_mpc import run_probe_mpc
+
+        return run_probe_mpc(cfg, **kwargs)
     return run_pcontrol(cfg, **kwargs)
 
 
@@ -161,7 +165,8 @@ def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, 
               for j, (lead, r) in enumerate(zip(leads, runs))]
     figure = compare_figure([Path(p["out"]) for p in phases], out / "spread_residuals.png",
                             labels=[f"phase {p['phase']}: lead {p['lead']:.2f} D/U" for p in phases],
-                            title=f"{ {'mpc': 'MPC', 'lqg': 'LQG'}.get(kind, 'P-law')} from {starts} start phases")
+                            title=f"{ {'mpc': 'MPC', 'lqg': 'LQG', 'probe_mpc': 'MPC from probes'}.get(kind, 'P-law')} from "
+                                  f"{starts} start phases")
     sp = spread_of(phases)
     s = Spread(kind, starts, t, source, leads, phases, sp, runs[0].steps, runs[0].window, str(out),
                runs[0].policy, str(figure), spread_verdict(sp))
@@ -193,8 +198,8 @@ def run_closed_loop(kind: str, cfg: Config, start: Path, out_dir: Path, starts: 
                     **kwargs) -> "ClosedLoopRun | Spread":
     """``koop mpc`` / ``koop pcontrol``: one run (``starts`` 1: run_mpc / run_pcontrol with ``kwargs``)
     or the spread over ``starts`` phases (run_spread)."""
-    if kind not in ("mpc", "pcontrol", "lqg"):
-        raise ConfigError(f"kind = {kind!r}: 'mpc', 'pcontrol' or 'lqg'")
+    if kind not in ("mpc", "pcontrol", "lqg", "probe_mpc"):
+        raise ConfigError(f"kind = {kind!r}: 'mpc', 'pcontrol', 'lqg' or 'probe_mpc'")
     if kind == "mpc" and (kwargs.get("model_dir") is None or kwargs.get("goal") is None):
         raise ConfigError("koop mpc needs --model DIR and --goal FILE (e.g. koop sim --steady --re 45 --out "
                           "runs/goal/steady_re45.h5)")
@@ -210,8 +215,8 @@ def closed_loop_rows(kind: str, r: "ClosedLoopRun | Spread") -> tuple[str, list[
     """The title and rows of run_closed_loop's result."""
     if isinstance(r, Spread):
         return f"koop {kind} --starts {r.starts}", spread_rows(r)
-    if kind == "lqg":
-        return "koop lqg", summary_rows(r)
+    if kind in ("lqg", "probe_mpc"):
+        return f"koop {'lqg' if kind == 'lqg' else 'mpc probes'}", summary_rows(r)
     if kind == "mpc":
         p = r.policy
         weight = "||B||^2" if p.get("scale", "step") == "step" else "B'QB"

@@ -1,0 +1,235 @@
+"""MPC from probes alone: a linear model on time delays of the probe vector, and the input-constrained QP over it.
+
+What an experiment measures: y_t (m,), the velocities at P probes (``channel`` "v": v / U at each, m = P; "uv":
+u and v, m = 2P) - no snapshot anywhere in the loop. The state is the delay vector (n = d m + d - 1)
+
+    s_t = [y_t, y_{t-1}, ..., y_{t-d+1}, u_{t-1}, ..., u_{t-d+1}],
+
+and ridge least squares over every episode's consecutive intervals fits the affine model
+
+    y_{t+1} = Theta [s_t; u_t; 1]          (Theta (m, n + 2)),
+
+which in companion form is s_{t+1} = A s_t + B u_t + c (the delays shift; ``companion``). The MPC minimises
+
+    sum_{k=1..T} ||y_{t+k} - y_goal||^2 + R sum_{k=0..T-1} u_{t+k}^2,   |u| <= u_max,
+
+y_goal the base flow's probe values (``koop sim --base-flow``; without one, v = 0, the symmetric wake's). With the
+stacked predictions Y = F s_t + G U + h (``prediction_matrices`` and the offset's response), the QP in U is
+H = 2 (G'G + R I), g = 2 G' (F s_t + h - Y_goal): H does not change, so it is built once; R = r trace(G'G) / T
+(``probe_mpc.r`` relative to the inputs' own gain on the outputs). The first input is applied (receding horizon).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from mpc.config import ProbeMPCConfig
+from mpc.loop import ClosedLoopRun, checked_start, loop_config, run_loop
+from mpc.qp import BoxQP, prediction_matrices
+from taichi_cfd.config import Config, ConfigError
+from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
+from taichi_cfd.policy import Observation, Policy
+from taichi_cfd.resources import check_output_folder
+
+
+def measure(probes: np.ndarray, channel: str) -> np.ndarray:
+    """y from probe velocities (..., P, 2) (u, v) / U: v at each probe ("v", (..., P)) or u and v ("uv", (..., 2P))."""
+    probes = np.asarray(probes, dtype=np.float64)
+    return probes[..., 1] if channel == "v" else probes.reshape(*probes.shape[:-2], -1)
+
+
+def delay_rows(y: np.ndarray, u: np.ndarray, d: int) -> tuple[np.ndarray, np.ndarray]:
+    """Regressors [s_t; u_t; 1] (N - d, n + 2) and targets y_{t+1} (N - d, m) of one episode, y (N, m), u (N,)."""
+    rows, targets = [], []
+    for t in range(d - 1, len(y) - 1):
+        s = np.concatenate([y[t - d + 1:t + 1][::-1].reshape(-1), u[t - d + 1:t][::-1]])  # y_t..y_{t-d+1}, u_{t-1}..
+        rows.append(np.concatenate([s, [u[t], 1.0]]))
+        targets.append(y[t + 1])
+    return np.array(rows).reshape(-1, d * y.shape[1] + d + 1), np.array(targets).reshape(-1, y.shape[1])
+
+
+def companion(theta: np.ndarray, m: int, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A (n, n), B (n,), c (n,)) of s_{t+1} = A s_t + B u_t + c from Theta (m, n + 2): the first m rows are the
+    fit, the delays of y and of u shift down by one."""
+    n = d * m + d - 1
+    a, b, c = np.zeros((n, n)), np.zeros(n), np.zeros(n)
+    a[:m], b[:m], c[:m] = theta[:, :n], theta[:, n], theta[:, n + 1]
+    a[m:d * m, :(d - 1) * m] = np.eye((d - 1) * m)  # y_{t-i} -> y_{t-i-1}
+    if d > 1:
+        b[d * m] = 1.0  # u_t becomes the newest delayed input
+        a[d * m + 1:, d * m:n - 1] = np.eye(d - 2)  # u_{t-i} -> u_{t-i-1}
+    return a, b, c
+
+
+@dataclass(frozen=True)
+class ProbeModel:
+    """The fitted delay model (``fit``) of probes ``probe_xy`` in ``channel``."""
+
+    theta: np.ndarray  # (m, n + 2)
+    probe_xy: np.ndarray  # (P, 2) in D
+    channel: str
+    delays: int
+    one_step_error: float  # rms of the one-step residual over the rms of y's fluctuation, training data
+
+    @property
+    def m(self) -> int:
+        return self.theta.shape[0]
+
+
+def probe_columns(ep_xy: np.ndarray, want: np.ndarray, path) -> list[int]:
+    """The indices of the probes ``want`` (P, 2) among a file's ``ep_xy``, or a clear refusal."""
+    cols = []
+    for x, y in want:
+        hit = np.flatnonzero(np.all(np.abs(np.asarray(ep_xy) - (x, y)) < 1e-9, axis=1))
+        if not len(hit):
+            raise DataFileError(f"{path}: records no probe at ({x:g}, {y:g}) D (its probes: "
+                                f"{np.asarray(ep_xy).tolist()}); record episodes with that [observation] probe")
+        cols.append(int(hit[0]))
+    return cols
+
+
+def fit(files: list[Path], probe_xy, pc: ProbeMPCConfig) -> ProbeModel:
+    """``fit_arrays`` on every file (episodes that recorded ``probe_xy``)."""
+    if isinstance(files, (str, Path)) or not files:
+        raise ConfigError(f"probe MPC: files must be a non-empty list of episode files (.h5), got {files!r}")
+    want = np.asarray(probe_xy, dtype=float).reshape(-1, 2)
+    ys, us = [], []
+    for f in files:
+        with open_episode(f) as ep:
+            ys.append(measure(np.asarray(ep.probes)[:, probe_columns(ep.probe_xy, want, f)], pc.channel))
+            us.append(np.asarray(ep.u, dtype=np.float64))
+    return fit_arrays(ys, us, want, pc)
+
+
+def fit_arrays(ys: list[np.ndarray], us: list[np.ndarray], probe_xy: np.ndarray, pc: ProbeMPCConfig) -> ProbeModel:
+    """Ridge least squares of y_{t+1} on [s_t; u_t; 1] over episodes ys (N_i, m), us (N_i,); the ridge on
+    standardised columns, ``pc.ridge`` times the number of rows."""
+    rows = [delay_rows(y, u, pc.delays) for y, u in zip(ys, us)]
+    x, t = np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
+    if len(x) <= x.shape[1]:
+        raise ConfigError(f"probe MPC: {len(x)} transitions cannot fit {x.shape[1]} regressors; give more data or "
+                          "lower probe_mpc.delays")
+    scale = np.sqrt(np.mean(x ** 2, axis=0)) + 1e-12
+    xn = x / scale
+    theta = np.linalg.solve(xn.T @ xn + pc.ridge * len(x) * np.eye(x.shape[1]), xn.T @ t).T / scale  # (m, n + 2)
+    err = float(np.sqrt(np.mean((x @ theta.T - t) ** 2)) / (np.std(t) + 1e-12))
+    return ProbeModel(theta, np.asarray(probe_xy, dtype=float).reshape(-1, 2), pc.channel, pc.delays, err)
+
+
+class ProbeMPCPolicy(Policy):
+    """Receding-horizon MPC on ``ProbeModel`` from the loop's probes (which must be the model's, in order)."""
+
+    columns = ("controller_ms", "qp_ms", "qp_ok", "predicted_cost")
+
+    def __init__(self, model: ProbeModel, y_goal: np.ndarray, pc: ProbeMPCConfig):
+        self.model, self.pc = model, pc
+        m, d, t = model.m, model.delays, pc.horizon
+        self.a, self.b, self.c = companion(model.theta, m, d)
+        f, g = prediction_matrices(self.a, self.b, t)  # states s_{t+1..t+T}: F s_t + G U (+ the offset's response)
+        offset, acc, power = np.zeros((t, len(self.a))), np.zeros(len(self.a)), np.eye(len(self.a))
+        for k in range(t):  # h_k = sum_{i<=k} A^i c
+            acc = acc + power @ self.c
+            offset[k] = acc
+            power = self.a @ power
+        sel = np.zeros((m, len(self.a)))
+        sel[:, :m] = np.eye(m)  # y is the first m entries of s
+        self.f = np.einsum("ij,tjn->tin", sel, f.reshape(t, len(self.a), -1)).reshape(t * m, -1)
+        self.g = np.einsum("ij,tjn->tin", sel, g.reshape(t, len(self.a), -1)).reshape(t * m, t)
+        self.h = (offset @ sel.T).reshape(-1)
+        self.weight = pc.r * float(np.trace(self.g.T @ self.g)) / t
+        self.hess = 2 * (self.g.T @ self.g + self.weight * np.eye(t))
+        self.goal = np.tile(np.asarray(y_goal, dtype=np.float64).reshape(m), t)
+        self.qp = BoxQP(t, pc.u_max, pc.plugin)
+        self.ys = np.zeros((d, m))  # newest first
+        self.us = np.zeros(max(d - 1, 0))
+        self.seen = 0
+        self.u_prev = np.zeros(t)
+
+    def state(self) -> dict[str, np.ndarray]:
+        return {"probe_mpc_y": self.ys.copy(), "probe_mpc_u": self.us.copy(), "probe_mpc_seen": np.array([self.seen]),
+                "probe_mpc_plan": self.u_prev.copy()}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        self.ys, self.us = np.array(state["probe_mpc_y"]), np.array(state["probe_mpc_u"])
+        self.seen, self.u_prev = int(state["probe_mpc_seen"][0]), np.array(state["probe_mpc_plan"])
+
+    def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
+        t0 = time.perf_counter()
+        y = measure(obs.probes, self.model.channel)
+        self.ys = np.vstack([y[None], self.ys[:-1]])
+        self.seen += 1
+        if self.seen < self.model.delays:  # the delay vector is not full yet: no input
+            return self._done(0.0, t0, 0.0, True, float("nan"))
+        s = np.concatenate([self.ys.reshape(-1), self.us])
+        lin = 2 * self.g.T @ (self.f @ s + self.h - self.goal)
+        sol = self.qp.solve(self.hess, lin, np.roll(self.u_prev, -1))
+        u = float(sol.u[0]) if sol.ok else 0.0
+        self.u_prev = sol.u if sol.ok else np.zeros_like(self.u_prev)
+        cost = float(0.5 * sol.u @ self.hess @ sol.u + lin @ sol.u) if sol.ok else float("nan")
+        return self._done(u, t0, sol.ms, sol.ok, cost)
+
+    def _done(self, u: float, t0: float, qp_ms: float, ok: bool, cost: float) -> tuple[float, dict[str, float]]:
+        if len(self.us):
+            self.us = np.concatenate([[u], self.us[:-1]])
+        return u, {"controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ms": qp_ms, "qp_ok": float(ok),
+                   "predicted_cost": cost}
+
+    def describe(self) -> dict:
+        return {"kind": "probe_mpc", **self.pc.__dict__, "probe_xy": self.model.probe_xy.tolist(),
+                "one_step_error": self.model.one_step_error, "input_weight": self.weight,
+                "spectral_radius": float(max(abs(np.linalg.eigvals(self.a))))}
+
+
+@dataclass(frozen=True)
+class ProbeMPCPart:
+    """What ``run_probe_mpc`` adds to a closed loop."""
+
+    files: list
+    probe_xy: list
+    base: str
+    start: str
+    one_step_error: float
+    controller_ms_per_step: float
+    qp_failures: int
+
+
+def goal_values(cfg: Config, base: Path | None, probe_xy: np.ndarray, channel: str) -> np.ndarray:
+    """y_goal: the base flow's recorded values at the probes (its file must have recorded them), or without a base
+    flow v = 0 (the symmetric wake's centreline) and u = U."""
+    m = len(probe_xy) * (1 if channel == "v" else 2)
+    if base is None:
+        return np.zeros(m) if channel == "v" else np.tile([1.0, 0.0], len(probe_xy))
+    with open_episode(base) as ep:
+        cols = probe_columns(ep.probe_xy, probe_xy, base)
+        return measure(np.asarray(ep.probes)[-1, cols], channel)
+
+
+def run_probe_mpc(cfg: Config, pc: ProbeMPCConfig, files: list[Path], start: Path, out_dir: Path,
+                  base: Path | None = None, probes=None, progress: bool = True, cache: Path | None = None,
+                  resume: bool = False, figures: bool = True) -> ClosedLoopRun:
+    """Fit the probe model on ``files`` (``probes``: the points, default the config's), then MPC in closed loop
+    from ``start`` for ``pc.steps`` intervals, seeing only those probes; the run folder gets episode.h5,
+    probe_mpc.csv, summary.json (the drag share against ``base``) and (``figures``) the run's figures."""
+    check_output_folder(out_dir)
+    xy = np.asarray(probes if probes is not None else cfg.observation.probes, dtype=float).reshape(-1, 2)
+    model = fit(files, xy, pc)
+    policy = ProbeMPCPolicy(model, goal_values(cfg, base, xy, pc.channel), pc)
+    start = checked_start(cfg, start, progress)
+    run = run_loop(loop_config(cfg, start, pc.steps, tuple(map(tuple, xy))), policy, out_dir, "probe_mpc",
+                   resume=resume, progress=progress, cache=cache, base=base)
+    with open_episode(run.episode) as ep:
+        ctrl = ep.control
+        ms = float(np.mean(ctrl["controller_ms"]))
+        failures = int(np.sum(ctrl["qp_ok"] == 0))
+    run = replace(run, controller=ProbeMPCPart([str(f) for f in files], xy.tolist(), str(base), str(start),
+                                               model.one_step_error, ms, failures))
+    if figures:
+        from mpc.figures import loop_figures
+
+        run = replace(run, figures=loop_figures(Path(out_dir), "probe_mpc", run))
+    write_json_atomic(Path(out_dir) / "summary.json", run.to_dict())
+    return run

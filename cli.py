@@ -274,7 +274,7 @@ def study(
     extra training seeds, one table and a figure of residual ratio against Re (study.md, summary.json).
 
     Every lever is a field of the recipe file's \[study] section: the P-law
-    map, the seeds' Re, data aggregation, the input bound, the resolution
+    map, the seeds' Re, data aggregation, the LQG baseline, the input bound, the resolution
     check, each demo's budget (docs/control.md; each field's line in
     koop/study_config.py). An option given here wins over the recipe's value;
     --set entries come after the recipe's set. Given in neither: the configs

@@ -205,6 +205,22 @@ def parse_probe(text: str) -> tuple[float, float]:
 SENSORS = ("field", "probes")
 
 
+def _integers(section: str, obj, **least: int) -> None:
+    """Each named field an integer (not a bool) at or above its least value, else one line naming it."""
+    for name, low in least.items():
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise ConfigError(f"{section}.{name} = {v!r} must be an integer >= {low}")
+
+
+def _positive(section: str, obj, *names: str) -> None:
+    """Each named field a finite number > 0 (not a bool), else one line naming it."""
+    for name in names:
+        v = getattr(obj, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{section}.{name} = {v!r} must be a finite number > 0")
+
+
 @dataclass(frozen=True)
 class LQGConfig:
     """The LQG baseline's settings (``[lqg]``); checked on construction."""
@@ -225,12 +241,8 @@ class LQGConfig:
     def __post_init__(self):
         if not (isinstance(self.modes, int) and not isinstance(self.modes, bool) and 1 <= self.modes <= 200):
             raise ConfigError(f"lqg.modes = {self.modes!r} must be an integer in 1..200 (POD modes of the model)")
-        if not (isinstance(self.steps, int) and not isinstance(self.steps, bool) and self.steps >= 1):
-            raise ConfigError(f"lqg.steps = {self.steps!r} must be an integer >= 1 (control intervals)")
-        for name in ("r", "u_max", "noise_floor"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"lqg.{name} = {v!r} must be a finite number > 0")
+        _integers("lqg", self, steps=1)
+        _positive("lqg", self, "r", "u_max", "noise_floor")
         if self.sensor not in SENSORS:
             raise ConfigError(f"lqg.sensor = {self.sensor!r} is not one of {', '.join(SENSORS)}")
 
@@ -260,14 +272,8 @@ class ProbeMPCConfig:
     """Control intervals of a closed loop."""
 
     def __post_init__(self):
-        for name, least in (("delays", 1), ("horizon", 1), ("steps", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < least:
-                raise ConfigError(f"probe_mpc.{name} = {v!r} must be an integer >= {least}")
-        for name in ("r", "ridge", "u_max"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"probe_mpc.{name} = {v!r} must be a finite number > 0")
+        _integers("probe_mpc", self, delays=1, horizon=1, steps=1)
+        _positive("probe_mpc", self, "r", "ridge", "u_max")
         if self.channel not in PROBE_CHANNELS:
             raise ConfigError(f"probe_mpc.channel = {self.channel!r} is not one of {', '.join(PROBE_CHANNELS)}")
         if self.plugin not in PLUGINS:

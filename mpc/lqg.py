@@ -140,6 +140,8 @@ class LQGPolicy(Policy):
     def __init__(self, model: LinearModel, d: LQGDesign, lc: LQGConfig):
         self.m, self.d, self.lc = model, d, lc
         self.x = np.zeros(len(model.a))  # a^_k: the base flow before any measurement
+        # the filtered estimate's gain M = P C' (C P C' + V)^-1, constant (P: the stationary filter Riccati solution)
+        self.gain = d.p @ model.c.T @ np.linalg.inv(model.c @ d.p @ model.c.T + model.v)
 
     def measure(self, obs: Observation) -> np.ndarray:
         if self.lc.sensor == "field":
@@ -149,11 +151,9 @@ class LQGPolicy(Policy):
     def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
         t0 = time.perf_counter()
         y = self.measure(obs)
-        # a^_k|k = a^_k + P C' (C P C' + V)^-1 (y_k - C a^_k): the filtered estimate the input acts on
-        m, p = self.m, self.d.p
-        innovation = y - m.c @ self.x
-        gain = p @ m.c.T @ np.linalg.inv(m.c @ p @ m.c.T + m.v)
-        xf = self.x + gain @ innovation
+        # a^_k|k = a^_k + M (y_k - C a^_k): the filtered estimate the input acts on
+        m = self.m
+        xf = self.x + self.gain @ (y - m.c @ self.x)
         u = float(np.clip(-(self.d.k @ xf)[0], -self.lc.u_max, self.lc.u_max))
         self.x = m.a @ xf + m.b[:, 0] * u  # a^_{k+1|k}
         return u, {"controller_ms": 1e3 * (time.perf_counter() - t0), "estimate_norm": float(np.linalg.norm(xf))}

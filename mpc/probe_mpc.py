@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mpc.config import ProbeMPCConfig
-from mpc.loop import ClosedLoopRun, checked_start, loop_config, run_loop
+from mpc.loop import ClosedLoopRun, checked_start, loop_config, qp_costs, run_loop
 from mpc.qp import BoxQP, prediction_matrices
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
@@ -221,12 +221,10 @@ def run_probe_mpc(cfg: Config, pc: ProbeMPCConfig, files: list[Path], start: Pat
     start = checked_start(cfg, start, progress)
     run = run_loop(loop_config(cfg, start, pc.steps, tuple(map(tuple, xy))), policy, out_dir, "probe_mpc",
                    resume=resume, progress=progress, cache=cache, base=base)
-    with open_episode(run.episode) as ep:
-        ctrl = ep.control
-        ms = float(np.mean(ctrl["controller_ms"]))
-        failures = int(np.sum(ctrl["qp_ok"] == 0))
+    costs = qp_costs(Path(run.episode))  # over the intervals a QP ran (the first d - 1 have none)
     run = replace(run, controller=ProbeMPCPart([str(f) for f in files], xy.tolist(), str(base), str(start),
-                                               model.one_step_error, ms, failures))
+                                               model.one_step_error, costs["controller_ms_per_step"],
+                                               costs["qp_failures"]))
     if figures:
         from mpc.figures import loop_figures
 

@@ -43,7 +43,7 @@ from learn.pipeline import train_files
 from mpc.config import CRITERION, margin, verdict
 from mpc.loop import base_flow_cd, load_run_json
 from mpc.run import run_mpc
-from mpc.spread import SPREAD_KEYS, Pool, run_spread, spread_of
+from mpc.spread import SPREAD_KEYS, Pool, held_out_lead, run_spread, spread_of
 from mpc.sweep import run_sweep
 from taichi_cfd import validate as v
 from taichi_cfd.config import ConfigError
@@ -99,6 +99,10 @@ class StudyOptions:
     # wake the model has not seen; its own folders and row, beside the plain aggregation's)
     aggregate_weight: int = 1  # every round's MPC episode stands this many times in the rounds' data (the refit
     # weighs the controlled flow's transitions so against the campaign's; folders ``*_w{n}`` when not 1)
+    centre: bool = False  # the rounds' delay model fitted about the Re's base flow (train.centre; goal "base"):
+    # the goal is then the model's fixed point, not a state it must hold with a steady rotation
+    repeats: int = 1  # independent repeats of the aggregation, each picked and reported alone (the worst decides)
+    held_out: bool = False  # the rounds run from starts no reported phase uses: repeat j from lead (2 j + 1) T / (4 N)
     lqg: bool = False  # a row of the LQG baseline (mpc.lqg) at every Re: identified on two episodes near the Re's
     # base flow (a chirp and random steps, |u| <= 0.02, ``near_base_snapshots`` each), from the demo's phases
     near_base_snapshots: int = 30  # snapshots of each identification episode (the instability grows meanwhile)
@@ -139,6 +143,18 @@ class StudyOptions:
         if self.bound is not None and not (math.isfinite(self.bound) and 0 < self.bound <= 3):
             raise ConfigError(f"study: bound = {self.bound} must lie in (0, 3] (the input bound of the second table; "
                               "the paper's is 0.42)")
+        starts = self.demo.get("starts", 3)
+        if not (isinstance(self.repeats, int) and 1 <= self.repeats <= 2 * starts):
+            raise ConfigError(f"study: repeats = {self.repeats!r} must be a whole number in 1..{2 * starts} (twice the "
+                              f"{starts} start phases: one held-out start between each two)")
+        if self.repeats > 1 and not self.held_out:
+            raise ConfigError(f"study: repeats = {self.repeats} repeats the rounds from other starts: set held_out = "
+                              "true (repeat j's rounds from lead (2 j + 1) T / (4 N))")
+        if self.centre and self.demo.get("goal", "base") != "base":
+            raise ConfigError(f"study: centre = true fits the rounds about the base flow: it needs goal = \"base\" "
+                              f"(not {self.demo.get('goal')!r})")
+        if self.centre and self.aggregate_model != "hdmd":
+            raise ConfigError("study: centre = true refits the rounds' delay model: it needs aggregate_model = \"hdmd\"")
         if not (isinstance(self.near_base_snapshots, int) and self.near_base_snapshots >= 2):
             raise ConfigError(f"study: near_base_snapshots = {self.near_base_snapshots!r} must be an integer >= 2")
         if min(self.sweep_steps, self.seeds) < 1:
@@ -146,6 +162,16 @@ class StudyOptions:
         if any(c < 10 or c > 80 for c in self.resolution) or not self.resolution_t > 50:
             raise ConfigError(f"study: resolution {self.resolution} must lie in 10..80 cells per D and resolution_t = "
                               f"{self.resolution_t} above 50 D/U (shedding must develop)")
+
+
+def rep_suffix(a: dict) -> str:
+    """The folder suffix of an aggregation entry's repeat (none for the first)."""
+    return f"_rep{a['repeat']}" if a.get("repeat") else ""
+
+
+def hdmd_kind(o: StudyOptions) -> bool:
+    """Whether the aggregation's rounds refit the delay model (``aggregate_model = "hdmd"``)."""
+    return o.aggregate_model == "hdmd"
 
 
 def base_file(folder: Path, cfg) -> Path | None:
@@ -338,7 +364,8 @@ class Study:
             final, x_mpc = self.final_mpc(mc)
             sps = [self.mpc_spread(f"{tag}_aggregated_seed{a['seed']}{x_mpc}", k.sim, final,
                                    Path(a["rounds"][a["picked_index"]]["model"]), goal, folder,
-                                   out / f"aggregated_seed{a['seed']}{x_mpc}", starts) for a in aggregation["per_seed"]]
+                                   out / f"aggregated_seed{a['seed']}{rep_suffix(a)}{x_mpc}", starts)
+                   for a in aggregation["per_seed"]]
             rows[self.opts.aggregation_row] = {**pooled_row(sps)["row"], "final_mpc": self.opts.aggregate_mpc,
                                                 "weight": self.opts.aggregate_weight}
         return {"u_max": u, "controllers": rows, "sweep": {"best_case": sweep["best_case"], "cases": sweep["cases"],
@@ -391,48 +418,71 @@ class Study:
         config's MPC and the demo's goal; pooled over seeds as ``seeds`` pools them (the verdict: median of the
         worst phases). ``aggregate_model = "hdmd"``: the rounds start from the demo's DMD on time delays and
         refit it (one model). ``expert`` (the best P-law's runs): episodes added to every round's data, in
-        folders and stages of their own (``aggregate_expert``, ``aggregate_hdmd_expert``, ``*_expert``)."""
-        cfg, re, hdmd = k.sim, k.sim.flow.re, self.opts.aggregate_model == "hdmd"
+        folders and stages of their own (``aggregate_expert``, ``aggregate_hdmd_expert``, ``*_expert``).
+        ``repeats`` R > 1: the whole aggregation R times, repeat j's rounds from their own start (``held_out``:
+        lead (2 j + 1) T / (4 N), none of the N reported phases), each picked and reported alone; the verdict is
+        then the worst repeat's (every repeat must pass)."""
+        hdmd, o = self.opts.aggregate_model == "hdmd", self.opts
         # the demo's linear delay model (model_forced_hdmd), refitted: no mean-field terms whatever the config's landau
         learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd", landau=0)) if hdmd else k.learn
+        if o.centre:  # the refits about the base flow (the demo's goal): c = 0 is the goal and a fixed point
+            learn = replace(learn, train=replace(learn.train, centre=str(d["goal"]["path"])))
         models = [folder / "model_forced_hdmd"] if hdmd else self.seed_models(k, folder)
+        per_seed, sps = [], []
+        for j in range(o.repeats):
+            lead = held_out_lead(k.sim, folder / "unforced.h5", d["starts"], j, period=d.get("period")) \
+                if o.held_out else 0.0  # between the demo's reported phases (its period)
+            for s, model in enumerate(models):
+                entry, sp = self.aggregation_branch(k, folder, d, expert, learn, s, model, j, lead)
+                per_seed.append(entry)
+                sps.append(sp)
+        pooled = pooled_row(sps)
+        row = {**pooled["row"], "final_mpc": o.aggregate_mpc, "weight": o.aggregate_weight}
+        out = {"per_seed": per_seed, "worst_phase": pooled["worst_phase"]}
+        if o.repeats > 1:  # every repeat must pass: the verdict of the worst repeat's worst phase
+            worst = {x: max(sp["spread"][x]["max"] for sp in sps) for x in ("lift_ratio", "residual_ratio")}
+            share = (row.get("drag_share") or {}).get("median")
+            row["verdict"] = verdict(worst["lift_ratio"], worst["residual_ratio"], share)
+            out["worst_repeat"] = {**worst, "verdict": row["verdict"], "repeats": o.repeats}
+        return {**out, "row": row}
+
+    def aggregation_branch(self, k: KoopConfig, folder: Path, d: dict, expert, learn, s: int, model: Path,
+                           rep: int, lead: float) -> tuple[dict, dict]:
+        """One seed's (and repeat's) rounds, its pick and the pick's runs from every reported phase."""
+        cfg, re, o = k.sim, k.sim.flow.re, self.opts
         mc, goal, start = replace(k.control.mpc, steps=d["control_steps"]), Path(d["goal"]["path"]), folder / "unforced.h5"
         own = d["goal"].get("goal_kind", "re45")  # the demo's goal: its branches keep the folders they always had
-        goals = {g: goal if g == own else self.goal_state(k, folder, g) for g in self.opts.aggregate_goals or (own,)}
+        goals = {g: goal if g == own else self.goal_state(k, folder, g) for g in o.aggregate_goals or (own,)}
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5", *expert]
-        per_seed, sps = [], []
-        w = self.opts.aggregate_weight
-        x, (final, x_mpc) = ("_expert" if expert else "") + (f"_w{w}" if w != 1 else ""), self.final_mpc(mc)
-        for s, model in enumerate(models):
-            out = folder / (("aggregate_hdmd" if hdmd else "aggregate") + x) if s == 0 else \
-                folder / f"seed{s}" / f"aggregate{x}"
-            tag = (f"re{re:g}_aggregate_hdmd{x}" if hdmd else f"re{re:g}_aggregate{x}") if s == 0 else \
-                f"re{re:g}_seed{s}_aggregate{x}"
-            # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
-            # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
-            rounds = []
-            for g, g_path in goals.items():
-                g_out, g_tag = (out, tag) if g == own else (out / f"goal_{g}", f"{tag}_goal_{g}")
-                for n, lr in enumerate(self.opts.aggregate_lr or (None,)):
-                    branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, g_path, start, g_out,
-                                       self.opts.aggregate_rounds, stages=self.stages, progress=self.progress,
-                                       name=g_tag, cache=folder / "reference", lr=lr, weight=w)
-                    rounds += branch if n == 0 else branch[1:]  # a goal's round 0 (the seed's own model): once
-            pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
-            picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
-            # the round's goal joins the stage's settings only when it is not the demo's (earlier runs stay cached)
-            sp = self.mpc_spread(f"{tag}_mpc{x_mpc}", cfg, final, Path(pick.model), goal, folder, out / f"mpc{x_mpc}",
-                                 d["starts"],
-                                 {"round": pick.round, "lr": pick.lr, **({} if picked_goal == own else
-                                                                          {"round_goal": picked_goal})})
-            per_seed.append({"seed": s, "rounds": [r.__dict__ for r in rounds], "picked": pick.round,
-                             "picked_lr": pick.lr, "picked_goal": picked_goal, "picked_index": rounds.index(pick),
-                             "spread": sp["spread"],
-                             "verdict": sp["verdict"]})
-            sps.append(sp)
-        pooled = pooled_row(sps)
-        return {"per_seed": per_seed, "worst_phase": pooled["worst_phase"],
-                "row": {**pooled["row"], "final_mpc": self.opts.aggregate_mpc, "weight": w}}
+        w = o.aggregate_weight
+        x = ("_expert" if expert else "") + (f"_w{w}" if w != 1 else "") + ("_centred" if o.centre else "") + \
+            ("_held" if o.held_out else "") + (f"_rep{rep}" if rep else "")
+        final, x_mpc = self.final_mpc(mc)
+        out = folder / (("aggregate_hdmd" if hdmd_kind(o) else "aggregate") + x) if s == 0 else \
+            folder / f"seed{s}" / f"aggregate{x}"
+        tag = (f"re{re:g}_aggregate_hdmd{x}" if hdmd_kind(o) else f"re{re:g}_aggregate{x}") if s == 0 else \
+            f"re{re:g}_seed{s}_aggregate{x}"
+        # the rounds' data come from the plain MPC (the paper's prediction); the round picked then runs with
+        # the config's MPC (e.g. mpc.disturbance = true: offset-free, docs/control.md "Past the paper")
+        rounds = []
+        for g, g_path in goals.items():
+            g_out, g_tag = (out, tag) if g == own else (out / f"goal_{g}", f"{tag}_goal_{g}")
+            for n, lr in enumerate(o.aggregate_lr or (None,)):
+                branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, g_path, start, g_out,
+                                   o.aggregate_rounds, stages=self.stages, progress=self.progress,
+                                   name=g_tag, cache=folder / "reference", lr=lr, weight=w, lead=lead)
+                rounds += branch if n == 0 else branch[1:]  # a goal's round 0 (the seed's own model): once
+        pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
+        picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
+        # the round's goal joins the stage's settings only when it is not the demo's (earlier runs stay cached)
+        sp = self.mpc_spread(f"{tag}_mpc{x_mpc}", cfg, final, Path(pick.model), goal, folder, out / f"mpc{x_mpc}",
+                             d["starts"],
+                             {"round": pick.round, "lr": pick.lr, **({} if picked_goal == own else
+                                                                      {"round_goal": picked_goal})})
+        entry = {"seed": s, "repeat": rep, "lead": lead, "rounds": [r.__dict__ for r in rounds], "picked": pick.round,
+                 "picked_lr": pick.lr, "picked_goal": picked_goal, "picked_index": rounds.index(pick),
+                 "spread": sp["spread"], "verdict": sp["verdict"]}
+        return entry, sp
 
     def final_mpc(self, mc):
         """The MPC the aggregation's picked round runs with from every phase, and the suffix of its stage and folder:
@@ -539,7 +589,8 @@ class AggregationRound:
 
 def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, start: Path, out: Path, rounds: int,
               epochs: int = 1, stages: Stages | None = None, progress: bool = True, name: str | None = None,
-              cache: Path | None = None, lr: float | None = None, weight: int = 1) -> list[AggregationRound]:
+              cache: Path | None = None, lr: float | None = None, weight: int = 1,
+              lead: float = 0.0) -> list[AggregationRound]:
     """Data aggregation in closed loop (DAgger-like): round j runs MPC with model_j from ``start`` for
     ``mc.steps`` intervals, adds its episode to the training data, and fine-tunes model_{j+1} from
     model_j on ``data`` + every MPC episode so far for ``epochs`` epochs (at ``lr``, default train.lr) -
@@ -550,12 +601,15 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     uncontrolled references). A model of a closed-form kind (``CLOSED_FORM``, ``learn_cfg.model.kind``) is refitted
     on the same data instead (no init, no epochs). ``weight`` w: every MPC episode stands w times in the data (a
     refit weighs its transitions w times against ``data``'s, a fine-tune sees its windows w times an epoch).
+    ``lead``: the rounds' runs start that many D/U after ``start``'s final state (``sim.lead``; 0: at it).
     Returns the rounds (round ``rounds`` is the final model's run)."""
     if not all(isinstance(n, int) and n >= 1 for n in (rounds, epochs, weight)):
         raise ConfigError(f"aggregation: rounds = {rounds!r}, epochs = {epochs!r} and weight = {weight!r} must be "
                           "integers >= 1")
     stages = stages or Stages(Path(out), tag="aggregate")
     name = name or Path(out).name
+    at = {"lead": lead} if lead else {}  # a stage's settings: the rounds' start (none at lead 0, as always)
+    cfg = replace(cfg, sim=replace(cfg.sim, initial=str(start), lead=lead)) if lead else cfg
     train = replace(learn_cfg.train, epochs=epochs, **({} if lr is None else {"lr": lr}))
     lc = replace(learn_cfg, train=train)
     branch, tag = (Path(out), name) if lr is None else (Path(out) / f"lr{lr:g}", f"{name}_lr{lr:g}")
@@ -563,7 +617,7 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     done: list[AggregationRound] = []
     for j in range(rounds + 1):
         run_dir = (Path(out) / "round0" if j == 0 else branch / f"round{j}") / "mpc"  # round 0: the given model
-        r = stages.run(f"{name if j == 0 else tag}_round{j}_mpc", {"mpc": mc.__dict__}, [model, goal, start],
+        r = stages.run(f"{name if j == 0 else tag}_round{j}_mpc", {"mpc": mc.__dict__, **at}, [model, goal, start],
                    [run_dir / "summary.json"],
                    lambda: run_mpc(cfg, mc, model, goal, start, run_dir, progress=progress,
                                    cache=cache or Path(out) / "reference", figures=False).to_dict(), code="control")
@@ -683,20 +737,32 @@ def report(s: dict) -> str:
 
 
 def aggregation_lines(s: dict) -> list[str]:
-    """Per Re and training seed: each aggregation round's own run (plain MPC, phase 0) and the one picked."""
-    lines = []
+    """Per Re, training seed and repeat: each aggregation round's own run (plain MPC, from the rounds' start: lead
+    0, phase 0 of the table, or a held-out lead between its phases) and the one picked; each repeat's verdict."""
+    lines, reps = [], []
     for re, r in s["re"].items():
         for a in (r.get("aggregation") or {}).get("per_seed", []):
             if not lines:
-                lines = ["", "## Data aggregation: each round's own run (plain MPC, phase 0) and the pick", "",
-                         "| Re | seed | round | goal | lr | lift ratio | residual ratio | mean u | picked |",
-                         "|---|---|---|---|---|---|---|---|---|"]
+                lines = ["", "## Data aggregation: each round's own run (plain MPC) and the pick", "",
+                         "The rounds' start is the lead after the start file their runs begin at: 0 is the table's phase 0 "
+                         "(the pick then saw a reported run); a held-out lead lies between two reported phases.", "",
+                         "| Re | seed | repeat | rounds' start (lead D/U) | round | goal | lr | lift ratio | residual ratio "
+                         "| mean u | picked |", "|---|---|---|---|---|---|---|---|---|---|---|"]
             for i, x in enumerate(a["rounds"]):
                 goal = Path(x["goal"]).stem.removeprefix("goal_")  # re45 or base_re{Re}
                 picked = i == a["picked_index"]
                 lr = "" if x["lr"] is None else f"{x['lr']:g}"
-                lines.append(f"| {re} | {a['seed']} | {x['round']} | {goal} | {lr} | {x['lift_ratio']:.3f} | "
-                             f"{x['residual_ratio']:.3f} | {x['u_mean']:+.4f} | {'**picked**' if picked else ''} |")
+                lines.append(f"| {re} | {a['seed']} | {a.get('repeat', 0)} | {a.get('lead', 0.0):.2f} | {x['round']} | "
+                             f"{goal} | {lr} | {x['lift_ratio']:.3f} | {x['residual_ratio']:.3f} | {x['u_mean']:+.4f} | "
+                             f"{'**picked**' if picked else ''} |")
+            sp = a["spread"]
+            reps.append(f"| {re} | {a['seed']} | {a.get('repeat', 0)} | {a.get('lead', 0.0):.2f} | {a['picked']} | "
+                        f"{sp['lift_ratio']['max']:.3f} | {sp['residual_ratio']['max']:.3f} | "
+                        f"{_cell(sp.get('drag_share'), '.0%')} | {a['verdict']} |")
+    if len(reps) > 1:
+        lines += ["", "Each repeat's pick from the reported phases (worst phase; drag share median [min, max]):", "",
+                  "| Re | seed | repeat | rounds' start (lead D/U) | picked round | lift ratio | residual ratio | drag share "
+                  "| verdict |", "|---|---|---|---|---|---|---|---|---|"] + reps
     return lines
 
 

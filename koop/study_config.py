@@ -34,7 +34,7 @@ EXAMPLES = {"configs": '["configs/re60.toml", "configs/re100.toml"]', "set": '["
             "aggregate_goals": '["base", "re45"]', "resolution": "[30]", "sweep_x": "[2.14, 3]",
             "sweep_gain": "[0.4, 0.8]", "aggregate_lr": "[0.001, 0.0005]"}  # the rest: Reynolds numbers
 AT_LEAST = {"starts": 1, "control_steps": 1, "windows": 1, "unforced_epochs": 1, "sweep_steps": 1, "seeds": 1,
-            "expert_epochs": 0, "aggregate_rounds": 0, "near_base_snapshots": 2}
+            "expert_epochs": 0, "aggregate_rounds": 0, "near_base_snapshots": 2, "repeats": 1}
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,12 @@ class StudyConfig:
     """Times each round's MPC episode stands in the rounds' data, 1..100."""
     bound: float | None = None
     """A second, labelled table with every controller within |u| <= bound (leave it out: none)."""
+    centre: bool = False
+    """The rounds' delay model is fitted about the Re's base flow (train.centre; needs goal "base", aggregate_model "hdmd")."""
+    repeats: int = 1
+    """Independent repeats of the aggregation, each from its own held-out start, picked and reported alone, 1..10."""
+    held_out: bool = False
+    """The rounds run from a start no reported phase uses (repeat j: lead (2 j + 1) T / (4 N) after the start file)."""
     lqg: bool = False
     """A row of the field's linear baseline at every Re: LQG identified on episodes near the base flow ([lqg])."""
     near_base_snapshots: int = 30

@@ -134,6 +134,15 @@ class TrainConfig:
     normalise: str = "field"
     """'field': subtract the training frames' time-mean field point by point and divide by the
     per-channel std of the fluctuations; 'channel': per-channel mean and std (the paper)."""
+    centre: str = ""
+    """With ``normalise = "field"``: an episode file whose last snapshot is the centre of the normalisation in
+    place of the training frames' time-mean field - the Re's base flow (``koop sim --base-flow``), so that the
+    model's coordinates are deviations from that equilibrium and c = 0, a fixed point of a linear model under
+    u = 0, is the base flow itself ("": the time-mean field)."""
+    mirror: bool = False
+    """Add each episode's mirror image about y = 0 to the data (frames reflected, inputs and lift negated;
+    ``learn.symmetry``): the flow's reflection symmetry as data, twice the frames; needs an observation grid
+    symmetric in y."""
     kl_anneal: float = 4.0
     """VBF: epochs over which the KL weight rises linearly from 0.01 to 1."""
     bf16: bool = True
@@ -160,6 +169,9 @@ class TrainConfig:
             raise ConfigError("train.stride, train.batch, train.group and train.epochs must be >= 1")
         if self.normalise not in ("channel", "field"):
             raise ConfigError(f"train.normalise = {self.normalise!r} is not one of channel, field")
+        if self.centre and self.normalise != "field":
+            raise ConfigError(f"train.centre = {self.centre!r} replaces the time-mean field: it needs "
+                              "train.normalise = \"field\"")
         if self.split not in SPLITS:
             raise ConfigError(f"train.split = {self.split!r} is not one of {', '.join(SPLITS)}")
         if len(self.fractions) != 3 or min(self.fractions) < 0 or abs(sum(self.fractions) - 1) > 1e-6:

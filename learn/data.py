@@ -144,7 +144,9 @@ class Normaliser:
 
     @classmethod
     def fit(cls, episodes: list[EpisodeArrays], windows: list[tuple[int, int]], window: int,
-            mode: str = "channel") -> "Normaliser":
+            mode: str = "channel", centre: np.ndarray | None = None) -> "Normaliser":
+        """The standardisation of the listed windows' frames; ``centre`` (C, H, W), with mode 'field': the
+        point subtracted in place of their time-mean field (the std then of the deviations from it)."""
         if mode not in ("channel", "field"):
             raise ValueError(f"normalisation {mode!r}: use 'channel' or 'field'")
         frames = sorted({(e, i + k) for e, i in windows for k in range(window)})
@@ -156,7 +158,11 @@ class Normaliser:
             s2 += f * f
         n = len(frames)
         field_mean = s1 / n  # (C, H, W)
-        if mode == "field":  # variance of the fluctuations about the time-mean field
+        if mode == "field" and centre is not None:  # the mean square deviation from the centre
+            c = np.asarray(centre, np.float64)
+            var = (s2 / n - 2 * c * field_mean + c**2).mean(axis=(1, 2))
+            mean = c
+        elif mode == "field":  # variance of the fluctuations about the time-mean field
             var = (s2 / n - field_mean**2).mean(axis=(1, 2))
             mean = field_mean
         else:

@@ -200,7 +200,8 @@ def reference_predictors(models: dict[str, DynamicsModel], mean_field: np.ndarra
     """name -> f(truth (S, L, C, H, W)) -> prediction of the same shape; and where the mean field came from
     (the training data: the first model's field normaliser; else the test data's ``mean_field``)."""
     train_mean = next((m.norm.mean for m in models.values()
-                       if getattr(getattr(m, "norm", None), "mean", np.zeros(1)).ndim == 3), None)
+                       if getattr(getattr(m, "norm", None), "mean", np.zeros(1)).ndim == 3
+                       and not m.meta.get("learn_config", {}).get("train", {}).get("centre")), None)  # not a base flow
     mean = train_mean if train_mean is not None else mean_field
     hold = lambda x: np.concatenate([x[:, : n + 1], np.repeat(x[:, n: n + 1], x.shape[1] - n - 1, axis=1)], axis=1)
     return {"mean_field": lambda x: np.broadcast_to(mean, x.shape),

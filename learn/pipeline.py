@@ -81,6 +81,11 @@ def train_files(sim_cfg: Config, cfg: LearnConfig, data: list[Path], out_dir: Pa
     if resume and not (Path(out_dir) / "checkpoint.pt").exists():
         raise ModelError(f"{Path(out_dir) / 'checkpoint.pt'}: nothing to resume; train without --resume")
     episodes = load_training_episodes(data, sim_cfg.observation)
+    if cfg.train.mirror:  # the reflection symmetry as data: each episode and its mirror image
+        from learn.symmetry import mirrored
+
+        episodes = episodes + [mirrored(ep) for ep in episodes]
+        data = list(data) + [Path(f"{p}#mirror") for p in data]
     split, warnings = training_split(episodes, data, cfg.train)
     start, norm = starting_point(init, episodes, split, sim_cfg.observation, cfg.train)
     meta = training_meta(sim_cfg, cfg.train, data, episodes, split)
@@ -118,12 +123,23 @@ def training_split(episodes: list[EpisodeArrays], data: list[Path], tc: TrainCon
     return split, warnings
 
 
+def centre_snapshot(tc: TrainConfig, obs: ObservationConfig) -> np.ndarray | None:
+    """The last snapshot (C, H, W) of ``train.centre`` (None where it is unset), checked against the observation."""
+    if not tc.centre:
+        return None
+    path = Path(tc.centre)
+    if not path.is_file():
+        raise DataFileError(f"train.centre = {tc.centre}: no such file; write the base flow with koop sim --base-flow")
+    (ep,) = load_training_episodes([path], obs)
+    return ep.frames[-1]
+
+
 def starting_point(init: Path | None, episodes: list[EpisodeArrays], split: dict, obs: ObservationConfig,
                    tc: TrainConfig) -> tuple[DynamicsModel | None, Normaliser]:
     """(the ``init`` model or None, the normaliser): ``init``'s (checked against the observation), else
     fitted on the training frames."""
     if init is None:
-        return None, Normaliser.fit(episodes, split["train"], tc.window, tc.normalise)
+        return None, Normaliser.fit(episodes, split["train"], tc.window, tc.normalise, centre_snapshot(tc, obs))
     start = load_model(init)
     check_data(start, list(obs.channels), (obs.ny, obs.nx), str(init))
     return start, start.norm

@@ -110,6 +110,11 @@ class MPCConfig:
     """With ``scale = "field"``: the decoder's metric counts only the observation columns at x >= this (D),
     e.g. 2 for the wake behind d*, so that the state is priced by the wake it decodes to and not by the
     near field a rotation changes at once (default: the whole window)."""
+    symmetric_weight: float = 1.0
+    """With ``scale = "field"``: the weight of the field deviation's mirror-symmetric part (about y = 0) in the
+    metric, against 1 for its antisymmetric part (``learn.symmetry.parity_metric``; 1: no distinction). A
+    rotation moves the symmetric part (the mean-flow deformation) only at second order; w < 1 keeps the MPC
+    from spending input on it."""
     u_max: float = 0.42
     """|u_t| <= u_max (the code's 0.1 in its units)."""
     ridge: float = 10.0
@@ -140,6 +145,11 @@ class MPCConfig:
         for name in ("horizon", "history", "steps"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ConfigError(f"mpc.{name} = {getattr(self, name)!r} must be an integer >= 1")
+        if self.symmetric_weight != 1.0 and self.scale != "field":
+            raise ConfigError(f"mpc.symmetric_weight = {self.symmetric_weight} weighs the decoder's metric: it "
+                              "needs mpc.scale = \"field\"")
+        if not 0 <= self.symmetric_weight <= 1e6:
+            raise ConfigError(f"mpc.symmetric_weight = {self.symmetric_weight} must lie in [0, 1e6]")
         if self.metric_x_min > -1e9 and self.scale != "field":
             raise ConfigError(f"mpc.metric_x_min = {self.metric_x_min} weighs the decoder's metric: it needs "
                               "mpc.scale = \"field\"")

@@ -43,11 +43,14 @@ def require_linear(model) -> None:
                            "train it on forced data with model.forced = true")
 
 
-def decoder_metric(model, c: np.ndarray, rel_step: float = 1e-3, columns: np.ndarray | None = None) -> np.ndarray:
+def decoder_metric(model, c: np.ndarray, rel_step: float = 1e-3, columns: np.ndarray | None = None,
+                   symmetric_weight: float = 1.0) -> np.ndarray:
     """Q = J'J (k, k), J (D, k) the Jacobian of the normalised decoded field (the training loss's
     units, D = C H W values) at the latent c, by central differences of step rel_step (1 + |c|):
     |dc|_Q is the size of the field change dc decodes to (Q = I for DMD's orthonormal POD modes).
-    ``columns`` (W,) bool: count only those columns of the observation grid (the wake, ``wake_columns``)."""
+    ``columns`` (W,) bool: count only those columns of the observation grid (the wake, ``wake_columns``).
+    ``symmetric_weight`` w != 1: Q = J'(P_a + w P_s)J, the field change's mirror-symmetric part about y = 0
+    weighed by w (``learn.symmetry.parity_metric``)."""
     c = np.asarray(c, float)
     h = rel_step * (1.0 + float(np.linalg.norm(c)))
     pm = np.concatenate([c + h * np.eye(len(c)), c - h * np.eye(len(c))])  # (2k, k)
@@ -55,8 +58,14 @@ def decoder_metric(model, c: np.ndarray, rel_step: float = 1e-3, columns: np.nda
         z = model.norm.apply(model.decode(torch.from_numpy(pm).float())).double()  # (2k, C, H, W)
         if columns is not None:
             z = z[..., torch.from_numpy(np.asarray(columns, bool))]
-        z = z.reshape(2 * len(c), -1)
-    jac = ((z[:len(c)] - z[len(c):]) / (2 * h)).numpy()  # (k, D): row i = dz / dc_i
+    jac = ((z[:len(c)] - z[len(c):]) / (2 * h)).numpy()  # (k, C, H, W'): row i = dz / dc_i
+    if symmetric_weight != 1.0:
+        from learn.symmetry import check_extent, parity_metric
+
+        obs = model.meta.get("observation", {})
+        check_extent(float(obs.get("y_min", 0.0)), float(obs.get("y_max", 1.0)))
+        return parity_metric(jac, model.meta["channels"], symmetric_weight)
+    jac = jac.reshape(len(c), -1)  # (k, D)
     return jac @ jac.T
 
 
@@ -123,7 +132,8 @@ class MPCPolicy(Policy):
             if extent is None:
                 raise ControlError("mpc.metric_x_min needs the observation grid's x extent")
             cols = wake_columns(extent[0], extent[1], np.shape(goal)[-1], cfg.metric_x_min)
-        self.q = decoder_metric(model, c_goal, columns=cols) if cfg.scale == "field" else None  # (k, k) or I
+        self.q = (decoder_metric(model, c_goal, columns=cols, symmetric_weight=cfg.symmetric_weight)
+                  if cfg.scale == "field" else None)  # (k, k) or I
         k = len(c_goal)
         self.weight = input_weight(self.b[:k], cfg.r, cfg.scale, self.q)  # R, priced on the latent's B
         self.nonlinear = not model.linear_dynamics  # planned on its linearisation at every interval (``linearised``)

@@ -124,6 +124,19 @@ def phase_leads(cfg: Config, start: Path, starts: int, period: float | None = No
     return [round(round(j * t / (2 * starts) / dt) * dt, 9) for j in range(starts)], t, source
 
 
+def held_out_lead(cfg: Config, start: Path, starts: int, j: int = 0, period: float | None = None) -> float:
+    """(2 j + 1) T / (4 N), rounded to a whole solver step: a start between the reported phases j T / (2 N)
+    (``phase_leads``), so that a choice made on runs from it (the aggregation's round) is made on none of them;
+    j = 0..N - 1 gives N such starts, each between two reported phases, and j = N..2 N - 1 N more in the second
+    half of the period (between the reported phases' mirror images)."""
+    if not (isinstance(j, int) and 0 <= j < 2 * max(starts, 1)):
+        raise ConfigError(f"held-out start {j!r} must be a whole number in 0..{2 * starts - 1} (one between each two "
+                          "reported phases or their mirror images)")
+    t = period if period is not None else shedding_period(cfg, start)[0]
+    dt = 1.0 / cfg.flow.units.steps_per_tc
+    return round(round((2 * j + 1) * t / (4 * starts) / dt) * dt, 9)
+
+
 def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, workers: int | None = None,
                scheduler: str | None = None, period: float | None = None, progress: bool = True,
                resume: bool = False, cache: Path | None = None, **kwargs) -> Spread:

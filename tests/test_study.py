@@ -169,6 +169,36 @@ def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_i
         StudyOptions(aggregate_weight=0)
 
 
+def test_centred_rounds_from_held_out_starts_repeat_and_the_worst_repeat_decides(tiny_study, tmp_path, taichi):
+    """``centre``, ``held_out`` and ``repeats = 2`` on a copy of the tiny study's Re 60 folder: each repeat's rounds
+    start at its own held-out lead (between the reported phases, never 0), in folders of their own; every refit
+    is centred on the demo's goal (its normaliser's mean is the goal's snapshot); the row's verdict is the worst
+    repeat's."""
+    from koop.study import Study
+    from learn.registry import load_model
+    from mpc.config import verdict
+    from taichi_cfd.datafile import open_episode
+
+    re60, k, demo = re60_copy(tiny_study, tmp_path)
+    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", centre=True, held_out=True, repeats=2)
+    study = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
+    agg = run_on_pool(study, study.aggregated, k, re60, demo)
+    a0, a1 = agg["per_seed"]
+    assert (a0["repeat"], a1["repeat"]) == (0, 1) and 0 < a0["lead"] < a1["lead"]
+    reported = [j * demo["period"] / (2 * demo["starts"]) for j in range(demo["starts"])]  # the reported phases' leads
+    assert min(abs(a["lead"] - x) for a in (a0, a1) for x in reported) > 0.2 * demo["period"] / demo["starts"]
+    for branch in (re60 / "aggregate_hdmd_centred_held", re60 / "aggregate_hdmd_centred_held_rep1"):
+        model = load_model(branch / "round0" / "model")
+        assert model.meta["learn_config"]["train"]["centre"] == demo["goal"]["path"]
+        with open_episode(demo["goal"]["path"]) as ep:
+            np.testing.assert_allclose(model.norm.mean, ep.snapshots[-1], atol=1e-6)
+        assert (branch / "mpc_plain" / "spread.json").is_file() or (branch / "mpc" / "spread.json").is_file()
+    worst = agg["worst_repeat"]
+    assert worst["residual_ratio"] == max(a["spread"]["residual_ratio"]["max"] for a in (a0, a1))
+    assert agg["row"]["verdict"] == verdict(worst["lift_ratio"], worst["residual_ratio"],
+                                            agg["row"]["drag_share"]["median"])
+
+
 def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path, taichi):
     """``bound = 1`` on a copy of the tiny study's Re 60 folder: the map is run again with pcontrol.u_max = 1 (its
     large-gain case goes past the paper's 0.42, within 1), its best cell from the phases, and MPC with the demo's
@@ -321,7 +351,7 @@ RECIPE_REFUSALS = [  # (what the file holds, or a folder / non-UTF-8 bytes; the 
     ('[study]\nset = "train.epochs=1"\n',
      ': [study] set = "train.epochs=1" must be a list of strings, e.g. set = ["train.epochs=1"]'),
     ("[study]\nseeds = true\n", ": [study] seeds = true must be a whole number, e.g. seeds = 3 (true/false are for "
-                                "the switches baselines, aggregate_expert and lqg)"),
+                                "the switches baselines, aggregate_expert, centre, held_out and lqg)"),
     ("[study]\nseeds = false\n", ": [study] seeds = false must be a whole number"),
     ("[study]\ncampaign_scale = true\n", ": [study] campaign_scale = true must be a number, e.g. campaign_scale = 0.5"),
     ('[study]\nseeds = "3"\n', ': [study] seeds = "3" must be a whole number, e.g. seeds = 3'),
@@ -339,6 +369,11 @@ RECIPE_REFUSALS = [  # (what the file holds, or a folder / non-UTF-8 bytes; the 
     ('[study]\nconfigs = []\n', ": study: configs is empty: give at least one config file"),
     ("seeds = 2\n[study]\n", "must hold one [study] table and nothing else (it has ['seeds', 'study'])"),
     ("study = 3\n", ": study = 3 is a value, not a table: write one [study] table"),
+    ("[study]\nrepeats = 3\n", ": study: repeats = 3 repeats the rounds from other starts: set held_out = true"),
+    ("[study]\nrepeats = 0\n", ": study: repeats = 0 must be a whole number >= 1"),
+    ('[study]\ncentre = true\ngoal = "re45"\naggregate_model = "hdmd"\n',
+     ': study: centre = true fits the rounds about the base flow: it needs goal = "base"'),
+    ("[study]\ncentre = true\n", ': study: centre = true refits the rounds\' delay model: it needs aggregate_model = "hdmd"'),
 ]
 
 

@@ -293,6 +293,24 @@ def test_phase_leads_span_half_a_period_in_whole_solver_steps():
     assert phase_leads(cfg, Path("unused.h5"), 1, period=6.0)[0] == [0.0]
 
 
+def test_held_out_leads_lie_between_the_reported_phases():
+    """(2 j + 1) T / (4 N): the aggregation's rounds (``held_out``) start where no reported phase does."""
+    from pathlib import Path
+
+    from mpc.spread import held_out_lead, phase_leads
+    from taichi_cfd.config import ConfigError, load_config
+
+    cfg = load_config(Path("configs/tiny.toml"), [])
+    dt = 1.0 / cfg.flow.units.steps_per_tc
+    leads = phase_leads(cfg, Path("unused.h5"), 3, period=6.0)[0]
+    held = [held_out_lead(cfg, Path("unused.h5"), 3, j, period=6.0) for j in range(3)]
+    assert held == pytest.approx([0.5, 1.5, 2.5], abs=dt / 2)  # T/12, 3T/12, 5T/12
+    assert all(min(abs(h - x) for x in leads) > 0.4 for h in held)  # none is a reported phase
+    assert held_out_lead(cfg, Path("unused.h5"), 3, 3, period=6.0) == pytest.approx(3.5, abs=dt / 2)  # 7T/12
+    with pytest.raises(ConfigError, match="held-out start 6"):
+        held_out_lead(cfg, Path("unused.h5"), 3, 6, period=6.0)
+
+
 def test_starts_2_runs_two_phases_each_against_its_own_reference(tiny):
     d = _ok(["pcontrol", "--probe", "d*", "--gain", "0.4", "--steps", "8", "--starts", "2", "--workers", "1",
              "--start", str(tiny / "start.h5"), *TINY, "--set", "solver.threads=1", "--out", str(tiny / "spread"),

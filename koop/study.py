@@ -26,6 +26,7 @@ time from nothing and in this run), ``study.md``
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -64,7 +65,9 @@ AGGREGATED_EXPERT = ("mpc_aggregated_expert", "MPC, Deep Koopman after data aggr
 AGGREGATED_HDMD_EXPERT = ("mpc_hdmd_aggregated_expert",
                           "MPC, DMD with time delays after data aggregation with the best P-law's runs")
 LQG = ("lqg", "LQG, identified near the base flow")
-EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT, LQG))  # rows the options add
+SAME_DATA = ("mpc_koopman_same_data", "MPC, Deep Koopman fine-tuned on the aggregation's data")
+EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT, SAME_DATA,
+              LQG))  # rows the options add
 CLOSED_FORM = ("dmd", "hdmd")  # model kinds fitted in closed form: a round refits them, no init, no rate
 # Mean drag of the unconfined cylinder, approx. (Henderson 1995, Phys. Fluids 7; large-domain DNS)
 CD_REFERENCE = {100.0: "1.33-1.35 (Henderson 1995, approx.)"}
@@ -103,6 +106,8 @@ class StudyOptions:
     # the goal is then the model's fixed point, not a state it must hold with a steady rotation
     repeats: int = 1  # independent repeats of the aggregation, each picked and reported alone (the worst decides)
     held_out: bool = False  # the rounds run from starts no reported phase uses: repeat j from lead (2 j + 1) T / (4 N)
+    same_data: bool = False  # the demo's Deep Koopman model fine-tuned (one epoch) on the data of the aggregation's
+    # picked round (campaign, P-law run, the rounds' runs), with its MPC from the phases: models compared on one data set
     lqg: bool = False  # a row of the LQG baseline (mpc.lqg) at every Re: identified on two episodes near the Re's
     # base flow (a chirp and random steps, |u| <= 0.02, ``near_base_snapshots`` each), from the demo's phases
     near_base_snapshots: int = 30  # snapshots of each identification episode (the instability grows meanwhile)
@@ -305,6 +310,8 @@ class Study:
             if o.aggregate_rounds and levers else None
         if aggregation:
             rows[o.aggregation_row] = aggregation.pop("row")
+            if o.same_data:
+                rows[SAME_DATA[0]] = self.same_data(k, folder, d, aggregation)
         bound = self.larger_bound(k, folder, d, pc, aggregation) if o.bound is not None else None
         if o.lqg:
             rows[LQG[0]] = self.lqg(k, folder, d)
@@ -483,6 +490,28 @@ class Study:
                  "picked_lr": pick.lr, "picked_goal": picked_goal, "picked_index": rounds.index(pick),
                  "spread": sp["spread"], "verdict": sp["verdict"]}
         return entry, sp
+
+    def same_data(self, k: KoopConfig, folder: Path, d: dict, aggregation: dict) -> dict:
+        """The demo's forced Deep Koopman model fine-tuned for one epoch on the files the aggregation's pick (seed 0,
+        repeat 0) was fitted on, and its MPC (the config's) from the demo's phases: Deep Koopman beside the delay
+        model on the same data."""
+        a = aggregation["per_seed"][0]
+        picked = Path(a["rounds"][a["picked_index"]]["model"])
+        files = [Path(f) for f in json.loads((picked / "model.json").read_text())["data"]["files"]
+                 if not f.endswith("#mirror")]  # a mirrored refit's copies are made from these files
+        cfg, re = k.sim, k.sim.flow.re
+        lc = replace(k.learn, model=replace(k.learn.model, kind="koopman", forced=True),
+                     train=replace(k.learn.train, epochs=1))
+        init, model = folder / "model_forced", folder / "same_data" / "model"
+        self.stages.run(f"re{re:g}_same_data_train", {"learn": lc.to_dict(), "init": str(init)}, [*files, init],
+                        [model / "model.pt"],
+                        lambda: train_files(cfg, lc, files, model, init=init, progress=self.progress,
+                                            restart_stale=True), code="learn")
+        mc = replace(k.control.mpc, steps=d["control_steps"])
+        sp = self.mpc_spread(f"re{re:g}_same_data_mpc", cfg, mc, model, Path(d["goal"]["path"]), folder,
+                             folder / "same_data" / "mpc", d["starts"])
+        return {**sp["spread"], "verdict": sp["verdict"], **timing(phase_dirs(sp)), "files": len(files),
+                "from_round": a["picked"]}
 
     def final_mpc(self, mc):
         """The MPC the aggregation's picked round runs with from every phase, and the suffix of its stage and folder:
@@ -806,7 +835,7 @@ def summary_rows(s: dict) -> list[tuple]:
     for re, r in s["re"].items():
         f = r["flow"]
         rows.append((f"Re {re}: St corrected", f["st_corrected"], None, f"Williamson 1996: {f['st_williamson']:.4f}"))
-        for name, label in {**CONTROLLERS, LQG[0]: LQG[1]}.items():
+        for name, label in {**CONTROLLERS, **EXTRA}.items():
             if name == "uncontrolled" or name not in r["controllers"]:
                 continue
             m = r["controllers"][name]

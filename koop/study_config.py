@@ -101,6 +101,8 @@ class StudyConfig:
     """Independent repeats of the aggregation, each from its own held-out start, picked and reported alone, 1..10."""
     held_out: bool = False
     """The rounds run from a start no reported phase uses (repeat j: lead (2 j + 1) T / (4 N) after the start file)."""
+    same_data: bool = False
+    """A row of the demo's Deep Koopman model fine-tuned (one epoch) on the aggregation's picked data, with its MPC."""
     lqg: bool = False
     """A row of the field's linear baseline at every Re: LQG identified on episodes near the base flow ([lqg])."""
     near_base_snapshots: int = 30

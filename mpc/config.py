@@ -274,6 +274,9 @@ class ProbeMPCConfig:
     """Ridge of the least-squares fit on standardised regressors (times the number of rows)."""
     channel: str = "v"
     """What each probe gives the model: v (the cross-stream velocity) or uv (both components)."""
+    centre: bool = False
+    """Fit the model about the base flow's probe values (needs --base): deviations from them, no free offset, so
+    that the goal is the model's fixed point under u = 0 (false: the affine fit, whose fixed point lies elsewhere)."""
     u_max: float = 0.42
     """Input bound |u| <= u_max (u = Omega D / U; the paper's bound)."""
     plugin: str = "qpoases"

@@ -9,6 +9,10 @@ and ridge least squares over every episode's consecutive intervals fits the affi
 
     y_{t+1} = Theta [s_t; u_t; 1]          (Theta (m, n + 2)),
 
+or (``probe_mpc.centre``) the linear one about the base flow's values y_b, y_{t+1} - y_b = Theta' [s_t - s_b; u_t]
+(s_b = [y_b, .., y_b, 0, .., 0]), written in the same form with the offset y_b - Theta'_s s_b, so that y_b under
+u = 0 is a fixed point of the model - the goal the MPC drives to, not a state it must hold with a steady input;
+
 which in companion form is s_{t+1} = A s_t + B u_t + c (the delays shift; ``companion``). The MPC minimises
 
     sum_{k=1..T} ||y_{t+k} - y_goal||^2 + R sum_{k=0..T-1} u_{t+k}^2,   |u| <= u_max,
@@ -92,7 +96,7 @@ def probe_columns(ep_xy: np.ndarray, want: np.ndarray, path) -> list[int]:
     return cols
 
 
-def fit(files: list[Path], probe_xy, pc: ProbeMPCConfig) -> ProbeModel:
+def fit(files: list[Path], probe_xy, pc: ProbeMPCConfig, y_base: np.ndarray | None = None) -> ProbeModel:
     """``fit_arrays`` on every file (episodes that recorded ``probe_xy``)."""
     if isinstance(files, (str, Path)) or not files:
         raise ConfigError(f"probe MPC: files must be a non-empty list of episode files (.h5), got {files!r}")
@@ -102,21 +106,30 @@ def fit(files: list[Path], probe_xy, pc: ProbeMPCConfig) -> ProbeModel:
         with open_episode(f) as ep:
             ys.append(measure(np.asarray(ep.probes)[:, probe_columns(ep.probe_xy, want, f)], pc.channel))
             us.append(np.asarray(ep.u, dtype=np.float64))
-    return fit_arrays(ys, us, want, pc)
+    return fit_arrays(ys, us, want, pc, y_base)
 
 
-def fit_arrays(ys: list[np.ndarray], us: list[np.ndarray], probe_xy: np.ndarray, pc: ProbeMPCConfig) -> ProbeModel:
+def fit_arrays(ys: list[np.ndarray], us: list[np.ndarray], probe_xy: np.ndarray, pc: ProbeMPCConfig,
+               y_base: np.ndarray | None = None) -> ProbeModel:
     """Ridge least squares of y_{t+1} on [s_t; u_t; 1] over episodes ys (N_i, m), us (N_i,); the ridge on
-    standardised columns, ``pc.ridge`` times the number of rows."""
-    rows = [delay_rows(y, u, pc.delays) for y, u in zip(ys, us)]
+    standardised columns, ``pc.ridge`` times the number of rows. ``y_base`` (m,): the centred fit of the module
+    docstring (deviations from it, no constant regressor), returned in the affine form."""
+    yb = None if y_base is None else np.asarray(y_base, dtype=np.float64).reshape(-1)
+    rows = [delay_rows(y if yb is None else y - yb, u, pc.delays) for y, u in zip(ys, us)]
     x, t = np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows])
+    if yb is not None:
+        x = x[:, :-1]  # no constant: y_b is a fixed point
     if len(x) <= x.shape[1]:
         raise ConfigError(f"probe MPC: {len(x)} transitions cannot fit {x.shape[1]} regressors; give more data or "
                           "lower probe_mpc.delays")
     scale = np.sqrt(np.mean(x ** 2, axis=0)) + 1e-12
     xn = x / scale
-    theta = np.linalg.solve(xn.T @ xn + pc.ridge * len(x) * np.eye(x.shape[1]), xn.T @ t).T / scale  # (m, n + 2)
+    theta = np.linalg.solve(xn.T @ xn + pc.ridge * len(x) * np.eye(x.shape[1]), xn.T @ t).T / scale  # (m, n + 1 [+ 1])
     err = float(np.sqrt(np.mean((x @ theta.T - t) ** 2)) / (np.std(t) + 1e-12))
+    if yb is not None:  # y_{t+1} = y_b + Theta'_s (s_t - s_b) + Theta'_u u_t: the offset y_b - Theta'_s s_b
+        d, m = pc.delays, len(yb)
+        sb = np.concatenate([np.tile(yb, d), np.zeros(d - 1)])
+        theta = np.hstack([theta, (yb - theta[:, : d * m + d - 1] @ sb)[:, None]])
     return ProbeModel(theta, np.asarray(probe_xy, dtype=float).reshape(-1, 2), pc.channel, pc.delays, err)
 
 
@@ -216,8 +229,11 @@ def run_probe_mpc(cfg: Config, pc: ProbeMPCConfig, files: list[Path], start: Pat
     probe_mpc.csv, summary.json (the drag share against ``base``) and (``figures``) the run's figures."""
     check_output_folder(out_dir)
     xy = np.asarray(probes if probes is not None else cfg.observation.probes, dtype=float).reshape(-1, 2)
-    model = fit(files, xy, pc)
-    policy = ProbeMPCPolicy(model, goal_values(cfg, base, xy, pc.channel), pc)
+    if pc.centre and base is None:
+        raise ConfigError("probe_mpc.centre = true fits about the base flow's probe values: give --base BASE_FLOW.h5")
+    goal = goal_values(cfg, base, xy, pc.channel)
+    model = fit(files, xy, pc, goal if pc.centre else None)
+    policy = ProbeMPCPolicy(model, goal, pc)
     start = checked_start(cfg, start, progress)
     run = run_loop(loop_config(cfg, start, pc.steps, tuple(map(tuple, xy))), policy, out_dir, "probe_mpc",
                    resume=resume, progress=progress, cache=cache, base=base)

@@ -197,6 +197,14 @@ def test_centred_rounds_from_held_out_starts_repeat_and_the_worst_repeat_decides
     assert worst["residual_ratio"] == max(a["spread"]["residual_ratio"]["max"] for a in (a0, a1))
     assert agg["row"]["verdict"] == verdict(worst["lift_ratio"], worst["residual_ratio"],
                                             agg["row"]["drag_share"]["median"])
+    # ``same_data``: Deep Koopman fine-tuned on the files the pick was fitted on, its MPC from the phases
+    row = run_on_pool(study, study.same_data, k, re60, demo, agg)
+    meta = json.loads((re60 / "same_data" / "model" / "model.json").read_text())
+    picked = json.loads((Path(a0["rounds"][a0["picked_index"]]["model"]) / "model.json").read_text())
+    assert meta["kind"] == "koopman" and meta["data"]["files"] == [f for f in picked["data"]["files"]
+                                                                   if not f.endswith("#mirror")]
+    assert meta["init"]["from"] == str(re60 / "model_forced") and row["files"] == len(meta["data"]["files"])
+    assert (re60 / "same_data" / "mpc" / "spread.json").is_file() and "verdict" in row
 
 
 def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path, taichi):
@@ -318,9 +326,9 @@ def test_a_study_recipe_is_checked_like_the_flags_and_the_command_line_wins(tmp_
 
 
 def test_the_shipped_recipe_resolves_to_the_study_it_ran():
-    """configs/study.toml through the [study] section gives exactly the run_study arguments the old 30-option
-    command line gave it (measured before the levers moved into the recipe): the same StudyOptions, demo options
-    and --set list, so a finished study folder's stages keep their keys; a command-line option wins, --set after."""
+    """configs/study.toml through the [study] section gives exactly the run_study arguments of the study it ran:
+    the old 30-option command line's (measured before the levers moved into the recipe) and the levers added since
+    (centre, held_out, repeats, same_data); a command-line option wins, --set after."""
     from koop.study_config import StudyConfig, read_recipe
 
     c = StudyConfig.from_table(read_recipe("configs/study.toml"), "configs/study.toml")
@@ -333,7 +341,8 @@ def test_the_shipped_recipe_resolves_to_the_study_it_ran():
         sweep_x=(1.32, 2.14, 3.0, 3.78), sweep_gain=(-0.8, 0.4, 0.8, 1.6), sweep_steps=300, seeds=1,
         seed_re=(60.0, 100.0), lever_re=(), baselines_re=(), resolution=(), resolution_t=200.0, expert_epochs=0,
         aggregate_rounds=8, aggregate_lr=(), aggregate_model="hdmd", aggregate_goals=(), aggregate_mpc="rounds",
-        aggregate_expert=False, aggregate_weight=1, bound=None, lqg=True, near_base_snapshots=30)
+        aggregate_expert=False, aggregate_weight=1, bound=None, lqg=True, near_base_snapshots=30, centre=True,
+        held_out=True, repeats=3, same_data=True)
     assert all(type(v) is float for v in (*kw["sweep_x"], *kw["sweep_gain"], *kw["seed_re"], kw["resolution_t"]))
     given = StudyConfig.from_table(read_recipe("configs/study.toml"), "configs/study.toml", set=["train.epochs=3"],
                                    configs=["configs/re100.toml"], starts=2, control_steps=100, seeds=3, out="runs/x")
@@ -351,7 +360,7 @@ RECIPE_REFUSALS = [  # (what the file holds, or a folder / non-UTF-8 bytes; the 
     ('[study]\nset = "train.epochs=1"\n',
      ': [study] set = "train.epochs=1" must be a list of strings, e.g. set = ["train.epochs=1"]'),
     ("[study]\nseeds = true\n", ": [study] seeds = true must be a whole number, e.g. seeds = 3 (true/false are for "
-                                "the switches baselines, aggregate_expert, centre, held_out and lqg)"),
+                                "the switches baselines, aggregate_expert, centre, held_out, same_data and lqg)"),
     ("[study]\nseeds = false\n", ": [study] seeds = false must be a whole number"),
     ("[study]\ncampaign_scale = true\n", ": [study] campaign_scale = true must be a number, e.g. campaign_scale = 0.5"),
     ('[study]\nseeds = "3"\n', ': [study] seeds = "3" must be a whole number, e.g. seeds = 3'),

@@ -76,6 +76,28 @@ def test_the_probe_mpc_brings_an_unstable_oscillator_to_its_goal():
     assert abs(np.linalg.matrix_power(A, 150) @ [0.5, -0.3] @ C) > 10  # uncontrolled it grows
 
 
+def test_the_centred_fit_makes_the_base_values_a_fixed_point():
+    """``probe_mpc.centre``: data of the oscillator about an equilibrium y_b = 0.7 (y = 0.7 + C x); the centred fit
+    (no free offset) gives the model y_b -> y_b under u = 0 exactly, and predicts the data as well as the affine fit."""
+    from mpc.probe_mpc import companion
+
+    rng = np.random.default_rng(2)
+    us = [rng.uniform(-0.4, 0.4, 300) for _ in range(2)]
+    ys = [0.7 + simulate(rng.standard_normal(2), u)[:, None] for u in us]
+    pc = ProbeMPCConfig(delays=2, ridge=1e-12)
+    centred = fit_arrays(ys, us, np.array([[2.14, 0.02]]), pc, y_base=np.array([0.7]))
+    affine = fit_arrays(ys, us, np.array([[2.14, 0.02]]), pc)
+    a, b, c = companion(centred.theta, 1, 2)
+    sb = np.array([0.7, 0.7, 0.0])  # y_t, y_{t-1}, u_{t-1}
+    np.testing.assert_allclose(a @ sb + c, sb, atol=1e-9)  # the base values stay put under u = 0
+    assert centred.one_step_error < 1e-6 and affine.one_step_error < 1e-6
+    with pytest.raises(ConfigError, match="give --base"):
+        from mpc.probe_mpc import run_probe_mpc
+        from taichi_cfd.config import load_config
+
+        run_probe_mpc(load_config("configs/tiny.toml"), ProbeMPCConfig(centre=True), ["x.h5"], "s.h5", "out")
+
+
 @pytest.mark.parametrize("bad, match", [({"delays": 0}, "delays"), ({"r": 0.0}, "probe_mpc.r"),
                                         ({"channel": "p"}, "channel"), ({"plugin": "hpipm"}, "plugin"),
                                         ({"horizon": True}, "horizon")])

@@ -729,6 +729,14 @@ def report(s: dict) -> str:
              f"Each value: median [min, max] over the start phases, last 100 intervals against the uncontrolled run "
              f"from the same phase; {s['criterion']} ('lift cancelled, wake still sheds': the lift ratio alone is "
              "small). Every controller within |u| <= the config's bound.", ""]
+    o = s.get("options", {})
+    if o.get("aggregate_rounds"):
+        chose = ("from held-out starts between the reported phases (the leads in the aggregation's table below): no "
+                 "reported run chose anything" if o.get("held_out") else "from lead 0, the reported phase 0: the pick "
+                 "saw one of the runs it is reported by")
+        lines += [f"The aggregation's round is picked on the rounds' own runs, {chose}"
+                  + (f"; {o['repeats']} independent repeats, each picked and reported alone, the worst deciding the "
+                     "row's verdict." if o.get("repeats", 1) > 1 else "."), ""]
     lines += table_rows(s)
     bounds = sorted({r["bound"]["u_max"] for r in s["re"].values() if r.get("bound")})
     if bounds:

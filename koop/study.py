@@ -429,7 +429,8 @@ class Study:
         ``repeats`` R > 1: the whole aggregation R times, repeat j's rounds from their own start (``held_out``:
         lead (2 j + 1) T / (4 N), none of the N reported phases), each picked and reported alone; the verdict is
         then the worst repeat's (every repeat must pass)."""
-        hdmd, o = self.opts.aggregate_model == "hdmd", self.opts
+        o = self.opts
+        hdmd = hdmd_kind(o)
         # the demo's linear delay model (model_forced_hdmd), refitted: no mean-field terms whatever the config's landau
         learn = replace(k.learn, model=replace(k.learn.model, kind="hdmd", landau=0)) if hdmd else k.learn
         if o.centre:  # the refits about the base flow (the demo's goal): c = 0 is the goal and a fixed point

@@ -120,8 +120,13 @@ def phase_leads(cfg: Config, start: Path, starts: int, period: float | None = No
     if period is not None and not (np.isfinite(period) and period > 0):
         raise ConfigError(f"period = {period} must be a finite time > 0 (D/U)")
     t, source = (period, "given") if period is not None else shedding_period(cfg, start)
-    dt = 1.0 / cfg.flow.units.steps_per_tc  # one solver step in D/U
-    return [round(round(j * t / (2 * starts) / dt) * dt, 9) for j in range(starts)], t, source
+    return [whole_steps(cfg, j * t / (2 * starts)) for j in range(starts)], t, source
+
+
+def whole_steps(cfg: Config, lead: float) -> float:
+    """``lead`` (D/U) rounded to a whole number of solver steps (1 / steps_per_tc D/U each)."""
+    dt = 1.0 / cfg.flow.units.steps_per_tc
+    return round(round(lead / dt) * dt, 9)
 
 
 def held_out_lead(cfg: Config, start: Path, starts: int, j: int = 0, period: float | None = None) -> float:
@@ -133,8 +138,7 @@ def held_out_lead(cfg: Config, start: Path, starts: int, j: int = 0, period: flo
         raise ConfigError(f"held-out start {j!r} must be a whole number in 0..{2 * starts - 1} (one between each two "
                           "reported phases or their mirror images)")
     t = period if period is not None else shedding_period(cfg, start)[0]
-    dt = 1.0 / cfg.flow.units.steps_per_tc
-    return round(round((2 * j + 1) * t / (4 * starts) / dt) * dt, 9)
+    return whole_steps(cfg, (2 * j + 1) * t / (4 * starts))
 
 
 def run_spread(kind: str, cfg: Config, starts: int, start: Path, out_dir: Path, workers: int | None = None,

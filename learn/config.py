@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -139,6 +140,14 @@ class TrainConfig:
     place of the training frames' time-mean field - the Re's base flow (``koop sim --base-flow``), so that the
     model's coordinates are deviations from that equilibrium and c = 0, a fixed point of a linear model under
     u = 0, is the base flow itself ("": the time-mean field)."""
+    relative: float = 0.0
+    """DMD on time delays (``hdmd``): weigh each transition of the least-squares fit by 1 / (|a_t|^2 + f^2 m), a_t its
+    newest POD coefficients (the deviation from the normalisation's centre), m the mean |a_t|^2 of the data and f
+    this value: the fit then minimises the relative one-step error, so that a regime counts by its number of
+    transitions and not by its amplitude - the many small deviations near the centre (the base flow, with
+    ``centre``) as much as the limit cycle's large ones, whose squared errors dominate a plain fit (a_t must not pass
+    near 0 within a regime: a limit cycle's shedding pair never does); the weights scaled to mean 1, so that
+    ``ridge`` keeps its scale (0: the plain fit)."""
     mirror: bool = False
     """Add each episode's mirror image about y = 0 to the data (frames reflected, inputs and lift negated;
     ``learn.symmetry``): the flow's reflection symmetry as data, twice the frames; needs an observation grid
@@ -178,6 +187,9 @@ class TrainConfig:
             raise ConfigError(f"train.fractions = {self.fractions}: three non-negative numbers summing to 1")
         if self.kl_anneal < 0:
             raise ConfigError(f"train.kl_anneal = {self.kl_anneal} must be >= 0")
+        if not (math.isfinite(self.relative) and 0 <= self.relative <= 1e3):
+            raise ConfigError(f"train.relative = {self.relative} must lie in [0, 1000] (0: the plain least squares; "
+                              "e.g. 0.01: deviations below 1 % of the data's rms weigh as if at 1 %)")
         if self.lr <= 0 or self.ridge < 0 or self.weight_decay < 0 or self.clip <= 0:
             raise ConfigError("train.lr and train.clip must be > 0, train.ridge and train.weight_decay >= 0")
 

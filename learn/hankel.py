@@ -266,7 +266,13 @@ class HankelDMDModel(DMDModel):
         s = delay_states(c[:, : d + 1], u, d)[:, 0]  # (P, n_s)
         q = config.model.landau
         x = torch.cat([s, u[:, -1:]] + ([landau_features(c[:, d], u[:, -1], q)] if q else []), dim=1)
-        mb = ridge_fit(x, c[:, -1], config.train.ridge)  # (r, n_s + 1 [+ 2 q + 1])
+        y = c[:, -1]
+        if config.train.relative > 0:  # rows scaled by sqrt(w_t), w_t = 1 / (|a_t|^2 + f^2 mean|a|^2), mean w = 1
+            amp2 = (c[:, d] ** 2).sum(1)  # (P,) |a_t|^2 of the newest coefficients
+            w = 1.0 / (amp2 + config.train.relative ** 2 * amp2.mean())
+            w = (w / w.mean()).sqrt()[:, None]
+            x, y = x * w, y * w
+        mb = ridge_fit(x, y, config.train.ridge)  # (r, n_s + 1 [+ 2 q + 1])
         meta = {**meta, "kind": cls.name, "learn_config": config.to_dict(), "pod_energy": energy}
         if q:
             ns = s.shape[1]

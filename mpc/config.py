@@ -136,6 +136,20 @@ class MPCConfig:
     """Solver tolerance (OSQP eps_abs / eps_rel, ...) - tight enough for the plugins to agree to 1e-6."""
     steps: int = 750
     """Control intervals of ``koop mpc`` (the paper's figure: 754)."""
+    terminal: bool = False
+    """Close the horizon with the infinite horizon's cost-to-go x_T'Px_T, P the Riccati solution of the model's
+    (A, B, track Q, R) (``mpc.qp.riccati_terminal``): unconstrained (and with ``rate`` = 0), the MPC is then the
+    model's LQR whatever the horizon,
+    and its plan keeps the closed loop stable on the model past the horizon. Needs a model with a global A
+    (DMD, DMD on time delays, Deep Koopman with its learned A) and ``refit = "model"`` (False: the paper's finite
+    horizon)."""
+    dither: float = 0.0
+    """Exploration: a uniform random input in [-dither, dither] added to the QP's at every interval (clipped to
+    u_max), a function of (``dither_seed``, interval) alone, so that the run repeats and resumes; for runs that
+    gather data for a refit (closed-loop data with no excitation of their own leave the input's gain
+    unidentifiable), never for a run that is scored (0: none)."""
+    dither_seed: int = 0
+    """Seed of the dither's draws."""
 
     def __post_init__(self) -> None:
         _finite("mpc", self)
@@ -166,6 +180,10 @@ class MPCConfig:
             raise ConfigError(f"mpc.u_max = {self.u_max} must lie in (0, 3] (the paper: ~0.42)")
         if not 0 < self.tol < 1e-2:
             raise ConfigError(f"mpc.tol = {self.tol} must lie in (0, 1e-2)")
+        if not 0 <= self.dither <= self.u_max:
+            raise ConfigError(f"mpc.dither = {self.dither} must lie in [0, mpc.u_max = {self.u_max}]")
+        if not isinstance(self.dither_seed, int) or isinstance(self.dither_seed, bool) or self.dither_seed < 0:
+            raise ConfigError(f"mpc.dither_seed = {self.dither_seed!r} must be an integer >= 0")
 
 
 @dataclass(frozen=True)

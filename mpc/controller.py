@@ -25,7 +25,7 @@ import torch
 from learn.linear import clip_spectral_radius, fit_a
 from learn.model import folded
 from mpc.config import MPCConfig
-from mpc.qp import BoxQP, input_weight, qp_parts
+from mpc.qp import BoxQP, input_weight, qp_parts, riccati_terminal, terminal_parts
 from taichi_cfd.errors import ControlError
 from taichi_cfd.policy import Observation, Policy
 
@@ -162,6 +162,10 @@ class MPCPolicy(Policy):
             self._fixed_a = self._fit(np.zeros((cfg.history + 1, k)), np.zeros(cfg.history))
             self._parts(self._fixed_a)
             self.setup_ms = 1e3 * (time.perf_counter() - t0)
+        elif cfg.terminal:
+            raise ControlError(f"mpc.terminal = true needs one global A to solve the Riccati equation on: the "
+                               f"{model.name} model with mpc.refit = {cfg.refit!r} refits A every interval (use "
+                               "DMD, DMD on time delays or Deep Koopman with model.global_a, and mpc.refit = \"model\")")
 
     def refit(self, latents: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """A (k, k) from latents (n + 1, k) and inputs (n,) by the model's fit with the MPC's ridge (a global A: the
@@ -221,7 +225,17 @@ class MPCPolicy(Policy):
         kept while A stays (a global A: the same array every interval)."""
         if self._qp_of is None or not (a is self._qp_of[0] or np.array_equal(a, self._qp_of[0])):
             cfg = self.cfg
-            self._qp_of = (a, qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track))
+            parts = qp_parts(a, self.b, self.c_goal, cfg.horizon, self.weight, self.q, cfg.rate, cfg.track)
+            if cfg.terminal:  # + (x_T - goal)' P (x_T - goal), P the model's infinite-horizon cost-to-go
+                q = cfg.track * (np.eye(len(self.b)) if self.q is None else self.q)  # the stage cost's Q
+                try:  # x_T already carries the stage cost's Q: P - Q closes the horizon
+                    p_term = riccati_terminal(a, self.b, q, self.weight) - q
+                except ValueError as e:
+                    raise ControlError(f"mpc.terminal = true: {e}; set mpc.terminal = false") from None
+                x_goal = np.zeros(len(self.b))
+                x_goal[: len(self.c_goal)] = self.c_goal
+                parts = tuple(x + y for x, y in zip(parts, terminal_parts(a, self.b, x_goal, cfg.horizon, p_term)))
+            self._qp_of = (a, parts)
         return self._qp_of[1]
 
     def linearised(self) -> tuple[np.ndarray, np.ndarray]:
@@ -263,6 +277,9 @@ class MPCPolicy(Policy):
                 ok = 0.0
                 self.prev = np.zeros(self.cfg.horizon)
                 self.failures.append((obs.k, sol.status))
+        if self.cfg.dither > 0:  # exploration: u + U(-dither, dither), the draw a function of (seed, interval)
+            e = np.random.default_rng([self.cfg.dither_seed, int(obs.k)]).uniform(-self.cfg.dither, self.cfg.dither)
+            u = float(np.clip(u + e, -self.cfg.u_max, self.cfg.u_max))
         self.inputs = np.append(self.inputs, u)[-n:]
         return u, {"qp_ms": qp_ms, "controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ok": ok,
                    "cost": cost, "iterations": float(iters)}

@@ -150,6 +150,39 @@ def qp_parts(a: np.ndarray, b: np.ndarray, c_goal: np.ndarray, horizon: int, r: 
     return 2.0 * (h + r * np.eye(horizon)), 2.0 * lin, off, 2.0 * dist
 
 
+def riccati_terminal(a: np.ndarray, b: np.ndarray, q: np.ndarray | None, r: float) -> np.ndarray:
+    """P (n, n), the stabilising solution of the discrete algebraic Riccati equation
+    P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q of the cost sum_t x'Qx + R u^2 on x_{t+1} = A x + B u: the infinite
+    horizon's cost-to-go x'Px. The condensed cost already weighs x_T with Q, so (P - Q) is the terminal weight
+    (``terminal_parts``) that makes the unconstrained MPC the LQR on the model whatever T (``mpc.terminal``). ValueError where (A, B) cannot be stabilised or (A, Q) hides a growing mode."""
+    import scipy.linalg
+
+    n = a.shape[0]
+    q = np.eye(n) if q is None else np.asarray(q, float)
+    try:
+        p = scipy.linalg.solve_discrete_are(a, b.reshape(n, 1), q, np.array([[float(r)]]))
+    except (np.linalg.LinAlgError, ValueError) as e:
+        raise ValueError(f"the Riccati equation of the model's (A, B, Q, R) has no stabilising solution ({e})") from e
+    if not np.all(np.isfinite(p)):
+        raise ValueError("the Riccati equation of the model's (A, B, Q, R) gave a non-finite cost-to-go")
+    return 0.5 * (p + p.T)
+
+
+def terminal_parts(a: np.ndarray, b: np.ndarray, x_goal: np.ndarray, horizon: int, p_term: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What the terminal cost (x_T - x_goal)' P (x_T - x_goal) adds to ``qp_parts``' (H, L, l, D), x_T = A^T x_0 +
+    G_T u + P_T d: G_T (n, T) = [A^{T-1} b .. A b, b], P_T = sum_{i<T} A^i (a constant disturbance d); the same
+    factor 2 as there."""
+    n = a.shape[0]
+    g_t, power = np.empty((n, horizon)), np.eye(n)
+    for t in range(horizon - 1, -1, -1):
+        g_t[:, t] = power @ b
+        power = a @ power
+    p_t = disturbance_matrix(a, horizon)[0][-n:]  # sum_{i<T} A^i
+    pg = p_term @ g_t  # (n, T)
+    return 2.0 * (g_t.T @ pg), 2.0 * (pg.T @ power), -2.0 * (pg.T @ x_goal), 2.0 * (pg.T @ p_t)
+
+
 def disturbance_matrix(a: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """(P (T k, k), dP (T k, k)): the states' response S = P d to a constant disturbance d in
     c_{t+1} = A c_t + B u_t + d, P_t = sum_{i=0..t} A^i (state c_{t+1}), and its steps dP_t = A^t

@@ -103,6 +103,40 @@ def test_an_episode_listed_twice_weighs_its_runs_twice_with_its_frames_in_memory
     assert same < once - 1e-3, (same, once)  # twice e1's weight: nearer e1's system, the test's
 
 
+def _scaled(ep, factor):
+    """The same linear system at ``factor`` times the amplitude: deviation and inputs scaled alike."""
+    return EpisodeArrays(path=None, frames=(1.0 + factor * (ep.frames - 1.0)).astype(np.float32),
+                         u=(factor * ep.u).astype(np.float32), channels=ep.channels, content_hash=ep.content_hash)
+
+
+def test_the_relative_fit_weighs_small_deviations_as_much_as_large_ones(tmp_path):
+    """train.relative: rows weighted by 1 / (|a_t|^2 + f^2 mean|a|^2). An exact system is recovered all the same;
+    on two systems, one (input gain 1) in one episode at full amplitude and one (gain 2) in three at 1 % of it, the
+    plain fit is the large deviations' system (their squared errors 10^4 times the others'), the relative fit counts
+    the small ones by their three times as many transitions and predicts the small system better."""
+    cls, cfg, split, norm, meta = _fit("hdmd", 1, None)
+    rel = replace(cfg, train=replace(cfg.train, relative=0.01))
+    test = _delayed_episode(seed=1)
+    frames, u = torch.from_numpy(test.frames[None, 100:165]), torch.from_numpy(test.u[None, 100:165])
+    exact = cls.fit_new(rel, [_delayed_episode()], split, norm, meta, tmp_path / "exact")[0]
+    pred = predict(exact, frames, u, history=16, steps=64)
+    assert float((pred - frames[:, :64]).abs().sum() / (frames[:, :64] - 1.0).abs().sum()) < 1e-3
+    data = [_delayed_episode(seed=0)] + [_scaled(_delayed_episode(seed=3 + j, gain=2.0), 0.01) for j in range(3)]
+    test = _scaled(_delayed_episode(seed=2, gain=2.0), 0.01)
+    frames, u = torch.from_numpy(test.frames[None, 100:165]), torch.from_numpy(test.u[None, 100:165])
+    split4 = split_windows([N] * 4, window=33, stride=1, fractions=cfg.train.fractions)
+    err = {}
+    for name, c in (("plain", cfg), ("relative", rel)):
+        c = replace(c, train=replace(c.train, ridge=1e-6))
+        model = cls.fit_new(c, data, split4, norm, meta, tmp_path / name)[0]
+        pred = predict(model, frames, u, history=16, steps=64)
+        err[name] = float((pred - frames[:, :64]).abs().sum() / (frames[:, :64] - 1.0).abs().sum())
+    assert err["relative"] < 0.75 * err["plain"], err  # measured: 0.32 against 0.47
+    for bad in (-0.1, float("nan"), 2e3):
+        with pytest.raises(ConfigError, match="train.relative"):
+            TrainConfig(relative=bad)
+
+
 def test_a_closed_form_fit_uses_the_validation_frames_unless_it_selects_on_them(tmp_path):
     """DMD and the delay model select nothing on the validation frames: fit_new fits on train + val (the same
     matrices as ``fit`` on those frames, not on the training frames alone) and says so; the rollout

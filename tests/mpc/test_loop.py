@@ -68,6 +68,37 @@ def test_refit_from_the_buffer_equals_fit_dynamics(tiny):
     assert np.allclose(d, np.mean([c[j + 1] - a_model @ c[j] - b * uu[j] for j in range(6)], axis=0), atol=1e-12)
 
 
+def test_the_dither_adds_a_bounded_draw_of_seed_and_interval_alone(tiny):
+    """mpc.dither: u = clip(u_QP + e_k), e_k ~ U(-dither, dither) a function of (dither_seed, k) only, recorded in
+    the delay state's inputs; the same seed gives the same inputs after a fresh start, another seed others."""
+    from taichi_cfd.config import ConfigError
+
+    model = load_model(tiny / "model")
+    with open_episode(tiny / "goal.h5") as g:
+        goal = g.snapshots[-1]
+
+    def inputs(**kw):
+        pol = MPCPolicy(model, goal, MPCConfig(horizon=6, history=6, **kw))
+        with open_episode(tiny / "start.h5") as ep:
+            us = [pol.act(Observation(k, float(ep.t[k]), ep.snapshots[k], ep.probes[k], 0.0, 0.0, None))[0]
+                  for k in range(12)]
+        assert np.allclose(pol.inputs, us[-6:])  # what was applied is what the plan's state holds
+        return np.array(us)
+
+    plain, a, b, c = inputs(), inputs(dither=0.05, dither_seed=1), inputs(dither=0.05, dither_seed=1), inputs(
+        dither=0.05, dither_seed=2)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    e = a[:6] - plain[:6]  # the buffer fills with u = 0: the draws alone
+    assert np.all(np.abs(e) <= 0.05) and np.abs(e).max() > 0.01
+    assert np.allclose(e, [np.random.default_rng([1, k]).uniform(-0.05, 0.05) for k in range(6)])
+    for bad in ({"dither": -0.1}, {"dither": 0.5}, {"dither_seed": -1}):
+        with pytest.raises(ConfigError, match="mpc.dither"):
+            MPCConfig(**bad)
+    # mpc.terminal needs one global A: the tiny Deep Koopman model refits A every interval
+    with pytest.raises(ControlError, match="mpc.terminal = true needs one global A"):
+        MPCPolicy(model, goal, MPCConfig(horizon=6, history=6, terminal=True))
+
+
 def test_the_folded_encoder_equals_the_model_s_encode_to_round_off(tiny, tmp_path):
     """The MPC encodes each frame with the network's encoder, each BatchNorm after a convolution folded in:
     the same latents as ``model.encode`` to fp32 round-off; DMD keeps its own (linear) encode."""

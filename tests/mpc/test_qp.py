@@ -206,3 +206,42 @@ def test_a_cost_on_the_leading_coordinates_gives_the_full_condensing_s_matrices_
                                                            rel=1e-9)
     with pytest.raises(ValueError, match="past the first 2"):
         qp_parts(a, b, cg, T, 0.3, q + np.eye(K), out=m)
+
+
+def test_the_terminal_cost_makes_the_unconstrained_mpc_the_lqr_whatever_the_horizon():
+    """mpc.terminal: P from ``riccati_terminal`` solves the DARE (residual ~0) of an unstable oscillator; with
+    x_T'(P - Q)x_T closing the horizon (whose last stage already weighs x_T by Q) the unconstrained MPC's first input is python-control's dlqr gain for T = 1, 3
+    and 12, the closed loop's poles inside the unit circle; and the cost with a goal and a disturbance equals
+    the one simulated."""
+    import control
+
+    from mpc.qp import qp_parts, riccati_terminal, terminal_parts
+
+    th = 0.4
+    a = 1.08 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])  # growing 8 % a step
+    b, q, r = np.array([0.3, 0.1]), np.diag([1.0, 0.5]), 0.7
+    p = riccati_terminal(a, b, q, r)
+    resid = a.T @ p @ a - a.T @ p @ np.outer(b, b) @ p @ a / (r + b @ p @ b) + q - p
+    assert np.abs(resid).max() < 1e-10 * np.abs(p).max()
+    k_lqr = control.dlqr(a, b[:, None], q, np.array([[r]]))[0][0]
+    assert np.abs(np.linalg.eigvals(a - np.outer(b, k_lqr))).max() < 1
+    zero = np.zeros(2)
+    for horizon in (1, 3, 12):
+        h, lin, off, dist = (x + y for x, y in zip(qp_parts(a, b, zero, horizon, r, q),
+                                                   terminal_parts(a, b, zero, horizon, p - q)))
+        k_mpc = np.linalg.solve(h, lin)[0]  # u_0 = -e_1' H^-1 L x_0
+        assert np.allclose(k_mpc, k_lqr, rtol=1e-8, atol=1e-10), (horizon, k_mpc, k_lqr)
+    # the terminal term of the cost by hand: (x_T - g)'P(x_T - g), x_T = A^T x0 + sum A^{T-1-t} (b u_t + d)
+    rng = np.random.default_rng(0)
+    x0, g, d, u, horizon = rng.normal(size=2), rng.normal(size=2), rng.normal(size=2), rng.normal(size=4), 4
+    ht, lt, ot, dt = terminal_parts(a, b, g, horizon, p)
+    x = x0.copy()
+    for t in range(horizon):
+        x = a @ x + b * u[t] + d
+    want = (x - g) @ p @ (x - g)
+    # the quadratic 0.5 u'Hu + (L x0 + l + D d)'u + const: its u-dependent part matched, const from u = 0
+    x_free = np.linalg.matrix_power(a, horizon) @ x0 + sum(np.linalg.matrix_power(a, i) @ d for i in range(horizon))
+    const = (x_free - g) @ p @ (x_free - g)
+    assert np.isclose(0.5 * u @ ht @ u + (lt @ x0 + ot + dt @ d) @ u + const, want, rtol=1e-10)
+    with pytest.raises(ValueError, match="Riccati"):  # an unstable mode the input cannot reach
+        riccati_terminal(np.diag([1.2, 0.5]), np.array([0.0, 1.0]), np.eye(2), 1.0)

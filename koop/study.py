@@ -102,6 +102,10 @@ class StudyOptions:
     # wake the model has not seen; its own folders and row, beside the plain aggregation's)
     aggregate_weight: int = 1  # every round's MPC episode stands this many times in the rounds' data (the refit
     # weighs the controlled flow's transitions so against the campaign's; folders ``*_w{n}`` when not 1)
+    aggregate_dither: float = 0.0  # > 0: each round also runs its MPC with a seeded uniform dither in [-e, e]
+    # (mpc.dither; repeat j's seeds 1000 j + round) and that run joins the rounds' data, so that the refit sees the
+    # input's effect near the calmed flow, where the plain MPC's input is a function of the state; the plain run
+    # still scores the round (folders ``*_d{e}``)
     centre: bool = False  # the rounds' delay model fitted about the Re's base flow (train.centre; goal "base"):
     # the goal is then the model's fixed point, not a state it must hold with a steady rotation
     repeats: int = 1  # independent repeats of the aggregation, each picked and reported alone (the worst decides)
@@ -142,6 +146,13 @@ class StudyOptions:
         if not (isinstance(self.aggregate_weight, int) and 1 <= self.aggregate_weight <= 100):
             raise ConfigError(f"study: aggregate_weight = {self.aggregate_weight!r} must be an integer in 1..100 (the "
                               "times each MPC episode stands in the rounds' data)")
+        if not (isinstance(self.aggregate_dither, (int, float)) and not isinstance(self.aggregate_dither, bool)
+                and 0 <= self.aggregate_dither <= 0.42):
+            raise ConfigError(f"study: aggregate_dither = {self.aggregate_dither!r} must be a number in [0, 0.42] (the "
+                              "dither's amplitude on the rounds' data runs; 0: none)")
+        if self.aggregate_dither and self.aggregate_model != "hdmd":
+            raise ConfigError("study: aggregate_dither adds dithered runs to the rounds' refits: it needs "
+                              "aggregate_model = \"hdmd\"")
         if self.expert_epochs < 0 or self.aggregate_rounds < 0:
             raise ConfigError(f"study: expert_epochs = {self.expert_epochs} and aggregate_rounds = "
                               f"{self.aggregate_rounds} must be >= 0 (0: no such row)")
@@ -464,7 +475,8 @@ class Study:
         data = [folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5", *expert]
         w = o.aggregate_weight
         x = ("_expert" if expert else "") + (f"_w{w}" if w != 1 else "") + ("_centred" if o.centre else "") + \
-            ("_held" if o.held_out else "") + (f"_rep{rep}" if rep else "")
+            ("_held" if o.held_out else "") + (f"_d{o.aggregate_dither:g}" if o.aggregate_dither else "") + \
+            (f"_rep{rep}" if rep else "")
         final, x_mpc = self.final_mpc(mc)
         out = folder / (("aggregate_hdmd" if hdmd_kind(o) else "aggregate") + x) if s == 0 else \
             folder / f"seed{s}" / f"aggregate{x}"
@@ -478,7 +490,8 @@ class Study:
             for n, lr in enumerate(o.aggregate_lr or (None,)):
                 branch = aggregate(cfg, learn, replace(mc, disturbance=False), data, model, g_path, start, g_out,
                                    o.aggregate_rounds, stages=self.stages, progress=self.progress,
-                                   name=g_tag, cache=folder / "reference", lr=lr, weight=w, lead=lead)
+                                   name=g_tag, cache=folder / "reference", lr=lr, weight=w, lead=lead,
+                                   dither=o.aggregate_dither, dither_seed=1000 * rep)
                 rounds += branch if n == 0 else branch[1:]  # a goal's round 0 (the seed's own model): once
         pick = min(rounds, key=lambda r: (margin(r.lift_ratio, r.residual_ratio), r.round))
         picked_goal = next(g for g, p in goals.items() if str(p) == pick.goal)
@@ -620,7 +633,7 @@ class AggregationRound:
 def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, start: Path, out: Path, rounds: int,
               epochs: int = 1, stages: Stages | None = None, progress: bool = True, name: str | None = None,
               cache: Path | None = None, lr: float | None = None, weight: int = 1,
-              lead: float = 0.0) -> list[AggregationRound]:
+              lead: float = 0.0, dither: float = 0.0, dither_seed: int = 0) -> list[AggregationRound]:
     """Data aggregation in closed loop (DAgger-like): round j runs MPC with model_j from ``start`` for
     ``mc.steps`` intervals, adds its episode to the training data, and fine-tunes model_{j+1} from
     model_j on ``data`` + every MPC episode so far for ``epochs`` epochs (at ``lr``, default train.lr) -
@@ -632,6 +645,8 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     on the same data instead (no init, no epochs). ``weight`` w: every MPC episode stands w times in the data (a
     refit weighs its transitions w times against ``data``'s, a fine-tune sees its windows w times an epoch).
     ``lead``: the rounds' runs start that many D/U after ``start``'s final state (``sim.lead``; 0: at it).
+    ``dither`` e > 0: round j also runs its MPC with ``mpc.dither`` = e (seed ``dither_seed`` + j; OUT/round{j}/data),
+    and that run, not the plain one, joins the data; the plain run scores the round.
     Returns the rounds (round ``rounds`` is the final model's run)."""
     if not all(isinstance(n, int) and n >= 1 for n in (rounds, epochs, weight)):
         raise ConfigError(f"aggregation: rounds = {rounds!r}, epochs = {epochs!r} and weight = {weight!r} must be "
@@ -651,7 +666,15 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
                    [run_dir / "summary.json"],
                    lambda: run_mpc(cfg, mc, model, goal, start, run_dir, progress=progress,
                                    cache=cache or Path(out) / "reference", figures=False).to_dict(), code="control")
-        episodes.append(run_dir / "episode.h5")
+        if dither and j < rounds:  # the data run: the same MPC and start, its input dithered
+            data_dir, dm = run_dir.parent / "data", replace(mc, dither=dither, dither_seed=dither_seed + j)
+            stages.run(f"{name if j == 0 else tag}_round{j}_data", {"mpc": dm.__dict__, **at}, [model, goal, start],
+                       [data_dir / "summary.json"],
+                       lambda: run_mpc(cfg, dm, model, goal, start, data_dir, progress=progress,
+                                       cache=cache or Path(out) / "reference", figures=False).to_dict(), code="control")
+            episodes.append(data_dir / "episode.h5")
+        else:
+            episodes.append(run_dir / "episode.h5")
         nxt = branch / f"round{j}" / "model"
         if j < rounds:
             init = None if lc.model.kind in CLOSED_FORM else model  # a refit, or a fine-tune from model_j

@@ -93,6 +93,8 @@ class StudyConfig:
     """The rounds' data also hold the best P-law's runs (a row of its own)."""
     aggregate_weight: int = 1
     """Times each round's MPC episode stands in the rounds' data, 1..100."""
+    aggregate_dither: float = 0.0
+    """> 0: each round's MPC also runs with a seeded dither in [-e, e] (mpc.dither) and that run joins the data; the plain run scores the round."""
     bound: float | None = None
     """A second, labelled table with every controller within |u| <= bound (leave it out: none)."""
     centre: bool = False

@@ -135,6 +135,39 @@ def test_the_aggregation_refits_the_delay_model_on_a_branch_per_goal_and_picks_o
     assert a["verdict"] in ("suppresses", "lift cancelled, wake still sheds", "does not suppress")
 
 
+def test_dithered_rounds_refit_on_their_dithered_runs_and_are_scored_by_the_plain_ones(tiny_study, tmp_path, taichi):
+    """``aggregate_dither = e``: round j runs its MPC twice from the same start, plain (its score) and with the
+    dither of seed 1000 rep + j (``round{j}/data``); the refit sees the dithered run and not the plain one, whose
+    inputs differ from it by at most e; in folders ``*_d{e}``, and cached on a rerun."""
+    from koop.study import Study, StudyOptions
+    from taichi_cfd.datafile import open_episode
+
+    re60, k, demo = re60_copy(tiny_study, tmp_path)
+    opts = StudyOptions(aggregate_rounds=1, aggregate_model="hdmd", aggregate_dither=0.05)
+    study = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
+    (a,) = run_on_pool(study, study.aggregated, k, re60, demo)["per_seed"]
+    branch = re60 / "aggregate_hdmd_d0.05"
+    assert [Path(r["run"]) for r in a["rounds"]] == [branch / "round0" / "mpc", branch / "round1" / "mpc"]
+    assert not (branch / "round1" / "data").exists()  # the last round is not refitted on
+    files = json.loads((branch / "round0" / "model" / "model.json").read_text())["data"]["files"]
+    assert str(branch / "round0" / "data" / "episode.h5") in files and str(branch / "round0" / "mpc" / "episode.h5") not in files
+    with open_episode(branch / "round0" / "mpc" / "episode.h5") as plain, open_episode(branch / "round0" / "data" / "episode.h5") as dith:
+        du = dith.u - plain.u
+        h = k.control.mpc.history
+        assert np.all(du[:h] != 0) and np.abs(du[:h]).max() <= 0.05  # the buffer's u = 0 plus the draws alone
+        assert np.allclose(du[:h], [np.random.default_rng([0, i]).uniform(-0.05, 0.05) for i in range(h)])
+    summary = json.loads((branch / "round0" / "mpc" / "summary.json").read_text())
+    assert a["rounds"][0]["residual_ratio"] == summary["residual_ratio"]
+    stamp = (branch / "round0" / "data" / "episode.h5").stat().st_mtime_ns
+    study2 = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
+    run_on_pool(study2, study2.aggregated, k, re60, demo)
+    assert (branch / "round0" / "data" / "episode.h5").stat().st_mtime_ns == stamp  # cached
+    with pytest.raises(ConfigError, match="aggregate_dither"):
+        StudyOptions(aggregate_dither=0.5, aggregate_model="hdmd")
+    with pytest.raises(ConfigError, match="aggregate_dither"):
+        StudyOptions(aggregate_dither=0.05)  # a Deep Koopman aggregation
+
+
 def test_the_aggregation_with_the_best_plaws_runs_refits_on_them_in_folders_of_its_own(tiny_study, tmp_path, taichi):
     """``aggregate_expert = true``: the best P-law's phase runs join every round's data (here the delay model's
     closed-form refit), in ``aggregate_hdmd_expert`` and its own row, beside the plain aggregation's; with

@@ -660,19 +660,20 @@ def aggregate(cfg, learn_cfg, mc, data: list[Path], model: Path, goal: Path, sta
     branch, tag = (Path(out), name) if lr is None else (Path(out) / f"lr{lr:g}", f"{name}_lr{lr:g}")
     episodes: list[Path] = []
     done: list[AggregationRound] = []
+    def closed_loop(stage: str, m, model: Path, run_dir: Path) -> dict:  # one cached MPC run of a round
+        return stages.run(stage, {"mpc": m.__dict__, **at}, [model, goal, start], [run_dir / "summary.json"],
+                          lambda: run_mpc(cfg, m, model, goal, start, run_dir, progress=progress,
+                                          cache=cache or Path(out) / "reference", figures=False).to_dict(),
+                          code="control")
+
     for j in range(rounds + 1):
         run_dir = (Path(out) / "round0" if j == 0 else branch / f"round{j}") / "mpc"  # round 0: the given model
-        r = stages.run(f"{name if j == 0 else tag}_round{j}_mpc", {"mpc": mc.__dict__, **at}, [model, goal, start],
-                   [run_dir / "summary.json"],
-                   lambda: run_mpc(cfg, mc, model, goal, start, run_dir, progress=progress,
-                                   cache=cache or Path(out) / "reference", figures=False).to_dict(), code="control")
+        stage = f"{name if j == 0 else tag}_round{j}"
+        r = closed_loop(f"{stage}_mpc", mc, model, run_dir)
         if dither and j < rounds:  # the data run: the same MPC and start, its input dithered
-            data_dir, dm = run_dir.parent / "data", replace(mc, dither=dither, dither_seed=dither_seed + j)
-            stages.run(f"{name if j == 0 else tag}_round{j}_data", {"mpc": dm.__dict__, **at}, [model, goal, start],
-                       [data_dir / "summary.json"],
-                       lambda: run_mpc(cfg, dm, model, goal, start, data_dir, progress=progress,
-                                       cache=cache or Path(out) / "reference", figures=False).to_dict(), code="control")
-            episodes.append(data_dir / "episode.h5")
+            dm = replace(mc, dither=dither, dither_seed=dither_seed + j)
+            closed_loop(f"{stage}_data", dm, model, run_dir.parent / "data")
+            episodes.append(run_dir.parent / "data" / "episode.h5")
         else:
             episodes.append(run_dir / "episode.h5")
         nxt = branch / f"round{j}" / "model"

@@ -139,10 +139,9 @@ class MPCConfig:
     terminal: bool = False
     """Close the horizon with the infinite horizon's cost-to-go x_T'Px_T, P the Riccati solution of the model's
     (A, B, track Q, R) (``mpc.qp.riccati_terminal``): unconstrained (and with ``rate`` = 0), the MPC is then the
-    model's LQR whatever the horizon,
-    and its plan keeps the closed loop stable on the model past the horizon. Needs a model with a global A
-    (DMD, DMD on time delays, Deep Koopman with its learned A) and ``refit = "model"`` (False: the paper's finite
-    horizon)."""
+    model's LQR whatever the horizon, and its plan keeps the closed loop stable on the model past the horizon.
+    Needs a model with a global A (DMD, DMD on time delays, Deep Koopman with its learned A) and ``refit =
+    "model"`` (False: the paper's finite horizon)."""
     dither: float = 0.0
     """Exploration: a uniform random input in [-dither, dither] added to the QP's at every interval (clipped to
     u_max), a function of (``dither_seed``, interval) alone, so that the run repeats and resumes; for runs that

@@ -232,9 +232,8 @@ class MPCPolicy(Policy):
                     p_term = riccati_terminal(a, self.b, q, self.weight) - q
                 except ValueError as e:
                     raise ControlError(f"mpc.terminal = true: {e}; set mpc.terminal = false") from None
-                x_goal = np.zeros(len(self.b))
-                x_goal[: len(self.c_goal)] = self.c_goal
-                parts = tuple(x + y for x, y in zip(parts, terminal_parts(a, self.b, x_goal, cfg.horizon, p_term)))
+                term = terminal_parts(a, self.b, self.c_goal, cfg.horizon, p_term)  # c_goal: the whole state's
+                parts = tuple(x + y for x, y in zip(parts, term))
             self._qp_of = (a, parts)
         return self._qp_of[1]
 

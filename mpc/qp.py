@@ -154,7 +154,8 @@ def riccati_terminal(a: np.ndarray, b: np.ndarray, q: np.ndarray | None, r: floa
     """P (n, n), the stabilising solution of the discrete algebraic Riccati equation
     P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q of the cost sum_t x'Qx + R u^2 on x_{t+1} = A x + B u: the infinite
     horizon's cost-to-go x'Px. The condensed cost already weighs x_T with Q, so (P - Q) is the terminal weight
-    (``terminal_parts``) that makes the unconstrained MPC the LQR on the model whatever T (``mpc.terminal``). ValueError where (A, B) cannot be stabilised or (A, Q) hides a growing mode."""
+    (``terminal_parts``) that makes the unconstrained MPC the LQR on the model whatever T (``mpc.terminal``).
+    ValueError where (A, B) cannot be stabilised or (A, Q) hides a growing mode."""
     import scipy.linalg
 
     n = a.shape[0]

@@ -11,6 +11,7 @@ import typer
 from koop.console import (QUICK, ConfigOpt, JsonOpt, QuietOpt, ResumeOpt, SchedulerOpt, SetOpt,
                           StartOpt, StartsOpt, WorkersOpt, done, err, init, init_torch, load, log, rows)
 from mpc import DEFAULT_START
+from taichi_cfd.errors import ConfigError
 
 BaseOpt = Annotated[Optional[Path], typer.Option("--base", help="The Re's base flow (koop sim --base-flow), for the drag "
                                                 "share and the 'stabilised' verdict [koop mpc: the goal, if it is one].")]
@@ -90,6 +91,9 @@ def mpc_probes(
                                              "(it must have recorded the probes; repeatable).")],
     probe: Annotated[Optional[list[str]], typer.Option("--probe", help="A probe the MPC sees: d*, d*/2, 2d* or X,Y "
                                                        "in D (repeatable; default: the config's probes).")] = None,
+    qr: Annotated[Optional[int], typer.Option("--qr", min=1, help="Place N probes by QR pivoting on the first N "
+                                              "POD modes of v in the --data episodes (points of their observation "
+                                              "grid; learn.placement), in place of --probe.")] = None,
     base: BaseOpt = None,
     start: StartOpt = DEFAULT_START,
     config: ConfigOpt = QUICK,
@@ -106,7 +110,16 @@ def mpc_probes(
 
     project = load(config, set_)
     init(project)
+    if qr and probe:
+        raise ConfigError("koop mpc probes: give --probe or --qr, not both")
     xy = [parse_probe(p) for p in probe] if probe else None
+    if qr:
+        from learn.placement import qr_sensors
+
+        try:
+            xy = qr_sensors(list(data), r=qr, channel="v", count=qr).tolist()
+        except ValueError as e:  # a grid that differs between files, r above the data's rank
+            raise ConfigError(f"--qr {qr}: {e}") from None
     r = run_closed_loop("probe_mpc", project.sim, start, out_dir, starts, workers=workers, progress=not quiet,
                         pc=project.control.probe_mpc, files=list(data), base=base, probes=xy)
     rows(*closed_loop_rows("probe_mpc", r))

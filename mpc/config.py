@@ -300,10 +300,19 @@ class ProbeMPCConfig:
     """CasADi QP solver plug-in (as mpc.plugin)."""
     steps: int = 400
     """Control intervals of a closed loop."""
+    dither: float = 0.0
+    """Exploration, as mpc.dither: U(-dither, dither) added to the QP's input every interval (clipped to u_max), a
+    function of (``dither_seed``, interval) alone; for runs that gather data for a refit, never for a scored run."""
+    dither_seed: int = 0
+    """Seed of the dither's draws."""
 
     def __post_init__(self):
         _integers("probe_mpc", self, delays=1, horizon=1, steps=1)
         _positive("probe_mpc", self, "r", "ridge", "u_max")
+        if not 0 <= self.dither <= self.u_max:
+            raise ConfigError(f"probe_mpc.dither = {self.dither} must lie in [0, probe_mpc.u_max = {self.u_max}]")
+        if not isinstance(self.dither_seed, int) or isinstance(self.dither_seed, bool) or self.dither_seed < 0:
+            raise ConfigError(f"probe_mpc.dither_seed = {self.dither_seed!r} must be an integer >= 0")
         if self.channel not in PROBE_CHANNELS:
             raise ConfigError(f"probe_mpc.channel = {self.channel!r} is not one of {', '.join(PROBE_CHANNELS)}")
         if self.plugin not in PLUGINS:

@@ -36,6 +36,7 @@ from mpc.loop import ClosedLoopRun, checked_start, loop_config, qp_costs, run_lo
 from mpc.qp import BoxQP, prediction_matrices
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
+from taichi_cfd.observation import velocity
 from taichi_cfd.policy import Observation, Policy
 from taichi_cfd.resources import check_output_folder
 
@@ -84,27 +85,54 @@ class ProbeModel:
         return self.theta.shape[0]
 
 
-def probe_columns(ep_xy: np.ndarray, want: np.ndarray, path) -> list[int]:
-    """The indices of the probes ``want`` (P, 2) among a file's ``ep_xy``, or a clear refusal."""
-    cols = []
-    for x, y in want:
-        hit = np.flatnonzero(np.all(np.abs(np.asarray(ep_xy) - (x, y)) < 1e-9, axis=1))
-        if not len(hit):
-            raise DataFileError(f"{path}: records no probe at ({x:g}, {y:g}) D (its probes: "
-                                f"{np.asarray(ep_xy).tolist()}); record episodes with that [observation] probe")
-        cols.append(int(hit[0]))
-    return cols
+def grid_node(ep, x: float, y: float) -> tuple[int, int] | None:
+    """(i, j) of the episode's observation-grid node at (x, y) D (row i at y_i, column j at x_j), or None."""
+    h, w = (int(v) for v in ep.attrs["grid_shape"])
+    x0, x1, y0, y1 = (float(v) for v in ep.attrs["grid_extent"])
+    j, i = (x - x0) / (x1 - x0) * (w - 1), (y - y0) / (y1 - y0) * (h - 1)
+    if min(i, j) < -1e-6 or i > h - 1 + 1e-6 or j > w - 1 + 1e-6 or max(abs(i - round(i)), abs(j - round(j))) > 1e-6:
+        return None
+    return int(round(i)), int(round(j))
+
+
+def probe_series(ep, want: np.ndarray, path) -> np.ndarray:
+    """(N, P, 2) velocities (u, v) / U at the points ``want`` (P, 2) over an episode's N intervals: the recorded
+    probe where the file has one, else - for a node of its observation grid - the snapshot there. A snapshot is
+    the same bilinear read of the solver's fields at that point (in the conservative channels u = mx / rho,
+    v = my / rho, which differ from the read of u by O(Ma^2) of the fluctuation), so probes picked on the grid
+    (``learn.placement``) can be fitted on episodes recorded before they were chosen. Other points: a refusal."""
+    ep_xy, out, grid = np.asarray(ep.probe_xy, float).reshape(-1, 2), [], None
+    for x, y in np.asarray(want, float).reshape(-1, 2):
+        hit = np.flatnonzero(np.all(np.abs(ep_xy - (x, y)) < 1e-9, axis=1))
+        if len(hit):
+            out.append(np.asarray(ep.probes[:, int(hit[0])], np.float64))
+            continue
+        node = grid_node(ep, x, y) if x * x + y * y > 0.25 else None  # inside the cylinder: the free stream
+        if node is None:
+            raise DataFileError(f"{path}: records no probe at ({x:g}, {y:g}) D and it is no node of the observation "
+                                f"grid (its probes: {ep_xy.tolist()}); record episodes with that [observation] probe "
+                                "or pick grid points (learn.placement)")
+        if grid is None:  # the velocity channels once per file: (N, k, H, W)
+            names = [c for c in ep.channels if c in ("rho", "ux", "uy", "mx", "my")]
+            grid = names, np.asarray(ep.snapshots[:, [ep.channels.index(c) for c in names]], np.float64)
+        vel = [velocity(grid[1][:, :, node[0], node[1]][:, :, None, None], grid[0], a) for a in ("x", "y")]
+        if vel[0] is None or vel[1] is None:
+            raise DataFileError(f"{path}: its channels {ep.channels} give no velocity at ({x:g}, {y:g}) D; record "
+                                "that probe")
+        out.append(np.stack([v.reshape(-1) for v in vel], axis=-1))
+    return np.stack(out, axis=1)
 
 
 def fit(files: list[Path], probe_xy, pc: ProbeMPCConfig, y_base: np.ndarray | None = None) -> ProbeModel:
-    """``fit_arrays`` on every file (episodes that recorded ``probe_xy``)."""
+    """``fit_arrays`` on every file (episodes that recorded ``probe_xy`` or hold them as grid nodes:
+    ``probe_series``)."""
     if isinstance(files, (str, Path)) or not files:
         raise ConfigError(f"probe MPC: files must be a non-empty list of episode files (.h5), got {files!r}")
     want = np.asarray(probe_xy, dtype=float).reshape(-1, 2)
     ys, us = [], []
     for f in files:
         with open_episode(f) as ep:
-            ys.append(measure(np.asarray(ep.probes)[:, probe_columns(ep.probe_xy, want, f)], pc.channel))
+            ys.append(measure(probe_series(ep, want, f), pc.channel))
             us.append(np.asarray(ep.u, dtype=np.float64))
     return fit_arrays(ys, us, want, pc, y_base)
 
@@ -183,6 +211,9 @@ class ProbeMPCPolicy(Policy):
         u = float(sol.u[0]) if sol.ok else 0.0
         self.u_prev = sol.u if sol.ok else np.zeros_like(self.u_prev)
         cost = float(0.5 * sol.u @ self.hess @ sol.u + lin @ sol.u) if sol.ok else float("nan")
+        if self.pc.dither > 0:  # exploration (mpc.dither): the draw a function of (seed, interval); the state sees it
+            e = np.random.default_rng([self.pc.dither_seed, int(obs.k)]).uniform(-self.pc.dither, self.pc.dither)
+            u = float(np.clip(u + e, -self.pc.u_max, self.pc.u_max))
         return self._done(u, t0, sol.ms, sol.ok, cost)
 
     def _done(self, u: float, t0: float, qp_ms: float, ok: bool, cost: float) -> tuple[float, dict[str, float]]:
@@ -217,8 +248,7 @@ def goal_values(cfg: Config, base: Path | None, probe_xy: np.ndarray, channel: s
     if base is None:
         return np.zeros(m) if channel == "v" else np.tile([1.0, 0.0], len(probe_xy))
     with open_episode(base) as ep:
-        cols = probe_columns(ep.probe_xy, probe_xy, base)
-        return measure(np.asarray(ep.probes)[-1, cols], channel)
+        return measure(probe_series(ep, probe_xy, base)[-1], channel)
 
 
 def run_probe_mpc(cfg: Config, pc: ProbeMPCConfig, files: list[Path], start: Path, out_dir: Path,

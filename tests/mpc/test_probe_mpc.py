@@ -76,6 +76,30 @@ def test_the_probe_mpc_brings_an_unstable_oscillator_to_its_goal():
     assert abs(np.linalg.matrix_power(A, 150) @ [0.5, -0.3] @ C) > 10  # uncontrolled it grows
 
 
+def test_the_probe_mpc_dither_is_a_bounded_draw_of_seed_and_interval_alone():
+    """probe_mpc.dither: u = clip(u_QP + e_k), e_k ~ U(-dither, dither) a function of (dither_seed, k) only; the
+    delay state holds the input applied; the same seed repeats, another seed differs."""
+    rng = np.random.default_rng(1)
+    us = [rng.uniform(-0.4, 0.4, 400)]
+    ys = [simulate(rng.standard_normal(2), us[0])[:, None]]
+
+    def inputs(**kw):
+        pc = ProbeMPCConfig(delays=2, horizon=10, r=1e-3, ridge=1e-12, **kw)
+        policy = ProbeMPCPolicy(fit_arrays(ys, us, np.array([[2.14, 0.02]]), pc), np.zeros(1), pc)
+        out = []
+        for k in range(30):  # the same measurements every time: the inputs differ by the dither alone
+            out.append(policy.act(Observation(k, 0.5 * k, None, np.array([[0.0, 0.3 * np.cos(k)]]), 0.0, 0.0,
+                                              None))[0])
+            assert policy.us[0] == out[-1]  # the state's newest input is the one applied
+        return np.array(out)
+
+    plain, a, b, c = inputs(), inputs(dither=0.05, dither_seed=1), inputs(dither=0.05, dither_seed=1), inputs(
+        dither=0.05, dither_seed=2)
+    assert np.array_equal(a, b) and not np.allclose(a, c) and np.abs(a).max() <= 0.42
+    assert 0 < np.abs(a[1:] - plain[1:]).max()  # the draws act (the states differ after the first)
+    assert np.abs(a[0] - plain[0]) <= 0.05  # the first interval: the same state, only the draw between them
+
+
 def test_the_centred_fit_makes_the_base_values_a_fixed_point():
     """``probe_mpc.centre``: data of the oscillator about an equilibrium y_b = 0.7 (y = 0.7 + C x); the centred fit
     (no free offset) gives the model y_b -> y_b under u = 0 exactly, and predicts the data as well as the affine fit."""
@@ -100,7 +124,8 @@ def test_the_centred_fit_makes_the_base_values_a_fixed_point():
 
 @pytest.mark.parametrize("bad, match", [({"delays": 0}, "delays"), ({"r": 0.0}, "probe_mpc.r"),
                                         ({"channel": "p"}, "channel"), ({"plugin": "hpipm"}, "plugin"),
-                                        ({"horizon": True}, "horizon")])
+                                        ({"horizon": True}, "horizon"), ({"dither": -0.1}, "probe_mpc.dither"),
+                                        ({"dither": 0.5}, "probe_mpc.dither"), ({"dither_seed": -1}, "dither_seed")])
 def test_probe_mpc_config_refuses_bad_values(bad, match):
     with pytest.raises(ConfigError, match=match):
         ProbeMPCConfig(**bad)
@@ -135,3 +160,42 @@ def test_koop_mpc_probes_runs_from_one_probe_on_the_tiny_config(tmp_path):
     bad = runner.invoke(app, ["mpc", "probes", "--data", str(data), "--probe", "5,1", "--start", str(start), *tiny,
                               "--out", str(tmp_path / "bad")])
     assert bad.exit_code == 1 and "records no probe at (5, 1) D" in bad.output
+    from learn.placement import qr_sensors
+
+    r = runner.invoke(app, ["mpc", "probes", "--data", str(data), "--qr", "2", "--start", str(start), *tiny, "--set",
+                            "probe_mpc.steps=8", "--set", "probe_mpc.delays=2", "--out", str(tmp_path / "qr")])
+    assert r.exit_code == 0, r.output  # the QR points are grid nodes: fitted from the snapshots, observed in the loop
+    placed = json.loads((tmp_path / "qr" / "summary.json").read_text())["probe_xy"]
+    np.testing.assert_allclose(placed, qr_sensors([data], r=2, channel="v", count=2), atol=1e-12)
+    both = runner.invoke(app, ["mpc", "probes", "--data", str(data), "--qr", "2", "--probe", "d*", *tiny])
+    assert both.exit_code == 2 and "--probe or --qr, not both" in both.output
+
+
+def test_a_probe_on_the_observation_grid_is_read_from_the_snapshots(tmp_path):
+    """Known answer: a tiny episode records a probe at a node of its observation grid; asked for that point in a
+    file that did not record it, ``probe_series`` reads the snapshots there (v = my / rho) and gives the solver's
+    probe read to 1e-3 of the velocity's range. A point off the grid, or inside the cylinder, is refused."""
+    from dataclasses import replace
+
+    from typer.testing import CliRunner
+
+    from cli import app
+    from mpc.probe_mpc import probe_series
+    from taichi_cfd.datafile import DataFileError, open_episode
+
+    node = (-2.0 + 30 * 11.0 / 63, -2.0 + 17 * 4.0 / 31)  # column 30, row 17 of the tiny config's 32 x 64 grid
+    out = tmp_path / "node.h5"
+    r = CliRunner().invoke(app, ["sim", "--config", "configs/tiny.toml", "--quiet", "--snapshots", "12", "--out",
+                                 str(out), "--set", f"observation.probes=[[{node[0]!r}, {node[1]!r}], [2.14, 0.02]]",
+                                 "--set", "forcing.kind=chirp", "--set", "forcing.amplitude=0.4"])
+    assert r.exit_code == 0, r.output
+    with open_episode(out) as ep:
+        recorded = probe_series(ep, np.array([node]), out)[:, 0]  # (N, 2): the recorded column
+        blind = replace(ep, probe_xy=ep.probe_xy[1:], probes=ep.probes[:, 1:])  # as if it had not recorded it
+        from_grid = probe_series(blind, np.array([node]), out)[:, 0]
+        assert np.array_equal(recorded, ep.probes[:, 0])
+        span = np.ptp(recorded, axis=0).max()
+        assert span > 1e-3 and np.abs(from_grid - recorded).max() < 1e-3 * max(span, 1.0)
+        for bad, why in (((2.2, 0.03), "no node of the observation grid"), ((0.0, 0.0), "no node")):
+            with pytest.raises(DataFileError, match=why):
+                probe_series(blind, np.array([bad]), out)

@@ -61,6 +61,7 @@ nav:
       - Data and campaigns: data.md
       - Learning and evaluation: learning.md
       - Control: control.md
+      - Control from probes: probes.md
       - The solver: solver.md
       - Validation: validation.md
       - Robustness: robustness.md

@@ -40,8 +40,9 @@ def main(argv: list[str]) -> None:
                 cmd += ["--data", f]
             subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         s = json.loads((run / "summary.json").read_text())
+        drag = s.get("drag_share", float("nan"))  # absent where the base file gives no base-flow C_D
         print(f"round {j}: residual ratio {s['residual_ratio']:.3f}, lift ratio {s['lift_ratio']:.3f}, drag share "
-              f"{s['drag_share']:.3f}, mean u {s['u_mean']:+.4f}, {len(data)} files", flush=True)
+              f"{drag:.3f}, mean u {s['u_mean']:+.4f}, {len(data)} files", flush=True)
         data.append(str(run / "episode.h5"))
 
 

@@ -77,6 +77,23 @@ def _finite(section: str, obj) -> None:
             raise ConfigError(f"{section}.{f.name} = {v} must be a finite number")
 
 
+def _check_dither(section: str, c) -> None:
+    """The dither's refusals, alike for mpc and probe_mpc: 0 <= dither <= u_max, dither_seed an integer >= 0."""
+    if not 0 <= c.dither <= c.u_max:
+        raise ConfigError(f"{section}.dither = {c.dither} must lie in [0, {section}.u_max = {c.u_max}]")
+    if not isinstance(c.dither_seed, int) or isinstance(c.dither_seed, bool) or c.dither_seed < 0:
+        raise ConfigError(f"{section}.dither_seed = {c.dither_seed!r} must be an integer >= 0")
+
+
+def dithered(u: float, k: int, dither: float, seed: int, u_max: float) -> float:
+    """u + e_k clipped to |u| <= u_max, e_k ~ U(-dither, dither) a function of (seed, interval k) alone, so that a
+    run repeats and resumes (mpc.dither, probe_mpc.dither); dither 0: u unchanged."""
+    if dither <= 0:
+        return u
+    e = np.random.default_rng([seed, int(k)]).uniform(-dither, dither)
+    return float(np.clip(u + e, -u_max, u_max))
+
+
 @dataclass(frozen=True)
 class MPCConfig:
     """Model predictive control over the learned latent dynamics (Morton et al. 2018 and their published code, sisl/deep_flow_control; docs/control.md)."""
@@ -179,10 +196,7 @@ class MPCConfig:
             raise ConfigError(f"mpc.u_max = {self.u_max} must lie in (0, 3] (the paper: ~0.42)")
         if not 0 < self.tol < 1e-2:
             raise ConfigError(f"mpc.tol = {self.tol} must lie in (0, 1e-2)")
-        if not 0 <= self.dither <= self.u_max:
-            raise ConfigError(f"mpc.dither = {self.dither} must lie in [0, mpc.u_max = {self.u_max}]")
-        if not isinstance(self.dither_seed, int) or isinstance(self.dither_seed, bool) or self.dither_seed < 0:
-            raise ConfigError(f"mpc.dither_seed = {self.dither_seed!r} must be an integer >= 0")
+        _check_dither("mpc", self)
 
 
 @dataclass(frozen=True)
@@ -309,10 +323,7 @@ class ProbeMPCConfig:
     def __post_init__(self):
         _integers("probe_mpc", self, delays=1, horizon=1, steps=1)
         _positive("probe_mpc", self, "r", "ridge", "u_max")
-        if not 0 <= self.dither <= self.u_max:
-            raise ConfigError(f"probe_mpc.dither = {self.dither} must lie in [0, probe_mpc.u_max = {self.u_max}]")
-        if not isinstance(self.dither_seed, int) or isinstance(self.dither_seed, bool) or self.dither_seed < 0:
-            raise ConfigError(f"probe_mpc.dither_seed = {self.dither_seed!r} must be an integer >= 0")
+        _check_dither("probe_mpc", self)
         if self.channel not in PROBE_CHANNELS:
             raise ConfigError(f"probe_mpc.channel = {self.channel!r} is not one of {', '.join(PROBE_CHANNELS)}")
         if self.plugin not in PLUGINS:

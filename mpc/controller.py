@@ -24,7 +24,7 @@ import torch
 
 from learn.linear import clip_spectral_radius, fit_a
 from learn.model import folded
-from mpc.config import MPCConfig
+from mpc.config import MPCConfig, dithered
 from mpc.qp import BoxQP, input_weight, qp_parts, riccati_terminal, terminal_parts
 from taichi_cfd.errors import ControlError
 from taichi_cfd.policy import Observation, Policy
@@ -276,9 +276,7 @@ class MPCPolicy(Policy):
                 ok = 0.0
                 self.prev = np.zeros(self.cfg.horizon)
                 self.failures.append((obs.k, sol.status))
-        if self.cfg.dither > 0:  # exploration: u + U(-dither, dither), the draw a function of (seed, interval)
-            e = np.random.default_rng([self.cfg.dither_seed, int(obs.k)]).uniform(-self.cfg.dither, self.cfg.dither)
-            u = float(np.clip(u + e, -self.cfg.u_max, self.cfg.u_max))
+        u = dithered(u, obs.k, self.cfg.dither, self.cfg.dither_seed, self.cfg.u_max)  # exploration (0: none)
         self.inputs = np.append(self.inputs, u)[-n:]
         return u, {"qp_ms": qp_ms, "controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ok": ok,
                    "cost": cost, "iterations": float(iters)}

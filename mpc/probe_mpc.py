@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpc.config import ProbeMPCConfig
+from mpc.config import ProbeMPCConfig, dithered
 from mpc.loop import ClosedLoopRun, checked_start, loop_config, qp_costs, run_loop
 from mpc.qp import BoxQP, prediction_matrices
 from taichi_cfd.config import Config, ConfigError
@@ -114,8 +114,9 @@ def probe_series(ep, want: np.ndarray, path) -> np.ndarray:
                                 "or pick grid points (learn.placement)")
         if grid is None:  # the velocity channels once per file: (N, k, H, W)
             names = [c for c in ep.channels if c in ("rho", "ux", "uy", "mx", "my")]
-            grid = names, np.asarray(ep.snapshots[:, [ep.channels.index(c) for c in names]], np.float64)
-        vel = [velocity(grid[1][:, :, node[0], node[1]][:, :, None, None], grid[0], a) for a in ("x", "y")]
+            grid = names, ep.snapshots[:, [ep.channels.index(c) for c in names]]  # as stored (float32)
+        point = np.asarray(grid[1][:, :, node[0], node[1]], np.float64)[:, :, None, None]  # (N, k, 1, 1)
+        vel = [velocity(point, grid[0], a) for a in ("x", "y")]
         if vel[0] is None or vel[1] is None:
             raise DataFileError(f"{path}: its channels {ep.channels} give no velocity at ({x:g}, {y:g}) D; record "
                                 "that probe")
@@ -211,9 +212,7 @@ class ProbeMPCPolicy(Policy):
         u = float(sol.u[0]) if sol.ok else 0.0
         self.u_prev = sol.u if sol.ok else np.zeros_like(self.u_prev)
         cost = float(0.5 * sol.u @ self.hess @ sol.u + lin @ sol.u) if sol.ok else float("nan")
-        if self.pc.dither > 0:  # exploration (mpc.dither): the draw a function of (seed, interval); the state sees it
-            e = np.random.default_rng([self.pc.dither_seed, int(obs.k)]).uniform(-self.pc.dither, self.pc.dither)
-            u = float(np.clip(u + e, -self.pc.u_max, self.pc.u_max))
+        u = dithered(u, obs.k, self.pc.dither, self.pc.dither_seed, self.pc.u_max)  # exploration; the state sees it
         return self._done(u, t0, sol.ms, sol.ok, cost)
 
     def _done(self, u: float, t0: float, qp_ms: float, ok: bool, cost: float) -> tuple[float, dict[str, float]]:

@@ -39,6 +39,7 @@ import numpy as np
 # matplotlib is imported where the figure is drawn (residual_figure): the study's stages run without it.
 
 from koop.demo import GOALS, Stages, goal_config, goal_file, machine, run_demo
+from koop.probe_study import PROBES, probe_points, probe_rounds, probe_spread, start_files
 from koop.config import KoopConfig
 from learn.pipeline import train_files
 from mpc.config import CRITERION, margin, verdict
@@ -66,7 +67,7 @@ AGGREGATED_HDMD_EXPERT = ("mpc_hdmd_aggregated_expert",
                           "MPC, DMD with time delays after data aggregation with the best P-law's runs")
 LQG = ("lqg", "LQG, identified near the base flow")
 SAME_DATA = ("mpc_koopman_same_data", "MPC, Deep Koopman fine-tuned on the aggregation's data")
-EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT, SAME_DATA,
+EXTRA = dict((EXPERT, AGGREGATED, AGGREGATED_HDMD, AGGREGATED_EXPERT, AGGREGATED_HDMD_EXPERT, SAME_DATA, PROBES,
               LQG))  # rows the options add
 CLOSED_FORM = ("dmd", "hdmd")  # model kinds fitted in closed form: a round refits them, no init, no rate
 # Mean drag of the unconfined cylinder, approx. (Henderson 1995, Phys. Fluids 7; large-domain DNS)
@@ -115,6 +116,10 @@ class StudyOptions:
     lqg: bool = False  # a row of the LQG baseline (mpc.lqg) at every Re: identified on two episodes near the Re's
     # base flow (a chirp and random steps, |u| <= 0.02, ``near_base_snapshots`` each), from the demo's phases
     near_base_snapshots: int = 30  # snapshots of each identification episode (the instability grows meanwhile)
+    probes: tuple[str, ...] = ()  # an MPC-from-probes row (koop.probe_study) seeing these points ("X,Y" in D, moved
+    # to the nearest observation-grid node), after ``probe_rounds`` rounds of its own runs; empty: no such row
+    probe_rounds: int = 16  # rounds of the probe MPC's own dithered runs before its final model is scored
+    probe_dither: float = 0.02  # the dither's amplitude on those rounds' runs (probe_mpc.dither)
     bound: float | None = None  # a second, labelled table at |u| <= bound (mpc.u_max and pcontrol.u_max): the map
     # again and its best cell, MPC with the demo's Deep Koopman and delay models and with the aggregation's pick
     demo: dict = field(default_factory=dict)  # demo.DemoOptions fields for every Re (starts, goal, control_steps, ...)
@@ -171,6 +176,7 @@ class StudyOptions:
                               f"(not {self.demo.get('goal')!r})")
         if self.centre and self.aggregate_model != "hdmd":
             raise ConfigError("study: centre = true refits the rounds' delay model: it needs aggregate_model = \"hdmd\"")
+        self._check_probes()
         if not (isinstance(self.near_base_snapshots, int) and self.near_base_snapshots >= 2):
             raise ConfigError(f"study: near_base_snapshots = {self.near_base_snapshots!r} must be an integer >= 2")
         if min(self.sweep_steps, self.seeds) < 1:
@@ -178,6 +184,22 @@ class StudyOptions:
         if any(c < 10 or c > 80 for c in self.resolution) or not self.resolution_t > 50:
             raise ConfigError(f"study: resolution {self.resolution} must lie in 10..80 cells per D and resolution_t = "
                               f"{self.resolution_t} above 50 D/U (shedding must develop)")
+
+    def _check_probes(self) -> None:
+        """The probe row's refusals: its points, its goal (the base flow), its rounds and dither."""
+        if self.probes and self.demo.get("goal", "base") != "base":
+            raise ConfigError(f"study: probes: the probe MPC is fitted about the base flow and drives to it: it needs "
+                              f"goal = \"base\" (not {self.demo.get('goal')!r})")
+        if self.probes:
+            from mpc.config import parse_probe
+
+            for p in self.probes:
+                parse_probe(p)
+        if isinstance(self.probe_rounds, bool) or not isinstance(self.probe_rounds, int) or self.probe_rounds < 0:
+            raise ConfigError(f"study: probe_rounds = {self.probe_rounds!r} must be a whole number >= 0")
+        if isinstance(self.probe_dither, bool) or not (isinstance(self.probe_dither, (int, float))
+                                                       and 0 <= self.probe_dither <= 0.42):
+            raise ConfigError(f"study: probe_dither = {self.probe_dither!r} must be a number in [0, 0.42] (0: none)")
 
 
 def rep_suffix(a: dict) -> str:
@@ -323,6 +345,9 @@ class Study:
             rows[o.aggregation_row] = aggregation.pop("row")
             if o.same_data:
                 rows[SAME_DATA[0]] = self.same_data(k, folder, d, aggregation)
+        probes = self.probes_row(k, folder, d, aggregation) if o.probes and levers else None
+        if probes:
+            rows[PROBES[0]] = probes.pop("row")
         bound = self.larger_bound(k, folder, d, pc, aggregation) if o.bound is not None else None
         if o.lqg:
             rows[LQG[0]] = self.lqg(k, folder, d)
@@ -332,7 +357,7 @@ class Study:
                 "starts": starts, "control_steps": steps, "goal": d["goal"].get("goal_kind", "re45"),
                 "sweep": {"best_case": b, "cases": sweep["cases"], "suppressing_cases": sweep["suppressing_cases"],
                           "figure": sweep["figure"]},
-                "controllers": rows, "seeds": seeds, "aggregation": aggregation, "bound": bound,
+                "controllers": rows, "seeds": seeds, "aggregation": aggregation, "probes": probes, "bound": bound,
                 "mpc_r": d["mpc"]["r"], "controller_ms_per_step": d["mpc"]["controller_ms_per_step"],
                 "solver_ms_per_interval": d["mpc"]["solver_ms_per_interval"]}, d["wall_s"]["all_stages"]
 
@@ -504,6 +529,31 @@ class Study:
                  "picked_lr": pick.lr, "picked_goal": picked_goal, "picked_index": rounds.index(pick),
                  "spread": sp["spread"], "verdict": sp["verdict"]}
         return entry, sp
+
+    def probes_row(self, k: KoopConfig, folder: Path, d: dict, aggregation: dict | None) -> dict:
+        """MPC from ``probes`` (koop.probe_study): each repeat's rounds from its own start and its final model from
+        the demo's phases; the row pooled over the repeats, the worst repeat's worst phase deciding the verdict."""
+        o, cfg, re = self.opts, k.sim, k.sim.flow.re
+        base, start, cache = Path(d["goal"]["path"]), folder / "unforced.h5", folder / "reference"
+        xy = probe_points(cfg.observation, o.probes)
+        pc = replace(k.control.probe_mpc, centre=True, steps=d["control_steps"])
+        files = start_files(folder, aggregation)
+        sps, reps = [], []
+        for rep in range(o.repeats):
+            lead = held_out_lead(cfg, start, d["starts"], rep, period=d.get("period")) if o.held_out else 0.0
+            out = folder / "probe_mpc" / f"{len(xy)}probes" / f"rep{rep}"  # the stages' keys hold the points
+            tag = f"re{re:g}_probe_mpc{len(xy)}_rep{rep}"
+            rounds, data = probe_rounds(self.stages, cfg, pc, files, start, base, xy, out, o.probe_rounds,
+                                        o.probe_dither, 1000 * rep, lead, tag, cache, self.progress)
+            sp = probe_spread(self.stages, self.pool, cfg, pc, data, start, base, xy, out / "loops", d["starts"],
+                              f"{tag}_loops", cache, self.progress)
+            sps.append(sp)
+            reps.append({"repeat": rep, "lead": lead, "rounds": rounds, "spread": sp["spread"], "verdict": sp["verdict"]})
+        row = {**pooled_row(sps)["row"], "probes": xy.tolist(), "rounds": o.probe_rounds}
+        worst = {x: max(sp["spread"][x]["max"] for sp in sps) for x in ("lift_ratio", "residual_ratio")}
+        row["verdict"] = verdict(worst["lift_ratio"], worst["residual_ratio"], (row.get("drag_share") or {}).get("median"))
+        return {"row": row, "per_repeat": reps, "probes": xy.tolist(), "files": len(files),
+                "worst_repeat": {**worst, "verdict": row["verdict"], "repeats": o.repeats}}
 
     def same_data(self, k: KoopConfig, folder: Path, d: dict, aggregation: dict) -> dict:
         """The demo's forced Deep Koopman model fine-tuned for one epoch on the files the aggregation's pick (seed 0,
@@ -785,7 +835,7 @@ def report(s: dict) -> str:
         for c, r in res["runs"].items():
             lines.append(f"| {c} | {r['st']:.4f} | {r['cd_mean']:.4f} | {r['cl_amplitude']:.4f} | "
                          f"{100 * res['st_change'][c]:+.2f} % | {100 * res['cd_change'][c]:+.2f} % |")
-    lines += aggregation_lines(s)
+    lines += aggregation_lines(s) + probe_lines(s)
     walls = s.get("wall", {})
     if walls:
         lines += ["", f"## Each Re's loop from nothing ({s['machine']})", "", "Every stage's wall time as recorded "
@@ -827,6 +877,29 @@ def aggregation_lines(s: dict) -> list[str]:
                   "| verdict |", "|---|---|---|---|---|---|---|---|---|"] + reps
     return lines
 
+
+
+def probe_lines(s: dict) -> list[str]:
+    """Per Re and repeat: the probe MPC's rounds (each its own dithered run, from the repeat's start) and its final
+    model from the reported phases (worst phase)."""
+    lines = []
+    for re, r in s["re"].items():
+        p = r.get("probes")
+        if not p:
+            continue
+        if not lines:
+            lines = ["", "## MPC from probes: each round's own run (dithered) and the final model", "",
+                     "No round is picked: the model refitted on every round's run is the row, from the reported phases.", ""]
+        lines += [f"Re {re}, probes (grid nodes, D): " + ", ".join(f"({x:.2f}, {y:.3f})" for x, y in p["probes"])
+                  + f"; the rounds start from {p['files']} files.", "",
+                  "| repeat | rounds' start (lead D/U) | rounds' residual ratios | final: lift ratio (worst) | residual "
+                  "ratio (worst) | drag share | verdict |", "|---|---|---|---|---|---|---|"]
+        for x in p["per_repeat"]:
+            sp = x["spread"]
+            own = ", ".join(f"{q['residual_ratio']:.3f}" for q in x["rounds"]) or "none"
+            lines.append(f"| {x['repeat']} | {x['lead']:.2f} | {own} | {sp['lift_ratio']['max']:.3f} | "
+                         f"{sp['residual_ratio']['max']:.3f} | {_cell(sp.get('drag_share'), '.1%')} | {x['verdict']} |")
+    return lines
 
 
 def residual_figure(s: dict, path: Path) -> Path:

@@ -32,9 +32,9 @@ RUN_FIELDS = ("configs", "set", "out")  # what runs and where; the rest are koop
 RANGES = ("sweep_x", "sweep_gain")  # number lists that may also be given as "start:stop:step"
 EXAMPLES = {"configs": '["configs/re60.toml", "configs/re100.toml"]', "set": '["train.epochs=1"]',
             "aggregate_goals": '["base", "re45"]', "resolution": "[30]", "sweep_x": "[2.14, 3]",
-            "sweep_gain": "[0.4, 0.8]", "aggregate_lr": "[0.001, 0.0005]"}  # the rest: Reynolds numbers
+            "sweep_gain": "[0.4, 0.8]", "aggregate_lr": "[0.001, 0.0005]", "probes": '["2.16,0.05", "3.29,0.05"]'}  # the rest: Reynolds numbers
 AT_LEAST = {"starts": 1, "control_steps": 1, "windows": 1, "unforced_epochs": 1, "sweep_steps": 1, "seeds": 1,
-            "expert_epochs": 0, "aggregate_rounds": 0, "near_base_snapshots": 2, "repeats": 1}
+            "expert_epochs": 0, "aggregate_rounds": 0, "near_base_snapshots": 2, "repeats": 1, "probe_rounds": 0}
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,12 @@ class StudyConfig:
     """A row of the field's linear baseline at every Re: LQG identified on episodes near the base flow ([lqg])."""
     near_base_snapshots: int = 30
     """Snapshots of each of the LQG's identification episodes from the base flow (a chirp, random steps)."""
+    probes: tuple[str, ...] = ()
+    """A row of MPC from these probes alone ("X,Y" in D, moved to the nearest grid node; []: none), needs goal "base"."""
+    probe_rounds: int = 16
+    """Rounds of the probe MPC's own dithered runs, each refitting it, before its final model runs from the phases."""
+    probe_dither: float = 0.02
+    """The dither's amplitude on the probe rounds' runs (probe_mpc.dither), in [0, 0.42]."""
     resolution: tuple[int, ...] = (30,)
     """Cells per D of the resolution check at the highest Re ([]: none)."""
     resolution_t: float = 200.0
@@ -116,7 +122,7 @@ class StudyConfig:
 
     def __post_init__(self):
         for name in ("configs", "set", "sweep_x", "sweep_gain", "seed_re", "lever_re", "baselines_re", "aggregate_lr",
-                     "aggregate_goals", "resolution"):  # a list from Python: the tuple the section holds
+                     "aggregate_goals", "resolution", "probes"):  # a list from Python: the tuple the section holds
             value = getattr(self, name)
             if isinstance(value, (str, bytes)):  # not one entry per character
                 raise ConfigError(f"study: {name} = {_toml(value)} must be a list, e.g. {name} = "

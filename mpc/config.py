@@ -319,9 +319,15 @@ class ProbeMPCConfig:
     function of (``dither_seed``, interval) alone; for runs that gather data for a refit, never for a scored run."""
     dither_seed: int = 0
     """Seed of the dither's draws."""
+    kalman_sigma: float = 0.0
+    """The sensors' noise standard deviation (in U; 1 / observation.noise_snr) a steady Kalman filter on the delay
+    model assumes: the MPC acts on the filtered delay vector, not the raw probes (0: no filter)."""
 
     def __post_init__(self):
         _integers("probe_mpc", self, delays=1, horizon=1, steps=1)
+        if not (math.isfinite(self.kalman_sigma) and self.kalman_sigma >= 0):
+            raise ConfigError(f"probe_mpc.kalman_sigma = {self.kalman_sigma} must be a finite number >= 0 (0: no "
+                              "filter; the sensors' noise, e.g. 0.1 for observation.noise_snr = 10)")
         _positive("probe_mpc", self, "r", "ridge", "u_max")
         _check_dither("probe_mpc", self)
         if self.channel not in PROBE_CHANNELS:

@@ -19,7 +19,8 @@ which in companion form is s_{t+1} = A s_t + B u_t + c (the delays shift; ``comp
 
 y_goal the base flow's probe values (``koop sim --base-flow``; without one, v = 0, the symmetric wake's). With the
 stacked predictions Y = F s_t + G U + h (``prediction_matrices`` and the offset's response), the QP in U is
-H = 2 (G'G + R I), g = 2 G' (F s_t + h - Y_goal): H does not change, so it is built once; R = r trace(G'G) / T
+H = 2 (G'G + R I), g = 2 G'F s_t + 2 G'(h - Y_goal): H, H^{-1} and g's two terms are built once (an interval
+whose unconstrained minimiser -H^{-1} g lies inside the box needs no QP solver: ``FixedBoxQP``); R = r trace(G'G) / T
 (``probe_mpc.r`` relative to the inputs' own gain on the outputs). The first input is applied (receding horizon).
 """
 
@@ -33,7 +34,7 @@ import numpy as np
 
 from mpc.config import ProbeMPCConfig, dithered
 from mpc.loop import ClosedLoopRun, checked_start, loop_config, qp_costs, run_loop
-from mpc.qp import BoxQP, prediction_matrices
+from mpc.qp import FixedBoxQP, prediction_matrices
 from taichi_cfd.config import Config, ConfigError
 from taichi_cfd.datafile import DataFileError, open_episode, write_json_atomic
 from taichi_cfd.observation import velocity
@@ -79,6 +80,7 @@ class ProbeModel:
     channel: str
     delays: int
     one_step_error: float  # rms of the one-step residual over the rms of y's fluctuation, training data
+    residual_cov: np.ndarray  # (m, m) covariance of the one-step residual, training data (the filter's process noise)
 
     @property
     def m(self) -> int:
@@ -93,6 +95,22 @@ def grid_node(ep, x: float, y: float) -> tuple[int, int] | None:
     if min(i, j) < -1e-6 or i > h - 1 + 1e-6 or j > w - 1 + 1e-6 or max(abs(i - round(i)), abs(j - round(j))) > 1e-6:
         return None
     return int(round(i)), int(round(j))
+
+
+def nearest_nodes(obs, points) -> np.ndarray:
+    """(P, 2) the nodes of the observation grid (``[observation]``: nx x ny points over [x_min, x_max] x [y_min,
+    y_max]) nearest each point (P, 2) D: probes there are read from any episode's snapshots (``probe_series``)."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    if not np.isfinite(pts).all():
+        raise ConfigError(f"probe points {pts.tolist()} must be finite (x, y) pairs in D")
+    xs, ys = np.linspace(obs.x_min, obs.x_max, obs.nx), np.linspace(obs.y_min, obs.y_max, obs.ny)
+    nodes = np.stack([xs[np.abs(xs[None] - pts[:, :1]).argmin(axis=1)],
+                      ys[np.abs(ys[None] - pts[:, 1:]).argmin(axis=1)]], axis=1)
+    inside = np.hypot(nodes[:, 0], nodes[:, 1]) <= 0.5
+    if inside.any():
+        raise ConfigError(f"probe points {pts[inside].tolist()} fall on grid nodes inside the cylinder (r <= D/2): "
+                          "move them into the flow")
+    return nodes
 
 
 def probe_series(ep, want: np.ndarray, path) -> np.ndarray:
@@ -154,12 +172,39 @@ def fit_arrays(ys: list[np.ndarray], us: list[np.ndarray], probe_xy: np.ndarray,
     scale = np.sqrt(np.mean(x ** 2, axis=0)) + 1e-12
     xn = x / scale
     theta = np.linalg.solve(xn.T @ xn + pc.ridge * len(x) * np.eye(x.shape[1]), xn.T @ t).T / scale  # (m, n + 1 [+ 1])
-    err = float(np.sqrt(np.mean((x @ theta.T - t) ** 2)) / (np.std(t) + 1e-12))
+    resid = x @ theta.T - t  # (rows, m)
+    err = float(np.sqrt(np.mean(resid ** 2)) / (np.std(t) + 1e-12))
     if yb is not None:  # y_{t+1} = y_b + Theta'_s (s_t - s_b) + Theta'_u u_t: the offset y_b - Theta'_s s_b
         d, m = pc.delays, len(yb)
         sb = np.concatenate([np.tile(yb, d), np.zeros(d - 1)])
         theta = np.hstack([theta, (yb - theta[:, : d * m + d - 1] @ sb)[:, None]])
-    return ProbeModel(theta, np.asarray(probe_xy, dtype=float).reshape(-1, 2), pc.channel, pc.delays, err)
+    return ProbeModel(theta, np.asarray(probe_xy, dtype=float).reshape(-1, 2), pc.channel, pc.delays, err,
+                      np.atleast_2d(np.cov(resid.T, bias=True)))
+
+
+def kalman_gain(a: np.ndarray, m: int, q: np.ndarray, sigma: float, tol: float = 1e-12,
+                most: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
+    """The steady Kalman gain L (n, m) and prior covariance P (n, n) of the companion model with process noise
+    w_t ~ N(0, q) on the newest probes only (the delays shift exactly, the inputs are known) and measurements
+    z_t = y_t + v_t, v_t ~ N(0, sigma^2 I): P solves the filter's Riccati equation
+        P = A (P - P C'(C P C' + sigma^2 I)^{-1} C P) A' + E q E',   C = E' = [I_m 0],
+    iterated from P = E q E' to a relative change below ``tol``; L = P C'(C P C' + sigma^2 I)^{-1}."""
+    n = len(a)
+    if not sigma > 0:
+        raise ValueError(f"kalman_gain: sigma = {sigma} must be > 0")
+    eqe = np.zeros((n, n))
+    eqe[:m, :m] = q
+    p = eqe.copy()
+    for _ in range(most):
+        gain = np.linalg.solve(p[:m, :m] + sigma ** 2 * np.eye(m), p[:m]).T  # P C' S^{-1}, (n, m)
+        post = p - gain @ p[:m]
+        new = a @ post @ a.T + eqe
+        new = 0.5 * (new + new.T)
+        if np.linalg.norm(new - p) <= tol * (np.linalg.norm(new) + 1e-300):
+            return np.linalg.solve(new[:m, :m] + sigma ** 2 * np.eye(m), new[:m]).T, new
+        p = new
+    raise ValueError(f"kalman_gain: the Riccati iteration did not settle in {most} steps (is the model unstable "
+                     "and unobservable from the probes?)")
 
 
 class ProbeMPCPolicy(Policy):
@@ -185,19 +230,39 @@ class ProbeMPCPolicy(Policy):
         self.weight = pc.r * float(np.trace(self.g.T @ self.g)) / t
         self.hess = 2 * (self.g.T @ self.g + self.weight * np.eye(t))
         self.goal = np.tile(np.asarray(y_goal, dtype=np.float64).reshape(m), t)
-        self.qp = BoxQP(t, pc.u_max, pc.plugin)
+        self.lin_s, self.lin_0 = 2 * self.g.T @ self.f, 2 * self.g.T @ (self.h - self.goal)  # g = lin_s s_t + lin_0
+        self.qp = FixedBoxQP(self.hess, pc.u_max, pc.plugin)  # U* = -H^{-1} g when inside the box, else the QP
         self.ys = np.zeros((d, m))  # newest first
         self.us = np.zeros(max(d - 1, 0))
         self.seen = 0
         self.u_prev = np.zeros(t)
+        # probe_mpc.kalman_sigma > 0: s_hat = prior + L (y_t - prior[:m]), prior = A s_hat + B u_{t-1} + c
+        self.gain = kalman_gain(self.a, m, model.residual_cov, pc.kalman_sigma)[0] if pc.kalman_sigma > 0 else None
+        self.s_hat = np.zeros(0)  # the filtered delay vector (empty until the delays are full)
+        self.u_last = 0.0  # u_{t-1}, the input applied last
 
     def state(self) -> dict[str, np.ndarray]:
         return {"probe_mpc_y": self.ys.copy(), "probe_mpc_u": self.us.copy(), "probe_mpc_seen": np.array([self.seen]),
-                "probe_mpc_plan": self.u_prev.copy()}
+                "probe_mpc_plan": self.u_prev.copy(), "probe_mpc_s_hat": self.s_hat.copy(),
+                "probe_mpc_u_last": np.array([self.u_last])}
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         self.ys, self.us = np.array(state["probe_mpc_y"]), np.array(state["probe_mpc_u"])
         self.seen, self.u_prev = int(state["probe_mpc_seen"][0]), np.array(state["probe_mpc_plan"])
+        self.s_hat = np.array(state.get("probe_mpc_s_hat", np.zeros(0)))
+        self.u_last = float(state.get("probe_mpc_u_last", [0.0])[0])
+
+    def delay_state(self) -> np.ndarray:
+        """s_t the QP starts from: the raw delay vector, or (Kalman) the filtered one, begun from the raw one."""
+        raw = np.concatenate([self.ys.reshape(-1), self.us])
+        if self.gain is None:
+            return raw
+        if len(self.s_hat) == 0:
+            self.s_hat = raw
+        else:
+            prior = self.a @ self.s_hat + self.b * self.u_last + self.c
+            self.s_hat = prior + self.gain @ (self.ys[0] - prior[:self.model.m])
+        return self.s_hat
 
     def act(self, obs: Observation) -> tuple[float, dict[str, float]]:
         t0 = time.perf_counter()
@@ -206,9 +271,9 @@ class ProbeMPCPolicy(Policy):
         self.seen += 1
         if self.seen < self.model.delays:  # the delay vector is not full yet: no input
             return self._done(0.0, t0, 0.0, True, float("nan"))
-        s = np.concatenate([self.ys.reshape(-1), self.us])
-        lin = 2 * self.g.T @ (self.f @ s + self.h - self.goal)
-        sol = self.qp.solve(self.hess, lin, np.roll(self.u_prev, -1))
+        s = self.delay_state()
+        lin = self.lin_s @ s + self.lin_0
+        sol = self.qp.solve(lin, np.roll(self.u_prev, -1))
         u = float(sol.u[0]) if sol.ok else 0.0
         self.u_prev = sol.u if sol.ok else np.zeros_like(self.u_prev)
         cost = float(0.5 * sol.u @ self.hess @ sol.u + lin @ sol.u) if sol.ok else float("nan")
@@ -216,6 +281,7 @@ class ProbeMPCPolicy(Policy):
         return self._done(u, t0, sol.ms, sol.ok, cost)
 
     def _done(self, u: float, t0: float, qp_ms: float, ok: bool, cost: float) -> tuple[float, dict[str, float]]:
+        self.u_last = u
         if len(self.us):
             self.us = np.concatenate([[u], self.us[:-1]])
         return u, {"controller_ms": 1e3 * (time.perf_counter() - t0), "qp_ms": qp_ms, "qp_ok": float(ok),

@@ -303,3 +303,31 @@ class BoxQP:
             if kkt > 1e-6 * (1 + float(np.linalg.norm(u))):
                 ok, status = False, f"{status}; inaccurate (projected-gradient residual {kkt:.1e})"
         return Solution(u if ok else np.zeros(self.horizon), ok, status, 1e3 * (time.perf_counter() - t0), iters)
+
+
+class FixedBoxQP:
+    """``BoxQP`` for a Hessian H (T, T) that never changes (the probe MPC's): H^{-1} once, and each solve first
+    tries the unconstrained minimiser U* = -H^{-1} g. H is positive definite, so when |U*| <= u_max no bound is
+    active and U* satisfies the KKT conditions with zero multipliers: it is the box QP's minimiser, the same one
+    the QP solver returns (to its tolerance), at the cost of one (T, T) product. Otherwise ``BoxQP`` solves it."""
+
+    def __init__(self, h: np.ndarray, u_max: float, plugin: str = "qpoases", tol: float = 1e-9):
+        self.h = np.asarray(h, dtype=np.float64)
+        if self.h.ndim != 2 or self.h.shape[0] != self.h.shape[1] or not np.isfinite(self.h).all():
+            raise ValueError(f"FixedBoxQP: H must be a finite square matrix, got shape {self.h.shape}")
+        np.linalg.cholesky(self.h)  # LinAlgError unless positive definite
+        self.inv, self.u_max = np.linalg.inv(self.h), float(u_max)
+        self.lip = float(np.linalg.norm(self.h)) or 1.0
+        self.box = BoxQP(len(self.h), u_max, plugin, tol)
+        self.interior = 0  # solves answered by U*
+
+    def solve(self, g: np.ndarray, u0: np.ndarray | None = None) -> Solution:
+        """The minimiser of 1/2 U'HU + g'U over |U| <= u_max (``BoxQP.solve``'s checks and Solution)."""
+        t0 = time.perf_counter()
+        u = -self.inv @ g
+        if np.isfinite(u).all() and np.max(np.abs(u)) <= self.u_max:
+            kkt = float(np.linalg.norm(self.h @ u + g)) / self.lip  # the projected-gradient residual inside the box
+            if kkt <= 1e-6 * (1 + float(np.linalg.norm(u))):
+                self.interior += 1
+                return Solution(u, True, "interior: the unconstrained minimiser", 1e3 * (time.perf_counter() - t0), 0)
+        return self.box.solve(self.h, g, u0)

@@ -240,6 +240,60 @@ def test_centred_rounds_from_held_out_starts_repeat_and_the_worst_repeat_decides
     assert (re60 / "same_data" / "mpc" / "spread.json").is_file() and "verdict" in row
 
 
+def test_the_probe_row_refits_on_its_own_dithered_rounds_and_scores_the_final_model_then_is_cached(tiny_study, tmp_path,
+                                                                                                   taichi):
+    """``probes`` on a copy of the tiny study's Re 60 folder (its goal stands in for the base flow): the points
+    moved to grid nodes; round 0 fits on the campaign and the P-law run, runs dithered (seed 1000 rep + j) and
+    joins the data of round 1; the final model (fitted on both rounds' runs too) runs plain from the phases; the
+    row names the probes and the rounds; a rerun is cached; the report shows each round's run."""
+    from koop.probe_study import PROBES
+    from koop.study import Study, probe_lines, table_rows
+    from mpc.config import dithered
+    from taichi_cfd.datafile import open_episode
+
+    _, out, _ = tiny_study
+    d = json.loads((out / "summary.json").read_text())
+    re60, k, demo = re60_copy(tiny_study, tmp_path, sets=("probe_mpc.delays=2", "probe_mpc.horizon=5"))
+    opts = StudyOptions(probes=("2.1,0.1", "3,0"), probe_rounds=2, probe_dither=0.05, demo={"goal": "base"})
+    study = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
+    got = run_on_pool(study, study.probes_row, k, re60, demo, None)
+    obs = k.sim.observation
+    xs, ys = np.linspace(obs.x_min, obs.x_max, obs.nx), np.linspace(obs.y_min, obs.y_max, obs.ny)
+    for (x, y), want in zip(got["probes"], [(2.1, 0.1), (3.0, 0.0)]):
+        assert x in xs and y in ys and abs(x - want[0]) <= (xs[1] - xs[0]) / 2 and abs(y - want[1]) <= (ys[1] - ys[0]) / 2
+    (rep,) = got["per_repeat"]
+    rounds = re60 / "probe_mpc" / "2probes" / "rep0"
+    assert [r["out"] for r in rep["rounds"]] == [str(rounds / "round0"), str(rounds / "round1")]
+    s0 = json.loads((rounds / "round0" / "summary.json").read_text())
+    s1 = json.loads((rounds / "round1" / "summary.json").read_text())
+    n = len(s0["files"])
+    assert s1["files"] == [*s0["files"], str(rounds / "round0" / "episode.h5")] and got["files"] == n
+    final = json.loads((rounds / "loops" / "phase_0" / "summary.json").read_text())
+    assert final["files"] == [*s1["files"], str(rounds / "round1" / "episode.h5")]
+    with open_episode(rounds / "round1" / "episode.h5") as ep:
+        np.testing.assert_allclose(ep.probe_xy, got["probes"])
+        assert 0 < np.abs(ep.u).max() <= 0.42 + 1e-12
+    assert final["policy"]["dither"] == 0 and s1["policy"]["dither_seed"] == 1 and s0["policy"]["dither"] == 0.05
+    assert dithered(0.0, 3, 0.05, 1, 0.42) != 0.0  # the draws are seeded per round
+    row = got["row"]
+    assert row["probes"] == got["probes"] and row["rounds"] == 2 and row["verdict"] == rep["verdict"]
+    assert row["residual_ratio"]["max"] == rep["spread"]["residual_ratio"]["max"]
+    stamp = (rounds / "round1" / "episode.h5").stat().st_mtime_ns
+    study2 = Study([("re60", k)], tmp_path, opts, log=lambda _: None, progress=False)
+    assert run_on_pool(study2, study2.probes_row, k, re60, demo, None)["row"] == row  # every stage cached
+    assert (rounds / "round1" / "episode.h5").stat().st_mtime_ns == stamp
+    summary = {**d, "re": {"60": {**d["re"]["60"], "controllers": {PROBES[0]: row}, "probes": got}}}
+    assert f"| 60 | {PROBES[1]} | {row['verdict']} |" in "\n".join(table_rows(summary))
+    lines = "\n".join(probe_lines(summary))
+    assert "MPC from probes" in lines and f"{rep['rounds'][1]['residual_ratio']:.3f}" in lines
+    with pytest.raises(ConfigError, match="goal"):
+        StudyOptions(probes=("2,0",), demo={"goal": "re45"})
+    with pytest.raises(ConfigError, match="probe_rounds"):
+        StudyOptions(probe_rounds=-1)
+    with pytest.raises(ConfigError, match="probe"):
+        StudyOptions(probes=("here",), demo={"goal": "base"})
+
+
 def test_the_second_table_runs_every_controller_at_the_larger_bound(tiny_study, tmp_path, taichi):
     """``bound = 1`` on a copy of the tiny study's Re 60 folder: the map is run again with pcontrol.u_max = 1 (its
     large-gain case goes past the paper's 0.42, within 1), its best cell from the phases, and MPC with the demo's

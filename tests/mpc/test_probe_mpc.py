@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mpc.config import ProbeMPCConfig
-from mpc.probe_mpc import ProbeMPCPolicy, companion, delay_rows, fit_arrays, measure
+from mpc.probe_mpc import ProbeMPCPolicy, companion, delay_rows, fit_arrays, kalman_gain, measure
 from taichi_cfd.config import ConfigError
 from taichi_cfd.policy import Observation
 
@@ -76,6 +76,51 @@ def test_the_probe_mpc_brings_an_unstable_oscillator_to_its_goal():
     assert abs(np.linalg.matrix_power(A, 150) @ [0.5, -0.3] @ C) > 10  # uncontrolled it grows
 
 
+def test_the_kalman_gain_of_a_scalar_model_is_the_riccati_root():
+    """d = 1, m = 1: s = y, y_{t+1} = rho y_t + w, z = y + v: P solves P = rho^2 P sigma^2 / (P + sigma^2) + q,
+    P^2 + (sigma^2 (1 - rho^2) - q) P - q sigma^2 = 0, and L = P / (P + sigma^2); the filter's pole is inside."""
+    rho, q, sigma = 1.05, 0.01, 0.2
+    gain, p = kalman_gain(np.array([[rho]]), 1, np.array([[q]]), sigma)
+    b = sigma ** 2 * (1 - rho ** 2) - q
+    root = (-b + np.sqrt(b * b + 4 * q * sigma ** 2)) / 2
+    assert p[0, 0] == pytest.approx(root, rel=1e-9) and gain[0, 0] == pytest.approx(root / (root + sigma ** 2))
+    assert abs(p[0, 0] - (rho ** 2 * p[0, 0] * sigma ** 2 / (p[0, 0] + sigma ** 2) + q)) < 1e-12  # the residual
+    assert abs(rho * (1 - gain[0, 0])) < 1
+    with pytest.raises(ValueError, match="sigma"):
+        kalman_gain(np.array([[rho]]), 1, np.array([[q]]), 0.0)
+
+
+def test_the_kalman_filter_lets_the_probe_mpc_hold_the_oscillator_through_noisy_probes():
+    """The oscillator with process noise, its probe seen with measurement noise sigma = 0.1 (SNR 10 of a unit
+    signal): on the raw noisy delay vector the MPC acts on the noise; on the filtered one (kalman_sigma = sigma)
+    the output it leaves is smaller, and the filter's own estimate is nearer the truth than the measurements."""
+    rng = np.random.default_rng(3)
+    ys, us = [], []
+    for _ in range(10):  # short episodes (the system is unstable) with process noise: the filter's q from the fit
+        u, xs, x = rng.uniform(-0.4, 0.4, 60), [], rng.standard_normal(2)
+        for uk in u:
+            xs.append(x)
+            x = A @ x + B * uk + 0.02 * rng.standard_normal(2)
+        ys.append((np.array(xs) @ C)[:, None])
+        us.append(u)
+
+    def run(kalman_sigma):
+        pc = ProbeMPCConfig(delays=3, horizon=15, r=0.1, ridge=1e-9, kalman_sigma=kalman_sigma)
+        policy = ProbeMPCPolicy(fit_arrays(ys, us, np.array([[2.14, 0.02]]), pc), np.zeros(1), pc)
+        noise = np.random.default_rng(4)  # the same process and sensor noise for both
+        x, out, est = np.array([0.5, -0.3]), [], []
+        for k in range(300):
+            z = C @ x + 0.1 * noise.standard_normal()
+            u, _ = policy.act(Observation(k, 0.5 * k, None, np.array([[0.0, z]]), 0.0, 0.0, None))
+            out.append(C @ x)
+            est.append((policy.s_hat[0] if len(policy.s_hat) else z) - C @ x)
+            x = A @ x + B * u + 0.02 * noise.standard_normal(2)
+        return np.sqrt(np.mean(np.square(out[100:]))), np.sqrt(np.mean(np.square(est[100:])))
+
+    (raw, _), (filtered, err) = run(0.0), run(0.1)
+    assert filtered < 0.7 * raw and err < 0.07  # the measurements' error is 0.1
+
+
 def test_the_probe_mpc_dither_is_a_bounded_draw_of_seed_and_interval_alone():
     """probe_mpc.dither: u = clip(u_QP + e_k), e_k ~ U(-dither, dither) a function of (dither_seed, k) only; the
     delay state holds the input applied; the same seed repeats, another seed differs."""
@@ -125,7 +170,9 @@ def test_the_centred_fit_makes_the_base_values_a_fixed_point():
 @pytest.mark.parametrize("bad, match", [({"delays": 0}, "delays"), ({"r": 0.0}, "probe_mpc.r"),
                                         ({"channel": "p"}, "channel"), ({"plugin": "hpipm"}, "plugin"),
                                         ({"horizon": True}, "horizon"), ({"dither": -0.1}, "probe_mpc.dither"),
-                                        ({"dither": 0.5}, "probe_mpc.dither"), ({"dither_seed": -1}, "dither_seed")])
+                                        ({"dither": 0.5}, "probe_mpc.dither"), ({"dither_seed": -1}, "dither_seed"),
+                                        ({"kalman_sigma": -0.1}, "kalman_sigma"),
+                                        ({"kalman_sigma": float("nan")}, "kalman_sigma")])
 def test_probe_mpc_config_refuses_bad_values(bad, match):
     with pytest.raises(ConfigError, match=match):
         ProbeMPCConfig(**bad)

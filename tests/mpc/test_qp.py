@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mpc.config import PLUGINS, MPCConfig
-from mpc.qp import BoxQP, condense, input_weight
+from mpc.qp import BoxQP, FixedBoxQP, condense, input_weight
 
 K, T = 6, 16
 
@@ -107,6 +107,22 @@ def test_bound_is_respected_and_plugins_agree(plugin):
     assert s.ok and np.max(np.abs(s.u)) <= u_max * (1 + 1e-9)
     assert np.any(np.abs(ref.u) >= u_max * (1 - 1e-9))  # the bound is active
     assert np.max(np.abs(s.u - ref.u)) < 1e-6
+
+
+def test_the_fixed_hessian_qp_takes_the_interior_minimiser_and_the_solver_at_the_bound():
+    a, b, c0, cg = system(2)
+    h, g_small = condense(a, b, c0, cg, T, 1e-3)
+    u_max = 1.5 * np.abs(np.linalg.solve(h, g_small)).max()  # U* inside the box for c0, outside for 5 c0
+    qp = FixedBoxQP(h, u_max)
+    inside = qp.solve(g_small)
+    assert inside.ok and inside.iterations == 0 and inside.status.startswith("interior") and qp.interior == 1
+    assert np.max(np.abs(inside.u - BoxQP(T, u_max, "qpoases").solve(h, g_small).u)) < 1e-9
+    g_big = condense(a, b, 5 * c0, cg, T, 1e-3)[1]
+    at_bound, ref = qp.solve(g_big), BoxQP(T, u_max, "qpoases").solve(h, g_big)
+    assert at_bound.ok and qp.interior == 1 and np.any(np.abs(at_bound.u) >= u_max * (1 - 1e-9))
+    assert np.max(np.abs(at_bound.u - ref.u)) < 1e-9
+    with pytest.raises(np.linalg.LinAlgError):
+        FixedBoxQP(-h, u_max)  # not positive definite
 
 
 def test_warm_start_gives_the_same_answer():

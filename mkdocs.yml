@@ -91,6 +91,7 @@ nav:
       - 2026-12-22: notes/2026-12-22.md
       - 2026-12-23: notes/2026-12-23.md
       - 2026-12-24: notes/2026-12-24.md
+      - Probe measurements: notes/probe-measurements.md
       - Control measurements: notes/control-measurements.md
       - Learning measurements: notes/learning-measurements.md
       - Earlier demos: notes/demo-history.md

@@ -541,8 +541,8 @@ class Study:
         sps, reps = [], []
         for rep in range(o.repeats):
             lead = held_out_lead(cfg, start, d["starts"], rep, period=d.get("period")) if o.held_out else 0.0
-            out = folder / "probe_mpc" / f"{len(xy)}probes" / f"rep{rep}"  # the stages' keys hold the points
-            tag = f"re{re:g}_probe_mpc{len(xy)}_rep{rep}"
+            kind = f"{len(xy)}probes" + ("" if pc.channel == "v" else f"_{pc.channel}")  # the keys hold the points
+            out, tag = folder / "probe_mpc" / kind / f"rep{rep}", f"re{re:g}_probe_mpc_{kind}_rep{rep}"
             rounds, data = probe_rounds(self.stages, cfg, pc, files, start, base, xy, out, o.probe_rounds,
                                         o.probe_dither, 1000 * rep, lead, tag, cache, self.progress)
             sp = probe_spread(self.stages, self.pool, cfg, pc, data, start, base, xy, out / "loops", d["starts"],

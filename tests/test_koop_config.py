@@ -37,7 +37,7 @@ def test_unknown_section_names_every_known_one_and_bad_values_their_section(tmp_
 @pytest.mark.parametrize("re", [60, 80, 100])
 def test_every_shipped_config_loads_and_each_re_config_is_the_quick_config_at_its_re(re):
     for path in sorted((ROOT / "configs").glob("*.toml")):
-        if path.name != "study.toml":  # a koop study recipe (tests/test_study.py), not a project config
+        if not path.name.startswith("study"):  # koop study recipes (tests/test_study.py), not project configs
             load(path)  # every section checked
     quick, other = load(ROOT / "configs" / "quick.toml"), load(ROOT / "configs" / f"re{re}.toml")
     assert other.sim.flow.re == re and quick.sim.flow.re == 50

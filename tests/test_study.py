@@ -439,6 +439,24 @@ def test_the_shipped_recipe_resolves_to_the_study_it_ran():
     assert StudyConfig().study_options()["demo"]["goal"] == "base" and StudyConfig().configs[2] == "configs/re100.toml"
 
 
+def test_the_shipped_probe_recipe_names_the_rake_the_docs_measured():
+    """configs/study_probes.toml: the probe row's four points resolve to the grid nodes of the Re 80 run in the
+    docs (x = 1.02, 2.35, 3.67, 4.99 D on y = 3 / 63 D), no full-field aggregation (its rounds start from the
+    campaign and the P-law run), the demo's sets as study.toml's."""
+    from koop.config import load
+    from koop.probe_study import probe_points
+    from koop.study_config import StudyConfig, read_recipe
+
+    c = StudyConfig.from_table(read_recipe("configs/study_probes.toml"), "configs/study_probes.toml")
+    base = StudyConfig.from_table(read_recipe("configs/study.toml"), "configs/study.toml")
+    kw = c.study_options()
+    assert c.set == (*base.set, "probe_mpc.channel=uv") and kw["demo"] == base.study_options()["demo"]
+    assert (kw["aggregate_rounds"], kw["probe_rounds"], kw["probe_dither"], kw["held_out"], kw["repeats"]) == (
+        0, 16, 0.02, True, 1)
+    xy = probe_points(load(c.configs[0]).sim.observation, kw["probes"])
+    np.testing.assert_allclose(xy, [[-2 + 12 * j / 127, 3 / 63] for j in (32, 46, 60, 74)], atol=1e-12)
+
+
 RECIPE_REFUSALS = [  # (what the file holds, or a folder / non-UTF-8 bytes; the one line it gets)
     ("folder", "is a folder: give a TOML file holding one [study] table, e.g. --recipe configs/study.toml"),
     (b"[study]\nseeds = 2  # caf\xe9\n", "is not UTF-8 text (byte 0xe9 on line 2): save it as UTF-8, as TOML requires"),

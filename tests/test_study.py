@@ -452,7 +452,7 @@ def test_the_shipped_probe_recipe_names_the_rake_the_docs_measured():
     kw = c.study_options()
     assert c.set == (*base.set, "probe_mpc.channel=uv") and kw["demo"] == base.study_options()["demo"]
     assert (kw["aggregate_rounds"], kw["probe_rounds"], kw["probe_dither"], kw["held_out"], kw["repeats"]) == (
-        0, 16, 0.02, True, 1)
+        0, 24, 0.02, True, 2)
     xy = probe_points(load(c.configs[0]).sim.observation, kw["probes"])
     np.testing.assert_allclose(xy, [[-2 + 12 * j / 127, 3 / 63] for j in (32, 46, 60, 74)], atol=1e-12)
 

@@ -17,13 +17,12 @@ points were chosen, and the closed loops record them as probes.
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from learn.pipeline import expand_manifests
+from learn.pipeline import expand_manifests, fitted_files
 from mpc.config import parse_probe
 from mpc.probe_mpc import nearest_nodes, run_probe_mpc
 from mpc.spread import run_spread
@@ -40,10 +39,7 @@ def start_files(folder: Path, aggregation: dict | None) -> list[Path]:
     """The episodes the rounds start from: those the aggregation's final model (seed 0, repeat 0) was refitted on,
     else the demo's campaign and its P-law run at d*."""
     if aggregation and aggregation.get("per_seed"):
-        last = aggregation["per_seed"][0]["rounds"][-1]
-        model = Path(last["model"]) / "model.json"
-        files = json.loads(model.read_text())["data"]["files"]
-        return expand_manifests([Path(f) for f in files if not f.endswith("#mirror")])
+        return expand_manifests(fitted_files(aggregation["per_seed"][0]["rounds"][-1]["model"]))
     return expand_manifests([folder / "campaign" / "manifest.json", folder / "pcontrol_dstar" / "episode.h5"])
 
 

@@ -26,7 +26,6 @@ time from nothing and in this run), ``study.md``
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -41,7 +40,7 @@ import numpy as np
 from koop.demo import GOALS, Stages, goal_config, goal_file, machine, run_demo
 from koop.probe_study import PROBES, probe_points, probe_rounds, probe_spread, start_files
 from koop.config import KoopConfig
-from learn.pipeline import train_files
+from learn.pipeline import fitted_files, train_files
 from mpc.config import CRITERION, margin, verdict
 from mpc.loop import base_flow_cd, load_run_json
 from mpc.run import run_mpc
@@ -239,6 +238,14 @@ def timing(runs: list[Path]) -> dict:
     s = [load_run_json(r) for r in runs]
     return {"controller_ms": _median_range([x["controller_ms_per_step"] for x in s]),
             "controller_share": _median_range([x["controller_ms_per_step"] / x["solver_ms_per_interval"] for x in s])}
+
+
+def worst_repeat(sps: list[dict], row: dict, repeats: int) -> dict:
+    """Every repeat must pass: the largest lift and residual ratios over the repeats' phases (``sps``, one spread
+    each) and their verdict with the row's median drag share, which becomes the row's verdict."""
+    worst = {x: max(sp["spread"][x]["max"] for sp in sps) for x in ("lift_ratio", "residual_ratio")}
+    row["verdict"] = verdict(worst["lift_ratio"], worst["residual_ratio"], (row.get("drag_share") or {}).get("median"))
+    return {**worst, "verdict": row["verdict"], "repeats": repeats}
 
 
 def pooled_row(sps: list[dict]) -> dict:
@@ -484,10 +491,7 @@ class Study:
         row = {**pooled["row"], "final_mpc": o.aggregate_mpc, "weight": o.aggregate_weight}
         out = {"per_seed": per_seed, "worst_phase": pooled["worst_phase"]}
         if o.repeats > 1:  # every repeat must pass: the verdict of the worst repeat's worst phase
-            worst = {x: max(sp["spread"][x]["max"] for sp in sps) for x in ("lift_ratio", "residual_ratio")}
-            share = (row.get("drag_share") or {}).get("median")
-            row["verdict"] = verdict(worst["lift_ratio"], worst["residual_ratio"], share)
-            out["worst_repeat"] = {**worst, "verdict": row["verdict"], "repeats": o.repeats}
+            out["worst_repeat"] = worst_repeat(sps, row, o.repeats)
         return {**out, "row": row}
 
     def aggregation_branch(self, k: KoopConfig, folder: Path, d: dict, expert, learn, s: int, model: Path,
@@ -550,10 +554,8 @@ class Study:
             sps.append(sp)
             reps.append({"repeat": rep, "lead": lead, "rounds": rounds, "spread": sp["spread"], "verdict": sp["verdict"]})
         row = {**pooled_row(sps)["row"], "probes": xy.tolist(), "rounds": o.probe_rounds}
-        worst = {x: max(sp["spread"][x]["max"] for sp in sps) for x in ("lift_ratio", "residual_ratio")}
-        row["verdict"] = verdict(worst["lift_ratio"], worst["residual_ratio"], (row.get("drag_share") or {}).get("median"))
-        return {"row": row, "per_repeat": reps, "probes": xy.tolist(), "files": len(files),
-                "worst_repeat": {**worst, "verdict": row["verdict"], "repeats": o.repeats}}
+        worst = worst_repeat(sps, row, o.repeats)
+        return {"row": row, "per_repeat": reps, "probes": xy.tolist(), "files": len(files), "worst_repeat": worst}
 
     def same_data(self, k: KoopConfig, folder: Path, d: dict, aggregation: dict) -> dict:
         """The demo's forced Deep Koopman model fine-tuned for one epoch on the files the aggregation's pick (seed 0,
@@ -561,8 +563,7 @@ class Study:
         model on the same data."""
         a = aggregation["per_seed"][0]
         picked = Path(a["rounds"][a["picked_index"]]["model"])
-        files = [Path(f) for f in json.loads((picked / "model.json").read_text())["data"]["files"]
-                 if not f.endswith("#mirror")]  # a mirrored refit's copies are made from these files
+        files = fitted_files(picked)
         cfg, re = k.sim, k.sim.flow.re
         lc = replace(k.learn, model=replace(k.learn.model, kind="koopman", forced=True),
                      train=replace(k.learn.train, epochs=1))

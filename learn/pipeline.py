@@ -33,6 +33,15 @@ def expand_manifests(data: list[Path]) -> list[Path]:
     return out
 
 
+def fitted_files(model_dir: Path) -> list[Path]:
+    """The episode files a saved model was trained or refitted on (its model.json), less the mirror images a
+    ``train.mirror`` fit made of them (``#mirror``: made from the files listed)."""
+    import json
+
+    files = json.loads((Path(model_dir) / "model.json").read_text())["data"]["files"]
+    return [Path(f) for f in files if not f.endswith("#mirror")]
+
+
 @dataclass(frozen=True)
 class TrainingRun:
     """``koop train``'s result (``to_dict()``: its ``--json``): the model folder and the budget used."""

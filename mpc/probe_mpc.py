@@ -182,29 +182,22 @@ def fit_arrays(ys: list[np.ndarray], us: list[np.ndarray], probe_xy: np.ndarray,
                       np.atleast_2d(np.cov(resid.T, bias=True)))
 
 
-def kalman_gain(a: np.ndarray, m: int, q: np.ndarray, sigma: float, tol: float = 1e-12,
-                most: int = 100_000) -> tuple[np.ndarray, np.ndarray]:
+def kalman_gain(a: np.ndarray, m: int, q: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """The steady Kalman gain L (n, m) and prior covariance P (n, n) of the companion model with process noise
     w_t ~ N(0, q) on the newest probes only (the delays shift exactly, the inputs are known) and measurements
     z_t = y_t + v_t, v_t ~ N(0, sigma^2 I): P solves the filter's Riccati equation
-        P = A (P - P C'(C P C' + sigma^2 I)^{-1} C P) A' + E q E',   C = E' = [I_m 0],
-    iterated from P = E q E' to a relative change below ``tol``; L = P C'(C P C' + sigma^2 I)^{-1}."""
-    n = len(a)
+        P = A (P - P C'(C P C' + sigma^2 I)^{-1} C P) A' + E q E',   C = E' = [I_m 0]
+    (python-control's ``dlqe``, as the LQG baseline's), and L = P C'(C P C' + sigma^2 I)^{-1} is the gain of the
+    measurement update s_hat = prior + L (z_t - C prior) (dlqe's own gain is the predictor's, A L)."""
+    import control
+
     if not sigma > 0:
         raise ValueError(f"kalman_gain: sigma = {sigma} must be > 0")
-    eqe = np.zeros((n, n))
-    eqe[:m, :m] = q
-    p = eqe.copy()
-    for _ in range(most):
-        gain = np.linalg.solve(p[:m, :m] + sigma ** 2 * np.eye(m), p[:m]).T  # P C' S^{-1}, (n, m)
-        post = p - gain @ p[:m]
-        new = a @ post @ a.T + eqe
-        new = 0.5 * (new + new.T)
-        if np.linalg.norm(new - p) <= tol * (np.linalg.norm(new) + 1e-300):
-            return np.linalg.solve(new[:m, :m] + sigma ** 2 * np.eye(m), new[:m]).T, new
-        p = new
-    raise ValueError(f"kalman_gain: the Riccati iteration did not settle in {most} steps (is the model unstable "
-                     "and unobservable from the probes?)")
+    e = np.zeros((len(a), m))
+    e[:m] = np.eye(m)
+    r = sigma ** 2 * np.eye(m)
+    _, p, _ = control.dlqe(a, e, e.T, np.atleast_2d(q), r)
+    return np.linalg.solve(p[:m, :m] + r, p[:m]).T, p
 
 
 class ProbeMPCPolicy(Policy):
